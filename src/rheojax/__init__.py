@@ -1,0 +1,25 @@
+"""rheojax: JAX-differentiable finite elements for rheological objects.
+
+Wang & Hirai's parallel five-element model with dual-moduli dashpots, Lagrange-
+multiplier constraints with CSM stabilisation, diffrax time integration (dynamic and
+quasi-static), the paper's analytic force model, and parameter estimation.
+
+Needs 64-bit floats: ``jax.config.update("jax_enable_x64", True)`` before use.
+"""
+
+from . import mesh
+from .constraints import Constraint, fixed, prescribed
+from .material import Material, MaterialError, lame_factors
+from .mesh import Mesh, MeshError
+from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
+from .scenario import Body, Scenario, ScenarioError, Switch, flat_compression
+from .simulate import Result, simulate
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "mesh", "Mesh", "MeshError", "Material", "MaterialError", "lame_factors",
+    "Constraint", "fixed", "prescribed", "Protocol", "Trajectory", "piecewise_linear",
+    "push_hold_release", "Body", "Scenario", "ScenarioError", "Switch",
+    "flat_compression", "Result", "simulate",
+]

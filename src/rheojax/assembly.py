@@ -1,0 +1,159 @@
+r"""Assembly of the mesh-only matrices Jλ, Jμ and the mass matrices.
+
+For a linear simplex with strain-displacement matrix B (Voigt, engineering shear),
+measure V (area or volume) and thickness h (2D; 1 in 3D):
+
+.. math::
+
+    J_λ^e = h V B^T m m^T B, \qquad J_μ^e = h V B^T D_μ B,
+
+with m = [1, 1, 0] and D_μ = diag(2, 2, 1) in 2D, m = [1, 1, 1, 0, 0, 0] and
+D_μ = diag(2, 2, 2, 1, 1, 1) in 3D. The unit-modulus stiffness is
+M_γ = γλ Jλ + γμ Jμ. Everything here depends on the mesh alone and is computed once,
+with numpy, vectorised over elements (no Python loop per element); the global
+matrices are stored as one coalesced COO pattern (rows sorted) shared by Jλ, Jμ and
+the consistent mass, plus the scatter map from element entries to that pattern.
+Global degrees of freedom are numbered ``node * d + component``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from .mesh import Mesh
+
+__all__ = ["Assembly", "assemble", "element_gradients", "strain_matrices", "element_matrices"]
+
+
+def element_gradients(nodes: np.ndarray, elements: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gradients of the linear shape functions, (m, d+1, d), and element measures (m,)."""
+    x = nodes[elements]  # (m, k, d)
+    E = x[:, 1:, :] - x[:, :1, :]  # rows: edge vectors
+    d = nodes.shape[1]
+    vol = np.linalg.det(E) / (2.0 if d == 2 else 6.0)
+    Einv = np.linalg.inv(E)  # x - x0 = E^T xi  =>  grad xi = E^{-T}: rows of inv(E)^T
+    G_rest = np.transpose(Einv, (0, 2, 1))
+    G0 = -G_rest.sum(axis=1, keepdims=True)
+    return np.concatenate([G0, G_rest], axis=1), vol
+
+
+def strain_matrices(G: np.ndarray) -> np.ndarray:
+    """Voigt strain-displacement matrices B, (m, 3, 6) in 2D or (m, 6, 12) in 3D."""
+    m, k, d = G.shape
+    if d == 2:
+        B = np.zeros((m, 3, 2 * k))
+        B[:, 0, 0::2] = G[:, :, 0]
+        B[:, 1, 1::2] = G[:, :, 1]
+        B[:, 2, 0::2] = G[:, :, 1]
+        B[:, 2, 1::2] = G[:, :, 0]
+        return B
+    B = np.zeros((m, 6, 3 * k))
+    gx, gy, gz = G[:, :, 0], G[:, :, 1], G[:, :, 2]
+    B[:, 0, 0::3] = gx
+    B[:, 1, 1::3] = gy
+    B[:, 2, 2::3] = gz
+    B[:, 3, 1::3] = gz
+    B[:, 3, 2::3] = gy
+    B[:, 4, 0::3] = gz
+    B[:, 4, 2::3] = gx
+    B[:, 5, 0::3] = gy
+    B[:, 5, 1::3] = gx
+    return B
+
+
+def element_matrices(mesh: Mesh, thickness: float = 1.0, density: float = 1.0):
+    """Element Jλ^e, Jμ^e, consistent mass M^e (each (m, kd, kd)) and lumped mass (m, kd)."""
+    G, vol = element_gradients(mesh.nodes, mesh.elements)
+    d = mesh.dim
+    k = d + 1
+    h = thickness if d == 2 else 1.0
+    B = strain_matrices(G)
+    w = h * vol
+    mvec = np.r_[np.ones(d), np.zeros(B.shape[1] - d)]
+    Dmu = np.r_[2.0 * np.ones(d), np.ones(B.shape[1] - d)]
+    mB = np.einsum("v,mvi->mi", mvec, B)
+    Jl = w[:, None, None] * mB[:, :, None] * mB[:, None, :]
+    Jm = w[:, None, None] * np.einsum("mvi,v,mvj->mij", B, Dmu, B)
+    Mn = (np.ones((k, k)) + np.eye(k)) / (k * (k + 1))  # ∫ N_a N_b / V
+    Mc = density * w[:, None, None] * np.kron(Mn, np.eye(d))[None]
+    Ml = np.repeat((density * w / k)[:, None], k * d, axis=1)
+    return Jl, Jm, Mc, Ml
+
+
+class Assembly(eqx.Module):
+    """Global Jλ, Jμ and mass matrices of a mesh on one sparse (COO) pattern.
+
+    Attributes:
+        rows, cols: coalesced pattern (sorted by row), shape (nnz,).
+        Jl, Jm: values of Jλ and Jμ on the pattern (m: the stiffness of a body of unit
+            modulus is γλ·Jl + γμ·Jm, in N/m per Pa).
+        mass_lumped: diagonal mass per dof (kg).
+        mass_consistent: consistent mass on the pattern (kg).
+        n_dof, dim: sizes (static).
+    """
+
+    rows: Int[np.ndarray, " nnz"]
+    cols: Int[np.ndarray, " nnz"]
+    Jl: Float[np.ndarray, " nnz"]
+    Jm: Float[np.ndarray, " nnz"]
+    mass_consistent: Float[np.ndarray, " nnz"]
+    mass_lumped: Float[np.ndarray, " ndof"]
+    diag_index: Int[np.ndarray, " ndof"]
+    n_dof: int = eqx.field(static=True)
+    dim: int = eqx.field(static=True)
+
+    def matvec(self, values: Float[Array, " nnz"], x: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
+        """y = A x for A given by ``values`` on this pattern (x may have trailing dims)."""
+        vals = values.reshape(values.shape + (1,) * (x.ndim - 1))
+        return jax.ops.segment_sum(
+            vals * x[self.cols], self.rows, num_segments=self.n_dof, indices_are_sorted=True
+        )
+
+    def stiffness(self, gl, gm) -> Float[Array, " nnz"]:
+        """Values of M_γ = γλ Jλ + γμ Jμ."""
+        return gl * jnp.asarray(self.Jl) + gm * jnp.asarray(self.Jm)
+
+    def dense(self, values) -> np.ndarray:
+        """Dense matrix (for tests and small problems)."""
+        A = np.zeros((self.n_dof, self.n_dof))
+        np.add.at(A, (self.rows, self.cols), np.asarray(values))
+        return A
+
+
+def assemble(mesh: Mesh, thickness: float = 1.0, density: float = 1.0) -> Assembly:
+    """Assemble Jλ, Jμ and both mass matrices of ``mesh`` (vectorised, numpy)."""
+    if mesh.dim == 2 and not thickness > 0:
+        raise ValueError(f"thickness must be > 0, got {thickness}")
+    if not density > 0:
+        raise ValueError(f"density must be > 0, got {density}")
+    Jl, Jm, Mc, Ml = element_matrices(mesh, thickness, density)
+    d = mesh.dim
+    n_dof = mesh.n_nodes * d
+    edofs = (mesh.elements[:, :, None] * d + np.arange(d)[None, None, :]).reshape(len(mesh.elements), -1)
+    r = np.broadcast_to(edofs[:, :, None], Jl.shape).ravel()
+    c = np.broadcast_to(edofs[:, None, :], Jl.shape).ravel()
+    key = r.astype(np.int64) * n_dof + c
+    ukey, inv = np.unique(key, return_inverse=True)
+    rows, cols = ukey // n_dof, ukey % n_dof
+    nnz = len(ukey)
+
+    def scatter(v):
+        return np.bincount(inv.ravel(), weights=v.ravel(), minlength=nnz)
+
+    lumped = np.bincount(edofs.ravel(), weights=Ml.ravel(), minlength=n_dof)
+    diag_index = np.searchsorted(ukey, np.arange(n_dof) * n_dof + np.arange(n_dof))
+    return Assembly(
+        rows=rows,
+        cols=cols,
+        Jl=scatter(Jl),
+        Jm=scatter(Jm),
+        mass_consistent=scatter(Mc),
+        mass_lumped=lumped,
+        diag_index=diag_index,
+        n_dof=n_dof,
+        dim=d,
+    )

@@ -1,0 +1,235 @@
+r"""The vector fields: dynamic (Eq. 2-4 with CSM) and quasi-static (massless limit).
+
+State. The branch forces are written F_i = E_i M_γ q_i, where q_i is branch i's spring
+elongation field (metres, like u). Then the paper's branch law
+F_i' + (E_i/η_i) F_i = E_i M_γ v becomes q_i' = v - r_i q_i with r_i = E_i / η_i(κ), and
+the internal force is F = M_γ z with z = Σ_i E_i q_i + c3 v. This is the paper's model,
+unchanged (F_i is recovered as E_i M_γ q_i); it keeps every state component in
+displacement units, which is what makes one tolerance fit all of them.
+
+Dynamic mode (state u, v, q):
+
+    M v' = -M_γ (Σ E_i q_i + c_v v) + f + λ,     c_v = c3 + β_K Σ E_i
+
+with the constrained dofs following the CSM error dynamics
+a_c = d'' - 2ψ (v_c - d') - ψ² (u_c - d) and λ the multipliers. β_K is the
+stiffness-proportional damping (METHOD.md §8): waves die out, slow results do not move.
+
+Quasi-static mode (state u, q), the limit M -> 0: the free-dof equilibrium
+P_f (M_γ z - f) = 0 determines v. With H = -K_ff^{-1} K_fc (K = M_γ; the static
+"lifting" of constrained values into the body, precomputed per constraint set) and
+g = K_ff^{-1} f_f:
+
+    c3 > 0:  v_f = -(y_f - g_f)/c3 + H (y_c / c3 + v_c),            y = Σ E_i q_i
+    c3 = 0:  v_f =  R_f / E + H (v_c - R_c / E),   R = Σ E_i r_i q_i,  E = Σ E_i
+
+(the second is the time derivative of the equilibrium, exact while it holds), and
+v_c = d' - ψ (u_c - d). Both forms are v = -a_f + H (a_c + v_c): the vector field and
+its resolvent need only products with H, no solve. When the constraint set changes
+(release) the springs respond instantly: :meth:`QuasiStaticTerm.equilibrate` applies
+the elastic jump that restores equilibrium with the new free set (c3 = 0).
+
+Both terms are affine in the state for a fixed κ and constraint set, and expose their
+resolvent (I - θJ)^{-1} for :class:`rheojax.solvers.LinearESDIRK`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .assembly import Assembly
+from .constraints import ConstraintSet, targets
+from .linalg import BandedCholesky, BandedLayout
+from .solvers import AffineTerm
+
+__all__ = ["QuasiStaticTerm", "DynamicTerm"]
+
+
+def _scatter(n, idx, vals):
+    return jnp.zeros((n,) + vals.shape[1:], vals.dtype).at[idx].set(vals)
+
+
+class _Common(eqx.Module):
+    """What both vector fields share for one segment."""
+
+    asm: Assembly
+    K: Float[Array, " nnz"]
+    free: Float[Array, " ndof"]
+    cset: ConstraintSet
+    constraints: tuple
+    f: Float[Array, " ndof"]
+    E: Float[Array, " N"]
+    r: Float[Array, " N"]
+    c3: Float[Array, ""]
+    psi: float
+    su: float
+    sv: float
+
+    @property
+    def n_dof(self) -> int:
+        return self.asm.n_dof
+
+    def target(self, t, ref):
+        return targets(self.constraints, self.cset, t, ref)
+
+    def reactions_by_constraint(self, lam_c):
+        """Σ λ per (constraint, component): shape (n_constraints, dim)."""
+        d = self.asm.dim
+        comp = jnp.asarray(self.cset.cdofs) % d
+        seg = jnp.asarray(self.cset.owner) * d + comp
+        out = jax.ops.segment_sum(lam_c, seg, num_segments=len(self.constraints) * d)
+        return out.reshape(len(self.constraints), d)
+
+
+class QuasiStaticTerm(_Common, AffineTerm):
+    """Massless limit; state {"u": (ndof,), "q": (N, ndof)} in units of ``su``."""
+
+    H: Float[Array, "ndof nc"]
+    g: Float[Array, " ndof"]
+
+    def _split(self, y):
+        return y["u"] * self.su, y["q"] * self.su
+
+    def _pack(self, du, dq):
+        return {"u": du / self.su, "q": dq / self.su}
+
+    def _velocity(self, a, v_c):
+        c = jnp.asarray(self.cset.cdofs)
+        return -self.free * a + self.H @ (a[c] + v_c) + _scatter(self.n_dof, c, v_c)
+
+    def _a(self, q):
+        E, r, c3 = self.E, self.r, self.c3
+        pos = c3 > 0
+        c3s = jnp.where(pos, c3, 1.0)
+        y = jnp.tensordot(E, q, axes=1)
+        R = jnp.tensordot(E * r, q, axes=1)
+        return jnp.where(pos, (y - self.g) / c3s, -R / jnp.sum(E))
+
+    def velocity(self, t, y, ref=None):
+        u, q = self._split(y)
+        c = jnp.asarray(self.cset.cdofs)
+        d, dv = self.target(t, ref)
+        v_c = dv - self.psi * (u[c] - d)
+        return self._velocity(self._a(q), v_c)
+
+    def rhs(self, t, y, args, ref=None):
+        _, q = self._split(y)
+        v = self.velocity(t, y, ref)
+        return self._pack(v, v[None] - self.r[:, None] * q)
+
+    def prepare(self, theta, ref, args):
+        return theta
+
+    def resolve(self, theta, x, args):
+        xu, xq = self._split(x)
+        E, r, c3 = self.E, self.r, self.c3
+        c = jnp.asarray(self.cset.cdofs)
+        w = 1.0 / (1.0 + theta * r)
+        v_c = -self.psi * xu[c] / (1.0 + theta * self.psi)
+        pos = c3 > 0
+        S = jnp.sum(E * w)
+        T = jnp.sum(E * r * w)
+        Yb = jnp.tensordot(E * w, xq, axes=1)
+        rho = jnp.tensordot(E * r * w, xq, axes=1)
+        a = jnp.where(pos, Yb / jnp.where(pos, c3 + theta * S, 1.0), -rho / (jnp.sum(E) - theta * T))
+        V = self._velocity(a, v_c)
+        return self._pack(xu + theta * V, (xq + theta * V[None]) * w[:, None])
+
+    def equilibrate(self, y):
+        """Elastic jump restoring free-dof equilibrium (springs respond instantly; with
+        c3 > 0 the dashpot forbids a jump and the state is returned unchanged)."""
+        u, q = self._split(y)
+        c = jnp.asarray(self.cset.cdofs)
+        ysum = jnp.tensordot(self.E, q, axes=1)
+        delta = self.free * (self.g - ysum + self.H @ ysum[c]) / jnp.sum(self.E)
+        delta = jnp.where(self.c3 > 0, 0.0, 1.0) * delta
+        return {"u": (u + delta) / self.su, "q": (q + delta[None]) / self.su}
+
+    def outputs(self, t, y, args):
+        """Displacements and multipliers λ (reaction forces on the body)."""
+        u, q = self._split(y)
+        v = self.velocity(t, y)
+        z = jnp.tensordot(self.E, q, axes=1) + self.c3 * v
+        lam_c = (self.asm.matvec(self.K, z) - self.f)[jnp.asarray(self.cset.cdofs)]
+        return _outputs(self, u, lam_c)
+
+
+class DynamicTerm(_Common, AffineTerm):
+    """Inertial model with CSM; state {"u", "v", "q"} (u, q in ``su``; v in ``sv``)."""
+
+    mass: Float[Array, " n"]  # lumped (ndof,) or consistent (nnz,) values
+    consistent: bool = eqx.field(static=True)
+    layout: BandedLayout
+    mass_factor: BandedCholesky | None
+    c_v: Float[Array, ""]
+
+    def _split(self, y):
+        return y["u"] * self.su, y["v"] * self.sv, y["q"] * self.su
+
+    def _pack(self, du, dv, dq):
+        return {"u": du / self.su, "v": dv / self.sv, "q": dq / self.su}
+
+    def _mass_mv(self, x):
+        return self.asm.matvec(self.mass, x) if self.consistent else self.mass * x
+
+    def acceleration(self, t, y, ref=None):
+        u, v, q = self._split(y)
+        c = jnp.asarray(self.cset.cdofs)
+        d, dv = self.target(t, ref)
+        z = jnp.tensordot(self.E, q, axes=1) + self.c_v * v
+        F = self.f - self.asm.matvec(self.K, z)
+        a_c = _scatter(self.n_dof, c, -2.0 * self.psi * (v[c] - dv) - self.psi**2 * (u[c] - d))
+        if self.consistent:
+            a = self.layout.solve(self.mass_factor, F - self._mass_mv(a_c), self.free) + a_c
+        else:
+            a = self.free * F / self.mass + a_c
+        return a, F
+
+    def rhs(self, t, y, args, ref=None):
+        _, v, q = self._split(y)
+        a, _ = self.acceleration(t, y, ref)
+        return self._pack(v, a, v[None] - self.r[:, None] * q)
+
+    def _shift(self, theta):
+        w = 1.0 / (1.0 + theta * self.r)
+        s = theta * jnp.sum(self.E * w) + self.c_v
+        return w, s
+
+    def prepare(self, theta, ref, args):
+        _, s = self._shift(theta)
+        A = theta * s * self.K
+        if self.consistent:
+            A = A + self.mass
+        else:
+            A = A.at[jnp.asarray(self.asm.diag_index)].add(self.mass)
+        return theta, A, self.layout.factor(A, self.free)
+
+    def resolve(self, prepared, x, args):
+        theta, A, fac = prepared
+        xu, xv, xq = self._split(x)
+        c = jnp.asarray(self.cset.cdofs)
+        w, s = self._shift(theta)
+        psi = self.psi
+        wvc = (xv[c] - theta * psi**2 * xu[c]) / (1.0 + theta * psi) ** 2
+        Wc = _scatter(self.n_dof, c, wvc)
+        zb = jnp.tensordot(self.E * w, xq, axes=1)
+        rhs = self._mass_mv(xv) - theta * self.asm.matvec(self.K, zb) - self.asm.matvec(A, Wc)
+        Wv = self.layout.solve(fac, rhs, self.free) + Wc
+        return self._pack(xu + theta * Wv, Wv, (xq + theta * Wv[None]) * w[:, None])
+
+    def outputs(self, t, y, args):
+        u, _, _ = self._split(y)
+        a, F = self.acceleration(t, y)
+        lam_c = (self._mass_mv(a) - F)[jnp.asarray(self.cset.cdofs)]
+        return _outputs(self, u, lam_c)
+
+
+def _outputs(term: _Common, u, lam_c):
+    return {
+        "u": u,
+        "lam": _scatter(term.n_dof, jnp.asarray(term.cset.cdofs), lam_c),
+        "reactions": term.reactions_by_constraint(lam_c),
+    }

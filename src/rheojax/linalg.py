@@ -1,0 +1,180 @@
+"""Sparse symmetric positive definite solves that jit, vmap and differentiate.
+
+The stiffness and mass matrices of a mesh are banded once the nodes are renumbered by
+reverse Cuthill--McKee. Cut the band into blocks of size b >= the half-bandwidth and
+the matrix is *block tridiagonal*; its Cholesky factor is block bidiagonal and costs
+O(n b^2) to compute and O(n b) to apply, with the sequential part a ``lax.scan`` over
+n / b blocks of small dense operations. None of jax, lineax or jax.experimental.sparse
+offers a sparse direct solver that runs on CPU inside jit/vmap/grad without a host
+callback, so this module provides the one the method needs.
+
+Constraints are imposed by masking: for a free-dof mask f (1 free, 0 constrained),
+``A_masked = diag(f) A diag(f) + diag(1 - f)``. The band structure does not depend on
+the constraint set, so one layout serves every constraint set and every parameter set.
+
+All index work (ordering, scatter maps) is numpy, done once per mesh. Values are JAX
+arrays; derivatives flow through the factorisation by ordinary autodiff.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.linalg import solve_triangular
+from jaxtyping import Array, Float, Int
+
+__all__ = ["BandedLayout", "BandedCholesky", "banded_layout"]
+
+
+class BandedCholesky(eqx.Module):
+    """Block-bidiagonal Cholesky factor A = C C^T stored for matmul-only solves.
+
+    ``G[k] = C_kk^{-1}``; ``Hf[k] = G[k+1] W[k+1]`` and ``Hb[k] = G[k]^T W[k+1]^T`` with
+    ``W[k+1] = C_{k+1,k}``.
+    """
+
+    G: Float[Array, "nb b b"]
+    Hf: Float[Array, "nb1 b b"]
+    Hb: Float[Array, "nb1 b b"]
+
+    def solve(self, rhs: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
+        """x = A^{-1} rhs in block layout; rhs may have trailing (batch of rhs) dims."""
+        G, Hf, Hb = self.G, self.Hf, self.Hb
+        c = jnp.einsum("kij,kj...->ki...", G, rhs)
+        if G.shape[0] == 1:
+            return jnp.einsum("kji,kj...->ki...", G, c)
+
+        def fwd(y, xs):
+            ck, Hk = xs
+            yk = ck - _mm(Hk, y)
+            return yk, yk
+
+        _, ys = jax.lax.scan(fwd, c[0], (c[1:], Hf))
+        ys = jnp.concatenate([c[:1], ys])
+        z = jnp.einsum("kji,kj...->ki...", G, ys)
+
+        def bwd(x, xs):
+            zk, Hk = xs
+            xk = zk - _mm(Hk, x)
+            return xk, xk
+
+        _, xs = jax.lax.scan(bwd, z[-1], (z[:-1], Hb), reverse=True)
+        return jnp.concatenate([xs, z[-1:]])
+
+
+def _mm(H, x):
+    return jnp.tensordot(H, x, axes=1)
+
+
+def factor_block_tridiagonal(D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"]) -> BandedCholesky:
+    """Cholesky factor of the SPD block-tridiagonal matrix with diagonal blocks D and
+    sub-diagonal blocks L (L[k] = A[k+1, k])."""
+    b = D.shape[-1]
+    eye = jnp.eye(b, dtype=D.dtype)
+    C0 = jnp.linalg.cholesky(D[0])
+    G0 = solve_triangular(C0, eye, lower=True)
+    if D.shape[0] == 1:
+        z = jnp.zeros((0, b, b), D.dtype)
+        return BandedCholesky(G0[None], z, z)
+
+    def step(G, xs):
+        Dk, Lk = xs
+        W = Lk @ G.T
+        Ck = jnp.linalg.cholesky(Dk - W @ W.T)
+        Gk = solve_triangular(Ck, eye, lower=True)
+        return Gk, (Gk, W)
+
+    _, (Gs, Ws) = jax.lax.scan(step, G0, (D[1:], L))
+    G = jnp.concatenate([G0[None], Gs])
+    Hf = jnp.einsum("kij,kjl->kil", G[1:], Ws)
+    Hb = jnp.einsum("kji,klj->kil", G[:-1], Ws)
+    return BandedCholesky(G, Hf, Hb)
+
+
+class BandedLayout(eqx.Module):
+    """Renumbering and block structure of a symmetric sparse pattern.
+
+    Attributes:
+        perm: padded dof index at each block position (``n_dof`` marks padding), (nb*b,).
+        pos: block position of each dof, (n_dof,).
+        scatter: for each pattern entry, its flat index in [D blocks | L blocks | dump].
+        n_dof, nb, b: sizes (static).
+    """
+
+    perm: Int[np.ndarray, " npad"]
+    pos: Int[np.ndarray, " ndof"]
+    scatter: Int[np.ndarray, " nnz"]
+    n_dof: int = eqx.field(static=True)
+    nb: int = eqx.field(static=True)
+    b: int = eqx.field(static=True)
+
+    @property
+    def n_pad(self) -> int:
+        return self.nb * self.b
+
+    def to_blocks(self, x: Float[Array, "ndof ..."]) -> Float[Array, "nb b ..."]:
+        """Dof vector (or dof x k matrix) -> block layout, padding with zeros."""
+        x = jnp.asarray(x)
+        pad = jnp.zeros((1,) + x.shape[1:], x.dtype)
+        return jnp.concatenate([x, pad])[self.perm].reshape((self.nb, self.b) + x.shape[1:])
+
+    def from_blocks(self, xb: Float[Array, "nb b ..."]) -> Float[Array, "ndof ..."]:
+        return xb.reshape((self.n_pad,) + xb.shape[2:])[self.pos]
+
+    def band(self, values: Float[Array, " nnz"]) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
+        """Diagonal and sub-diagonal blocks of the matrix with ``values`` on the pattern."""
+        nb, b = self.nb, self.b
+        size = (2 * nb - 1) * b * b
+        flat = jax.ops.segment_sum(values, self.scatter, num_segments=size + 1)[:size]
+        D = flat[: nb * b * b].reshape(nb, b, b)
+        L = flat[nb * b * b :].reshape(nb - 1, b, b)
+        return D, L
+
+    def factor(self, values: Float[Array, " nnz"], free: Float[Array, " ndof"]) -> BandedCholesky:
+        """Factor the free-free block of the matrix (constrained and padded dofs become
+        identity rows). ``free`` is 1.0 on free dofs and 0.0 on constrained ones."""
+        D, L = self.band(values)
+        fb = self.to_blocks(jnp.asarray(free, D.dtype))
+        D = D * fb[:, :, None] * fb[:, None, :] + jax.vmap(jnp.diag)(1.0 - fb)
+        L = L * fb[1:, :, None] * fb[:-1, None, :]
+        return factor_block_tridiagonal(D, L)
+
+    def solve(self, fac: BandedCholesky, rhs: Float[Array, "ndof ..."], free: Float[Array, " ndof"]) -> Float[Array, "ndof ..."]:
+        """x_f = A_ff^{-1} rhs_f, x_c = 0 (rhs in dof layout, trailing dims allowed)."""
+        f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
+        return self.from_blocks(fac.solve(self.to_blocks(rhs * f))) * f
+
+
+def banded_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int) -> BandedLayout:
+    """Reverse Cuthill--McKee node ordering and block-tridiagonal scatter map for the
+    pattern (rows, cols) of a symmetric matrix on ``n_dof = n_nodes * dim`` dofs."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    n_nodes = n_dof // dim
+    nr, nc = rows // dim, cols // dim
+    graph = coo_matrix((np.ones(len(nr)), (nr, nc)), shape=(n_nodes, n_nodes)).tocsr()
+    order = np.asarray(reverse_cuthill_mckee(graph, symmetric_mode=True))  # new -> old node
+    node_pos = np.empty(n_nodes, dtype=np.int64)
+    node_pos[order] = np.arange(n_nodes)
+    pos = (node_pos[np.arange(n_dof) // dim] * dim + np.arange(n_dof) % dim).astype(np.int64)
+    pr, pc = pos[rows], pos[cols]
+    half_bw = int(np.max(np.abs(pr - pc))) if len(pr) else 0
+    b = max(dim, int(np.ceil(max(half_bw, 1) / dim)) * dim)
+    nb = int(np.ceil(n_dof / b))
+    if nb == 1:
+        b = n_dof
+    perm = np.full(nb * b, n_dof, dtype=np.int64)
+    perm[pos] = np.arange(n_dof)
+    bi, bj = pr // b, pc // b
+    ii, jj = pr % b, pc % b
+    size = (2 * nb - 1) * b * b
+    scatter = np.full(len(pr), size, dtype=np.int64)
+    same = bi == bj
+    scatter[same] = bi[same] * b * b + ii[same] * b + jj[same]
+    sub = bi == bj + 1
+    scatter[sub] = nb * b * b + bj[sub] * b * b + ii[sub] * b + jj[sub]
+    assert np.all(np.abs(bi - bj) <= 1)
+    return BandedLayout(perm=perm, pos=pos, scatter=scatter, n_dof=n_dof, nb=nb, b=b)

@@ -1,0 +1,198 @@
+r"""The parallel rheological model: N Maxwell branches with dual-moduli dashpots and a
+parallel dashpot c3.
+
+Branch i is a spring E_i in series with a dashpot of viscosity
+
+.. math:: η_i(κ) = c_i + κ α_i, \qquad κ = +1 \text{ before the switch}, -1 \text{ after},
+
+so the branch carries the *force set* (c_i + α_i) until the switching criterion fires
+and the *deformation set* (c_i - α_i) afterwards (Wang & Hirai, Eq. 8-10). All
+branches act through the same unit-modulus stiffness M_γ = γλ Jλ + γμ Jμ, with Lamé
+factors per unit modulus
+
+.. math:: γλ = \frac{ν}{(1+ν)(1-2ν)} \;(\text{plane strain, 3D}), \quad
+          γλ = \frac{ν}{1-ν^2} \;(\text{plane stress}), \qquad γμ = \frac{1}{2(1+ν)}.
+
+Parameters are validated at construction (when concrete): E_i > 0, c_i > 0,
+c_i - |α_i| > 0 (both sets positive), c3 >= 0, ν in (-1, 0.5).
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+__all__ = ["Material", "MaterialError", "lame_factors", "presets", "PARAM_NAMES"]
+
+PARAM_NAMES = ("poisson", "E1", "E2", "c1", "c2", "c3", "alpha1", "alpha2")
+
+
+class MaterialError(ValueError):
+    """Invalid material parameters."""
+
+
+def lame_factors(poisson, plane: str = "strain"):
+    """(γλ, γμ): Lamé factors per unit Young's modulus."""
+    nu = poisson
+    gm = 1.0 / (2.0 * (1.0 + nu))
+    if plane == "stress":
+        gl = nu / (1.0 - nu * nu)
+    elif plane == "strain":
+        gl = nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+    else:
+        raise ValueError(f"plane must be 'strain' or 'stress', got {plane!r}")
+    return gl, gm
+
+
+def _concrete(x) -> np.ndarray | None:
+    if isinstance(x, jax.core.Tracer):
+        return None
+    try:
+        return np.asarray(x)
+    except Exception:  # noqa: BLE001 - abstract values of any kind
+        return None
+
+
+class Material(eqx.Module):
+    """Parallel model: Maxwell branches (E_i, c_i ± α_i) plus a dashpot c3.
+
+    Attributes:
+        poisson: Poisson's ratio γ (ν).
+        E: branch spring moduli, shape (N,), Pa.
+        c: branch base viscosities, shape (N,), Pa·s.
+        alpha: dual-moduli offsets, shape (N,), Pa·s (0: no switching effect).
+        c3: parallel dashpot, Pa·s (>= 0).
+
+    Batched materials (leading batch axes on every field) work with ``jax.vmap``.
+    """
+
+    poisson: Float[Array, ""]
+    E: Float[Array, " N"]
+    c: Float[Array, " N"]
+    alpha: Float[Array, " N"]
+    c3: Float[Array, ""]
+
+    def __init__(self, poisson, E, c, alpha=None, c3=0.0):
+        E = jnp.asarray(E, dtype=float)
+        c = jnp.asarray(c, dtype=float)
+        alpha = jnp.zeros_like(c) if alpha is None else jnp.asarray(alpha, dtype=float)
+        self.poisson = jnp.asarray(poisson, dtype=float)
+        self.E, self.c, self.alpha = E, c, alpha
+        self.c3 = jnp.asarray(c3, dtype=float)
+
+    def __check_init__(self):
+        if self.E.shape[-1:] != self.c.shape[-1:] or self.E.shape[-1:] != self.alpha.shape[-1:]:
+            raise MaterialError(
+                f"E, c and alpha need the same number of branches, got shapes "
+                f"{self.E.shape}, {self.c.shape}, {self.alpha.shape}"
+            )
+        vals = {k: _concrete(getattr(self, k)) for k in ("poisson", "E", "c", "alpha", "c3")}
+        if any(v is None for v in vals.values()):
+            return  # traced: checked by the caller's transformations, not here
+        nu, E, c, a, c3 = (vals[k] for k in ("poisson", "E", "c", "alpha", "c3"))
+        for name, v in vals.items():
+            if not np.all(np.isfinite(v)):
+                raise MaterialError(f"{name} must be finite, got {v}")
+        if np.any(nu <= -1.0) or np.any(nu >= 0.5):
+            raise MaterialError(f"Poisson's ratio must lie in (-1, 0.5), got {nu}")
+        for i in range(E.shape[-1]):
+            if np.any(E[..., i] <= 0):
+                raise MaterialError(f"E{i + 1} must be > 0 Pa, got {E[..., i]}")
+            if np.any(c[..., i] <= 0):
+                raise MaterialError(f"c{i + 1} must be > 0 Pa·s, got {c[..., i]}")
+            if np.any(c[..., i] - np.abs(a[..., i]) <= 0):
+                raise MaterialError(
+                    f"c{i + 1} - |alpha{i + 1}| must be > 0 (both dashpot sets positive), "
+                    f"got c{i + 1}={c[..., i]}, alpha{i + 1}={a[..., i]}"
+                )
+        if np.any(c3 < 0):
+            raise MaterialError(f"c3 must be >= 0 Pa·s, got {c3}")
+
+    # -- derived quantities ---------------------------------------------------------
+    @property
+    def n_branches(self) -> int:
+        return int(self.E.shape[-1])
+
+    def viscosity(self, kappa) -> Float[Array, " N"]:
+        """Branch viscosities η_i = c_i + κ α_i."""
+        return self.c + kappa * self.alpha
+
+    def rates(self, kappa) -> Float[Array, " N"]:
+        """Branch relaxation rates E_i / η_i (1/s)."""
+        return self.E / self.viscosity(kappa)
+
+    @property
+    def force_set(self) -> Float[Array, " N"]:
+        return self.c + self.alpha
+
+    @property
+    def deformation_set(self) -> Float[Array, " N"]:
+        return self.c - self.alpha
+
+    def lame(self, plane: str = "strain"):
+        return lame_factors(self.poisson, plane)
+
+    # -- conversions ----------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, d: dict) -> Material:
+        """From the flat keys ``poisson, E1, E2, ..., c1, ..., alpha1, ..., c3``."""
+        d = dict(d)
+        if "poisson" not in d:
+            raise MaterialError("material needs 'poisson'")
+        n = 0
+        while f"E{n + 1}" in d:
+            n += 1
+        if n == 0:
+            raise MaterialError("material needs at least one branch: E1, c1")
+        for k in d:
+            if k not in ("poisson", "c3") and not (
+                k[:1] in "Ec" and k[1:].isdigit() and 1 <= int(k[1:]) <= n
+                or k.startswith("alpha") and k[5:].isdigit() and 1 <= int(k[5:]) <= n
+            ):
+                raise MaterialError(f"unknown material key {k!r} (expected poisson, E1..E{n}, c1..c{n}, alpha1..alpha{n}, c3)")
+        try:
+            E = [float(d[f"E{i}"]) for i in range(1, n + 1)]
+            c = [float(d[f"c{i}"]) for i in range(1, n + 1)]
+        except KeyError as e:
+            raise MaterialError(f"material is missing {e.args[0]!r}") from None
+        a = [float(d.get(f"alpha{i}", 0.0)) for i in range(1, n + 1)]
+        return cls(float(d["poisson"]), E, c, a, float(d.get("c3", 0.0)))
+
+    def to_dict(self) -> dict[str, float]:
+        out = {"poisson": float(self.poisson)}
+        for i in range(self.n_branches):
+            out[f"E{i + 1}"] = float(self.E[i])
+        for i in range(self.n_branches):
+            out[f"c{i + 1}"] = float(self.c[i])
+        out["c3"] = float(self.c3)
+        for i in range(self.n_branches):
+            out[f"alpha{i + 1}"] = float(self.alpha[i])
+        return out
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> Material:
+        """A Table I material (``"clay"``, ``"sweets"``), optionally with overrides."""
+        table = presets()
+        if name not in table:
+            raise MaterialError(f"unknown material preset {name!r}; available: {sorted(table)}")
+        d = dict(table[name])
+        d.update(overrides)
+        return cls.from_dict(d)
+
+    def replace(self, **kw) -> Material:
+        """A copy with some flat keys changed (``E1=...``, ``alpha2=...``)."""
+        d = self.to_dict()
+        d.update(kw)
+        return Material.from_dict(d)
+
+
+def presets() -> dict[str, dict[str, float]]:
+    """Table I of the paper (SI units; c3 is not given there and is 0)."""
+    text = resources.files("rheojax").joinpath("data/table1.json").read_text()
+    return json.loads(text)["materials"]

@@ -1,0 +1,516 @@
+"""Meshes: an immutable pytree of nodes, simplices and named node sets.
+
+A :class:`Mesh` holds reference node coordinates ``nodes`` (n, d), simplex connectivity
+``elements`` (m, d + 1) -- linear triangles in 2D, linear tetrahedra in 3D -- and named
+node sets (``"bottom"``, ``"top"``, ...). It is an ``equinox.Module``: frozen, a pytree,
+safe to close over in ``jax.jit``.
+
+Generators need nothing beyond numpy/scipy: :func:`rectangle` (structured, choice of
+diagonal pattern), :func:`disk`, :func:`semicircle` (flat side down) and
+:func:`polygon` (any simple polygon outline). :func:`read` / :meth:`Mesh.write` go
+through meshio (optional extra ``rheojax-fe[mesh]``).
+
+Every element must be positively oriented (counter-clockwise triangles, right-handed
+tetrahedra) and non-degenerate; a violation raises :class:`MeshError` naming the
+element.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import equinox as eqx
+import numpy as np
+from jaxtyping import Float, Int
+
+__all__ = [
+    "Mesh",
+    "MeshError",
+    "rectangle",
+    "disk",
+    "semicircle",
+    "polygon",
+    "read",
+    "signed_volumes",
+]
+
+
+class MeshError(ValueError):
+    """A mesh is malformed (bad shapes, inverted or degenerate elements, ...)."""
+
+
+def signed_volumes(nodes: np.ndarray, elements: np.ndarray) -> np.ndarray:
+    """Signed area (2D) or volume (3D) of each simplex; positive when well oriented."""
+    x = nodes[elements]  # (m, k, d)
+    edges = x[:, 1:, :] - x[:, :1, :]  # (m, d, d)
+    d = nodes.shape[1]
+    return np.linalg.det(edges) / math.factorial(d)
+
+
+def _check(nodes: np.ndarray, elements: np.ndarray) -> None:
+    if nodes.ndim != 2 or nodes.shape[1] not in (2, 3):
+        raise MeshError(f"nodes must have shape (n, 2) or (n, 3), got {nodes.shape}")
+    d = nodes.shape[1]
+    if elements.ndim != 2 or elements.shape[1] != d + 1:
+        raise MeshError(
+            f"elements must have shape (m, {d + 1}) for a {d}D mesh, got {elements.shape}"
+        )
+    if not np.all(np.isfinite(nodes)):
+        bad = int(np.argwhere(~np.isfinite(nodes))[0, 0])
+        raise MeshError(f"node {bad} has a non-finite coordinate {nodes[bad].tolist()}")
+    if elements.size == 0:
+        raise MeshError("the mesh has no elements")
+    if elements.min() < 0 or elements.max() >= len(nodes):
+        bad = int(np.argwhere((elements < 0) | (elements >= len(nodes)))[0, 0])
+        raise MeshError(
+            f"element {bad} refers to node(s) {elements[bad].tolist()} outside 0..{len(nodes) - 1}"
+        )
+    vol = signed_volumes(nodes, elements)
+    x = nodes[elements]
+    diam = np.max(np.linalg.norm(x[:, :, None, :] - x[:, None, :, :], axis=-1), axis=(1, 2))
+    scale = diam**d / math.factorial(d)
+    degenerate = np.abs(vol) <= 1e-10 * np.maximum(scale, np.finfo(float).tiny)
+    if np.any(degenerate):
+        bad = int(np.argmax(degenerate))
+        raise MeshError(
+            f"element {bad} (nodes {elements[bad].tolist()}) is degenerate: "
+            f"its {'area' if d == 2 else 'volume'} is {vol[bad]:.3e}"
+        )
+    if np.any(vol < 0):
+        bad = int(np.argmax(vol < 0))
+        raise MeshError(
+            f"element {bad} (nodes {elements[bad].tolist()}) is inverted: signed "
+            f"{'area' if d == 2 else 'volume'} {vol[bad]:.3e} < 0. Order its nodes "
+            f"{'counter-clockwise' if d == 2 else 'right-handed'}, or build the mesh with "
+            "Mesh.oriented(nodes, elements)"
+        )
+
+
+class Mesh(eqx.Module):
+    """Linear simplex mesh (triangles in 2D, tetrahedra in 3D).
+
+    Attributes:
+        nodes: reference coordinates, shape (n, d), metres.
+        elements: node indices of each simplex, shape (m, d + 1), positively oriented.
+        node_sets: named index arrays into ``nodes`` (e.g. ``"bottom"``, ``"top"``).
+    """
+
+    nodes: Float[np.ndarray, "n d"]
+    elements: Int[np.ndarray, "m k"]
+    node_sets: dict[str, np.ndarray]
+
+    def __init__(
+        self,
+        nodes: np.ndarray,
+        elements: np.ndarray,
+        node_sets: Mapping[str, Sequence[int] | np.ndarray] | None = None,
+    ):
+        nodes = np.asarray(nodes, dtype=np.float64)
+        elements = np.asarray(elements)
+        if not np.issubdtype(elements.dtype, np.integer):
+            if elements.size and np.any(elements != np.round(elements)):
+                raise MeshError("element connectivity must be integer node indices")
+            elements = elements.astype(np.int64)
+        elements = elements.astype(np.int64)
+        _check(nodes, elements)
+        sets = {}
+        for name, idx in (node_sets or {}).items():
+            idx = np.unique(np.asarray(idx, dtype=np.int64))
+            if idx.size and (idx.min() < 0 or idx.max() >= len(nodes)):
+                raise MeshError(f"node set {name!r} refers to nodes outside 0..{len(nodes) - 1}")
+            sets[name] = idx
+        self.nodes = nodes
+        self.elements = elements
+        self.node_sets = sets
+
+    # -- construction helpers -------------------------------------------------------
+    @classmethod
+    def oriented(cls, nodes, elements, node_sets=None) -> Mesh:
+        """Build a mesh after flipping negatively oriented elements (degenerate ones
+        still raise)."""
+        nodes = np.asarray(nodes, dtype=np.float64)
+        elements = np.array(elements, dtype=np.int64)
+        vol = signed_volumes(nodes, elements)
+        flip = vol < 0
+        elements[flip, 0], elements[flip, 1] = elements[flip, 1], elements[flip, 0].copy()
+        return cls(nodes, elements, node_sets)
+
+    def with_node_set(self, name: str, idx) -> Mesh:
+        """A copy with one more (or a replaced) named node set."""
+        sets = dict(self.node_sets)
+        sets[name] = np.asarray(idx)
+        return Mesh(self.nodes, self.elements, sets)
+
+    # -- geometry ---------------------------------------------------------------------
+    @property
+    def dim(self) -> int:
+        return int(self.nodes.shape[1])
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def n_elements(self) -> int:
+        return int(self.elements.shape[0])
+
+    @property
+    def volumes(self) -> np.ndarray:
+        """Element areas (2D) or volumes (3D)."""
+        return signed_volumes(self.nodes, self.elements)
+
+    @property
+    def size(self) -> float:
+        """Diameter of the bounding box."""
+        return float(np.linalg.norm(self.nodes.max(0) - self.nodes.min(0)))
+
+    def boundary_facets(self) -> np.ndarray:
+        """Facets (edges in 2D, triangles in 3D) that belong to exactly one element."""
+        k = self.elements.shape[1]
+        faces = np.concatenate(
+            [np.delete(self.elements, i, axis=1) for i in range(k)], axis=0
+        )
+        key = np.sort(faces, axis=1)
+        _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        return faces[counts[inv.ravel()] == 1]
+
+    def boundary_nodes(self) -> np.ndarray:
+        return np.unique(self.boundary_facets())
+
+    def select(self, predicate: Callable[..., np.ndarray], *, boundary_only: bool = False) -> np.ndarray:
+        """Indices of nodes where ``predicate(x, y[, z])`` is true (vectorised)."""
+        mask = np.asarray(predicate(*self.nodes.T), dtype=bool)
+        if mask.shape != (self.n_nodes,):
+            raise MeshError("a node predicate must return one boolean per node")
+        idx = np.flatnonzero(mask)
+        if boundary_only:
+            idx = np.intersect1d(idx, self.boundary_nodes())
+        return idx
+
+    def nodes_at(self, axis: int, value: float, tol: float | None = None) -> np.ndarray:
+        """Nodes whose coordinate ``axis`` equals ``value`` (to ``tol``, default 1e-9 of
+        the mesh size)."""
+        tol = 1e-9 * self.size if tol is None else tol
+        return np.flatnonzero(np.abs(self.nodes[:, axis] - value) <= tol)
+
+    def node_set(self, name: str) -> np.ndarray:
+        try:
+            return self.node_sets[name]
+        except KeyError:
+            raise KeyError(
+                f"no node set {name!r}; this mesh has {sorted(self.node_sets)}"
+            ) from None
+
+    # -- I/O --------------------------------------------------------------------------
+    def write(self, path: str | Path, point_data: Mapping[str, np.ndarray] | None = None) -> None:
+        """Write through meshio (format from the extension: .msh, .vtu, .xdmf, ...)."""
+        meshio = _meshio()
+        cell = "triangle" if self.dim == 2 else "tetra"
+        pts = self.nodes if self.dim == 3 else np.c_[self.nodes, np.zeros(self.n_nodes)]
+        m = meshio.Mesh(pts, [(cell, self.elements)], point_data=dict(point_data or {}))
+        for name, idx in self.node_sets.items():
+            mask = np.zeros(self.n_nodes, dtype=np.int32)
+            mask[idx] = 1
+            m.point_data[f"set:{name}"] = mask
+        m.write(str(path))
+
+
+def _meshio():
+    try:
+        import meshio
+    except ImportError as e:  # pragma: no cover - exercised only without the extra
+        raise ImportError(
+            "reading and writing mesh files needs meshio: pip install 'rheojax-fe[mesh]'"
+        ) from e
+    return meshio
+
+
+def read(path: str | Path, *, orient: bool = False) -> Mesh:
+    """Read a triangle (2D) or tetrahedron (3D) mesh through meshio.
+
+    A 2D mesh stored with a zero z column is read as 2D. Point data named
+    ``set:<name>`` (as written by :meth:`Mesh.write`) become node sets; gmsh physical
+    groups on points/lines become node sets too. ``orient=True`` flips negatively
+    oriented elements instead of rejecting them.
+    """
+    meshio = _meshio()
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"mesh file {path} does not exist")
+    m = meshio.read(str(path))
+    tets = [c.data for c in m.cells if c.type == "tetra"]
+    tris = [c.data for c in m.cells if c.type == "triangle"]
+    pts = np.asarray(m.points, dtype=np.float64)
+    if tets:
+        elements, nodes = np.concatenate(tets), pts[:, :3]
+    elif tris:
+        elements = np.concatenate(tris)
+        if pts.shape[1] == 3 and np.ptp(pts[:, 2]) > 1e-12 * max(np.ptp(pts), 1e-300):
+            raise MeshError(f"{path}: triangles that are not in a plane z = const")
+        nodes = pts[:, :2]
+    else:
+        raise MeshError(f"{path}: no triangle or tetra cells (found {[c.type for c in m.cells]})")
+    used = np.unique(elements)
+    if len(used) < len(nodes):  # drop orphan points (e.g. gmsh geometry points)
+        remap = -np.ones(len(nodes), dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        elements = remap[elements]
+        old_index = used
+        nodes = nodes[used]
+    else:
+        remap = np.arange(len(nodes))
+        old_index = np.arange(len(nodes))
+    sets = {}
+    for key, val in m.point_data.items():
+        if key.startswith("set:"):
+            val = np.asarray(val)[old_index]
+            sets[key[4:]] = np.flatnonzero(val > 0)
+    # gmsh physical groups on lower-dimensional cells
+    names = {int(v[0]): k for k, v in (m.field_data or {}).items()}
+    phys = m.cell_data.get("gmsh:physical")
+    if phys is not None:
+        for block, tags in zip(m.cells, phys):
+            if block.type in ("vertex", "line", "triangle") and not (tris and block.type == "triangle") and not (tets and block.type == "tetra"):
+                for tag in np.unique(tags):
+                    name = names.get(int(tag), f"physical{int(tag)}")
+                    nn = remap[np.unique(block.data[tags == tag])]
+                    nn = nn[nn >= 0]
+                    sets[name] = np.union1d(sets.get(name, np.zeros(0, np.int64)), nn)
+    return (Mesh.oriented if orient else Mesh)(nodes, elements, sets)
+
+
+# ---------------------------------------------------------------------------------------
+# Generators
+# ---------------------------------------------------------------------------------------
+
+
+def _edge_sets(nodes: np.ndarray, tol: float) -> dict[str, np.ndarray]:
+    lo, hi = nodes.min(0), nodes.max(0)
+    names = [("left", "right"), ("bottom", "top"), ("back", "front")]
+    out = {}
+    for ax in range(nodes.shape[1]):
+        out[names[ax][0]] = np.flatnonzero(np.abs(nodes[:, ax] - lo[ax]) <= tol)
+        out[names[ax][1]] = np.flatnonzero(np.abs(nodes[:, ax] - hi[ax]) <= tol)
+    return out
+
+
+def rectangle(
+    width: float,
+    height: float,
+    nx: int,
+    ny: int,
+    *,
+    diagonal: str = "right",
+    origin: tuple[float, float] = (0.0, 0.0),
+) -> Mesh:
+    """Structured rectangle [x0, x0 + width] x [y0, y0 + height], nx x ny cells, each
+    split into two triangles.
+
+    ``diagonal``: ``"right"`` (all cells split bottom-left to top-right), ``"left"``
+    (bottom-right to top-left), ``"alternate"`` (checkerboard of the two, a
+    "union-jack" pattern) or ``"crossed"`` (four triangles per cell around a centre
+    node). Node sets: ``bottom``, ``top``, ``left``, ``right``, ``boundary``.
+    """
+    if not (width > 0 and height > 0):
+        raise MeshError(f"rectangle needs width > 0 and height > 0, got {width}, {height}")
+    if int(nx) != nx or int(ny) != ny or nx < 1 or ny < 1:
+        raise MeshError(f"rectangle needs integer nx, ny >= 1, got nx={nx}, ny={ny}")
+    if diagonal not in ("right", "left", "alternate", "crossed"):
+        raise MeshError(f"diagonal must be right | left | alternate | crossed, got {diagonal!r}")
+    nx, ny = int(nx), int(ny)
+    xs = origin[0] + np.linspace(0.0, width, nx + 1)
+    ys = origin[1] + np.linspace(0.0, height, ny + 1)
+    X, Y = np.meshgrid(xs, ys)  # (ny+1, nx+1), node id = j*(nx+1) + i
+    nodes = np.c_[X.ravel(), Y.ravel()]
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny))
+    i, j = i.ravel(), j.ravel()
+    n00 = j * (nx + 1) + i
+    n10, n01, n11 = n00 + 1, n00 + nx + 1, n00 + nx + 2
+    if diagonal == "crossed":
+        centre = len(nodes) + np.arange(nx * ny)
+        cx = 0.5 * (nodes[n00] + nodes[n11])
+        nodes = np.r_[nodes, cx]
+        tris = np.concatenate(
+            [np.c_[n00, n10, centre], np.c_[n10, n11, centre], np.c_[n11, n01, centre], np.c_[n01, n00, centre]]
+        )
+    else:
+        right = np.ones_like(i, dtype=bool) if diagonal == "right" else np.zeros_like(i, dtype=bool)
+        if diagonal == "alternate":
+            right = (i + j) % 2 == 0
+        t_right = np.concatenate([np.c_[n00, n10, n11], np.c_[n00, n11, n01]])
+        t_left = np.concatenate([np.c_[n00, n10, n01], np.c_[n10, n11, n01]])
+        r2 = np.r_[right, right]
+        tris = np.where(r2[:, None], t_right, t_left)
+    tol = 1e-9 * max(width, height)
+    sets = _edge_sets(nodes, tol)
+    mesh = Mesh(nodes, tris, sets)
+    return mesh.with_node_set("boundary", mesh.boundary_nodes())
+
+
+def _delaunay_mesh(points: np.ndarray, inside: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    from scipy.spatial import Delaunay
+
+    tri = Delaunay(points).simplices
+    cent = points[tri].mean(axis=1)
+    tri = tri[inside(cent)]
+    vol = signed_volumes(points, tri)
+    x = points[tri]
+    diam = np.max(np.linalg.norm(x[:, :, None] - x[:, None], axis=-1), axis=(1, 2))
+    tri = tri[np.abs(vol) > 1e-8 * diam**2]  # hull slivers from collinear boundary points
+    vol = signed_volumes(points, tri)
+    tri[vol < 0] = tri[vol < 0][:, [1, 0, 2]]
+    used = np.unique(tri)
+    remap = -np.ones(len(points), dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return points[used], remap[tri]
+
+
+def _rings(radius: float, n_rings: int, full: bool) -> np.ndarray:
+    pts = [np.zeros((1, 2))]
+    for k in range(1, n_rings + 1):
+        r = radius * k / n_rings
+        if full:
+            m = 6 * k
+            a = 2 * np.pi * np.arange(m) / m
+        else:
+            m = 3 * k
+            a = np.pi * np.arange(m + 1) / m
+        pts.append(np.c_[r * np.cos(a), r * np.sin(a)])
+    return np.concatenate(pts)
+
+
+def disk(radius: float, n_rings: int = 8, *, center: tuple[float, float] = (0.0, 0.0)) -> Mesh:
+    """Disk of the given radius: concentric rings (ring k has 6k nodes), Delaunay
+    triangulated. Node sets: ``boundary``, ``bottom`` (lowest node), ``top``."""
+    if not radius > 0:
+        raise MeshError(f"disk radius must be > 0, got {radius}")
+    if int(n_rings) != n_rings or n_rings < 1:
+        raise MeshError(f"n_rings must be an integer >= 1, got {n_rings}")
+    pts = _rings(radius, int(n_rings), True)
+    r_in = radius * (1 - 1e-9)
+    # a regular 6k-gon is inscribed in the circle: keep triangles inside the polygon
+    nodes, tris = _delaunay_mesh(pts, lambda c: np.hypot(*c.T) < r_in)
+    nodes = nodes + np.asarray(center)
+    mesh = Mesh(nodes, tris)
+    b = mesh.boundary_nodes()
+    y = nodes[:, 1]
+    return Mesh(nodes, tris, {"boundary": b, "bottom": b[[np.argmin(y[b])]], "top": b[[np.argmax(y[b])]]})
+
+
+def semicircle(radius: float, n_rings: int = 8, *, center: tuple[float, float] = (0.0, 0.0)) -> Mesh:
+    """Half-disk with its flat side down on y = center_y (ring k has 3k + 1 nodes).
+    Node sets: ``bottom`` (the flat side), ``arc``, ``top`` (the apex), ``boundary``."""
+    if not radius > 0:
+        raise MeshError(f"semicircle radius must be > 0, got {radius}")
+    if int(n_rings) != n_rings or n_rings < 1:
+        raise MeshError(f"n_rings must be an integer >= 1, got {n_rings}")
+    pts = _rings(radius, int(n_rings), False)
+    pts[np.abs(pts[:, 1]) < 1e-12 * radius, 1] = 0.0
+    nodes, tris = _delaunay_mesh(pts, lambda c: (np.hypot(*c.T) < radius) & (c[:, 1] > 0))
+    nodes = nodes + np.asarray(center)
+    mesh = Mesh(nodes, tris)
+    b = mesh.boundary_nodes()
+    tol = 1e-9 * radius
+    bottom = np.flatnonzero(np.abs(nodes[:, 1] - center[1]) <= tol)
+    arc = np.setdiff1d(b, bottom)
+    arc = np.union1d(arc, bottom[np.argsort(nodes[bottom, 0])[[0, -1]]])
+    top = b[[np.argmax(nodes[b, 1])]]
+    return Mesh(nodes, tris, {"boundary": b, "bottom": bottom, "arc": arc, "top": top})
+
+
+def _point_in_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    x, y = p[:, 0][:, None], p[:, 1][:, None]
+    x0, y0 = poly[:, 0][None], poly[:, 1][None]
+    x1, y1 = np.roll(poly[:, 0], -1)[None], np.roll(poly[:, 1], -1)[None]
+    cond = (y0 > y) != (y1 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xint = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+    return np.sum(cond & (x < xint), axis=1) % 2 == 1
+
+
+def _segment_distance(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    a, b = poly, np.roll(poly, -1, axis=0)
+    ab = b - a
+    t = np.clip(np.einsum("pki,ki->pk", p[:, None] - a[None], ab) / np.sum(ab**2, 1)[None], 0, 1)
+    proj = a[None] + t[..., None] * ab[None]
+    return np.min(np.linalg.norm(p[:, None] - proj, axis=-1), axis=1)
+
+
+def _segments_intersect(poly: np.ndarray) -> bool:
+    n = len(poly)
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        for j in range(i + 1, n):
+            if j == i or (j + 1) % n == i or (i + 1) % n == j:
+                continue
+            c, d = poly[j], poly[(j + 1) % n]
+            d1, d2 = cross(a, b, c), cross(a, b, d)
+            d3, d4 = cross(c, d, a), cross(c, d, b)
+            if d1 * d2 < 0 and d3 * d4 < 0:
+                return True
+    return False
+
+
+def polygon(outline: Sequence[Sequence[float]], h: float) -> Mesh:
+    """Mesh of the interior of a simple polygon (vertices in order, either sense).
+
+    Boundary edges are subdivided to spacing ~h, the interior is filled with a
+    triangular lattice of spacing h, and the points are Delaunay triangulated; triangles
+    outside the outline are removed. Raises :class:`MeshError` if the outline is not
+    simple or if a boundary segment is not recovered (refine ``h``, or use gmsh).
+    Node sets: ``boundary``, ``bottom`` (nodes on the lowest y), ``top``.
+    """
+    poly = np.asarray(outline, dtype=np.float64)
+    if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3:
+        raise MeshError("a polygon outline needs at least 3 (x, y) vertices")
+    if not h > 0:
+        raise MeshError(f"mesh spacing h must be > 0, got {h}")
+    area = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
+    if abs(area) < 1e-14:
+        raise MeshError("the polygon outline encloses no area")
+    if area < 0:
+        poly = poly[::-1]
+    if _segments_intersect(poly):
+        raise MeshError("the polygon outline intersects itself: it must be a simple polygon")
+    bpts = []
+    for a, b in zip(poly, np.roll(poly, -1, axis=0)):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / h)))
+        bpts.append(a + (b - a) * (np.arange(n) / n)[:, None])
+    bpts = np.concatenate(bpts)
+    lo, hi = poly.min(0), poly.max(0)
+    dy = h * np.sqrt(3) / 2
+    rows = []
+    for k, y in enumerate(np.arange(lo[1], hi[1] + dy, dy)):
+        xs = np.arange(lo[0] + (k % 2) * h / 2, hi[0] + h, h)
+        rows.append(np.c_[xs, np.full_like(xs, y)])
+    grid = np.concatenate(rows)
+    grid = grid[_point_in_polygon(grid, poly)]
+    grid = grid[_segment_distance(grid, poly) > 0.55 * h]
+    pts = np.r_[bpts, grid]
+    nodes, tris = _delaunay_mesh(pts, lambda c: _point_in_polygon(c, poly))
+    mesh = Mesh(nodes, tris)
+    # every outline segment must be a union of mesh boundary edges
+    bedges = mesh.boundary_facets()
+    blen = np.sum(np.linalg.norm(nodes[bedges[:, 0]] - nodes[bedges[:, 1]], axis=1))
+    plen = np.sum(np.linalg.norm(poly - np.roll(poly, -1, axis=0), axis=1))
+    if abs(blen - plen) > 1e-9 * plen or abs(mesh.volumes.sum() - area * np.sign(area)) > 1e-9 * abs(area):
+        raise MeshError(
+            "the triangulation did not recover the polygon outline (a concave corner "
+            "sharper than the spacing?): use a smaller h, or mesh with gmsh and rheojax.mesh.read"
+        )
+    b = mesh.boundary_nodes()
+    tol = 1e-9 * float(np.max(hi - lo))
+    y = nodes[:, 1]
+    return Mesh(
+        nodes,
+        tris,
+        {
+            "boundary": b,
+            "bottom": np.flatnonzero(np.abs(y - y.min()) <= tol),
+            "top": np.flatnonzero(np.abs(y - y.max()) <= tol),
+        },
+    )

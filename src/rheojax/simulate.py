@@ -1,0 +1,236 @@
+"""``simulate(material, scenario) -> Result``: a pure function that jit, grad and vmap
+go through.
+
+Per segment (constant constraint set and κ) it builds the affine vector field
+(:mod:`rheojax.dynamics`) and integrates it with ``diffrax.diffeqsolve`` using the
+structure-exploiting :class:`rheojax.solvers.LinearESDIRK` and a PID step-size
+controller that is told the protocol's velocity kinks (``jump_ts``). What depends on
+the material but not on time is computed once per call: the stiffness values, the
+band factorisation of the free block and, in the quasi-static mode, the lifting
+H = -K_ff^{-1} K_fc of each constraint set.
+
+Float64 is required (``jax.config.update("jax_enable_x64", True)`` before building
+arrays): forces span 1e-3..1e3 N, viscosities 1e4..1e7 Pa·s and the analytic checks
+hold to 1e-6; float32 cannot carry that.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .dynamics import DynamicTerm, QuasiStaticTerm
+from .material import Material
+from .scenario import Ref, Scenario
+from .solvers import LinearESDIRK
+
+__all__ = ["simulate", "Result", "require_x64"]
+
+
+def require_x64() -> None:
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(
+            "rheojax needs 64-bit floats: run jax.config.update('jax_enable_x64', True) "
+            "at the start of your program (before creating any arrays)"
+        )
+
+
+class Result(eqx.Module):
+    """Output of :func:`simulate`.
+
+    Attributes:
+        ts: save times (s), (T,). A time where the constraint set changes (a release)
+            appears twice: the left and the right limit.
+        u: nodal displacements (m), (T, n_nodes, d).
+        lam: Lagrange multipliers = reaction forces on the body (N), (T, n_nodes, d);
+            zero on unconstrained dofs.
+        reactions: total reaction of each constraint (N), (T, n_constraints, d).
+        force: force on the instrument (N), compression positive, (T,).
+        num_steps, num_rejected: solver step counts over all segments.
+        kappa: κ at each save time.
+    """
+
+    ts: Float[Array, " T"]
+    u: Float[Array, "T n d"]
+    lam: Float[Array, "T n d"]
+    reactions: Float[Array, "T c d"]
+    force: Float[Array, " T"]
+    kappa: Float[Array, " T"]
+    num_steps: Array
+    num_rejected: Array
+    names: tuple[str, ...] = eqx.field(static=True)
+    mesh_ref: Ref = eqx.field(static=True)
+    mode: str = eqx.field(static=True)
+
+    @property
+    def mesh(self):
+        return self.mesh_ref.obj
+
+    def reaction(self, name: str) -> Float[Array, "T d"]:
+        """Total reaction force of the named constraint on the body."""
+        try:
+            return self.reactions[..., self.names.index(name), :]
+        except ValueError:
+            raise KeyError(f"no constraint {name!r}; have {list(self.names)}") from None
+
+    def positions(self) -> Float[Array, "T n d"]:
+        """Deformed node positions."""
+        return jnp.asarray(self.mesh.nodes) + self.u
+
+    def plot(self, path=None, *, times=None, title=None):
+        """Force curve and deformed-mesh snapshots (matplotlib); saved if ``path``."""
+        from .plot import plot_result
+
+        return plot_result(self, path, times=times, title=title)
+
+
+def _stiffness(material: Material, scenario: Scenario):
+    gl, gm = material.lame(scenario.body.plane)
+    return scenario.asm.stiffness(gl, gm)
+
+
+def _body_force(scenario: Scenario):
+    g = scenario.body.gravity_vector(scenario.asm.dim)
+    return jnp.asarray(scenario.asm.mass_lumped * np.tile(g, scenario.asm.n_dof // scenario.asm.dim))
+
+
+def _lifting(scenario: Scenario, K, f, cset):
+    """Factor K_ff and return H = -K_ff^{-1} K_fc (ndof x n_c) and g = K_ff^{-1} f_f."""
+    lay = scenario.layout
+    free = jnp.asarray(cset.free)
+    fac = lay.factor(K, free)
+    n = scenario.asm.n_dof
+    onehot = jnp.zeros((n, cset.n_c)).at[jnp.asarray(cset.cdofs), jnp.arange(cset.n_c)].set(1.0)
+    Kc = scenario.asm.matvec(K, onehot)
+    rhs = jnp.concatenate([Kc, f[:, None]], axis=1)
+    X = lay.solve(fac, rhs, free)
+    return -X[:, :-1], X[:, -1]
+
+
+def _term(material, scenario, seg, K, f, cache):
+    kappa = seg.kappa
+    r = material.rates(kappa)
+    common = dict(
+        asm=scenario.asm, K=K, free=jnp.asarray(seg.cset.free), cset=seg.cset,
+        constraints=scenario.constraints, f=f, E=material.E, r=r, c3=material.c3,
+        psi=scenario.psi, su=scenario.su,
+    )
+    key = seg.cset.key
+    if scenario.mode == "quasi-static":
+        if key not in cache:
+            cache[key] = _lifting(scenario, K, f, seg.cset)
+        H, g = cache[key]
+        return QuasiStaticTerm(sv=scenario.sv, H=H, g=g, **common)
+    consistent = scenario.mass == "consistent"
+    if consistent:
+        mass = jnp.asarray(scenario.asm.mass_consistent)
+        if key not in cache:
+            cache[key] = scenario.layout.factor(mass, jnp.asarray(seg.cset.free))
+        mfac = cache[key]
+    else:
+        mass, mfac = jnp.asarray(scenario.asm.mass_lumped), None
+    c_v = material.c3 + scenario.damping * jnp.sum(material.E)
+    return DynamicTerm(
+        sv=scenario.sv, mass=mass, consistent=consistent, layout=scenario.layout,
+        mass_factor=mfac, c_v=c_v, **common,
+    )
+
+
+def _zeros(scenario: Scenario, material: Material):
+    n, N = scenario.asm.n_dof, material.n_branches
+    y = {"u": jnp.zeros(n), "q": jnp.zeros((N, n))}
+    if scenario.mode == "dynamic":
+        y["v"] = jnp.zeros(n)
+    return y
+
+
+def simulate(
+    material: Material,
+    scenario: Scenario,
+    *,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+    progress: bool = False,
+    throw: bool = True,
+) -> Result:
+    """Simulate ``scenario`` with ``material``.
+
+    Args:
+        material: the parameters (differentiable; batch with ``jax.vmap``).
+        scenario: everything else (mesh, constraints, protocol, mode, tolerances).
+        adjoint: diffrax adjoint (default ``RecursiveCheckpointAdjoint``, the exact
+            gradient of the discrete solve; ``diffrax.ForwardMode()`` for ``jax.jacfwd``).
+        progress: show a tqdm progress bar per segment (not under vmap).
+        throw: raise if a solve fails (e.g. max_steps reached); else NaN-free
+            partial results with ``num_steps`` at the limit.
+
+    Returns:
+        :class:`Result`.
+    """
+    require_x64()
+    if material.E.ndim != 1:
+        raise ValueError(
+            "simulate takes one parameter set; for a batch use jax.vmap or rheojax.sweep"
+        )
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    K = _stiffness(material, scenario)
+    f = _body_force(scenario)
+    cache: dict = {}
+    y = _zeros(scenario, material)
+    outs, kappas, steps, rejected = [], [], [], []
+    solver = LinearESDIRK()
+    meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
+    for seg in scenario.segments:
+        term = _term(material, scenario, seg, K, f, cache)
+        if scenario.mode == "quasi-static":
+            y = term.equilibrate(y)
+        span = seg.t1 - seg.t0
+        dt0 = span * 1e-3 if scenario.mode == "quasi-static" else min(1e-5, span * 1e-3)
+        ctrl = diffrax.PIDController(
+            rtol=scenario.rtol, atol=scenario.atol,
+            jump_ts=np.asarray(seg.kinks) if seg.kinks else None,
+        )
+        save_ts = seg.ts if len(seg.ts) else np.array([seg.t1])
+        saveat = diffrax.SaveAt(
+            subs=[
+                diffrax.SubSaveAt(ts=jnp.asarray(save_ts), fn=lambda t, yy, args, term=term: term.outputs(t, yy, args)),
+                diffrax.SubSaveAt(t1=True),
+            ]
+        )
+        sol = diffrax.diffeqsolve(
+            term, solver, seg.t0, seg.t1, dt0, y, saveat=saveat, stepsize_controller=ctrl,
+            max_steps=scenario.max_steps, adjoint=adjoint, throw=throw, progress_meter=meter,
+        )
+        out, y_end = sol.ys
+        y = jax.tree_util.tree_map(lambda a: a[-1], y_end)
+        if len(seg.ts):
+            outs.append(out)
+            kappas.append(np.full(len(seg.ts), seg.kappa))
+        steps.append(sol.stats["num_steps"])
+        rejected.append(sol.stats["num_rejected_steps"])
+    cat = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *outs)
+    n, d = scenario.mesh.n_nodes, scenario.mesh.dim
+    names = tuple(c.name for c in scenario.constraints)
+    reactions = cat["reactions"]
+    if scenario.instrument is not None:
+        con = scenario.constraint(scenario.instrument)
+        push = jnp.asarray(con.push[:d]) if con.push is not None else jnp.zeros(d).at[-1].set(-1.0)
+        force = reactions[:, names.index(scenario.instrument)] @ push
+    else:
+        force = jnp.zeros(len(scenario.ts))
+    return Result(
+        ts=jnp.asarray(scenario.ts),
+        u=cat["u"].reshape(-1, n, d),
+        lam=cat["lam"].reshape(-1, n, d),
+        reactions=reactions,
+        force=force,
+        kappa=jnp.asarray(np.concatenate(kappas)),
+        num_steps=jnp.sum(jnp.stack(steps)),
+        num_rejected=jnp.sum(jnp.stack(rejected)),
+        names=names,
+        mesh_ref=scenario.mesh_ref,
+        mode=scenario.mode,
+    )

@@ -1,0 +1,211 @@
+r"""A structure-exploiting ESDIRK solver for affine vector fields, as a diffrax solver.
+
+For y' = f(t, y) = J y + g(t) an ESDIRK stage Y_i = R_i + γh f(t_i, Y_i) (R_i the
+explicit part) has the exact solution
+
+.. math:: f(t_i, Y_i) = (I - γh J)^{-1} f(t_i, R_i),
+
+so each stage costs one vector-field evaluation and one application of the
+*resolvent* (I - γhJ)^{-1}: no Newton iteration, no dense Jacobian, no cancellation in
+(Y_i - R_i)/γ. The term supplies the resolvent (:class:`AffineTerm`); it can prepare
+(factorise) it once per step because γh is the same for every stage of an ESDIRK.
+
+The tableau is Kværnø's 5(4) method (A-L stable, stiffly accurate, 7 stages, FSAL),
+the one diffrax's ``Kvaerno5`` uses (Kværnø, BIT 44 (2004) 489-502); its dense output
+here is quintic Hermite rather than cubic.
+
+Forcing that is piecewise in time (plate velocities) is evaluated on the piece of the
+step: the solver passes ``ref = (t0 + t1) / 2`` so that stages outside [t0, t1]
+(c_3 = 1.23) extrapolate that piece. With the kinks given to the step-size controller
+as ``jump_ts``, every step lies on one piece and the method keeps its order.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import diffrax
+from diffrax._term import WrapTerm  # diffeqsolve wraps every term to normalise time direction
+import jax
+import jax.numpy as jnp
+import jax.tree_util as jtu
+import numpy as np
+from diffrax import AbstractTerm
+
+__all__ = ["AffineTerm", "LinearESDIRK", "QuinticHermiteInterpolation"]
+
+_g = 0.26
+_A = np.array(
+    [
+        [0, 0, 0, 0, 0, 0, 0],
+        [_g, 0, 0, 0, 0, 0, 0],
+        [0.13, 0.84033320996790809, 0, 0, 0, 0, 0],
+        [0.22371961478320505, 0.47675532319799699, -0.06470895363112615, 0, 0, 0, 0],
+        [0.16648564323248321, 0.10450018841591720, 0.03631482272098715, -0.13090704451073998, 0, 0, 0],
+        [0.13855640231268224, 0, -0.04245337201752043, 0.02446657898003141, 0.61943039072480676, 0, 0],
+        [0.13659751177640291, 0, -0.05496908796538376, -0.04118626728321046, 0.62993304899016403, 0.06962479448202728, 0],
+    ]
+)
+_DIAG = np.array([0, _g, _g, _g, _g, _g, _g])
+_B = np.r_[_A[6, :6], _g]
+_BERR = _B - np.r_[_A[5, :5], _g, 0.0]
+_C = _A.sum(axis=1) + _DIAG
+
+
+class AffineTerm(AbstractTerm):
+    """An ODE term y' = J y + g(t) with J constant, exposing its resolvent.
+
+    Subclasses implement :meth:`rhs` (the vector field, with an optional ``ref`` time
+    that selects the piece of piecewise forcing), :meth:`prepare` (anything that
+    depends on θ = γh only, e.g. a factorisation) and :meth:`resolve`, which returns
+    (I - θJ)^{-1} x.
+    """
+
+    @abc.abstractmethod
+    def rhs(self, t, y, args, ref=None):
+        """The vector field f(t, y)."""
+
+    @abc.abstractmethod
+    def prepare(self, theta, ref, args) -> Any:
+        """Precompute what the resolvent needs for this θ (called once per step)."""
+
+    @abc.abstractmethod
+    def resolve(self, prepared, x, args):
+        """(I - θ J)^{-1} x."""
+
+    # diffrax.AbstractTerm interface ------------------------------------------------
+    def vf(self, t, y, args):
+        return self.rhs(t, y, args)
+
+    def contr(self, t0, t1, **kwargs):
+        return t1 - t0
+
+    def prod(self, vf, control):
+        return jtu.tree_map(lambda v: control * v, vf)
+
+
+def _unwrap(terms) -> AffineTerm:
+    # Forward time only (t0 < t1): the wrapper's direction is then +1.
+    while isinstance(terms, WrapTerm):
+        terms = terms.term
+    if not isinstance(terms, AffineTerm):
+        raise TypeError(f"LinearESDIRK needs an AffineTerm, got {type(terms).__name__}")
+    return terms
+
+
+def _combine(coeffs, ks, y0=None):
+    out = None
+    for c, k in zip(coeffs, ks):
+        if c == 0:
+            continue
+        out = jtu.tree_map(lambda kk: c * kk, k) if out is None else jtu.tree_map(lambda o, kk: o + c * kk, out, k)
+    if y0 is not None:
+        out = y0 if out is None else jtu.tree_map(lambda a, b: a + b, y0, out)
+    return out
+
+
+class QuinticHermiteInterpolation(diffrax.AbstractLocalInterpolation):
+    """Fifth-order Hermite interpolation from y, y' and y'' at both ends of a step.
+
+    Kvaerno5 comes with cubic Hermite dense output only (error O(h^4)), which on the
+    long steps of slow relaxation is far less accurate than the steps themselves;
+    matching y'' as well makes the dense output as accurate as the 5th-order steps.
+    """
+
+    t0: Any
+    t1: Any
+    coeffs: Any  # pytree of (6, ...) arrays: y0, h f0, h^2 f0', y1, h f1, h^2 f1'
+
+    def evaluate(self, t0, t1=None, left=True):
+        del left
+        if t1 is not None:
+            return jtu.tree_map(lambda a, b: a - b, self.evaluate(t1), self.evaluate(t0))
+        th = (t0 - self.t0) / jnp.where(self.t1 == self.t0, 1.0, self.t1 - self.t0)
+        th2, th3 = th * th, th * th * th
+        th4, th5 = th3 * th, th3 * th2
+        basis = jnp.stack(
+            [
+                1 - 10 * th3 + 15 * th4 - 6 * th5,
+                th - 6 * th3 + 8 * th4 - 3 * th5,
+                0.5 * (th2 - 3 * th3 + 3 * th4 - th5),
+                10 * th3 - 15 * th4 + 6 * th5,
+                -4 * th3 + 7 * th4 - 3 * th5,
+                0.5 * (th3 - 2 * th4 + th5),
+            ]
+        )
+        return jtu.tree_map(lambda c: jnp.tensordot(basis, c, axes=1), self.coeffs)
+
+    @classmethod
+    def from_derivatives(cls, *, t0, t1, y0, y1, f0, df0, f1, df1):
+        h = t1 - t0
+        coeffs = jtu.tree_map(
+            lambda a, b, c, d, e, f: jnp.stack([a, h * b, h * h * c, d, h * e, h * h * f]),
+            y0, f0, df0, y1, f1, df1,
+        )
+        return cls(t0=t0, t1=t1, coeffs=coeffs)
+
+
+class LinearESDIRK(diffrax.AbstractAdaptiveSolver):
+    """Kværnø 5(4) ESDIRK, linearly implicit: exact for affine terms (:class:`AffineTerm`).
+
+    One ``prepare`` (e.g. a sparse factorisation) per step and one resolvent application
+    per implicit stage; FSAL. Dense output is quintic Hermite: y'' = ∂f/∂t + J f comes
+    from one ``jax.jvp`` of the vector field per step (also FSAL). Use with
+    ``diffrax.PIDController``.
+    """
+
+    term_structure: ClassVar = AffineTerm
+    interpolation_cls: ClassVar[Callable[..., diffrax.AbstractLocalInterpolation]] = (
+        QuinticHermiteInterpolation.from_derivatives
+    )
+
+    def order(self, terms):
+        return 5
+
+    def error_order(self, terms):
+        return 5
+
+    def init(self, terms, t0, t1, y0, args):
+        term = _unwrap(terms)
+        return _f_and_df(term, t0, y0, args, t0)
+
+    def func(self, terms, t0, y0, args):
+        return _unwrap(terms).rhs(t0, y0, args)
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        term = _unwrap(terms)
+        h = t1 - t0
+        ref = t0 + 0.5 * h
+        theta = _g * h
+        f0, df0 = jax.lax.cond(
+            made_jump,
+            lambda: _f_and_df(term, t0, y0, args, ref),
+            lambda: solver_state,
+        )
+        prepared = term.prepare(theta, ref, args)
+        ks = [jtu.tree_map(lambda f: h * f, f0)]
+        w = f0
+        for i in range(1, 7):
+            Ri = _combine(_A[i, :i], ks, y0)
+            ti = t0 + _C[i] * h
+            w = term.resolve(prepared, term.rhs(ti, Ri, args, ref=ref), args)
+            ks.append(jtu.tree_map(lambda f: h * f, w))
+        y1 = _combine(_B, ks, y0)
+        y_error = _combine(_BERR, ks)
+        f1 = w  # stiffly accurate: the last stage is y1, and w = f(t1, y1)
+        df1 = _df(term, t1, y1, f1, args, ref)
+        dense_info = dict(y0=y0, y1=y1, f0=f0, df0=df0, f1=f1, df1=df1)
+        return y1, y_error, dense_info, (f1, df1), diffrax.RESULTS.successful
+
+
+def _df(term, t, y, f, args, ref):
+    """y'' = ∂f/∂t + (∂f/∂y) f, exactly, by forward-mode autodiff."""
+    _, df = jax.jvp(lambda tt, yy: term.rhs(tt, yy, args, ref=ref), (t, y), (jnp.ones_like(t), f))
+    return df
+
+
+def _f_and_df(term, t, y, args, ref):
+    f = term.rhs(t, y, args, ref=ref)
+    return f, _df(term, t, y, f, args, ref)
