@@ -141,7 +141,9 @@ class Material(eqx.Module):
     # -- conversions ----------------------------------------------------------------
     @classmethod
     def from_dict(cls, d: dict) -> Material:
-        """From the flat keys ``poisson, E1, E2, ..., c1, ..., alpha1, ..., c3``."""
+        """From flat keys: ``poisson``, ``E1..EN``, ``c1..cN``, ``alpha1..alphaN`` and the
+        parallel dashpot, named ``c3`` as in the paper when N <= 2 (``c_parallel`` is
+        accepted always, and is the only name for it when N >= 3)."""
         d = dict(d)
         if "poisson" not in d:
             raise MaterialError("material needs 'poisson'")
@@ -150,28 +152,37 @@ class Material(eqx.Module):
             n += 1
         if n == 0:
             raise MaterialError("material needs at least one branch: E1, c1")
+        par = "c3" if n <= 2 else "c_parallel"
+        allowed = {"poisson", "c_parallel", par}
+        allowed |= {f"E{i}" for i in range(1, n + 1)} | {f"c{i}" for i in range(1, n + 1)}
+        allowed |= {f"alpha{i}" for i in range(1, n + 1)}
         for k in d:
-            if k not in ("poisson", "c3") and not (
-                k[:1] in "Ec" and k[1:].isdigit() and 1 <= int(k[1:]) <= n
-                or k.startswith("alpha") and k[5:].isdigit() and 1 <= int(k[5:]) <= n
-            ):
-                raise MaterialError(f"unknown material key {k!r} (expected poisson, E1..E{n}, c1..c{n}, alpha1..alpha{n}, c3)")
+            if k not in allowed:
+                raise MaterialError(
+                    f"unknown material key {k!r} (expected poisson, E1..E{n}, c1..c{n}, "
+                    f"alpha1..alpha{n}, {par})"
+                )
+        if n <= 2 and "c3" in d and "c_parallel" in d:
+            raise MaterialError("give the parallel dashpot once: c3 or c_parallel")
         try:
             E = [float(d[f"E{i}"]) for i in range(1, n + 1)]
             c = [float(d[f"c{i}"]) for i in range(1, n + 1)]
         except KeyError as e:
             raise MaterialError(f"material is missing {e.args[0]!r}") from None
         a = [float(d.get(f"alpha{i}", 0.0)) for i in range(1, n + 1)]
-        return cls(float(d["poisson"]), E, c, a, float(d.get("c3", 0.0)))
+        c3 = float(d.get(par, d.get("c_parallel", 0.0)))
+        return cls(float(d["poisson"]), E, c, a, c3)
 
     def to_dict(self) -> dict[str, float]:
+        """Flat keys (see :meth:`from_dict`), SI units."""
+        n = self.n_branches
         out = {"poisson": float(self.poisson)}
-        for i in range(self.n_branches):
+        for i in range(n):
             out[f"E{i + 1}"] = float(self.E[i])
-        for i in range(self.n_branches):
+        for i in range(n):
             out[f"c{i + 1}"] = float(self.c[i])
-        out["c3"] = float(self.c3)
-        for i in range(self.n_branches):
+        out["c3" if n <= 2 else "c_parallel"] = float(self.c3)
+        for i in range(n):
             out[f"alpha{i + 1}"] = float(self.alpha[i])
         return out
 

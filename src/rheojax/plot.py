@@ -1,0 +1,89 @@
+"""Plots (matplotlib, object API: no global backend or state is touched).
+
+:func:`plot_result` draws the instrument force over time and deformed-mesh snapshots;
+:func:`plot_force` draws force curves (simulation, data, fits) on one axis.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+
+def _figure(*args, **kw):
+    from matplotlib.figure import Figure
+
+    return Figure(*args, **kw)
+
+
+def _save(fig, path):
+    if path is not None:
+        fig.savefig(path, dpi=120, bbox_inches="tight")
+    return fig
+
+
+def _nearest(ts: np.ndarray, t: float) -> int:
+    return int(np.argmin(np.abs(ts - t)))
+
+
+def draw_mesh(ax, nodes, elements, u=None, *, color="C0", ref=True, lw=0.5, scale=1.0, label=None):
+    """Draw a 2D mesh (deformed by ``u`` times ``scale`` if given) on ``ax``."""
+    from matplotlib.tri import Triangulation
+
+    if ref and u is not None:
+        ax.triplot(Triangulation(nodes[:, 0], nodes[:, 1], elements), color="0.8", lw=lw)
+    x = nodes if u is None else nodes + scale * u
+    ax.triplot(Triangulation(x[:, 0], x[:, 1], elements), color=color, lw=lw, label=label)
+    ax.set_aspect("equal")
+
+
+def plot_result(result, path=None, *, times: Sequence[float] | None = None, title: str | None = None):
+    """Force curve (left) and deformed-mesh snapshots at ``times`` (default: start, end
+    of push, before release, end)."""
+    ts = np.asarray(result.ts)
+    force = np.asarray(result.force)
+    u = np.asarray(result.u)
+    mesh = result.mesh
+    if times is None:
+        times = [ts[0], ts[int(np.argmax(force))] if np.any(force) else ts[len(ts) // 2], ts[-1]]
+    times = list(times)
+    n = len(times)
+    fig = _figure(figsize=(5 + 3.2 * min(n, 4), 3.6))
+    gs = fig.add_gridspec(1, 1 + min(n, 4), width_ratios=[1.6] + [1] * min(n, 4))
+    ax = fig.add_subplot(gs[0, 0])
+    ax.plot(ts, force, color="C3", lw=1.5)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("instrument force (N, compression > 0)")
+    ax.grid(alpha=0.3)
+    for t in times:
+        ax.axvline(t, color="0.6", lw=0.6, ls=":")
+    ax.set_title(title or f"{result.mode} simulation")
+    if mesh.dim == 2:
+        for k, t in enumerate(times[:4]):
+            a = fig.add_subplot(gs[0, 1 + k])
+            i = _nearest(ts, t)
+            draw_mesh(a, mesh.nodes, mesh.elements, u[i])
+            a.set_title(f"t = {ts[i]:.3g} s")
+            a.set_xticks([])
+            a.set_yticks([])
+    return _save(fig, path)
+
+
+def plot_force(curves: dict, path=None, *, title=None, ylabel="force (N)"):
+    """Several force curves: ``{label: (t, f)}``; labels starting with "data" are
+    drawn as points."""
+    fig = _figure(figsize=(6.4, 4))
+    ax = fig.add_subplot(1, 1, 1)
+    for k, (label, (t, f)) in enumerate(curves.items()):
+        if label.startswith("data"):
+            ax.plot(t, f, ".", ms=3, color="0.3", label=label)
+        else:
+            ax.plot(t, f, lw=1.5, color=f"C{k}", label=label)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    if title:
+        ax.set_title(title)
+    return _save(fig, path)
