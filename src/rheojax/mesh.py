@@ -469,13 +469,13 @@ def polygon(outline: Sequence[Sequence[float]], h: float) -> Mesh:
         raise MeshError("a polygon outline needs at least 3 (x, y) vertices")
     if not h > 0:
         raise MeshError(f"mesh spacing h must be > 0, got {h}")
+    if _segments_intersect(poly):
+        raise MeshError("the polygon outline intersects itself: it must be a simple polygon")
     area = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
     if abs(area) < 1e-14:
         raise MeshError("the polygon outline encloses no area")
     if area < 0:
         poly = poly[::-1]
-    if _segments_intersect(poly):
-        raise MeshError("the polygon outline intersects itself: it must be a simple polygon")
     bpts = []
     for a, b in zip(poly, np.roll(poly, -1, axis=0)):
         n = max(1, int(np.ceil(np.linalg.norm(b - a) / h)))

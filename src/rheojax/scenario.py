@@ -133,7 +133,7 @@ class Scenario(eqx.Module):
     end_time: float = eqx.field(static=True)
     su: float = eqx.field(static=True)
     sv: float = eqx.field(static=True)
-    protocol: Protocol | None = eqx.field(static=True)
+    protocol_ref: Ref = eqx.field(static=True)
 
     @classmethod
     def build(
@@ -268,8 +268,12 @@ class Scenario(eqx.Module):
             end_time=T,
             su=su,
             sv=sv,
-            protocol=protocol,
+            protocol_ref=Ref(protocol),
         )
+
+    @property
+    def protocol(self) -> Protocol | None:
+        return self.protocol_ref.obj
 
     @property
     def mesh(self) -> Mesh:

@@ -148,6 +148,7 @@ def _zeros(scenario: Scenario, material: Material):
     return y
 
 
+@eqx.filter_jit
 def simulate(
     material: Material,
     scenario: Scenario,

@@ -185,16 +185,24 @@ class LinearESDIRK(diffrax.AbstractAdaptiveSolver):
             lambda: solver_state,
         )
         prepared = term.prepare(theta, ref, args)
-        ks = [jtu.tree_map(lambda f: h * f, f0)]
-        w = f0
-        for i in range(1, 7):
-            Ri = _combine(_A[i, :i], ks, y0)
-            ti = t0 + _C[i] * h
+        # stages 1..6 in a scan over a buffer of all 7 increments k_j = h f_j (rows of A
+        # are zero past the diagonal): one traced copy of rhs + resolve, not six
+        k0 = jtu.tree_map(lambda f: h * f, f0)
+        buf = jtu.tree_map(lambda k: jnp.zeros((7,) + k.shape, k.dtype).at[0].set(k), k0)
+
+        def stage(buf, i):
+            a = jnp.asarray(_A)[i]
+            Ri = jtu.tree_map(lambda y, kb: y + jnp.tensordot(a, kb, axes=1), y0, buf)
+            ti = t0 + jnp.asarray(_C)[i] * h
             w = term.resolve(prepared, term.rhs(ti, Ri, args, ref=ref), args)
-            ks.append(jtu.tree_map(lambda f: h * f, w))
-        y1 = _combine(_B, ks, y0)
-        y_error = _combine(_BERR, ks)
-        f1 = w  # stiffly accurate: the last stage is y1, and w = f(t1, y1)
+            buf = jtu.tree_map(lambda kb, ww: kb.at[i].set(h * ww), buf, w)
+            return buf, None
+
+        buf, _ = jax.lax.scan(stage, buf, jnp.arange(1, 7))
+        y1 = jtu.tree_map(lambda y, kb: y + jnp.tensordot(jnp.asarray(_B), kb, axes=1), y0, buf)
+        y_error = jtu.tree_map(lambda kb: jnp.tensordot(jnp.asarray(_BERR), kb, axes=1), buf)
+        # stiffly accurate: the last stage is y1, and its w = f(t1, y1)
+        f1 = jtu.tree_map(lambda kb: kb[6] / h, buf)
         df1 = _df(term, t1, y1, f1, args, ref)
         dense_info = dict(y0=y0, y1=y1, f0=f0, df0=df0, f1=f1, df1=df1)
         return y1, y_error, dense_info, (f1, df1), diffrax.RESULTS.successful

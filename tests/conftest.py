@@ -1,0 +1,32 @@
+"""Test configuration: 64-bit floats (rheojax requires them; see README)."""
+
+import jax
+import numpy as np
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+import rheojax as rj  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def flat_mesh():
+    """The METHOD.md reference mesh: 30 x 15 mm, 12 x 6 cells."""
+    return rj.mesh.rectangle(0.03, 0.015, 12, 6)
+
+
+@pytest.fixture(scope="session")
+def body():
+    return rj.Body(thickness=0.03, density=1000.0)
+
+
+@pytest.fixture(scope="session")
+def protocol():
+    """Push 5 mm at 1 mm/s, hold 5 s, release, recover to 20 s."""
+    return rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
+
+
+def rel_err(a, b, ref=None):
+    a, b = np.asarray(a), np.asarray(b)
+    ref = np.max(np.abs(b)) if ref is None else ref
+    return float(np.max(np.abs(a - b)) / ref)

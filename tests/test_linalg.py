@@ -1,0 +1,61 @@
+"""Banded (block-tridiagonal) Cholesky: exact solves, masks, gradients, vmap."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rheojax as rj
+from rheojax.assembly import assemble
+from rheojax.linalg import banded_layout
+from rheojax.material import lame_factors
+
+
+@pytest.fixture(scope="module")
+def setup():
+    mesh = rj.mesh.semicircle(0.04, 6)
+    asm = assemble(mesh)
+    lay = banded_layout(asm.rows, asm.cols, asm.n_dof, 2)
+    free = np.ones(asm.n_dof)
+    free[np.r_[2 * mesh.node_set("bottom"), 2 * mesh.node_set("bottom") + 1]] = 0
+    return mesh, asm, lay, free
+
+
+def _dense_solve(A, rhs, free):
+    f = free.astype(bool)
+    x = np.zeros_like(rhs)
+    x[f] = np.linalg.solve(A[np.ix_(f, f)], rhs[f])
+    return x
+
+
+def test_layout_is_block_tridiagonal_and_small(setup):
+    mesh, asm, lay, _ = setup
+    assert lay.nb * lay.b >= asm.n_dof
+    assert lay.b % 2 == 0 and lay.b < asm.n_dof / 2  # RCM actually made it banded
+
+
+def test_solve_matches_dense(setup):
+    mesh, asm, lay, free = setup
+    K = asm.stiffness(*lame_factors(0.35))
+    fac = lay.factor(jnp.asarray(K), jnp.asarray(free))
+    rhs = np.random.default_rng(0).normal(size=(asm.n_dof, 4))
+    x = np.asarray(lay.solve(fac, jnp.asarray(rhs), jnp.asarray(free)))
+    xd = _dense_solve(asm.dense(K), rhs, free)
+    assert np.abs(x - xd).max() < 1e-9 * np.abs(xd).max()
+    assert np.all(x[free == 0] == 0)
+
+
+def test_gradient_and_vmap(setup):
+    mesh, asm, lay, free = setup
+    rhs = jnp.asarray(np.random.default_rng(1).normal(size=asm.n_dof))
+    free_j = jnp.asarray(free)
+
+    def g(nu):
+        K = asm.stiffness(*lame_factors(nu))
+        return jnp.sum(lay.solve(lay.factor(K, free_j), rhs, free_j) ** 2)
+
+    nu, h = 0.31, 1e-6
+    fd = (g(nu + h) - g(nu - h)) / (2 * h)
+    assert np.isclose(jax.grad(g)(nu), fd, rtol=1e-6)
+    nus = jnp.array([0.1, 0.25, 0.45])
+    assert np.allclose(jax.vmap(g)(nus), np.array([g(v) for v in nus]), rtol=1e-12)
