@@ -88,6 +88,45 @@ def _snapshots(res, times, path):
     fig.savefig(path, dpi=120, bbox_inches="tight")
 
 
+def cmd_demo(args) -> int:
+    """Flat clay sample: simulate (quasi-static and dynamic), compare with Eq. 5-6."""
+    import jax
+    import numpy as np
+
+    from . import analytic
+    from .io import write_force_csv, write_result_npz
+    from .material import Material
+    from .mesh import rectangle
+    from .plot import plot_force
+    from .protocol import push_hold_release
+    from .scenario import Body, flat_compression
+    from .simulate import simulate
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    mat = Material.preset("clay")
+    mesh = rectangle(0.03, 0.015, 12, 6)
+    prot = push_hold_release(1e-3, 5.0, 5.0, 20.0)
+    body = Body(thickness=0.03, density=1000.0)
+    curves = {}
+    for mode in ("quasi-static", "dynamic"):
+        sc = flat_compression(mesh, prot, body=body, mode=mode)
+        t0 = time.perf_counter()
+        res = jax.block_until_ready(simulate(mat, sc))
+        print(f"{mode:>12}: {int(res.num_steps)} steps, {time.perf_counter() - t0:.2f} s (incl. compile)")
+        tag = mode.replace("-", "_")
+        write_force_csv(out / f"force_{tag}.csv", res.ts, res.force)
+        write_result_npz(out / f"result_{tag}.npz", res)
+        res.plot(out / f"simulation_{tag}.png", times=[0.0, 5.0, 10.0, 20.0], title=f"clay, {mode}")
+        curves[f"FE {mode}"] = (np.asarray(res.ts), np.asarray(res.force))
+    G = analytic.geometry_factor(sc, mat.poisson).G
+    t = np.linspace(0, 10, 201)[:-1]
+    curves["Eq. 5-6 (analytic)"] = (t, np.asarray(analytic.push_hold_force(mat, G, 1e-3, 5.0, t)))
+    plot_force(curves, out / "force_vs_analytic.png", title="clay: FE vs the paper's analytic force")
+    print(f"wrote plots and data to {out}/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rheojax", description="Finite elements for rheological objects (JAX).")
     sub = p.add_subparsers(dest="command", required=True)
@@ -99,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-plots", action="store_true")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_simulate)
+    d = sub.add_parser("demo", help="the main demo: simulations of a clay sample, plots")
+    d.add_argument("--out", default="demo_out", help="output directory")
+    d.set_defaults(func=cmd_demo)
     return p
 
 

@@ -38,6 +38,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from .assembly import Assembly
@@ -87,8 +88,9 @@ class _Common(eqx.Module):
 class QuasiStaticTerm(_Common, AffineTerm):
     """Massless limit; state {"u": (ndof,), "q": (N, ndof)} in units of ``su``."""
 
-    H: Float[Array, "ndof nc"]
+    H: Float[Array, "ndof ng"]
     g: Float[Array, " ndof"]
+    rep: np.ndarray  # one constrained-dof position per lifting group
 
     def _split(self, y):
         return y["u"] * self.su, y["q"] * self.su
@@ -96,9 +98,13 @@ class QuasiStaticTerm(_Common, AffineTerm):
     def _pack(self, du, dq):
         return {"u": du / self.su, "q": dq / self.su}
 
+    def _lift(self, x_c):
+        """H x_c, using that x_c is constant on each lifting group (zero off them)."""
+        return self.H @ x_c[jnp.asarray(self.rep)]
+
     def _velocity(self, a, v_c):
         c = jnp.asarray(self.cset.cdofs)
-        return -self.free * a + self.H @ (a[c] + v_c) + _scatter(self.n_dof, c, v_c)
+        return -self.free * a + self._lift(a[c] + v_c) + _scatter(self.n_dof, c, v_c)
 
     def _a(self, q):
         E, r, c3 = self.E, self.r, self.c3
@@ -144,16 +150,21 @@ class QuasiStaticTerm(_Common, AffineTerm):
         u, q = self._split(y)
         c = jnp.asarray(self.cset.cdofs)
         ysum = jnp.tensordot(self.E, q, axes=1)
-        delta = self.free * (self.g - ysum + self.H @ ysum[c]) / jnp.sum(self.E)
+        delta = self.free * (self.g - ysum + self._lift(ysum[c])) / jnp.sum(self.E)
         delta = jnp.where(self.c3 > 0, 0.0, 1.0) * delta
         return {"u": (u + delta) / self.su, "q": (q + delta[None]) / self.su}
 
     def outputs(self, t, y, args):
-        """Displacements and multipliers λ (reaction forces on the body)."""
+        """Displacements and multipliers λ_c = (M_γ z - f)_c (reaction forces on the
+        body), computed on the constrained rows only."""
         u, q = self._split(y)
         v = self.velocity(t, y)
         z = jnp.tensordot(self.E, q, axes=1) + self.c3 * v
-        lam_c = (self.asm.matvec(self.K, z) - self.f)[jnp.asarray(self.cset.cdofs)]
+        c = self.cset.cdofs
+        rows = np.isin(self.asm.rows, c)
+        local = np.searchsorted(c, self.asm.rows[rows])
+        Kz = jax.ops.segment_sum(self.K[np.flatnonzero(rows)] * z[self.asm.cols[rows]], local, num_segments=len(c))
+        lam_c = Kz - self.f[jnp.asarray(c)]
         return _outputs(self, u, lam_c)
 
 

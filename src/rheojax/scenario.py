@@ -89,6 +89,33 @@ class Segment(eqx.Module):
     kinks: tuple[float, ...] = eqx.field(static=True)
     cset: ConstraintSet
     ts: np.ndarray  # save times in this segment
+    groups: np.ndarray  # lifting group of each constrained dof (-1: provably zero)
+    n_groups: int = eqx.field(static=True)
+
+    @property
+    def lift_key(self):
+        return (self.cset.key, tuple(int(g) for g in self.groups))
+
+
+def _lift_groups(cs: ConstraintSet, constraints, history: dict) -> tuple[np.ndarray, int]:
+    """Group constrained dofs whose state is provably identical.
+
+    A dof held by the same (constraint, component) in every segment since t = 0
+    starts at zero and follows the same target ODE as the others of its group, so the
+    group shares one state and one column of the lifting H; with a zero target (a
+    fixed support, a sticking plate's tangential hold) that state is exactly zero and
+    needs no column at all. Any other constrained dof gets a column of its own.
+    """
+    groups = -np.ones(cs.n_c, dtype=np.int64)
+    keys: dict = {}
+    for i, (dof, j, col) in enumerate(zip(cs.cdofs, cs.owner, cs.col)):
+        key = (int(j), int(col))
+        uniform = history.get(int(dof)) == key
+        if uniform and col == 0:
+            continue
+        gkey = key if uniform else ("dof", int(dof))
+        groups[i] = keys.setdefault(gkey, len(keys))
+    return groups, len(keys)
 
 
 class Ref:
@@ -243,11 +270,17 @@ class Scenario(eqx.Module):
             )
             upper = ts_arr <= t1 if (last or next_active != active) else ts_arr < t1
             seg_ts = ts_arr[(ts_arr >= t0) & upper]
-            segments.append(Segment(t0, t1, kappa, kinks, cs, seg_ts))
+            if k == 0:
+                history = {int(d): (int(j), int(c)) for d, j, c in zip(cs.cdofs, cs.owner, cs.col)}
+            else:
+                now = {int(d): (int(j), int(c)) for d, j, c in zip(cs.cdofs, cs.owner, cs.col)}
+                history = {d: v for d, v in history.items() if now.get(d) == v}
+            groups, n_groups = _lift_groups(cs, constraints, history)
+            segments.append(Segment(t0, t1, kappa, kinks, cs, seg_ts, groups, n_groups))
         if mode == "quasi-static":
             _check_quasi_static_support(mesh, csets.values(), constraints)
 
-        su, sv = _scales(mesh, constraints, T)
+        su, sv = _scales(mesh, constraints, float(psi))
         return cls(
             mesh_ref=Ref(mesh),
             asm=asm,
@@ -327,15 +360,16 @@ def _switch_time(switch: Switch, constraints, instrument, T) -> float | None:
     return float(con.end)
 
 
-def _scales(mesh: Mesh, constraints, T) -> tuple[float, float]:
-    amp, speed = 0.0, 0.0
+def _scales(mesh: Mesh, constraints, psi: float) -> tuple[float, float]:
+    """State units: displacements in su (the largest prescribed displacement, or 1e-3 of
+    the body's size), velocities in sv = ψ su, so that a velocity error of atol·sv
+    moves the body by about atol·su over the CSM time 1/ψ."""
+    amp = 0.0
     for c in constraints:
         if c.trajectory is not None:
             amp = max(amp, float(np.max(np.abs(c.trajectory.values))))
-            speed = max(speed, float(np.max(np.abs(c.trajectory._slope))))
     su = max(amp, 1e-3 * mesh.size)
-    sv = max(speed, su / T)
-    return su, sv
+    return su, psi * su
 
 
 def _check_quasi_static_support(mesh: Mesh, csets, constraints) -> None:

@@ -16,6 +16,8 @@ hold to 1e-6; float32 cannot carry that.
 
 from __future__ import annotations
 
+import functools
+
 import diffrax
 import equinox as eqx
 import jax
@@ -26,7 +28,7 @@ from jaxtyping import Array, Float
 from .dynamics import DynamicTerm, QuasiStaticTerm
 from .material import Material
 from .scenario import Ref, Scenario
-from .solvers import LinearESDIRK
+from .solvers import LinearESDIRK, QuantisedStepSize
 
 __all__ = ["simulate", "Result", "require_x64"]
 
@@ -98,15 +100,20 @@ def _body_force(scenario: Scenario):
     return jnp.asarray(scenario.asm.mass_lumped * np.tile(g, scenario.asm.n_dof // scenario.asm.dim))
 
 
-def _lifting(scenario: Scenario, K, f, cset):
-    """Factor K_ff and return H = -K_ff^{-1} K_fc (ndof x n_c) and g = K_ff^{-1} f_f."""
+def _lifting(scenario: Scenario, K, f, seg):
+    """H_g = -K_ff^{-1} K_fc P for the segment's lifting groups P (ndof x n_groups),
+    and g = K_ff^{-1} f_f. Nothing is factorised when neither is needed."""
+    cset = seg.cset
+    n = scenario.asm.n_dof
+    gravity = bool(np.any(scenario.body.gravity_vector(scenario.asm.dim) != 0))
+    if seg.n_groups == 0 and not gravity:
+        return jnp.zeros((n, 0)), jnp.zeros(n)
     lay = scenario.layout
     free = jnp.asarray(cset.free)
     fac = lay.factor(K, free)
-    n = scenario.asm.n_dof
-    onehot = jnp.zeros((n, cset.n_c)).at[jnp.asarray(cset.cdofs), jnp.arange(cset.n_c)].set(1.0)
-    Kc = scenario.asm.matvec(K, onehot)
-    rhs = jnp.concatenate([Kc, f[:, None]], axis=1)
+    member = seg.groups >= 0
+    P = jnp.zeros((n, seg.n_groups)).at[jnp.asarray(cset.cdofs[member]), jnp.asarray(seg.groups[member])].set(1.0)
+    rhs = jnp.concatenate([scenario.asm.matvec(K, P), f[:, None]], axis=1)
     X = lay.solve(fac, rhs, free)
     return -X[:, :-1], X[:, -1]
 
@@ -121,10 +128,11 @@ def _term(material, scenario, seg, K, f, cache):
     )
     key = seg.cset.key
     if scenario.mode == "quasi-static":
-        if key not in cache:
-            cache[key] = _lifting(scenario, K, f, seg.cset)
-        H, g = cache[key]
-        return QuasiStaticTerm(sv=scenario.sv, H=H, g=g, **common)
+        if seg.lift_key not in cache:
+            cache[seg.lift_key] = _lifting(scenario, K, f, seg)
+        H, g = cache[seg.lift_key]
+        rep = np.array([int(np.flatnonzero(seg.groups == k)[0]) for k in range(seg.n_groups)], dtype=np.int64)
+        return QuasiStaticTerm(sv=scenario.sv, H=H, g=g, rep=rep, **common)
     consistent = scenario.mass == "consistent"
     if consistent:
         mass = jnp.asarray(scenario.asm.mass_consistent)
@@ -148,7 +156,6 @@ def _zeros(scenario: Scenario, material: Material):
     return y
 
 
-@eqx.filter_jit
 def simulate(
     material: Material,
     scenario: Scenario,
@@ -176,7 +183,17 @@ def simulate(
         raise ValueError(
             "simulate takes one parameter set; for a batch use jax.vmap or rheojax.sweep"
         )
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario must be a rheojax.Scenario, got {type(scenario).__name__}")
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    return _simulate(material, Ref(scenario), adjoint, bool(progress), bool(throw))
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
+def _simulate(material: Material, scenario_ref: Ref, adjoint, progress: bool, throw: bool) -> Result:
+    # The scenario is static (hashed by identity): its index arrays stay numpy and its
+    # matrices become compile-time constants; only the material is traced.
+    scenario: Scenario = scenario_ref.obj
     K = _stiffness(material, scenario)
     f = _body_force(scenario)
     cache: dict = {}
@@ -190,10 +207,11 @@ def simulate(
             y = term.equilibrate(y)
         span = seg.t1 - seg.t0
         dt0 = span * 1e-3 if scenario.mode == "quasi-static" else min(1e-5, span * 1e-3)
-        ctrl = diffrax.PIDController(
-            rtol=scenario.rtol, atol=scenario.atol,
-            jump_ts=np.asarray(seg.kinks) if seg.kinks else None,
-        )
+        ctrl = diffrax.PIDController(rtol=scenario.rtol, atol=scenario.atol)
+        if scenario.mode == "dynamic":
+            ctrl = QuantisedStepSize(ctrl)
+        if seg.kinks:
+            ctrl = diffrax.ClipStepSizeController(ctrl, jump_ts=np.asarray(seg.kinks))
         save_ts = seg.ts if len(seg.ts) else np.array([seg.t1])
         saveat = diffrax.SaveAt(
             subs=[

@@ -34,7 +34,7 @@ import jax.tree_util as jtu
 import numpy as np
 from diffrax import AbstractTerm
 
-__all__ = ["AffineTerm", "LinearESDIRK", "QuinticHermiteInterpolation"]
+__all__ = ["AffineTerm", "LinearESDIRK", "QuinticHermiteInterpolation", "QuantisedStepSize"]
 
 _g = 0.26
 _A = np.array(
@@ -169,7 +169,10 @@ class LinearESDIRK(diffrax.AbstractAdaptiveSolver):
 
     def init(self, terms, t0, t1, y0, args):
         term = _unwrap(terms)
-        return _f_and_df(term, t0, y0, args, t0)
+        f0, df0 = _f_and_df(term, t0, y0, args, t0)
+        shape = jax.eval_shape(lambda: term.prepare(jnp.asarray(1.0, jnp.result_type(t0, float)), t0, args))
+        blank = jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
+        return f0, df0, jnp.asarray(-1.0, jnp.result_type(t0, float)), blank
 
     def func(self, terms, t0, y0, args):
         return _unwrap(terms).rhs(t0, y0, args)
@@ -179,12 +182,17 @@ class LinearESDIRK(diffrax.AbstractAdaptiveSolver):
         h = t1 - t0
         ref = t0 + 0.5 * h
         theta = _g * h
+        f_prev, df_prev, theta_prev, prep_prev = solver_state
         f0, df0 = jax.lax.cond(
             made_jump,
             lambda: _f_and_df(term, t0, y0, args, ref),
-            lambda: solver_state,
+            lambda: (f_prev, df_prev),
         )
-        prepared = term.prepare(theta, ref, args)
+        # J is constant over the solve, so what `prepare` makes depends on θ alone: keep
+        # the last one while the step size is unchanged (see QuantisedStepSize)
+        same = jnp.abs(theta - theta_prev) <= 1e-9 * jnp.abs(theta)
+        prepared = jax.lax.cond(same, lambda: prep_prev, lambda: term.prepare(theta, ref, args))
+        theta = jnp.where(same, theta_prev, theta)
         # stages 1..6 in a scan over a buffer of all 7 increments k_j = h f_j (rows of A
         # are zero past the diagonal): one traced copy of rhs + resolve, not six
         k0 = jtu.tree_map(lambda f: h * f, f0)
@@ -205,7 +213,7 @@ class LinearESDIRK(diffrax.AbstractAdaptiveSolver):
         f1 = jtu.tree_map(lambda kb: kb[6] / h, buf)
         df1 = _df(term, t1, y1, f1, args, ref)
         dense_info = dict(y0=y0, y1=y1, f0=f0, df0=df0, f1=f1, df1=df1)
-        return y1, y_error, dense_info, (f1, df1), diffrax.RESULTS.successful
+        return y1, y_error, dense_info, (f1, df1, theta, prepared), diffrax.RESULTS.successful
 
 
 def _df(term, t, y, f, args, ref):
@@ -217,3 +225,45 @@ def _df(term, t, y, f, args, ref):
 def _f_and_df(term, t, y, args, ref):
     f = term.rhs(t, y, args, ref=ref)
     return f, _df(term, t, y, f, args, ref)
+
+
+class QuantisedStepSize(diffrax.AbstractAdaptiveStepSizeController):
+    """Rounds the step sizes an adaptive controller proposes down to a geometric ladder
+    h = ratio^k, so that consecutive steps often share h, and :class:`LinearESDIRK`
+    reuses its factorisation of (M + γh s K). The ladder costs a few percent more
+    steps; the factorisation, the dominant cost of a dynamic step, is skipped on
+    every repeat. Wrap this in ``diffrax.ClipStepSizeController`` for ``jump_ts``.
+    """
+
+    controller: diffrax.AbstractAdaptiveStepSizeController
+    ratio: float = 2.0 ** 0.25
+
+    @property
+    def rtol(self):
+        return self.controller.rtol
+
+    @property
+    def atol(self):
+        return self.controller.atol
+
+    @property
+    def norm(self):
+        return self.controller.norm
+
+    def _q(self, dt):
+        dt = jax.lax.stop_gradient(dt)
+        k = jnp.floor(jnp.log(dt) / jnp.log(self.ratio) + 1e-9)
+        return jnp.where(dt > 0, self.ratio**k, dt)
+
+    def wrap(self, direction):
+        return QuantisedStepSize(self.controller.wrap(direction), self.ratio)
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        t1_, state = self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
+        return t0 + self._q(t1_ - t0), state
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state):
+        keep, nt0, nt1, jump, state, result = self.controller.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+        )
+        return keep, nt0, nt0 + self._q(nt1 - nt0), jump, state, result
