@@ -46,6 +46,7 @@ __all__ = [
     "GeometryFactor",
     "geometry_factor",
     "branch_amplitudes",
+    "rate_response",
     "plate_force",
     "residual_scale",
     "push_hold_force",
@@ -79,8 +80,9 @@ def _plate(scenario: Scenario):
     return j, con
 
 
-def geometry_factor(scenario: Scenario, poisson) -> GeometryFactor:
-    """One static FE solve (two with a release) for the scenario's plate."""
+def geometry_factor(scenario: Scenario, poisson, *, residual: bool = True) -> GeometryFactor:
+    """One static FE solve for the plate pattern p̂ (and one more for the residual
+    pattern w with the plate released, unless ``residual=False``)."""
     j, con = _plate(scenario)
     asm, lay = scenario.asm, scenario.layout
     d = asm.dim
@@ -101,7 +103,7 @@ def geometry_factor(scenario: Scenario, poisson) -> GeometryFactor:
     Mp = asm.matvec(K, p)
     G = jnp.sum(Mp[jnp.asarray(plate_dofs)])
     after = [s for s in scenario.segments if j not in s.cset.active and s.t0 >= seg.t1]
-    if after:
+    if residual and after:
         free2 = jnp.asarray(after[0].cset.free)
         w = lay.solve(lay.factor(K, free2), Mp, free2)
     else:
@@ -130,27 +132,42 @@ def _ex(r, L):
     return -jnp.expm1(-r * L) / r
 
 
-def branch_amplitudes(material: Material, trajectory, ts, t_end: float, t_switch: float | None = None):
-    """a_i(t) (metres) for the plate trajectory d(t), at times ``ts`` in [0, t_end];
-    also returns the integrals A_i = ∫_0^{t_end} a_i dt. Shapes (T, N) and (N,)."""
-    b, slope, kappa = _pieces(trajectory, t_end, t_switch)
-    E = material.E
-    a0 = jnp.zeros_like(E)
-    starts, avals, integ = [], [], jnp.zeros_like(E)
+def _piecewise_amplitudes(rates, b, slope, ts):
+    """Solve a' = d'(t) - r a, a(0) = 0, exactly on pieces [b_k, b_k+1) where d' =
+    slope[k] and r = rates[k] (shape (P, R): a rate per piece and per column).
+    Returns a at ``ts`` (T, R) and ∫_0^{b[-1]} a dt (R,)."""
+    a0 = jnp.zeros(rates.shape[1:])
+    starts, integ = [], jnp.zeros(rates.shape[1:])
     for k in range(len(b) - 1):
-        r = E / material.viscosity(kappa[k])
-        L = b[k + 1] - b[k]
+        r, L = rates[k], b[k + 1] - b[k]
         starts.append(a0)
         ex = _ex(r, L)
         integ = integ + a0 * ex + slope[k] / r * (L - ex)
         a0 = a0 * jnp.exp(-r * L) + slope[k] * ex
-    starts = jnp.stack(starts)  # (P, N)
+    starts = jnp.stack(starts)
     ts = jnp.asarray(ts)
     k = jnp.clip(jnp.searchsorted(jnp.asarray(b), ts, side="right") - 1, 0, len(b) - 2)
-    tau = ts - jnp.asarray(b)[k]
-    rk = E[None, :] / material.viscosity(jnp.asarray(kappa)[k][:, None])
-    a = starts[k] * jnp.exp(-rk * tau[:, None]) + jnp.asarray(slope)[k][:, None] * _ex(rk, tau[:, None])
+    tau = (ts - jnp.asarray(b)[k])[:, None]
+    rk = rates[k]
+    a = starts[k] * jnp.exp(-rk * tau) + jnp.asarray(slope)[k][:, None] * _ex(rk, tau)
     return a, integ
+
+
+def branch_amplitudes(material: Material, trajectory, ts, t_end: float, t_switch: float | None = None):
+    """a_i(t) (metres) for the plate trajectory d(t), at times ``ts`` in [0, t_end];
+    also returns the integrals A_i = ∫_0^{t_end} a_i dt. Shapes (T, N) and (N,)."""
+    b, slope, kappa = _pieces(trajectory, t_end, t_switch)
+    rates = jnp.stack([material.E / material.viscosity(k) for k in kappa])
+    return _piecewise_amplitudes(rates, b, slope, ts)
+
+
+def rate_response(rates, trajectory, ts, t_end: float):
+    """a(t) for constant relaxation rates ``rates`` (R,): the response of a branch of
+    rate r to the plate motion, so that the plate force of branches (E_i, η_i) is
+    s G Σ_i η_i r_i a(r_i, t) -- linear in the η_i once the rates are fixed."""
+    b, slope, _ = _pieces(trajectory, t_end, None)
+    rates = jnp.broadcast_to(jnp.asarray(rates), (len(b) - 1,) + jnp.shape(rates))
+    return _piecewise_amplitudes(rates, b, slope, ts)
 
 
 def plate_force(material: Material, geometry: GeometryFactor, trajectory, ts, t_release: float, t_switch: float | None = None):

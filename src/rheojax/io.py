@@ -28,7 +28,10 @@ import csv
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
+
+import equinox as eqx
 
 import numpy as np
 
@@ -37,7 +40,15 @@ from .material import Material, MaterialError
 from .protocol import Protocol, piecewise_linear, push_hold_release
 from .scenario import Body, Scenario, ScenarioError, Switch, flat_compression
 
-__all__ = ["ScenarioFile", "load_scenario", "parse_scenario", "write_force_csv", "write_result_npz"]
+__all__ = [
+    "write_experiment", "locate",
+    "ScenarioFile", "load_scenario", "parse_scenario", "write_force_csv", "write_result_npz",
+    "Markers", "Experiment", "load_experiment", "read_force_csv", "read_markers_csv", "DataError",
+]
+
+
+class DataError(ValueError):
+    """An experiment data file is malformed; the message names the file and line."""
 
 _NUM = (int, float)
 
@@ -117,7 +128,7 @@ class _Section:
             raise self._err(extra[0], f"unknown key (allowed here: {', '.join(sorted(self.used))})")
 
 
-_SECTIONS = ("mesh", "material", "body", "protocol", "switch", "solver", "output")
+_SECTIONS = ("mesh", "material", "body", "protocol", "switch", "solver", "output", "data")
 
 
 def _mesh(sec: _Section, base: Path | None) -> meshlib.Mesh:
@@ -181,16 +192,16 @@ def _protocol(sec: _Section) -> Protocol:
         raise ScenarioError(f"{sec.where}protocol: {e}") from None
 
 
-def parse_scenario(doc: dict, base: Path | None = None, where: str = "") -> ScenarioFile:
+def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allow_data: bool = False) -> ScenarioFile:
     """Build a scenario (and material, if given) from a parsed TOML document."""
     for k in doc:
-        if k not in _SECTIONS:
+        if k not in _SECTIONS or (k == "data" and not allow_data):
             raise ScenarioError(f"{where}unknown section [{k}] (allowed: {', '.join(_SECTIONS)})")
     if "mesh" not in doc:
         raise ScenarioError(f"{where}missing section [mesh]")
     if "protocol" not in doc:
         raise ScenarioError(f"{where}missing section [protocol]")
-    secs = {k: _Section(k, doc.get(k, {}), where) for k in _SECTIONS}
+    secs = {k: _Section(k, doc.get(k, {}), where) for k in _SECTIONS if k != "data"}
     mesh = _mesh(secs["mesh"], base)
     material = _material(secs["material"]) if "material" in doc else None
     b = secs["body"]
@@ -290,3 +301,259 @@ def write_result_npz(path: str | Path, result: Any, **extra) -> None:
         reaction_names=np.asarray(result.names),
         **extra,
     )
+
+
+# ---------------------------------------------------------------------------------------
+# Experiments: a scenario file without [material], with a [data] section
+# ---------------------------------------------------------------------------------------
+
+_TIME_UNITS = {"s": 1.0, "ms": 1e-3}
+_FORCE_UNITS = {"N": 1.0, "mN": 1e-3, "kN": 1e3}
+_LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6}
+
+
+def _read_csv(path: Path, columns: Sequence[str], numeric: Sequence[str]):
+    """Rows of the named columns, as floats; errors name the file and the line."""
+    if not path.exists():
+        raise DataError(f"{path}: file not found")
+    with open(path, newline="") as fh:
+        lines = [ln for ln in fh.read().splitlines()]
+    body = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
+    if not body:
+        raise DataError(f"{path}: empty file")
+    hline, header = body[0]
+    names = [h.strip() for h in next(csv.reader([header]))]
+    missing = [c for c in columns if c not in names]
+    if missing:
+        raise DataError(f"{path} line {hline}: missing column {missing[0]!r} (the header has: {', '.join(names)})")
+    idx = [names.index(c) for c in columns]
+    out = {c: [] for c in columns}
+    lineno = []
+    for n, ln in body[1:]:
+        row = next(csv.reader([ln]))
+        if len(row) < len(names):
+            raise DataError(f"{path} line {n}: {len(row)} fields, the header has {len(names)}")
+        for c, k in zip(columns, idx):
+            txt = row[k].strip()
+            try:
+                v = float(txt)
+            except ValueError:
+                raise DataError(f"{path} line {n}: {c} = {txt!r} is not a number") from None
+            if not np.isfinite(v):
+                raise DataError(f"{path} line {n}: {c} is {txt} (must be finite)")
+            out[c].append(v)
+        lineno.append(n)
+    if not lineno:
+        raise DataError(f"{path}: no data rows")
+    return {c: np.asarray(v) for c, v in out.items()}, np.asarray(lineno)
+
+
+def read_force_csv(path, *, time_column="t", force_column="force", time_unit="s", force_unit="N"):
+    """Force-time CSV -> (t in s, force in N, compression positive). Time must increase
+    strictly."""
+    path = Path(path)
+    rows, lines = _read_csv(path, [time_column, force_column], [time_column, force_column])
+    t = rows[time_column] * _TIME_UNITS[time_unit]
+    f = rows[force_column] * _FORCE_UNITS[force_unit]
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        k = int(bad[0])
+        raise DataError(
+            f"{path} line {lines[k + 1]}: time {rows[time_column][k + 1]} does not increase "
+            f"(previous row, line {lines[k]}: {rows[time_column][k]})"
+        )
+    return t, f
+
+
+class Markers(eqx.Module):
+    """Marker (material point) positions over frames.
+
+    Attributes:
+        ids: marker ids, (M,).
+        times: frame times (s), (K,), increasing; times[0] = 0 is the initial shape.
+        positions: absolute positions (m), (K, M, d).
+    """
+
+    ids: np.ndarray
+    times: np.ndarray
+    positions: np.ndarray
+
+    @property
+    def displacements(self) -> np.ndarray:
+        return self.positions - self.positions[:1]
+
+    def frame_before(self, t: float) -> int:
+        """Index of the last frame strictly before t."""
+        k = np.flatnonzero(self.times < t)
+        if not k.size:
+            raise DataError(f"no marker frame before t = {t}")
+        return int(k[-1])
+
+
+def read_markers_csv(path, *, columns=("t", "id", "x", "y"), time_unit="s", length_unit="m", dim=2) -> Markers:
+    """Marker CSV (columns t, id, x, y[, z]) -> :class:`Markers`. Every frame must hold
+    the same marker ids as the first, which must be at t = 0; rows sorted by time."""
+    path = Path(path)
+    columns = list(columns)
+    rows, lines = _read_csv(path, columns, columns)
+    tcol, icol, xcols = columns[0], columns[1], columns[2:]
+    t = rows[tcol] * _TIME_UNITS[time_unit]
+    ids = rows[icol]
+    if np.any(ids != np.round(ids)):
+        k = int(np.flatnonzero(ids != np.round(ids))[0])
+        raise DataError(f"{path} line {lines[k]}: marker id {ids[k]} is not an integer")
+    ids = ids.astype(np.int64)
+    bad = np.flatnonzero(np.diff(t) < 0)
+    if bad.size:
+        k = int(bad[0])
+        raise DataError(f"{path} line {lines[k + 1]}: time {t[k + 1]} is before the previous row's {t[k]} (sort rows by time)")
+    frames = np.unique(t)
+    if frames[0] != 0.0:
+        raise DataError(f"{path} line {lines[0]}: the first frame must be at t = 0 (the initial shape), got t = {frames[0]}")
+    first = np.sort(ids[t == frames[0]])
+    if len(np.unique(first)) != len(first):
+        raise DataError(f"{path}: duplicate marker ids in the t = 0 frame")
+    pos = np.zeros((len(frames), len(first), dim))
+    for k, tf in enumerate(frames):
+        sel = np.flatnonzero(t == tf)
+        fid = ids[sel]
+        extra = np.setdiff1d(fid, first)
+        if extra.size:
+            n = lines[sel[np.flatnonzero(fid == extra[0])[0]]]
+            raise DataError(f"{path} line {n}: marker id {extra[0]} at t = {tf} is not in the t = 0 frame")
+        if len(np.unique(fid)) != len(fid):
+            n = lines[sel[0]]
+            raise DataError(f"{path} line {n}: duplicate marker ids in the frame t = {tf}")
+        if len(fid) != len(first):
+            lack = np.setdiff1d(first, fid)
+            raise DataError(f"{path} line {lines[sel[0]]}: the frame t = {tf} lacks marker id(s) {lack.tolist()}")
+        order = np.searchsorted(first, fid)
+        for j, c in enumerate(xcols[:dim]):
+            pos[k, order, j] = rows[c][sel] * _LENGTH_UNITS[length_unit]
+    return Markers(first, frames, pos)
+
+
+class Experiment(eqx.Module):
+    """A compression experiment: the scenario it was run in, and its data.
+
+    Attributes:
+        scenario: mesh, constraints, protocol (the file's sections without [material]).
+        t, force: force record (s, N; compression positive).
+        markers: marker frames, or None.
+        marker_elements, marker_weights: containing element and barycentric weights of
+            each marker's initial position, (M,) and (M, d+1).
+        note: free text from the file ([data] note), e.g. "synthetic: ...".
+    """
+
+    scenario: Scenario
+    t: np.ndarray
+    force: np.ndarray
+    markers: Markers | None
+    marker_elements: np.ndarray | None
+    marker_weights: np.ndarray | None
+    note: str = ""
+
+    @property
+    def protocol(self) -> Protocol:
+        return self.scenario.protocol
+
+    def interpolate(self, u):
+        """Displacement field(s) (..., n_nodes, d) at the markers -> (..., M, d)."""
+        import jax.numpy as jnp
+
+        nodes = self.scenario.mesh.elements[self.marker_elements]  # (M, k)
+        w = jnp.asarray(self.marker_weights)
+        return jnp.einsum("...mkd,mk->...md", jnp.asarray(u)[..., nodes, :], w)
+
+
+def locate(mesh: meshlib.Mesh, points: np.ndarray, *, what="point"):
+    """Containing element and barycentric weights of each point; error if outside."""
+    X = mesh.nodes[mesh.elements]  # (m, k, d)
+    d = mesh.dim
+    T = np.transpose(X[:, 1:, :] - X[:, :1, :], (0, 2, 1))  # (m, d, d)
+    Tinv = np.linalg.inv(T)
+    lam = np.einsum("mij,pmj->pmi", Tinv, points[:, None, :] - X[None, :, 0, :])  # (p, m, d)
+    bary = np.concatenate([1 - lam.sum(-1, keepdims=True), lam], axis=-1)  # (p, m, k)
+    score = bary.min(-1)
+    el = np.argmax(score, axis=1)
+    ok = score[np.arange(len(points)), el] >= -1e-9
+    if not np.all(ok):
+        k = int(np.flatnonzero(~ok)[0])
+        raise DataError(f"{what} {k} at {points[k].tolist()} lies outside the mesh")
+    return el, bary[np.arange(len(points)), el]
+
+
+def load_experiment(path) -> Experiment:
+    """Read an experiment file: a scenario file without [material], with
+
+    .. code-block:: toml
+
+        [data]
+        force = "force.csv"        # columns t, force (s, N), compression positive
+        markers = "markers.csv"    # columns t, id, x, y (s, -, m)
+        # optional: force_columns = ["t", "force"], marker_columns = ["t", "id", "x", "y"],
+        # time_unit = "s" | "ms", force_unit = "N" | "mN" | "kN", length_unit = "m" | "mm",
+        # note = "synthetic: ..."
+
+    Paths are relative to the experiment file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"experiment file {path} does not exist")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: not valid TOML: {e}") from None
+    where = f"{path}: "
+    if "material" in doc:
+        raise ScenarioError(f"{where}an experiment file has no [material] section (that is what is estimated)")
+    if "data" not in doc:
+        raise ScenarioError(f"{where}missing section [data]")
+    sf = parse_scenario(doc, path.parent, where, allow_data=True)
+    sec = _Section("data", doc["data"], where)
+    fcols = sec.get("force_columns", list, ["t", "force"])
+    mcols = sec.get("marker_columns", list, ["t", "id", "x", "y"])
+    tu = sec.get("time_unit", str, "s", choices=tuple(_TIME_UNITS))
+    fu = sec.get("force_unit", str, "N", choices=tuple(_FORCE_UNITS))
+    lu = sec.get("length_unit", str, "m", choices=tuple(_LENGTH_UNITS))
+    note = sec.get("note", str, "")
+    fpath = path.parent / sec.get("force", str)
+    mfile = sec.get("markers", str, None)
+    sec.finish()
+    t, f = read_force_csv(fpath, time_column=fcols[0], force_column=fcols[1], time_unit=tu, force_unit=fu)
+    markers = el = w = None
+    if mfile is not None:
+        mpath = path.parent / mfile
+        markers = read_markers_csv(mpath, columns=mcols, time_unit=tu, length_unit=lu, dim=sf.scenario.mesh.dim)
+        try:
+            el, w = locate(sf.scenario.mesh, markers.positions[0], what="marker")
+        except DataError as e:
+            raise DataError(f"{mpath}: {e} (marker ids {markers.ids.tolist()})") from None
+    return Experiment(sf.scenario, t, f, markers, el, w, note)
+
+
+def write_experiment(directory, scenario_toml: str, t, force, markers: Markers | None = None, note: str = "") -> Path:
+    """Write an experiment folder: experiment.toml (``scenario_toml`` plus a [data]
+    section), force.csv and markers.csv."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    write_force_csv(directory / "force.csv", t, force)
+    data = ["[data]", 'force = "force.csv"']
+    if markers is not None:
+        with open(directory / "markers.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["t", "id", "x", "y"] + (["z"] if markers.positions.shape[-1] == 3 else []))
+            for k, tf in enumerate(markers.times):
+                for j, mid in enumerate(markers.ids):
+                    w.writerow([repr(float(tf)), int(mid)] + [repr(float(v)) for v in markers.positions[k, j]])
+        data.append('markers = "markers.csv"')
+    if note:
+        data.append(f"note = {json_str(note)}")
+    (directory / "experiment.toml").write_text(scenario_toml.rstrip() + "\n\n" + "\n".join(data) + "\n")
+    return directory / "experiment.toml"
+
+
+def json_str(s: str) -> str:
+    import json
+
+    return json.dumps(s)

@@ -1,0 +1,347 @@
+r"""Parameter estimation: the paper's four-step analytic route and the FE route.
+
+**Four-step route** (Wang & Hirai §III-C), jitted end to end:
+
+1. Poisson's ratio γ from the held shape: in the quasi-static regime the held
+   displacement is d(t) p̂(γ), so γ minimises |u_held - d_held L p̂(γ)| over the markers
+   (L interpolates nodal fields at the markers; p̂ from one banded solve per γ).
+2. Force set (E_i, η_i⁺ = c_i + α_i, optionally c3) from Eq. 5-6 with the geometry
+   factor G(γ). For fixed relaxation rates the force is *linear* in the η_i, so a grid
+   of rate combinations with linear least squares gives the start (variable
+   projection) and Levenberg-Marquardt (optimistix) refines all parameters.
+3. Σc from Eq. 7: the recovered shape is ρ L w(γ) with ρ = ∫F dt / (s G Σc); fitting ρ
+   to the recovered frame gives Σc = (Σ_i E_i A_i + c3 d(t_r)) / ρ.
+4. Deformation set η_i⁻: refit the force with the E_i (and c3) of step 2 and
+   Σ η_i⁻ + c3 = Σc fixed (a softmax parametrisation keeps every η_i⁻ positive and the
+   sum exact). Then c_i = (η_i⁺ + η_i⁻)/2 and α_i = (η_i⁺ - η_i⁻)/2 (Table I's columns).
+
+Positivity is by reparametrisation (logs, softmax, a logistic map for γ), never by
+clipping. Standard errors come from the Gauss-Newton Hessian of each step.
+
+The route is an approximation: step 3 uses the *unswitched* identity and takes the last
+recorded frame for u(∞). :func:`compare` measures its bias beside the FE route.
+
+**FE route**: :func:`fit_fe` fits (γ, E_i, η_i⁺, η_i⁻[, c3]) by Levenberg-Marquardt on
+the residuals of the full simulation (force curve and every marker frame), with the
+Jacobian from forward-mode autodiff through diffrax (``diffrax.ForwardMode``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+import warnings
+from collections.abc import Sequence
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from . import analytic
+from .io import Experiment
+from .material import PARAM_NAMES, Material
+from .scenario import Scenario
+from .simulate import simulate
+
+__all__ = [
+    "FourStepData",
+    "FourStepResult",
+    "four_step_estimator",
+    "estimate_analytic",
+    "FEFit",
+    "fit_fe",
+    "IdentifiabilityWarning",
+    "gauss_newton_covariance",
+]
+
+_GAMMA_LO, _GAMMA_HI = -0.9, 0.499
+
+
+class IdentifiabilityWarning(UserWarning):
+    """The data do not determine some parameter (combination)."""
+
+
+def _gamma(s):
+    return _GAMMA_LO + (_GAMMA_HI - _GAMMA_LO) * jax.nn.sigmoid(s)
+
+
+def _gamma_inv(g):
+    x = (g - _GAMMA_LO) / (_GAMMA_HI - _GAMMA_LO)
+    return jnp.log(x) - jnp.log1p(-x)
+
+
+def _rms(x, w=None):
+    if w is None:
+        return jnp.sqrt(jnp.mean(x**2))
+    return jnp.sqrt(jnp.sum(w * x**2) / jnp.maximum(jnp.sum(w), 1.0))
+
+
+def gauss_newton_covariance(J: Float[Array, "n p"], residual: Float[Array, " n"]):
+    """σ² (JᵀJ)⁻¹ with σ² = |r|² / (n - p); also the condition number of JᵀJ."""
+    n, p = J.shape
+    JtJ = J.T @ J
+    sigma2 = jnp.sum(residual**2) / jnp.maximum(n - p, 1)
+    ev = jnp.linalg.eigvalsh(JtJ)
+    cond = ev[-1] / jnp.maximum(ev[0], ev[-1] * 1e-300)
+    cov = sigma2 * jnp.linalg.pinv(JtJ, hermitian=True, rtol=1e-14)
+    return cov, cond
+
+
+class FourStepData(eqx.Module):
+    """The data the four-step route uses (batchable with ``jax.vmap``).
+
+    Attributes:
+        t, force: force record (s, N).
+        weight: 1 where the record is in the push/hold phase (t < release), else 0.
+        u_held: marker displacements in the last frame before release, (M, d).
+        u_rec: marker displacements in the last frame, (M, d).
+    """
+
+    t: Float[Array, " n"]
+    force: Float[Array, " n"]
+    weight: Float[Array, " n"]
+    u_held: Float[Array, "M d"]
+    u_rec: Float[Array, "M d"]
+
+
+class FourStepResult(eqx.Module):
+    """Estimates of the four-step route (SI units).
+
+    ``losses``: RMS residual of each step -- (1) held shape (m), (2) force with the force
+    set (N), (3) recovered shape (m), (4) force with the deformation set (N).
+    ``se``: standard errors of γ, E_i, η_i⁺ (and c3) from the Gauss-Newton Hessians
+    of steps 1-2; ``cond``: condition number of step 2's JᵀJ.
+    """
+
+    poisson: Float[Array, ""]
+    E: Float[Array, " N"]
+    eta_force: Float[Array, " N"]
+    eta_deformation: Float[Array, " N"]
+    c3: Float[Array, ""]
+    sum_c: Float[Array, ""]
+    G: Float[Array, ""]
+    rho: Float[Array, ""]
+    losses: Float[Array, " 4"]
+    se_poisson: Float[Array, ""]
+    se_E: Float[Array, " N"]
+    se_eta_force: Float[Array, " N"]
+    se_c3: Float[Array, ""]
+    cond: Float[Array, ""]
+
+    @property
+    def c(self):
+        return 0.5 * (self.eta_force + self.eta_deformation)
+
+    @property
+    def alpha(self):
+        return 0.5 * (self.eta_force - self.eta_deformation)
+
+    @property
+    def material(self) -> Material:
+        return Material(self.poisson, self.E, self.c, self.alpha, self.c3)
+
+    def to_dict(self) -> dict:
+        out = self.material.to_dict()
+        out["sum_c"] = float(self.sum_c)
+        out["losses"] = {f"step{k + 1}": float(v) for k, v in enumerate(np.asarray(self.losses))}
+        se = {"poisson": float(self.se_poisson)}
+        for i in range(len(self.E)):
+            se[f"E{i + 1}"] = float(self.se_E[i])
+            se[f"eta_force{i + 1}"] = float(self.se_eta_force[i])
+        if float(self.c3) > 0 or float(self.se_c3) > 0:
+            se["c3"] = float(self.se_c3)
+        out["standard_errors"] = se
+        out["force_set"] = [float(x) for x in self.eta_force]
+        out["deformation_set"] = [float(x) for x in self.eta_deformation]
+        return out
+
+
+class _Geometry(eqx.Module):
+    """Marker interpolation and the scenario, for the analytic patterns."""
+
+    scenario: Scenario = eqx.field(static=True)
+    nodes: np.ndarray
+    weights: np.ndarray
+
+    def at_markers(self, field):
+        d = self.scenario.asm.dim
+        f = field.reshape(-1, d)
+        return jnp.einsum("mkd,mk->md", f[self.nodes], jnp.asarray(self.weights))
+
+    def held(self, gamma):
+        geo = analytic.geometry_factor(self.scenario, gamma, residual=False)
+        return geo.G, self.at_markers(geo.p), geo.sign
+
+    def residual_pattern(self, gamma):
+        geo = analytic.geometry_factor(self.scenario, gamma)
+        return self.at_markers(geo.w)
+
+
+def _lm(fn, y0, args=None, rtol=1e-10, atol=1e-12, max_steps=256):
+    sol = optx.least_squares(
+        fn, optx.LevenbergMarquardt(rtol=rtol, atol=atol), y0, args, max_steps=max_steps, throw=False
+    )
+    return sol.value
+
+
+def four_step_estimator(
+    experiment: Experiment,
+    *,
+    n_branches: int = 2,
+    fit_c3: bool = False,
+    rate_grid: int = 24,
+):
+    """Build the jitted four-step estimator for an experiment's setup.
+
+    Returns ``(estimate, data)``: ``estimate(data) -> FourStepResult`` is a pure,
+    jitted function of :class:`FourStepData` (vmap it over batches of data sets), and
+    ``data`` is the experiment's own data.
+    """
+    sc = experiment.scenario
+    prot = sc.protocol
+    if prot is None or not np.isfinite(prot.release_time):
+        raise ValueError("the four-step route needs a push-hold-release protocol (a release)")
+    if experiment.markers is None:
+        raise ValueError("the four-step route needs marker frames (held and recovered shapes)")
+    mk = experiment.markers
+    t_r = float(prot.release_time)
+    k_held = mk.frame_before(t_r)
+    if mk.times[-1] <= t_r:
+        raise ValueError("the four-step route needs a recovered frame after the release")
+    traj = sc.constraint(sc.instrument).trajectory
+    d_held = float(np.ravel(traj.position_np(mk.times[k_held]))[0])
+    geom = _Geometry(sc, sc.mesh.elements[experiment.marker_elements], experiment.marker_weights)
+    t = np.asarray(experiment.t)
+    data = FourStepData(
+        t=jnp.asarray(t),
+        force=jnp.asarray(experiment.force),
+        weight=jnp.asarray((t < t_r).astype(float)),
+        u_held=jnp.asarray(mk.displacements[k_held]),
+        u_rec=jnp.asarray(mk.displacements[-1]),
+    )
+    N = int(n_branches)
+    t_p = float(prot.push_time) if prot.push_time is not None else t_r
+    grid = np.geomspace(0.01 / t_r, 50.0 / max(t_p, 1e-12), rate_grid)
+    combos = np.array(list(itertools.combinations(range(rate_grid), N)))
+    # d'(t) at the data times (for c3's term): piecewise constant
+    j = np.searchsorted(traj.times, t, side="right")
+    dv = jnp.asarray(traj._slope[j, 0])
+    d_rel = float(np.ravel(traj.position_np(t_r))[0])
+
+    def estimate(data: FourStepData) -> FourStepResult:
+        w = data.weight
+        fscale = jnp.max(jnp.abs(data.force * w))
+        uscale = jnp.maximum(jnp.max(jnp.abs(data.u_held)), 1e-30)
+
+        # step 1: γ from the held shape
+        def res1(s, _):
+            _, Lp, _ = geom.held(_gamma(s))
+            return ((data.u_held - d_held * Lp) / uscale).ravel()
+
+        s_grid = _gamma_inv(jnp.array([0.05, 0.2, 0.35, 0.45]))
+        costs = jax.vmap(lambda s: jnp.sum(res1(s, None) ** 2))(s_grid)
+        s1 = _lm(res1, s_grid[jnp.argmin(costs)])
+        gamma = _gamma(s1)
+        G, _, sign = geom.held(gamma)
+        loss1 = _rms(res1(s1, None)) * uscale
+        J1 = jax.jacfwd(lambda s: res1(s, None))(s1)[:, None]
+        cov1, _ = gauss_newton_covariance(J1, res1(s1, None))
+        se_gamma = jnp.sqrt(cov1[0, 0]) * jax.grad(_gamma)(s1)
+
+        # step 2: force set by variable projection on a rate grid, then LM
+        def basis(rates):
+            a, A = analytic.rate_response(rates, traj, data.t, t_r)
+            return sign * G * rates * a, rates * A  # force per unit η, and ∫ E a per unit η
+
+        Bg, _ = basis(jnp.asarray(grid))
+        cols = [Bg[:, combos[:, i]] for i in range(N)]
+        X = jnp.stack(cols, axis=-1)  # (n, C, N)
+        if fit_c3:
+            X = jnp.concatenate([X, jnp.broadcast_to((sign * G * dv)[:, None, None], X.shape[:2] + (1,))], axis=-1)
+        Xw = X * jnp.sqrt(w)[:, None, None]
+        yw = data.force * jnp.sqrt(w)
+        coef = jax.vmap(lambda A: jnp.linalg.lstsq(A, yw)[0], in_axes=1)(Xw)  # (C, N(+1))
+        resid = jnp.sum((jnp.einsum("ncp,cp->nc", Xw, coef) - yw[:, None]) ** 2, axis=0)
+        resid = jnp.where(jnp.all(coef > 0, axis=1), resid, jnp.inf)
+        best = jnp.argmin(resid)
+        eta0 = jnp.maximum(coef[best, :N], 1e-12 * jnp.max(coef[best, :N]))
+        theta0 = jnp.concatenate([jnp.log(jnp.asarray(grid)[jnp.asarray(combos)[best]]), jnp.log(eta0)])
+        if fit_c3:
+            theta0 = jnp.concatenate([theta0, jnp.log(jnp.maximum(coef[best, N:], 1e-6 * jnp.max(eta0)))])
+
+        def model2(theta):
+            r, eta = jnp.exp(theta[:N]), jnp.exp(theta[N : 2 * N])
+            B, _ = basis(r)
+            F = B @ eta
+            c3 = jnp.exp(theta[2 * N]) if fit_c3 else jnp.zeros(())
+            return F + c3 * sign * G * dv, c3
+
+        def res2(theta, _):
+            F, _ = model2(theta)
+            return (F - data.force) * jnp.sqrt(w) / fscale
+
+        theta2 = _lm(res2, theta0)
+        r_f, eta_f = jnp.exp(theta2[:N]), jnp.exp(theta2[N : 2 * N])
+        E = r_f * eta_f
+        _, c3 = model2(theta2)
+        loss2 = _rms(res2(theta2, None) * fscale / jnp.sqrt(jnp.maximum(w, 1e-300)) * (w > 0), w)
+        # standard errors in (log E, log η, log c3)
+        to_phys = lambda th: jnp.concatenate([th[:N] + th[N : 2 * N], th[N:]])  # log r + log η = log E
+        J2 = jax.jacfwd(lambda ph: res2(_from_phys(ph, N), None))(to_phys(theta2))
+        keep = w > 0
+        cov2, cond2 = gauss_newton_covariance(J2 * keep[:, None], res2(theta2, None) * keep)
+        se_log = jnp.sqrt(jnp.clip(jnp.diag(cov2), 0.0))
+        se_E = E * se_log[:N]
+        se_eta = eta_f * se_log[N : 2 * N]
+        se_c3 = c3 * se_log[2 * N] if fit_c3 else jnp.zeros(())
+
+        # step 3: Σc from Eq. 7 and the recovered frame
+        Lw = geom.residual_pattern(gamma)
+        rho = jnp.sum(Lw * data.u_rec) / jnp.sum(Lw * Lw)
+        loss3 = _rms(data.u_rec - rho * Lw)
+        _, IA = basis(r_f)
+        sum_c = (jnp.sum(IA * eta_f) + c3 * d_rel) / rho
+
+        # step 4: deformation set with E_i, c3 and Σc fixed
+        budget = sum_c - c3
+
+        def eta_def(phi):
+            return budget * jax.nn.softmax(jnp.concatenate([phi, jnp.zeros(1)]))
+
+        def res4(phi, _):
+            eta = eta_def(phi)
+            B, _ = basis(E / eta)
+            return (B @ eta + c3 * sign * G * dv - data.force) * jnp.sqrt(w) / fscale
+
+        if N > 1:
+            phi0 = jnp.log(eta_f[:-1]) - jnp.log(eta_f[-1])
+            phi = _lm(res4, phi0)
+        else:
+            phi = jnp.zeros(0)
+        eta_d = eta_def(phi)
+        loss4 = _rms(res4(phi, None) * fscale / jnp.sqrt(jnp.maximum(w, 1e-300)) * (w > 0), w)
+        return FourStepResult(
+            poisson=gamma, E=E, eta_force=eta_f, eta_deformation=eta_d, c3=c3, sum_c=sum_c, G=G, rho=rho,
+            losses=jnp.stack([loss1, loss2, loss3, loss4]), se_poisson=se_gamma, se_E=se_E,
+            se_eta_force=se_eta, se_c3=se_c3, cond=cond2,
+        )
+
+    return jax.jit(estimate), data
+
+
+def _from_phys(ph, N):
+    """(log E, log η, [log c3]) -> (log r, log η, [log c3])."""
+    return jnp.concatenate([ph[:N] - ph[N : 2 * N], ph[N:]])
+
+
+def estimate_analytic(experiment: Experiment, **kw) -> tuple[FourStepResult, float]:
+    """Run the four-step route on an experiment; returns (result, wall seconds after JIT)."""
+    est, data = four_step_estimator(experiment, **kw)
+    res = jax.block_until_ready(est(data))
+    t0 = time.perf_counter()
+    res = jax.block_until_ready(est(data))
+    return res, time.perf_counter() - t0
