@@ -35,6 +35,7 @@ released) and the scalar ρ of :func:`residual_scale`.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -50,6 +51,7 @@ __all__ = [
     "plate_force",
     "residual_scale",
     "push_hold_force",
+    "recovery_scale",
 ]
 
 
@@ -122,7 +124,7 @@ def _pieces(trajectory, t_end: float, t_switch: float | None):
         b.add(float(t_switch))
     b = np.array(sorted(b))
     mid = 0.5 * (b[:-1] + b[1:])
-    slope = np.array([float(np.ravel(trajectory.velocity(m))[0]) for m in mid])
+    slope = np.asarray(trajectory._slope)[np.searchsorted(trajectory.times, mid, side="right"), 0]
     kappa = np.where((t_switch is not None) & (mid >= (t_switch if t_switch is not None else np.inf)), -1.0, 1.0)
     return b, slope, kappa
 
@@ -205,3 +207,44 @@ def push_hold_force(material: Material, G, speed: float, push_time: float, ts):
     hold = jnp.sum(eta * -jnp.expm1(-r * push_time) * jnp.exp(-r * (ts[:, None] - push_time)), axis=1)
     return speed * G * jnp.where(ts <= push_time, push, hold)
 
+
+
+def recovery_scale(material: Material, trajectory, t_release: float, ts, t_switch: float | None = None):
+    """β(t) with u(t) = β(t) p̂ for every t (quasi-static, no gravity, plate released
+    at ``t_release`` onto a body whose remaining supports have p̂ = 0, e.g. a flat
+    sample on its floor).
+
+    Before the release β = d(t). In the massless limit the whole state stays
+    proportional to p̂ afterwards: branch amplitudes b_i obey b' = A b with
+    A = 1 wᵀ - diag(r), w_j = E_j r_j / ΣE (c3 = 0, after the elastic jump
+    b_i -> b_i - Σ_j E_j b_j / ΣE) or A = -(1/c3) 1 Eᵀ - diag(r) (c3 > 0, no jump), and
+    β' = wᵀ b or -Eᵀ b / c3. Solved with one matrix exponential per time.
+    """
+    ts = jnp.asarray(ts)
+    t_s = t_switch if t_switch is not None else None
+    a, _ = branch_amplitudes(material, trajectory, jnp.array([t_release]), t_release, t_s)
+    b0 = a[0]
+    d_r = float(np.ravel(trajectory.position_np(t_release))[0])
+    E, c3 = material.E, material.c3
+    Et = jnp.sum(E)
+    kappa_after = -1.0 if (t_switch is not None and t_switch <= t_release) else 1.0
+    r = E / material.viscosity(kappa_after)
+    pos = c3 > 0
+    c3s = jnp.where(pos, c3, 1.0)
+    jump = jnp.where(pos, 0.0, jnp.sum(E * b0) / Et)
+    b_plus = b0 - jump
+    beta_plus = d_r - jump
+    wv = jnp.where(pos, -E / c3s, E * r / Et)  # β' = wv · b
+    A = jnp.outer(jnp.ones_like(E), wv) - jnp.diag(r)
+    N = E.shape[0]
+    M = jnp.zeros((N + 1, N + 1)).at[:N, :N].set(A).at[N, :N].set(wv)
+
+    def after(tau):
+        z = jax.scipy.linalg.expm(M * tau) @ jnp.concatenate([b_plus, jnp.zeros(1)])
+        return beta_plus + z[N]
+
+    j = jnp.searchsorted(jnp.asarray(trajectory.times), ts, side="right")
+    d_t = jnp.asarray(trajectory._anchor_v)[j, 0] + jnp.asarray(trajectory._slope)[j, 0] * (ts - jnp.asarray(trajectory._anchor_t)[j])
+    tau = jnp.maximum(ts - t_release, 0.0)
+    beta_after = jax.vmap(after)(tau)
+    return jnp.where(ts < t_release, d_t, beta_after)

@@ -56,6 +56,7 @@ __all__ = [
     "fit_fe",
     "IdentifiabilityWarning",
     "gauss_newton_covariance",
+    "initial_guess",
 ]
 
 _GAMMA_LO, _GAMMA_HI = -0.9, 0.499
@@ -160,12 +161,11 @@ class FourStepResult(eqx.Module):
         return out
 
 
-class _Geometry(eqx.Module):
+class _Geometry:
     """Marker interpolation and the scenario, for the analytic patterns."""
 
-    scenario: Scenario = eqx.field(static=True)
-    nodes: np.ndarray
-    weights: np.ndarray
+    def __init__(self, scenario: Scenario, nodes: np.ndarray, weights: np.ndarray):
+        self.scenario, self.nodes, self.weights = scenario, np.asarray(nodes), np.asarray(weights)
 
     def at_markers(self, field):
         d = self.scenario.asm.dim
@@ -345,3 +345,269 @@ def estimate_analytic(experiment: Experiment, **kw) -> tuple[FourStepResult, flo
     t0 = time.perf_counter()
     res = jax.block_until_ready(est(data))
     return res, time.perf_counter() - t0
+
+
+# ---------------------------------------------------------------------------------------
+# FE route
+# ---------------------------------------------------------------------------------------
+
+
+def _theta_to_material(theta, N, fit_c3, c3_fixed):
+    gamma = _gamma(theta[0])
+    E = jnp.exp(theta[1 : 1 + N])
+    ef = jnp.exp(theta[1 + N : 1 + 2 * N])
+    ed = jnp.exp(theta[1 + 2 * N : 1 + 3 * N])
+    c3 = jnp.exp(theta[1 + 3 * N]) if fit_c3 else jnp.asarray(c3_fixed, float)
+    return Material(gamma, E, 0.5 * (ef + ed), 0.5 * (ef - ed), c3)
+
+
+def _material_to_theta(m: Material, fit_c3: bool):
+    parts = [jnp.atleast_1d(_gamma_inv(m.poisson)), jnp.log(m.E), jnp.log(m.force_set), jnp.log(m.deformation_set)]
+    if fit_c3:
+        parts.append(jnp.atleast_1d(jnp.log(jnp.maximum(m.c3, 1e-3))))
+    return jnp.concatenate(parts)
+
+
+def _param_names(N, fit_c3):
+    names = ["poisson"] + [f"E{i + 1}" for i in range(N)] + [f"eta_force{i + 1}" for i in range(N)]
+    names += [f"eta_deformation{i + 1}" for i in range(N)]
+    return names + (["c3"] if fit_c3 else [])
+
+
+class FEFit(eqx.Module):
+    """Result of :func:`fit_fe`.
+
+    Attributes:
+        material: the fitted parameters.
+        theta: unconstrained parameters (logistic γ, logs of E_i, η_i⁺, η_i⁻[, c3]).
+        names: parameter names, matching ``se`` and ``cov``.
+        se: standard errors of the physical parameters (delta method).
+        cov: covariance of ``theta`` (Gauss-Newton, noise variance per data group
+            estimated from the residuals).
+        cond: condition number of the parameters' correlation matrix (from the
+            Gauss-Newton covariance): large means some combination is undetermined.
+        information: share of each parameter's Fisher information from each data group
+            (rows: parameters; columns: ``groups``).
+        force_rms, shape_rms: RMS residuals of force (N) and markers (m).
+        steps: Levenberg-Marquardt iterations; wall_s: seconds (incl. compilation).
+    """
+
+    material: Material
+    theta: Array
+    names: tuple[str, ...] = eqx.field(static=True)
+    se: Array = None
+    cov: Array = None
+    cond: float = eqx.field(static=True, default=float("nan"))
+    information: np.ndarray = None
+    groups: tuple[str, ...] = eqx.field(static=True, default=())
+    force_rms: float = eqx.field(static=True, default=float("nan"))
+    shape_rms: float = eqx.field(static=True, default=float("nan"))
+    steps: int = eqx.field(static=True, default=0)
+    wall_s: float = eqx.field(static=True, default=float("nan"))
+    warnings: tuple[str, ...] = eqx.field(static=True, default=())
+
+    def to_dict(self) -> dict:
+        out = self.material.to_dict()
+        out["standard_errors"] = {n: float(s) for n, s in zip(self.names, np.asarray(self.se))}
+        out["losses"] = {"force_rms_N": self.force_rms, "shape_rms_m": self.shape_rms}
+        out["condition_number"] = self.cond
+        out["warnings"] = list(self.warnings)
+        return out
+
+
+class FEResiduals:
+    """Residuals of the FE simulation against an experiment (force curve and every
+    marker frame after t = 0), normalised per data group so that each group has
+    comparable weight; a pure function of the unconstrained parameters."""
+
+    def __init__(self, experiment: Experiment, *, mode: str | None = None, n_branches: int = 2,
+                 fit_c3: bool = False, c3: float = 0.0, force_weight: float = 1.0, marker_weight: float = 1.0,
+                 rtol: float | None = None, adjoint: diffrax.AbstractAdjoint | None = None):
+        sc = experiment.scenario
+        frames = experiment.markers.times if experiment.markers is not None else np.zeros(0)
+        ts = np.unique(np.r_[experiment.t, frames])
+        kw = dict(ts=ts)
+        if mode is not None:
+            kw["mode"] = mode
+        if rtol is not None:
+            kw["rtol"] = rtol
+        self.scenario = sc.replace(**kw)
+        all_ts = np.asarray(self.scenario.ts)
+        self.fi = np.searchsorted(all_ts, experiment.t, side="right") - 1
+        self.N, self.fit_c3, self.c3 = int(n_branches), bool(fit_c3), float(c3)
+        self.force = jnp.asarray(experiment.force)
+        self.fscale = float(np.max(np.abs(experiment.force)))
+        self.groups = ["force"]
+        self.markers = experiment.markers
+        self.adjoint = adjoint if adjoint is not None else diffrax.ForwardMode()
+        if experiment.markers is not None:
+            mk = experiment.markers
+            self.ui = np.searchsorted(all_ts, mk.times[1:], side="right") - 1
+            self.mnodes = sc.mesh.elements[experiment.marker_elements]
+            self.mw = jnp.asarray(experiment.marker_weights)
+            self.udata = jnp.asarray(mk.displacements[1:])
+            self.uscale = float(max(np.max(np.abs(mk.displacements)), 1e-30))
+            t_r = sc.protocol.release_time if sc.protocol is not None else np.inf
+            self.frame_group = np.where(mk.times[1:] < t_r, 1, 2)
+            self.groups += ["markers before release", "markers after release"]
+        self.wf = np.sqrt(force_weight / len(experiment.t))
+        self.wm = np.sqrt(marker_weight / max(1, 0 if experiment.markers is None else self.udata.size))
+
+    def material(self, theta) -> Material:
+        return _theta_to_material(theta, self.N, self.fit_c3, self.c3)
+
+    def simulate(self, theta):
+        return simulate(self.material(theta), self.scenario, adjoint=self.adjoint)
+
+    def __call__(self, theta, args=None):
+        res = self.simulate(theta)
+        rf = (res.force[self.fi] - self.force) / self.fscale * self.wf
+        if self.markers is None:
+            return rf
+        u = res.u[self.ui]  # (K, n, d)
+        um = jnp.einsum("kmjd,mj->kmd", u[:, self.mnodes, :], self.mw)
+        ru = (um - self.udata) / self.uscale * self.wm
+        return jnp.concatenate([rf, ru.ravel()])
+
+    def group_index(self) -> np.ndarray:
+        g = [np.zeros(len(self.fi), dtype=int)]
+        if self.markers is not None:
+            M, d = self.udata.shape[1:]
+            g.append(np.repeat(self.frame_group, M * d))
+        return np.concatenate(g)
+
+
+def _diagnostics(J, r, groups, group_names, names, theta, to_phys):
+    """Covariance with a noise variance per data group, information shares, warnings."""
+    J, r = np.asarray(J), np.asarray(r)
+    p = J.shape[1]
+    W = np.zeros(len(r))
+    for g in np.unique(groups):
+        sel = groups == g
+        s2 = np.sum(r[sel] ** 2) / max(sel.sum() - p * sel.sum() / len(r), 1.0)
+        W[sel] = 1.0 / max(s2, 1e-300)
+    H = J.T @ (W[:, None] * J)
+    cov = np.linalg.pinv(H, hermitian=True, rcond=1e-15)
+    # identifiability: condition number of the diagonally normalised information matrix
+    # (= that of the parameters' correlation matrix; scale-free)
+    dh = np.sqrt(np.clip(np.diag(H), 1e-300, None))
+    ev = np.linalg.eigvalsh(H / np.outer(dh, dh))
+    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    info = np.zeros((p, len(group_names)))
+    for g in range(len(group_names)):
+        sel = groups == g
+        info[:, g] = np.sum((J[sel] ** 2) * W[sel, None], axis=0)
+    info = info / np.maximum(info.sum(axis=1, keepdims=True), 1e-300)
+    jac_phys = np.asarray(jax.jacfwd(to_phys)(theta))  # d phys / d theta (diagonal here)
+    se = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", jac_phys, cov, jac_phys), 0, None))
+    return cov, se, cond, info
+
+
+def initial_guess(experiment: Experiment, *, n_branches: int = 2, fit_c3: bool = False) -> Material:
+    """Start for the FE route: γ and the force set from the four-step route (steps 1-2,
+    exact in the quasi-static regime), the deformation set fitted to the recovery track
+    with the closed-form quasi-static recovery (:func:`rheojax.analytic.recovery_scale`),
+    which honours the switch and the finite record. Falls back to the four-step
+    deformation set when there is no recovery track."""
+    fs, _ = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3)
+    m0 = fs.material
+    mk = experiment.markers
+    sc = experiment.scenario
+    t_r = sc.protocol.release_time
+    after = np.flatnonzero(mk.times > t_r)
+    if len(after) < 1:
+        return m0
+    traj = sc.constraint(sc.instrument).trajectory
+    geom = _Geometry(sc, sc.mesh.elements[experiment.marker_elements], experiment.marker_weights)
+    Lp = geom.held(fs.poisson)[1]
+    u_after = jnp.asarray(mk.displacements[after])
+    scale = float(np.max(np.abs(mk.displacements)))
+    t_sw = sc.switch_time
+
+    def res(log_eta_d, _):
+        m = Material(fs.poisson, fs.E, 0.5 * (fs.eta_force + jnp.exp(log_eta_d)),
+                     0.5 * (fs.eta_force - jnp.exp(log_eta_d)), fs.c3)
+        beta = analytic.recovery_scale(m, traj, t_r, mk.times[after], t_sw)
+        return ((beta[:, None, None] * Lp[None] - u_after) / scale).ravel()
+
+    x0 = jnp.log(jnp.minimum(fs.eta_deformation, 0.999 * fs.eta_force))
+    x = jax.jit(lambda x0: _lm(res, x0))(x0)
+    if not np.all(np.isfinite(np.asarray(x))):
+        return m0
+    eta_d = jnp.exp(x)
+    return Material(fs.poisson, fs.E, 0.5 * (fs.eta_force + eta_d), 0.5 * (fs.eta_force - eta_d), fs.c3)
+
+
+def fit_fe(
+    experiment: Experiment,
+    init: Material | None = None,
+    *,
+    mode: str | None = None,
+    n_branches: int = 2,
+    fit_c3: bool = False,
+    force_weight: float = 1.0,
+    marker_weight: float = 1.0,
+    rtol: float | None = None,
+    max_steps: int = 60,
+    verbose: bool = False,
+) -> FEFit:
+    """Fit (γ, E_i, η_i⁺ = c_i + α_i, η_i⁻ = c_i - α_i[, c3]) by Levenberg-Marquardt on
+    the residuals of the full FE simulation (force and all marker frames), with the
+    scenario's switching criterion. ``init`` defaults to the four-step estimate.
+
+    Which data determine which parameters (reported in ``FEFit.information``): the
+    held shape fixes γ; the force curve fixes E_i and the force set η_i⁺ (and c3); the
+    recovery fixes the deformation set η_i⁻ -- a single recovered frame only fixes one
+    combination of them (mainly Σ η_i⁻), a recovery track resolves each.
+    """
+    t0 = time.perf_counter()
+    warns = []
+    if init is None:
+        init = initial_guess(experiment, n_branches=n_branches, fit_c3=fit_c3)
+    if init.n_branches != n_branches:
+        raise ValueError(f"init has {init.n_branches} branches, n_branches={n_branches}")
+    resid = FEResiduals(experiment, mode=mode, n_branches=n_branches, fit_c3=fit_c3, c3=float(init.c3),
+                        force_weight=force_weight, marker_weight=marker_weight, rtol=rtol)
+    theta0 = _material_to_theta(init, fit_c3)
+    solver = optx.LevenbergMarquardt(rtol=1e-7, atol=1e-9, verbose=bool(verbose))
+    fn = eqx.filter_jit(lambda th, args: resid(th, args))
+    sol = optx.least_squares(fn, solver, theta0, max_steps=max_steps, throw=False)
+    theta = sol.value
+    r = np.asarray(fn(theta, None))
+    J = jax.jit(jax.jacfwd(lambda th: resid(th)))(theta)
+    names = _param_names(n_branches, fit_c3)
+
+    def to_phys(th):
+        m = _theta_to_material(th, n_branches, fit_c3, float(init.c3))
+        parts = [jnp.atleast_1d(m.poisson), m.E, m.force_set, m.deformation_set]
+        if fit_c3:
+            parts.append(jnp.atleast_1d(m.c3))
+        return jnp.concatenate(parts)
+
+    groups = resid.group_index()
+    cov, se, cond, info = _diagnostics(J, r, groups, resid.groups, names, theta, to_phys)
+    phys = np.asarray(to_phys(theta))
+    rel = se / np.maximum(np.abs(phys), 1e-300)
+    for n, rr in zip(names, rel):
+        if rr > 0.5:
+            warns.append(f"{n} is poorly determined by these data (relative standard error {rr:.2g})")
+    if cond > 1e8:
+        warns.append(f"the parameters are strongly correlated: condition number of their correlation matrix {cond:.3g}")
+    mk = experiment.markers
+    if mk is not None and n_branches > 1:
+        t_r = experiment.scenario.protocol.release_time if experiment.scenario.protocol else np.inf
+        if np.sum(mk.times > t_r) <= 1:
+            warns.append(
+                "only one recovered frame: it fixes one combination of the deformation set "
+                "(mainly Σ η_i⁻), not each η_i⁻; record a recovery track to resolve them"
+            )
+    for w in warns:
+        warnings.warn(w, IdentifiabilityWarning, stacklevel=2)
+    f_n = len(resid.fi)
+    force_rms = float(np.sqrt(np.mean((r[:f_n] / resid.wf * resid.fscale) ** 2)))
+    shape_rms = float(np.sqrt(np.mean((r[f_n:] / resid.wm * resid.uscale) ** 2))) if mk is not None else float("nan")
+    return FEFit(
+        material=resid.material(theta), theta=theta, names=tuple(names), se=jnp.asarray(se), cov=jnp.asarray(cov),
+        cond=cond, information=info, groups=tuple(resid.groups), force_rms=force_rms, shape_rms=shape_rms,
+        steps=int(sol.stats["num_steps"]), wall_s=time.perf_counter() - t0, warnings=tuple(warns),
+    )
