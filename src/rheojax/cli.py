@@ -127,6 +127,66 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _jsonable(x):
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items() if k not in ("material", "eval")}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.ndarray,)) or hasattr(x, "shape"):
+        return np.asarray(x).tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    return x
+
+
+def cmd_fit(args) -> int:
+    from .compare import compare, evaluate, format_table, plot_comparison
+    from .estimate import estimate_analytic, fit_fe, initial_guess
+    from .io import load_experiment
+    from .material import Material
+
+    exp = load_experiment(args.experiment)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    truth = Material.from_dict(json.loads(Path(args.truth).read_text())) if args.truth else None
+    say = (lambda *a: None) if args.quiet else print
+    say(f"experiment {args.experiment}: {len(exp.t)} force samples, "
+        f"{0 if exp.markers is None else len(exp.markers.times)} marker frames; {exp.note}")
+    if args.route == "both":
+        say("running both routes (the FE route compiles the simulation and its Jacobian first: ~1 min)...")
+        res = compare(exp, truth=truth, mode=args.mode, n_branches=args.branches, fit_c3=args.fit_c3, verbose=not args.quiet)
+        params = dict(res["routes"]["fe"]["params"])
+        params["routes"] = {k: {**v["params"], "force_rms_N": v["force_rms_N"], "shape_rms_m": v["shape_rms_m"],
+                                "wall_s": v["wall_s"]} for k, v in res["routes"].items()}
+        table = format_table(res)
+        say(table)
+        (out / "comparison.txt").write_text(table + "\n")
+        (out / "comparison.json").write_text(json.dumps(_jsonable(res), indent=2))
+        plot_comparison(res, exp, out / "fit.png")
+    else:
+        if args.route == "analytic":
+            fs, wall = estimate_analytic(exp, n_branches=args.branches, fit_c3=args.fit_c3)
+            params, mat = fs.to_dict(), fs.material
+            params["wall_s_after_jit"] = wall
+        else:
+            say("FE route: compiling the simulation and its Jacobian (~1 min), then Levenberg-Marquardt...")
+            fe = fit_fe(exp, initial_guess(exp, n_branches=args.branches, fit_c3=args.fit_c3), mode=args.mode,
+                        n_branches=args.branches, fit_c3=args.fit_c3, verbose=not args.quiet)
+            params, mat = fe.to_dict(), fe.material
+            params["wall_s"] = fe.wall_s
+        ev = evaluate(mat, exp)
+        params["force_rms_N"], params["shape_rms_m"] = ev["force_rms_N"], ev.get("shape_rms_m")
+        plot_comparison({"routes": {args.route: {"eval": ev}}}, exp, out / "fit.png")
+        say(json.dumps(params, indent=2))
+    params["route"] = args.route
+    params["units"] = {"poisson": "1", "E": "Pa", "c, alpha, c3": "Pa s"}
+    (out / "params.json").write_text(json.dumps(_jsonable(params), indent=2))
+    say(f"wrote {out}/params.json and fit.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rheojax", description="Finite elements for rheological objects (JAX).")
     sub = p.add_subparsers(dest="command", required=True)
@@ -138,6 +198,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-plots", action="store_true")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_simulate)
+    f = sub.add_parser("fit", help="estimate parameters from an experiment file, write params.json and plots")
+    f.add_argument("experiment", help="experiment TOML file (a scenario file with [data], without [material])")
+    f.add_argument("--route", choices=("analytic", "fe", "both"), default="both")
+    f.add_argument("--out", required=True, help="output directory")
+    f.add_argument("--mode", choices=("quasi-static", "dynamic"), help="simulation mode of the FE route")
+    f.add_argument("--branches", type=int, default=2, help="number of Maxwell branches")
+    f.add_argument("--fit-c3", action="store_true", help="also fit the parallel dashpot c3")
+    f.add_argument("--truth", help="params.json with known parameters (synthetic data): report errors")
+    f.add_argument("--quiet", action="store_true")
+    f.set_defaults(func=cmd_fit)
     d = sub.add_parser("demo", help="the main demo: simulations of a clay sample, plots")
     d.add_argument("--out", default="demo_out", help="output directory")
     d.set_defaults(func=cmd_demo)
@@ -145,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from .io import DataError
     from .mesh import MeshError
     from .scenario import ScenarioError
 
@@ -152,7 +223,7 @@ def main(argv=None) -> int:
     _enable_x64()
     try:
         return args.func(args)
-    except (ScenarioError, MeshError, FileNotFoundError) as e:
+    except (ScenarioError, MeshError, DataError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

@@ -57,6 +57,8 @@ __all__ = [
     "IdentifiabilityWarning",
     "gauss_newton_covariance",
     "initial_guess",
+    "data_warnings",
+    "four_step_warnings",
 ]
 
 _GAMMA_LO, _GAMMA_HI = -0.9, 0.499
@@ -81,15 +83,25 @@ def _rms(x, w=None):
     return jnp.sqrt(jnp.sum(w * x**2) / jnp.maximum(jnp.sum(w), 1.0))
 
 
+def inv_information(H, xp=jnp):
+    """Inverse of a Fisher information matrix that never hides an undetermined
+    direction: eigenvalues are floored at 1e-16 of the largest (a pseudo-inverse would
+    give such directions zero variance instead of a huge one)."""
+    ev, V = xp.linalg.eigh(H)
+    ev = xp.maximum(ev, ev[-1] * 1e-16 + 1e-300)
+    return (V / ev) @ V.T
+
+
 def gauss_newton_covariance(J: Float[Array, "n p"], residual: Float[Array, " n"]):
-    """σ² (JᵀJ)⁻¹ with σ² = |r|² / (n - p); also the condition number of JᵀJ."""
+    """σ² (JᵀJ)⁻¹ with σ² = |r|² / (n - p); also the condition number of the
+    diagonally normalised JᵀJ (= that of the parameters' correlation matrix)."""
     n, p = J.shape
     JtJ = J.T @ J
     sigma2 = jnp.sum(residual**2) / jnp.maximum(n - p, 1)
-    ev = jnp.linalg.eigvalsh(JtJ)
+    d = jnp.sqrt(jnp.maximum(jnp.diag(JtJ), 1e-300))
+    ev = jnp.linalg.eigvalsh(JtJ / jnp.outer(d, d))
     cond = ev[-1] / jnp.maximum(ev[0], ev[-1] * 1e-300)
-    cov = sigma2 * jnp.linalg.pinv(JtJ, hermitian=True, rtol=1e-14)
-    return cov, cond
+    return sigma2 * inv_information(JtJ), cond
 
 
 class FourStepData(eqx.Module):
@@ -181,7 +193,7 @@ class _Geometry:
         return self.at_markers(geo.w)
 
 
-def _lm(fn, y0, args=None, rtol=1e-10, atol=1e-12, max_steps=256):
+def _lm(fn, y0, args=None, rtol=1e-12, atol=1e-14, max_steps=2000):
     sol = optx.least_squares(
         fn, optx.LevenbergMarquardt(rtol=rtol, atol=atol), y0, args, max_steps=max_steps, throw=False
     )
@@ -338,13 +350,57 @@ def _from_phys(ph, N):
     return jnp.concatenate([ph[:N] - ph[N : 2 * N], ph[N:]])
 
 
-def estimate_analytic(experiment: Experiment, **kw) -> tuple[FourStepResult, float]:
-    """Run the four-step route on an experiment; returns (result, wall seconds after JIT)."""
+def estimate_analytic(experiment: Experiment, *, warn: bool = True, **kw) -> tuple[FourStepResult, float]:
+    """Run the four-step route on an experiment; returns (result, wall seconds after
+    JIT). Warns (:class:`IdentifiabilityWarning`) when step 2 is ill-conditioned or a
+    parameter's relative standard error exceeds 0.5."""
     est, data = four_step_estimator(experiment, **kw)
     res = jax.block_until_ready(est(data))
     t0 = time.perf_counter()
     res = jax.block_until_ready(est(data))
-    return res, time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    if warn:
+        for w in four_step_warnings(res):
+            warnings.warn(w, IdentifiabilityWarning, stacklevel=2)
+    return res, wall
+
+
+def four_step_warnings(res: FourStepResult) -> list[str]:
+    out = []
+    if float(res.cond) > 1e8:
+        out.append(
+            f"four-step route, step 2: the force set is poorly conditioned (correlation condition number "
+            f"{float(res.cond):.3g}): relaxation times much longer than the record are not resolved"
+        )
+    for name, v, se in [("poisson", res.poisson, res.se_poisson)] + [
+        (f"E{i + 1}", res.E[i], res.se_E[i]) for i in range(len(res.E))
+    ] + [(f"eta_force{i + 1}", res.eta_force[i], res.se_eta_force[i]) for i in range(len(res.E))]:
+        if float(se) > 0.5 * abs(float(v)):
+            out.append(f"four-step route: {name} is poorly determined (relative standard error {float(se / v):.2g})")
+    return out
+
+
+def data_warnings(experiment: Experiment, n_branches: int = 2) -> list[str]:
+    """What the experiment's data cannot determine, from their structure alone."""
+    out = []
+    mk = experiment.markers
+    prot = experiment.scenario.protocol
+    t_r = prot.release_time if prot is not None else np.inf
+    if mk is None:
+        out.append("no marker frames: Poisson's ratio and the deformation set are determined by the force alone "
+                   "(Poisson's ratio only through the geometry factor; the deformation set not at all)")
+        return out
+    if not np.any((mk.times > 0) & (mk.times < t_r)):
+        out.append("no marker frame before release: Poisson's ratio is determined only through the force")
+    n_after = int(np.sum(mk.times > t_r))
+    if n_after == 0:
+        out.append("no marker frame after release: the deformation set is not determined")
+    elif n_after == 1 and n_branches > 1:
+        out.append(
+            "only one recovered frame: it fixes one combination of the deformation set (mainly Σ η_i⁻), "
+            "not each η_i⁻; record a recovery track to resolve them"
+        )
+    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -481,13 +537,16 @@ def _diagnostics(J, r, groups, group_names, names, theta, to_phys):
     """Covariance with a noise variance per data group, information shares, warnings."""
     J, r = np.asarray(J), np.asarray(r)
     p = J.shape[1]
-    W = np.zeros(len(r))
+    S = np.zeros(len(r))  # noise variance of each residual, estimated per data group
     for g in np.unique(groups):
         sel = groups == g
-        s2 = np.sum(r[sel] ** 2) / max(sel.sum() - p * sel.sum() / len(r), 1.0)
-        W[sel] = 1.0 / max(s2, 1e-300)
+        S[sel] = max(np.sum(r[sel] ** 2) / max(sel.sum() - p * sel.sum() / len(r), 1.0), 1e-300)
+    W = 1.0 / S
     H = J.T @ (W[:, None] * J)
-    cov = np.linalg.pinv(H, hermitian=True, rcond=1e-15)
+    # the fit minimised |r|^2 with fixed group weights, not the W-weighted loss: the
+    # covariance of that estimator is the sandwich B^-1 (J^T S J) B^-1, B = J^T J
+    Binv = inv_information(J.T @ J, np)
+    cov = Binv @ (J.T @ (S[:, None] * J)) @ Binv
     # identifiability: condition number of the diagonally normalised information matrix
     # (= that of the parameters' correlation matrix; scale-free)
     dh = np.sqrt(np.clip(np.diag(H), 1e-300, None))
@@ -509,7 +568,7 @@ def initial_guess(experiment: Experiment, *, n_branches: int = 2, fit_c3: bool =
     with the closed-form quasi-static recovery (:func:`rheojax.analytic.recovery_scale`),
     which honours the switch and the finite record. Falls back to the four-step
     deformation set when there is no recovery track."""
-    fs, _ = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3)
+    fs, _ = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3, warn=False)
     m0 = fs.material
     mk = experiment.markers
     sc = experiment.scenario
@@ -594,13 +653,7 @@ def fit_fe(
     if cond > 1e8:
         warns.append(f"the parameters are strongly correlated: condition number of their correlation matrix {cond:.3g}")
     mk = experiment.markers
-    if mk is not None and n_branches > 1:
-        t_r = experiment.scenario.protocol.release_time if experiment.scenario.protocol else np.inf
-        if np.sum(mk.times > t_r) <= 1:
-            warns.append(
-                "only one recovered frame: it fixes one combination of the deformation set "
-                "(mainly Σ η_i⁻), not each η_i⁻; record a recovery track to resolve them"
-            )
+    warns += data_warnings(experiment, n_branches)
     for w in warns:
         warnings.warn(w, IdentifiabilityWarning, stacklevel=2)
     f_n = len(resid.fi)

@@ -1,0 +1,129 @@
+"""Both estimation routes on one experiment, side by side.
+
+:func:`compare` runs the paper's four-step route and the FE route, simulates the data's
+scenario with each route's parameters (with the experiment's switching), and reports
+parameters, per-step losses, force and shape errors and wall times -- as a dict (JSON-
+able), a text table and a figure. The four-step route's step 3 assumes no switch and a
+fully relaxed last frame; on switched data or a short record that is a bias, and this
+is where it shows.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+
+from .estimate import estimate_analytic, fit_fe, initial_guess
+from .io import Experiment
+from .material import PARAM_NAMES, Material
+from .simulate import simulate
+
+__all__ = ["compare", "evaluate", "format_table", "plot_comparison"]
+
+
+def evaluate(material: Material, experiment: Experiment) -> dict:
+    """Simulate the experiment's scenario with ``material``: force RMS error (N) against
+    the force record and shape RMS error (m) against every marker frame; also returns
+    the simulated curves (for plots)."""
+    mk = experiment.markers
+    frames = mk.times if mk is not None else np.zeros(0)
+    sc = experiment.scenario.replace(ts=np.unique(np.r_[experiment.t, frames]))
+    res = jax.block_until_ready(simulate(material, sc))
+    ts = np.asarray(res.ts)
+    fi = np.searchsorted(ts, experiment.t, side="right") - 1
+    F = np.asarray(res.force)[fi]
+    out = {"force_rms_N": float(np.sqrt(np.mean((F - experiment.force) ** 2))), "t": experiment.t, "force": F}
+    if mk is not None:
+        ui = np.searchsorted(ts, mk.times, side="right") - 1
+        u = np.asarray(experiment.interpolate(np.asarray(res.u)[ui]))
+        out["shape_rms_m"] = float(np.sqrt(np.mean((u - mk.displacements) ** 2)))
+        out["marker_disp"] = u
+        t_r = experiment.scenario.protocol.release_time
+        last = mk.displacements[-1]
+        out["residual_shape_err_m"] = float(np.sqrt(np.mean((u[-1] - last) ** 2)))
+        out["frames"] = mk.times
+        del t_r
+    return out
+
+
+def compare(experiment: Experiment, *, truth: Material | None = None, mode: str | None = None,
+            n_branches: int = 2, fit_c3: bool = False, verbose: bool = False) -> dict:
+    """Run both routes and evaluate them (see module docstring)."""
+    t0 = time.perf_counter()
+    fs, wall_jit = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3)
+    t_analytic = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fe = fit_fe(experiment, initial_guess(experiment, n_branches=n_branches, fit_c3=fit_c3), mode=mode,
+                n_branches=n_branches, fit_c3=fit_c3, verbose=verbose)
+    t_fe = time.perf_counter() - t0
+    routes = {
+        "analytic": {"params": fs.to_dict(), "material": fs.material, "wall_s": t_analytic, "wall_s_after_jit": wall_jit},
+        "fe": {"params": fe.to_dict(), "material": fe.material, "wall_s": t_fe, "steps": fe.steps},
+    }
+    for r in routes.values():
+        ev = evaluate(r["material"], experiment)
+        r["eval"] = ev
+        r["force_rms_N"] = ev["force_rms_N"]
+        r["shape_rms_m"] = ev.get("shape_rms_m", float("nan"))
+    out = {"routes": routes, "note": experiment.note}
+    if truth is not None:
+        td = truth.to_dict()
+        out["truth"] = td
+        for r in routes.values():
+            got = r["material"].to_dict()
+            r["rel_err"] = {k: (got[k] - td[k]) / abs(td[k]) if td[k] != 0 else got[k] - td[k] for k in td}
+    return out
+
+
+def format_table(result: dict) -> str:
+    """A text table of parameters, errors and times."""
+    ra, rf = result["routes"]["analytic"], result["routes"]["fe"]
+    ma, mf = ra["material"].to_dict(), rf["material"].to_dict()
+    truth = result.get("truth")
+    keys = [k for k in PARAM_NAMES if k in ma]
+    head = f"{'parameter':>10} " + (f"{'truth':>12} " if truth else "") + f"{'four-step':>12} {'FE route':>12}"
+    lines = [head, "-" * len(head)]
+    for k in keys:
+        row = f"{k:>10} " + (f"{truth[k]:12.5g} " if truth else "") + f"{ma[k]:12.5g} {mf[k]:12.5g}"
+        if truth:
+            row += f"   rel. err {ra['rel_err'][k]:+.2e} / {rf['rel_err'][k]:+.2e}"
+        lines.append(row)
+    lines.append("-" * len(head))
+    lines.append(f"{'force RMS':>10} " + (" " * 13 if truth else "") + f"{ra['force_rms_N']:12.4g} {rf['force_rms_N']:12.4g}  N")
+    lines.append(f"{'shape RMS':>10} " + (" " * 13 if truth else "") + f"{ra['shape_rms_m']:12.4g} {rf['shape_rms_m']:12.4g}  m")
+    lines.append(f"{'wall time':>10} " + (" " * 13 if truth else "") + f"{ra['wall_s']:12.3g} {rf['wall_s']:12.3g}  s (incl. compilation; four-step after JIT {ra['wall_s_after_jit'] * 1e3:.1f} ms)")
+    losses = ra["params"]["losses"]
+    lines.append("four-step losses: " + ", ".join(f"{k} {v:.3g}" for k, v in losses.items()))
+    return "\n".join(lines)
+
+
+def plot_comparison(result: dict, experiment: Experiment, path=None):
+    """Force (data and both fits) and a marker displacement track over time."""
+    from .plot import _figure, _save
+
+    fig = _figure(figsize=(11, 4))
+    ax = fig.add_subplot(1, 2, 1)
+    ax.plot(experiment.t, experiment.force, ".", ms=3, color="0.3", label="data")
+    for k, (name, r) in enumerate(result["routes"].items()):
+        ev = r["eval"]
+        ax.plot(ev["t"], ev["force"], lw=1.5, color=f"C{k}", label=f"{name} (RMS {ev['force_rms_N']:.3g} N)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("plate force (N)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    mk = experiment.markers
+    if mk is not None:
+        ax = fig.add_subplot(1, 2, 2)
+        j = int(np.argmax(mk.positions[0, :, -1]))  # the highest marker
+        ax.plot(mk.times, 1e3 * mk.displacements[:, j, -1], "o", color="0.3", label=f"data (marker {mk.ids[j]})")
+        for k, (name, r) in enumerate(result["routes"].items()):
+            ev = r["eval"]
+            ax.plot(ev["frames"], 1e3 * ev["marker_disp"][:, j, -1], "-", color=f"C{k}",
+                    label=f"{name} (shape RMS {1e6 * ev['shape_rms_m']:.3g} µm)")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("vertical displacement (mm)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    return _save(fig, path)

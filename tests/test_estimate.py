@@ -1,0 +1,184 @@
+"""Estimation: analytic model vs FE, the four-step route, the FE route, uncertainty,
+identifiability, and the four-step route's bias on switched data."""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import rel_err
+
+import rheojax as rj
+from rheojax import analytic as an
+from rheojax.compare import compare, format_table, plot_comparison
+from rheojax.estimate import (
+    FEResiduals, IdentifiabilityWarning, _material_to_theta, data_warnings, estimate_analytic,
+    four_step_estimator,
+)
+from rheojax.sweep import stack
+from rheojax.synthetic import synthetic_experiment
+
+MESH = rj.mesh.rectangle(0.03, 0.015, 12, 6)
+BODY = rj.Body(thickness=0.03, density=1000.0)
+# two Table I materials and two others (not tuned: relaxation times from 0.1 s to 600 s)
+MATERIALS = {
+    "clay": rj.Material.preset("clay"),
+    "sweets": rj.Material.preset("sweets"),
+    "stiff": rj.Material(0.42, [5e4, 2e5], [3e6, 2e5], [1e6, 5e4]),
+    "soft": rj.Material(0.15, [1e5, 3e4], [8e5, 9e4], [2e5, 3e4]),
+}
+
+
+def _experiment(mat, switch, T, frames, force_times, rtol=1e-10, **kw):
+    prot = rj.push_hold_release(1e-3, 5.0, 5.0, T)
+    sc = rj.flat_compression(MESH, prot, body=BODY, switch=rj.Switch(switch), rtol=rtol)
+    return synthetic_experiment(mat, sc, frame_times=frames, force_times=force_times, **kw)
+
+
+@pytest.mark.parametrize("name", ["clay", "sweets"])
+@pytest.mark.parametrize("nu", [0.1, 0.3, 0.45])
+def test_analytic_force_equals_quasi_static_fe(name, nu):
+    mat = MATERIALS[name].replace(poisson=nu)
+    prot = rj.push_hold_release(1e-3, 5.0, 5.0, 12.0)
+    sc = rj.flat_compression(MESH, prot, body=BODY, ts=np.linspace(0, 12, 61))
+    res = rj.simulate(mat, sc)
+    geo = an.geometry_factor(sc, mat.poisson)
+    ts = np.asarray(res.ts)
+    sel = ts < 10.0
+    F = an.plate_force(mat, geo, sc.constraint("plate").trajectory, ts[sel], 10.0, sc.switch_time)
+    assert rel_err(res.force[sel], F) <= 1e-4
+
+
+def test_geometry_factor_is_differentiable_in_poisson():
+    sc = rj.flat_compression(MESH, rj.push_hold_release(1e-3, 1.0, 1.0, 3.0), body=BODY)
+    G = lambda nu: an.geometry_factor(sc, nu).G
+    h = 1e-6
+    assert np.isclose(jax.grad(G)(0.3), (G(0.3 + h) - G(0.3 - h)) / (2 * h), rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def unswitched():
+    """Noise-free data without switching, record long enough for Eq. 7's u(∞)."""
+    T = 60000.0
+    ft = np.r_[np.linspace(0, 10, 201), np.geomspace(10.5, T, 20)]
+    return {k: _experiment(m, "none", T, [0.0, 9.9, T], ft) for k, m in MATERIALS.items()}
+
+
+def test_four_step_recovers_parameters_noise_free(unswitched):
+    est, _ = four_step_estimator(unswitched["clay"])  # same setup for every data set
+    for name, exp in unswitched.items():
+        truth = MATERIALS[name]
+        _, data = four_step_estimator(exp)
+        res = est(data)
+        assert abs(float(res.poisson) / float(truth.poisson) - 1) < 1e-3, name
+        assert rel_err(res.E / truth.E, 1.0, ref=1.0) < 1e-3, name
+        assert rel_err(res.eta_force / truth.force_set, 1.0, ref=1.0) < 1e-3, name
+        assert abs(float(res.sum_c) / float(jnp.sum(truth.force_set)) - 1) < 1e-3, name
+        assert float(res.losses[1]) < 1e-4 * float(np.max(exp.force))
+
+
+def test_four_step_vmap_equals_loop(unswitched):
+    est, _ = four_step_estimator(unswitched["clay"])
+    datas = [four_step_estimator(e)[1] for e in unswitched.values()]
+    batch = jax.vmap(est)(stack(datas))
+    for k, d in enumerate(datas):
+        one = est(d)
+        assert np.allclose(batch.E[k], one.E, rtol=1e-9) and np.allclose(batch.sum_c[k], one.sum_c, rtol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def switched_clay():
+    frames = [0.0, 9.9, 10.2, 10.5, 11.0, 12.0, 14.0, 17.0, 20.0]
+    return _experiment(MATERIALS["clay"], "time", 20.0, frames, np.linspace(0, 20, 201))
+
+
+def test_fe_route_recovers_every_parameter_and_shows_the_four_step_bias(switched_clay, tmp_path):
+    """FE route on switched data (force + frames with a recovery track): every
+    parameter within 1e-2. The four-step route, whose step 3 assumes no switch and a
+    relaxed last frame, is biased on the same data: measured here, reported by compare."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
+        out = compare(switched_clay, truth=MATERIALS["clay"])
+    fe, fs = out["routes"]["fe"], out["routes"]["analytic"]
+    for k, e in fe["rel_err"].items():
+        if k != "c3":
+            assert abs(e) < 1e-2, (k, e)
+    # the paper's route gets the force set right and the deformation set wrong
+    assert abs(fs["rel_err"]["E1"]) < 1e-3 and abs(fs["rel_err"]["poisson"]) < 1e-3
+    assert abs(fs["rel_err"]["alpha1"]) > 0.1
+    assert fe["shape_rms_m"] < 0.01 * fs["shape_rms_m"]
+    table = format_table(out)
+    assert "four-step" in table and "rel. err" in table
+    plot_comparison(out, switched_clay, tmp_path / "cmp.png")
+    assert (tmp_path / "cmp.png").stat().st_size > 10000
+
+
+@pytest.mark.parametrize("mode", ["quasi-static", "dynamic"])
+def test_fe_gradients_match_finite_differences(mode):
+    import diffrax
+
+    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
+    prot = rj.push_hold_release(1e-3, 2.0, 3.0, 8.0)
+    sc = rj.flat_compression(mesh, prot, body=BODY, switch=rj.Switch("time"), rtol=1e-10)
+    exp = synthetic_experiment(MATERIALS["clay"], sc, frame_times=[0.0, 4.9, 5.5, 6.5, 8.0],
+                               force_times=np.linspace(0, 8, 41))
+    theta = _material_to_theta(MATERIALS["clay"], False) + 0.05  # away from the optimum
+    rev = FEResiduals(exp, mode=mode, rtol=1e-10, adjoint=diffrax.RecursiveCheckpointAdjoint())
+    fwd = FEResiduals(exp, mode=mode, rtol=1e-10)
+    loss = lambda th, R=rev: 0.5 * jnp.sum(R(th) ** 2)
+    g = np.asarray(jax.jit(jax.grad(loss))(theta))
+    J = np.asarray(jax.jit(jax.jacfwd(lambda th: fwd(th)))(theta))
+    r = np.asarray(jax.jit(lambda th: fwd(th))(theta))
+    assert np.allclose(J.T @ r, g, rtol=1e-6, atol=1e-9 * np.abs(g).max())
+    f = jax.jit(loss)
+    h = 1e-5
+    for i in range(len(theta)):
+        e = jnp.zeros_like(theta).at[i].set(h)
+        fd = (f(theta + e) - f(theta - e)) / (2 * h)
+        assert abs(fd - g[i]) <= 1e-4 * np.abs(g).max(), (i, fd, g[i])
+
+
+def test_uncertainty_covers_truth_with_one_percent_force_noise():
+    """1 % force noise (markers 2 µm): the truth lies within ±3σ of both routes'
+    estimates, on an experiment whose relaxation times (5 s, 0.5 s) the record resolves."""
+    truth = rj.Material(0.33, [4e4, 1e5], [1.6e5, 4.5e4], [4e4, 5e3])
+    frames = [0.0, 9.9, 10.2, 10.5, 11.0, 12.0, 14.0, 17.0, 20.0]
+    exp = _experiment(truth, "time", 20.0, frames, np.linspace(0, 20, 401), rtol=1e-8,
+                      force_noise=0.01, marker_noise=2e-6, seed=3)
+    fs, _ = estimate_analytic(exp)
+    checks = [("poisson", fs.poisson, fs.se_poisson, truth.poisson)]
+    checks += [(f"E{i}", fs.E[i], fs.se_E[i], truth.E[i]) for i in range(2)]
+    checks += [(f"eta+{i}", fs.eta_force[i], fs.se_eta_force[i], truth.force_set[i]) for i in range(2)]
+    for name, v, se, t in checks:
+        assert abs(float(v) - float(t)) <= 3 * float(se), ("four-step", name, float(v), float(se), float(t))
+    from rheojax.estimate import fit_fe
+
+    fe = fit_fe(exp)
+    phys = np.r_[fe.material.poisson, fe.material.E, fe.material.force_set, fe.material.deformation_set]
+    true = np.r_[truth.poisson, truth.E, truth.force_set, truth.deformation_set]
+    se = np.asarray(fe.se)
+    assert np.all(np.abs(phys - true) <= 3 * se), (fe.names, phys, se, true)
+    assert np.all(se > 0)
+
+
+def test_identifiability_warnings():
+    base = _experiment(MATERIALS["sweets"], "time", 20.0, [0.0, 9.9, 20.0], np.linspace(0, 20, 51), rtol=1e-6)
+    msgs = data_warnings(base)
+    assert any("only one recovered frame" in m and "one combination" in m for m in msgs)
+    track = _experiment(MATERIALS["sweets"], "time", 20.0, [0.0, 9.9, 11.0, 14.0, 20.0], np.linspace(0, 20, 51), rtol=1e-6)
+    assert data_warnings(track) == []
+    # the FE route's information matrix says which data determine which parameter
+    R = FEResiduals(track, rtol=1e-6)
+    theta = _material_to_theta(MATERIALS["sweets"], False)
+    J = np.asarray(jax.jit(jax.jacfwd(lambda th: R(th)))(theta))
+    from rheojax.estimate import _diagnostics, _param_names
+
+    r = np.asarray(R(theta)) + 1e-6  # unit noise level per group
+    _, _, _, info = _diagnostics(J, r, R.group_index(), R.groups, _param_names(2, False), theta, lambda t: t)
+    names = _param_names(2, False)
+    after = R.groups.index("markers after release")
+    for k, n in enumerate(names):
+        if n.startswith("eta_deformation"):
+            assert info[k, after] > 0.99  # only the recovery sees the deformation set
+    assert info[names.index("eta_force2"), R.groups.index("force")] > 0.5

@@ -1,0 +1,98 @@
+"""Experiment files: loading, and errors that name the file and line."""
+
+import numpy as np
+import pytest
+
+import rheojax as rj
+from rheojax.io import DataError, load_experiment, read_force_csv, read_markers_csv, write_experiment
+from rheojax.synthetic import synthetic_experiment
+
+SCENARIO = """
+[mesh]
+shape = "rectangle"
+width = 0.03
+height = 0.015
+nx = 6
+ny = 3
+[body]
+thickness = 0.03
+[protocol]
+speed = 1e-3
+push_time = 2.0
+hold_time = 1.0
+end_time = 6.0
+"""
+
+
+def test_round_trip(tmp_path):
+    from rheojax.io import parse_scenario
+    import tomllib
+
+    sc = parse_scenario(tomllib.loads(SCENARIO)).scenario
+    exp = synthetic_experiment(rj.Material.preset("clay"), sc, force_times=np.linspace(0, 6, 31), marker_noise=0.0)
+    path = write_experiment(tmp_path, SCENARIO, exp.t, exp.force, exp.markers, note="synthetic test")
+    back = load_experiment(path)
+    assert np.allclose(back.t, exp.t) and np.allclose(back.force, exp.force)
+    assert np.allclose(back.markers.positions, exp.markers.positions)
+    assert back.note == "synthetic test"
+    # markers are material points: interpolating the FE field reproduces them
+    res = rj.simulate(rj.Material.preset("clay"), back.scenario.replace(ts=back.markers.times))
+    i = np.searchsorted(np.asarray(res.ts), back.markers.times, side="right") - 1
+    assert np.allclose(back.interpolate(np.asarray(res.u)[i]), back.markers.displacements, atol=1e-12)
+
+
+def _write(p, text):
+    p.write_text(text)
+    return p
+
+
+def test_force_csv_errors(tmp_path):
+    f = _write(tmp_path / "f.csv", "time,F\n0,0\n1,2\n")
+    with pytest.raises(DataError, match=r"f.csv line 1: missing column 't'"):
+        read_force_csv(f)
+    t, F = read_force_csv(f, time_column="time", force_column="F", force_unit="mN")
+    assert np.allclose(F, [0, 2e-3])
+    f = _write(tmp_path / "g.csv", "t,force\n0,0\n1,nan\n")
+    with pytest.raises(DataError, match=r"g.csv line 3: force is nan"):
+        read_force_csv(f)
+    f = _write(tmp_path / "h.csv", "t,force\n0,0\n2,1\n1,1\n")
+    with pytest.raises(DataError, match=r"h.csv line 4: time 1.0 does not increase"):
+        read_force_csv(f)
+    f = _write(tmp_path / "i.csv", "t,force\n0,0\n1,abc\n")
+    with pytest.raises(DataError, match=r"i.csv line 3: force = 'abc' is not a number"):
+        read_force_csv(f)
+
+
+def test_marker_csv_errors(tmp_path):
+    ok = "t,id,x,y\n0,1,0.0,0.0\n0,2,0.1,0.0\n5,1,0.0,-0.01\n5,2,0.1,-0.01\n"
+    m = read_markers_csv(_write(tmp_path / "ok.csv", ok))
+    assert m.positions.shape == (2, 2, 2) and np.allclose(m.displacements[1, :, 1], -0.01)
+    bad = "t,id,x,y\n0,1,0.0,0.0\n0,2,0.1,0.0\n5,1,0.0,-0.01\n5,3,0.1,-0.01\n"
+    with pytest.raises(DataError, match=r"m.csv line 5: marker id 3 at t = 5.0 is not in the t = 0 frame"):
+        read_markers_csv(_write(tmp_path / "m.csv", bad))
+    lack = "t,id,x,y\n0,1,0.0,0.0\n0,2,0.1,0.0\n5,1,0.0,-0.01\n"
+    with pytest.raises(DataError, match=r"lacks marker id\(s\) \[2\]"):
+        read_markers_csv(_write(tmp_path / "n.csv", lack))
+    late = "t,id,x,y\n1,1,0.0,0.0\n"
+    with pytest.raises(DataError, match="first frame must be at t = 0"):
+        read_markers_csv(_write(tmp_path / "o.csv", late))
+    unsorted = "t,id,x,y\n0,1,0.0,0.0\n5,1,0.0,-0.01\n2,1,0.0,-0.01\n"
+    with pytest.raises(DataError, match=r"q.csv line 4: time 2.0 is before"):
+        read_markers_csv(_write(tmp_path / "q.csv", unsorted))
+
+
+def test_experiment_file_errors(tmp_path):
+    _write(tmp_path / "force.csv", "t,force\n0,0\n1,1\n")
+    _write(tmp_path / "markers.csv", "t,id,x,y\n0,1,0.5,0.5\n")
+    exp = _write(tmp_path / "e.toml", SCENARIO + '[data]\nforce = "force.csv"\nmarkers = "markers.csv"\n')
+    with pytest.raises(DataError, match=r"markers.csv: marker 0 at \[0.5, 0.5\] lies outside the mesh"):
+        load_experiment(exp)
+    exp = _write(tmp_path / "e2.toml", SCENARIO + '[material]\npreset = "clay"\n[data]\nforce = "force.csv"\n')
+    with pytest.raises(rj.ScenarioError, match=r"no \[material\] section"):
+        load_experiment(exp)
+    exp = _write(tmp_path / "e3.toml", SCENARIO + '[data]\nforce = "force.csv"\nforse = 1\n')
+    with pytest.raises(rj.ScenarioError, match=r"data.forse: unknown key"):
+        load_experiment(exp)
+    exp = _write(tmp_path / "e4.toml", SCENARIO + '[data]\nforce = "nope.csv"\n')
+    with pytest.raises(DataError, match=r"nope.csv: file not found"):
+        load_experiment(exp)
