@@ -192,7 +192,7 @@ def test_gravity_floor_reaction_equals_weight(body):
 
 
 def test_jit_grad_vmap_go_through(flat_mesh, body, protocol):
-    sc = _scenario(flat_mesh, protocol, body, ts=[0.0, 2.0, 5.0, 10.0, 20.0])
+    sc = _scenario(flat_mesh, protocol, body, ts=[0.0, 2.0, 5.0, 10.0, 20.0], rtol=1e-10)
     base = rj.Material.preset("clay")
 
     def peak(e1):

@@ -89,7 +89,8 @@ def _snapshots(res, times, path):
 
 
 def cmd_demo(args) -> int:
-    """Flat clay sample: simulate (quasi-static and dynamic), compare with Eq. 5-6."""
+    """Flat clay sample: simulate (quasi-static and dynamic), compare with Eq. 5-6; then
+    fit a synthetic experiment with both estimation routes."""
     import jax
     import numpy as np
 
@@ -123,6 +124,29 @@ def cmd_demo(args) -> int:
     t = np.linspace(0, 10, 201)[:-1]
     curves["Eq. 5-6 (analytic)"] = (t, np.asarray(analytic.push_hold_force(mat, G, 1e-3, 5.0, t)))
     plot_force(curves, out / "force_vs_analytic.png", title="clay: FE vs the paper's analytic force")
+
+    # a fit: synthetic experiment (known parameters, stated noise), both routes
+    from .compare import compare, format_table, plot_comparison
+    from .synthetic import synthetic_experiment
+
+    print("fit: synthetic clay experiment (force noise 0.2 % of peak, markers 5 µm), both routes ...")
+    prot = push_hold_release(1e-3, 5.0, 5.0, 120.0)
+    sc = flat_compression(mesh, prot, body=body, rtol=1e-8)
+    frames = np.r_[0.0, 9.9, 10.0 + np.geomspace(0.2, 110.0, 10)]
+    ft = np.r_[np.linspace(0, 20, 501), np.linspace(20, 120, 51)[1:]]
+    exp = synthetic_experiment(mat, sc.replace(rtol=1e-10), frame_times=frames, force_times=ft,
+                               force_noise=0.002, marker_noise=5e-6, seed=1)
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = compare(exp, truth=mat)
+    table = format_table(res)
+    print(table)
+    for w in caught:
+        print(f"warning: {w.message}")
+    (out / "fit_comparison.txt").write_text(table + "\n")
+    plot_comparison(res, exp, out / "fit_comparison.png")
     print(f"wrote plots and data to {out}/")
     return 0
 
@@ -208,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--truth", help="params.json with known parameters (synthetic data): report errors")
     f.add_argument("--quiet", action="store_true")
     f.set_defaults(func=cmd_fit)
-    d = sub.add_parser("demo", help="the main demo: simulations of a clay sample, plots")
+    d = sub.add_parser("demo", help="the main demo: simulations of a clay sample and a fit, plots")
     d.add_argument("--out", default="demo_out", help="output directory")
     d.set_defaults(func=cmd_demo)
     return p

@@ -91,6 +91,17 @@ def format_table(result: dict) -> str:
             row += f"   rel. err {ra['rel_err'][k]:+.2e} / {rf['rel_err'][k]:+.2e}"
         lines.append(row)
     lines.append("-" * len(head))
+    se = rf["params"].get("standard_errors", {})
+    if se:
+        lines.append("FE route, force set η⁺ = c + α and deformation set η⁻ = c - α (± standard error):")
+        m = rf["material"]
+        for i in range(m.n_branches):
+            for tag, val in (("force", m.force_set[i]), ("deformation", m.deformation_set[i])):
+                key = f"eta_{tag}{i + 1}"
+                s_ = se.get(key, float("nan"))
+                flag = "   <- not determined by these data" if s_ > 0.5 * abs(float(val)) else ""
+                lines.append(f"  {key:>18} = {float(val):11.4g} ± {s_:9.3g}{flag}")
+        lines.append("-" * len(head))
     lines.append(f"{'force RMS':>10} " + (" " * 13 if truth else "") + f"{ra['force_rms_N']:12.4g} {rf['force_rms_N']:12.4g}  N")
     lines.append(f"{'shape RMS':>10} " + (" " * 13 if truth else "") + f"{ra['shape_rms_m']:12.4g} {rf['shape_rms_m']:12.4g}  m")
     lines.append(f"{'wall time':>10} " + (" " * 13 if truth else "") + f"{ra['wall_s']:12.3g} {rf['wall_s']:12.3g}  s (incl. compilation; four-step after JIT {ra['wall_s_after_jit'] * 1e3:.1f} ms)")

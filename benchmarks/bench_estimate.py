@@ -1,0 +1,138 @@
+"""Estimation benchmark (issue: parameter estimation). Prints one JSON line.
+
+1. The full four-step analytic estimation after JIT on the example experiment
+   (examples/experiment_clay, 91 nodes) -- median of repeated runs.
+2. One FE-route gradient (reverse mode, loss = ½|r|² over force and marker residuals)
+   on a flat sample of ~1,000 nodes in the quasi-static mode, against one forward
+   evaluation of the same residuals, after JIT; also the forward-mode Jacobian the
+   Levenberg-Marquardt route uses.
+3. Throughput of vmap against a Python loop over the same work, in the same run:
+   256 four-step fits (noise realisations of the example) and 64 FE simulations
+   (quasi-static, random materials).
+
+Usage: python benchmarks/bench_estimate.py [--repeats 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import rheojax as rj  # noqa: E402
+from rheojax.estimate import FEResiduals, _material_to_theta, four_step_estimator  # noqa: E402
+from rheojax.io import load_experiment  # noqa: E402
+from rheojax.sweep import stack  # noqa: E402
+from rheojax.synthetic import synthetic_experiment  # noqa: E402
+
+ROOT = Path(__file__).parents[1]
+
+
+def timed(f, *a, repeats=7):
+    jax.block_until_ready(f(*a))
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*a))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), [round(t, 5) for t in ts]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--nx", type=int, default=44)
+    a = ap.parse_args()
+    out = {"benchmark": "estimation"}
+
+    # 1. four-step after JIT
+    exp = load_experiment(ROOT / "examples/experiment_clay/experiment.toml")
+    est, data = four_step_estimator(exp)
+    t0 = time.perf_counter()
+    jax.block_until_ready(est(data))
+    out["four_step_compile_s"] = round(time.perf_counter() - t0, 2)
+    med, all_ = timed(est, data, repeats=max(a.repeats, 15))
+    out["four_step_s_median"], out["four_step_s_all"] = round(med, 5), all_
+    out["four_step_target_s"] = 0.050
+
+    # 2. FE gradient vs forward, ~1000 nodes, quasi-static
+    mesh = rj.mesh.rectangle(0.03, 0.015, a.nx, a.nx // 2)
+    prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
+    sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03), switch=rj.Switch("time"))
+    truth = rj.Material.preset("clay")
+    big = synthetic_experiment(truth, sc, force_times=np.linspace(0, 20, 201))
+    import diffrax
+
+    theta = _material_to_theta(truth, False) + 0.01
+    R_rev = FEResiduals(big, adjoint=diffrax.RecursiveCheckpointAdjoint())
+    R_fwd = FEResiduals(big)
+    fwd = jax.jit(lambda th: R_rev(th))
+    loss = lambda th: 0.5 * jnp.sum(R_rev(th) ** 2)
+    grad = jax.jit(jax.grad(loss))
+    jac = jax.jit(jax.jacfwd(lambda th: R_fwd(th)))
+    t_f, _ = timed(fwd, theta, repeats=a.repeats)
+    t_g, _ = timed(grad, theta, repeats=a.repeats)
+    t_j, _ = timed(jac, theta, repeats=a.repeats)
+    out["fe_nodes"] = mesh.n_nodes
+    out["fe_forward_s"] = round(t_f, 5)
+    out["fe_gradient_s"] = round(t_g, 5)
+    out["fe_gradient_over_forward"] = round(t_g / t_f, 2)
+    out["fe_gradient_target_ratio"] = 5.0
+    out["fe_jacfwd_s"] = round(t_j, 5)
+    out["fe_jacfwd_over_forward"] = round(t_j / t_f, 2)
+    out["fe_n_params"] = int(theta.size)
+
+    # 3a. 256 four-step fits: vmap vs loop
+    rng = np.random.default_rng(0)
+    scale = 0.002 * float(np.max(np.abs(data.force)))
+    datas = [
+        rj.estimate.FourStepData(data.t, data.force + scale * rng.normal(size=data.force.shape), data.weight,
+                                 data.u_held, data.u_rec)
+        for _ in range(256)
+    ]
+    batch = stack(datas)
+    vest = jax.jit(jax.vmap(est))
+    t_v, _ = timed(vest, batch, repeats=3)
+    t0 = time.perf_counter()
+    for d in datas:
+        jax.block_until_ready(est(d))
+    t_l = time.perf_counter() - t0
+    out["four_step_256_vmap_s"] = round(t_v, 3)
+    out["four_step_256_loop_s"] = round(t_l, 3)
+    out["four_step_vmap_speedup"] = round(t_l / t_v, 2)
+
+    # 3b. 64 FE simulations: vmap vs loop (example mesh, quasi-static)
+    sc_small = exp.scenario
+    mats = []
+    for _ in range(64):
+        f = np.exp(rng.normal(0, 0.3, size=5))
+        mats.append(rj.Material(0.25 + 0.1 * rng.random(), truth.E * f[:2], truth.c * f[2:4], truth.alpha * f[4]))
+    sim = jax.jit(lambda m: rj.simulate(m, sc_small).force)
+    vsim = jax.jit(jax.vmap(lambda m: rj.simulate(m, sc_small).force))
+    mb = stack(mats)
+    t_v, _ = timed(vsim, mb, repeats=3)
+    jax.block_until_ready(sim(mats[0]))
+    t0 = time.perf_counter()
+    for m in mats:
+        jax.block_until_ready(sim(m))
+    t_l = time.perf_counter() - t0
+    out["fe_64_nodes"] = sc_small.mesh.n_nodes
+    out["fe_64_vmap_s"] = round(t_v, 3)
+    out["fe_64_loop_s"] = round(t_l, 3)
+    out["fe_vmap_speedup"] = round(t_l / t_v, 2)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,93 @@
+"""The command line and scenario files: outputs, and errors that name the key."""
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import rheojax as rj
+from rheojax.cli import main
+from rheojax.io import load_scenario, parse_scenario
+
+ROOT = Path(__file__).parents[1]
+EX = ROOT / "examples"
+
+
+def test_simulate_writes_force_csv_npz_and_plots(tmp_path):
+    assert main(["simulate", str(EX / "clay_flat.toml"), "--out", str(tmp_path), "--quiet"]) == 0
+    lines = (tmp_path / "force.csv").read_text().splitlines()
+    assert lines[0] == "t,force"
+    t, f = np.loadtxt(tmp_path / "force.csv", delimiter=",", skiprows=1).T
+    assert t[0] == 0 and t[-1] == 20.0 and f.max() > 30 and np.all(np.diff(t) >= 0)
+    z = np.load(tmp_path / "result.npz")
+    sf = load_scenario(EX / "clay_flat.toml")
+    n = sf.scenario.mesh.n_nodes
+    assert z["u"].shape == (len(t), n, 2) and z["nodes"].shape == (n, 2) and z["triangles"].shape[1] == 3
+    assert np.allclose(z["t"], t)
+    for png in ("simulation.png", "snapshots.png"):
+        assert (tmp_path / png).stat().st_size > 10000
+
+
+def test_example_scenarios_load():
+    for name in ("clay_flat", "sweets_flat", "clay_flat_dynamic"):
+        sf = load_scenario(EX / f"{name}.toml")
+        assert sf.material is not None and sf.scenario.mesh.n_nodes == 91
+    assert load_scenario(EX / "clay_flat_dynamic.toml").scenario.mode == "dynamic"
+
+
+BASE = (EX / "clay_flat.toml").read_text()
+
+
+@pytest.mark.parametrize(
+    "edit, msg",
+    [
+        (("nx = 12", "nx = 12\nnz = 3"), r"mesh.nz: unknown key"),
+        (("nx = 12", "nx = 12.5"), r"mesh.nx: must be an integer"),
+        (('shape = "rectangle"', 'shape = "square"'), r"mesh.shape: must be one of rectangle"),
+        (("speed = 1e-3", "speed = -1e-3"), r"protocol.speed: must be > 0"),
+        (('plate = "stick"', 'plate = "glue"'), r"protocol.plate: must be one of stick \| slip"),
+        (('criterion = "time"', 'criterion = "sometimes"'), r"switch.criterion: must be one of"),
+        (('mode = "quasi-static"', 'mode = "static"'), r"solver.mode: must be one of"),
+        (("rtol = 1e-6", 'rtol = "tight"'), r"solver.rtol: must be a number"),
+        (("density = 1000.0", "density = 0.0"), r"body.density: must be > 0"),
+        (('preset = "clay"', 'preset = "clay"\nE1 = -5.0'), r"material: E1 must be > 0"),
+        (('preset = "clay"', 'preset = "clay"\nE7 = 5.0'), r"unknown material key 'E7'"),
+        (("[switch]", "[swich]"), r"unknown section \[swich\]"),
+        (("width = 0.03\n", ""), r"mesh.width: is required"),
+    ],
+)
+def test_bad_scenario_keys_name_the_key(edit, msg):
+    old, new = edit
+    assert old in BASE
+    with pytest.raises(rj.ScenarioError, match=msg):
+        parse_scenario(tomllib.loads(BASE.replace(old, new, 1)))
+
+
+def test_cli_reports_errors_with_exit_code(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(BASE.replace("nx = 12", "nx = 0"))
+    assert main(["simulate", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "mesh.nx: must be > 0" in capsys.readouterr().err
+
+
+def test_quasi_static_without_support_is_rejected():
+    doc = tomllib.loads(BASE)
+    mesh = rj.mesh.rectangle(0.03, 0.015, 4, 2)
+    cons = [rj.prescribed("plate", mesh.node_set("top"), rj.Trajectory([0, 1], [0, -1e-3]), axis=1, end=0.5)]
+    with pytest.raises(rj.ScenarioError, match="can move rigidly"):
+        rj.Scenario.build(mesh, cons, 1.0)
+    del doc
+
+
+def test_fit_analytic_writes_params_json(tmp_path):
+    exp = EX / "experiment_clay" / "experiment.toml"
+    assert main(["fit", str(exp), "--route", "analytic", "--out", str(tmp_path), "--quiet"]) == 0
+    p = json.loads((tmp_path / "params.json").read_text())
+    for k in ("poisson", "E1", "E2", "c1", "c2", "c3", "alpha1", "alpha2"):
+        assert isinstance(p[k], float)
+    assert "standard_errors" in p and "losses" in p
+    truth = json.loads((exp.parent / "truth.json").read_text())
+    assert abs(p["poisson"] / truth["poisson"] - 1) < 0.05
+    assert (tmp_path / "fit.png").stat().st_size > 10000
