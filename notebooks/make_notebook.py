@@ -43,37 +43,27 @@ for k, t in enumerate(mk.times):
     ax[1].plot(*(1e3 * mk.positions[k]).T, "o", ms=3, label=f"t = {t:.3g} s" if k in (0, 1, len(mk.times) - 1) else None)
 ax[1].set(xlabel="x (mm)", ylabel="y (mm)", title="markers: initial, held, recovery track", aspect="equal")
 ax[1].legend(fontsize=8);""")
-md("## Route 1: the paper's four steps")
-code("""with warnings.catch_warnings(record=True) as w4:
+md("""## Both routes
+
+`compare` runs the four-step route (jitted: milliseconds after compilation) and the FE route
+(compiles the simulation and its Jacobian first, about a minute), then simulates the experiment with
+each result.""")
+code("""truth = rj.Material.from_dict(__import__("json").load(open(os.path.join(os.path.dirname(EXP), "truth.json"))))
+with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
-    fs, wall = estimate_analytic(exp)
-print(f"four-step estimate in {1e3 * wall:.1f} ms after JIT")
-for k, v in fs.to_dict().items():
-    print(f"{k:>16}: {v}")
-for w in w4:
-    print("warning:", w.message)""")
-md("## Route 2: the FE route (compiles the simulation and its Jacobian first, ~1 minute)")
-code("""with warnings.catch_warnings(record=True) as wf:
-    warnings.simplefilter("always")
-    fe = fit_fe(exp, initial_guess(exp))
-print(f"{fe.steps} Levenberg-Marquardt steps, {fe.wall_s:.1f} s")
-for n, v, s in zip(fe.names, np.r_[fe.material.poisson, fe.material.E, fe.material.force_set, fe.material.deformation_set], np.asarray(fe.se)):
-    print(f"{n:>18} = {v:11.4g} ± {s:.3g}")
-for w in wf:
+    res = compare(exp, truth=truth)
+print(format_table(res))
+for w in caught:
     print("warning:", w.message)""")
 md("""### Which data determine which parameters
 
-Share of each parameter's Fisher information coming from each data group (rows sum to 1): the held shape
-fixes Poisson's ratio, the force curve the force set, the recovery track the deformation set.""")
-code("""print(f"{'':>18}" + "".join(f"{g:>26}" for g in fe.groups))
+Share of each parameter's Fisher information coming from each data group (rows sum to 1), from the FE
+route's Jacobian: the held shape fixes Poisson's ratio, the force curve the force set, the recovery track
+the deformation set.""")
+code("""fe = res["routes"]["fe"]["fit"]
+print(f"{'':>18}" + "".join(f"{g:>26}" for g in fe.groups))
 for n, row in zip(fe.names, fe.information):
     print(f"{n:>18}" + "".join(f"{x:26.3f}" for x in row))""")
-md("## Side by side, against the truth")
-code("""truth = rj.Material.from_dict(__import__("json").load(open(os.path.join(os.path.dirname(EXP), "truth.json"))))
-with warnings.catch_warnings():
-    warnings.simplefilter("ignore")
-    res = compare(exp, truth=truth)
-print(format_table(res))""")
 md("""The force is reproduced equally well by both parameter sets (the force-set parameters come from the
 same push/hold data). The **shape** is not: the four-step route's deformation set, computed with the
 unswitched identity from the last frame, misses the recovery, while the FE route matches the marker track

@@ -30,6 +30,9 @@ MATERIALS = {
 }
 
 
+SC_12S = rj.flat_compression(MESH, rj.push_hold_release(1e-3, 5.0, 5.0, 12.0), body=BODY, ts=np.linspace(0, 12, 61))
+
+
 def _experiment(mat, switch, T, frames, force_times, rtol=1e-10, **kw):
     prot = rj.push_hold_release(1e-3, 5.0, 5.0, T)
     sc = rj.flat_compression(MESH, prot, body=BODY, switch=rj.Switch(switch), rtol=rtol)
@@ -40,8 +43,7 @@ def _experiment(mat, switch, T, frames, force_times, rtol=1e-10, **kw):
 @pytest.mark.parametrize("nu", [0.1, 0.3, 0.45])
 def test_analytic_force_equals_quasi_static_fe(name, nu):
     mat = MATERIALS[name].replace(poisson=nu)
-    prot = rj.push_hold_release(1e-3, 5.0, 5.0, 12.0)
-    sc = rj.flat_compression(MESH, prot, body=BODY, ts=np.linspace(0, 12, 61))
+    sc = SC_12S  # one scenario for every case: one compilation
     res = rj.simulate(mat, sc)
     geo = an.geometry_factor(sc, mat.poisson)
     ts = np.asarray(res.ts)

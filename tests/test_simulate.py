@@ -12,8 +12,15 @@ import rheojax as rj
 from rheojax import analytic as an
 
 
+_CACHE = {}
+
+
 def _scenario(mesh, protocol, body, **kw):
-    return rj.flat_compression(mesh, protocol, body=body, **kw)
+    """Memoised: tests that share a scenario object share its compiled simulation."""
+    key = (id(mesh), id(protocol), id(body), tuple(sorted((k, repr(v)) for k, v in kw.items())))
+    if key not in _CACHE:
+        _CACHE[key] = rj.flat_compression(mesh, protocol, body=body, **kw)
+    return _CACHE[key]
 
 
 @pytest.mark.parametrize("name", ["clay", "sweets"])

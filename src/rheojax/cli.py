@@ -155,7 +155,7 @@ def _jsonable(x):
     import numpy as np
 
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items() if k not in ("material", "eval")}
+        return {k: _jsonable(v) for k, v in x.items() if k not in ("material", "eval", "fit")}
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     if isinstance(x, (np.ndarray,)) or hasattr(x, "shape"):

@@ -60,7 +60,7 @@ def compare(experiment: Experiment, *, truth: Material | None = None, mode: str 
     t_fe = time.perf_counter() - t0
     routes = {
         "analytic": {"params": fs.to_dict(), "material": fs.material, "wall_s": t_analytic, "wall_s_after_jit": wall_jit},
-        "fe": {"params": fe.to_dict(), "material": fe.material, "wall_s": t_fe, "steps": fe.steps},
+        "fe": {"params": fe.to_dict(), "material": fe.material, "wall_s": t_fe, "steps": fe.steps, "fit": fe},
     }
     for r in routes.values():
         ev = evaluate(r["material"], experiment)

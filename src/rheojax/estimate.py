@@ -109,7 +109,7 @@ class FourStepData(eqx.Module):
 
     Attributes:
         t, force: force record (s, N).
-        weight: 1 where the record is in the push/hold phase (t < release), else 0.
+        weight: per-sample weights (1: the samples are the push/hold record, t < release).
         u_held: marker displacements in the last frame before release, (M, d).
         u_rec: marker displacements in the last frame, (M, d).
     """
@@ -193,7 +193,7 @@ class _Geometry:
         return self.at_markers(geo.w)
 
 
-def _lm(fn, y0, args=None, rtol=1e-12, atol=1e-14, max_steps=2000):
+def _lm(fn, y0, args=None, rtol=1e-10, atol=1e-12, max_steps=256):
     sol = optx.least_squares(
         fn, optx.LevenbergMarquardt(rtol=rtol, atol=atol), y0, args, max_steps=max_steps, throw=False
     )
@@ -227,11 +227,12 @@ def four_step_estimator(
     traj = sc.constraint(sc.instrument).trajectory
     d_held = float(np.ravel(traj.position_np(mk.times[k_held]))[0])
     geom = _Geometry(sc, sc.mesh.elements[experiment.marker_elements], experiment.marker_weights)
-    t = np.asarray(experiment.t)
+    keep = np.asarray(experiment.t) < t_r  # the route uses the push and hold only
+    t = np.asarray(experiment.t)[keep]
     data = FourStepData(
         t=jnp.asarray(t),
-        force=jnp.asarray(experiment.force),
-        weight=jnp.asarray((t < t_r).astype(float)),
+        force=jnp.asarray(np.asarray(experiment.force)[keep]),
+        weight=jnp.ones(len(t)),
         u_held=jnp.asarray(mk.displacements[k_held]),
         u_rec=jnp.asarray(mk.displacements[-1]),
     )
@@ -276,8 +277,11 @@ def four_step_estimator(
             X = jnp.concatenate([X, jnp.broadcast_to((sign * G * dv)[:, None, None], X.shape[:2] + (1,))], axis=-1)
         Xw = X * jnp.sqrt(w)[:, None, None]
         yw = data.force * jnp.sqrt(w)
-        coef = jax.vmap(lambda A: jnp.linalg.lstsq(A, yw)[0], in_axes=1)(Xw)  # (C, N(+1))
-        resid = jnp.sum((jnp.einsum("ncp,cp->nc", Xw, coef) - yw[:, None]) ** 2, axis=0)
+        XtX = jnp.einsum("ncp,ncq->cpq", Xw, Xw)
+        Xty = jnp.einsum("ncp,n->cp", Xw, yw)
+        reg = 1e-12 * jnp.trace(XtX, axis1=1, axis2=2)[:, None, None] * jnp.eye(XtX.shape[-1])
+        coef = jnp.linalg.solve(XtX + reg, Xty[..., None])[..., 0]  # (C, N(+1)): normal equations
+        resid = jnp.sum(yw**2) - 2 * jnp.sum(coef * Xty, axis=1) + jnp.einsum("cp,cpq,cq->c", coef, XtX, coef)
         resid = jnp.where(jnp.all(coef > 0, axis=1), resid, jnp.inf)
         best = jnp.argmin(resid)
         eta0 = jnp.maximum(coef[best, :N], 1e-12 * jnp.max(coef[best, :N]))
@@ -296,7 +300,26 @@ def four_step_estimator(
             F, _ = model2(theta)
             return (F - data.force) * jnp.sqrt(w) / fscale
 
-        theta2 = _lm(res2, theta0)
+        # variable projection: for given rates the η (and c3) are a linear least-squares
+        # solution, so Levenberg-Marquardt runs on the N log-rates alone -- far better
+        # conditioned than the joint problem -- and a short joint polish keeps every
+        # parameter positive by its log-parametrisation
+        def design(log_r):
+            B, _ = basis(jnp.exp(log_r))
+            if fit_c3:
+                B = jnp.concatenate([B, (sign * G * dv)[:, None]], axis=1)
+            return B * jnp.sqrt(w)[:, None]
+
+        def projected(log_r):
+            X = design(log_r)
+            coef = jnp.linalg.solve(X.T @ X + 1e-300 * jnp.eye(X.shape[1]), X.T @ yw)
+            return coef, X @ coef - yw
+
+        rates_vp = _lm(lambda lr, _: projected(lr)[1] / fscale, theta0[:N], max_steps=200)
+        coef_vp, _ = projected(rates_vp)
+        ok = jnp.all(coef_vp > 0)
+        theta_vp = jnp.concatenate([rates_vp, jnp.log(jnp.abs(coef_vp) + 1e-300)])
+        theta2 = _lm(res2, jnp.where(ok, theta_vp, theta0), max_steps=200)
         r_f, eta_f = jnp.exp(theta2[:N]), jnp.exp(theta2[N : 2 * N])
         E = r_f * eta_f
         _, c3 = model2(theta2)
