@@ -55,6 +55,7 @@ def main():
     ap.add_argument("--nx", type=int, default=44)
     a = ap.parse_args()
     out = {"benchmark": "estimation"}
+    log = lambda *x: print(*x, file=__import__("sys").stderr, flush=True)
 
     # 1. four-step after JIT
     exp = load_experiment(ROOT / "examples/experiment_clay/experiment.toml")
@@ -66,6 +67,7 @@ def main():
     out["four_step_s_median"], out["four_step_s_all"] = round(med, 5), all_
     out["four_step_target_s"] = 0.050
 
+    log("four-step done", out)
     # 2. FE gradient vs forward, ~1000 nodes, quasi-static
     mesh = rj.mesh.rectangle(0.03, 0.015, a.nx, a.nx // 2)
     prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
@@ -93,6 +95,7 @@ def main():
     out["fe_jacfwd_over_forward"] = round(t_j / t_f, 2)
     out["fe_n_params"] = int(theta.size)
 
+    log("FE gradient done", out)
     # 3a. 256 four-step fits: vmap vs loop
     rng = np.random.default_rng(0)
     scale = 0.002 * float(np.max(np.abs(data.force)))
@@ -112,6 +115,7 @@ def main():
     out["four_step_256_loop_s"] = round(t_l, 3)
     out["four_step_vmap_speedup"] = round(t_l / t_v, 2)
 
+    log("256 fits done", out)
     # 3b. 64 FE simulations: vmap vs loop (example mesh, quasi-static)
     sc_small = exp.scenario
     mats = []

@@ -46,21 +46,40 @@ from .constraints import ConstraintSet, targets
 from .linalg import BandedCholesky, BandedLayout
 from .solvers import AffineTerm
 
-__all__ = ["QuasiStaticTerm", "DynamicTerm"]
+__all__ = ["QuasiStaticTerm", "DynamicTerm", "StaticTargets"]
 
 
 def _scatter(n, idx, vals):
     return jnp.zeros((n,) + vals.shape[1:], vals.dtype).at[idx].set(vals)
 
 
+class StaticTargets(eqx.Module):
+    """Targets of a fixed constraint set: d(t), d'(t) at its constrained dofs."""
+
+    constraints: tuple
+    cset: ConstraintSet
+
+    def __call__(self, t, ref=None):
+        return targets(self.constraints, self.cset, t, ref)
+
+
 class _Common(eqx.Module):
-    """What both vector fields share for one segment."""
+    """What both vector fields share for one segment.
+
+    ``cdofs`` are the (static) dofs that may be constrained during the segment and
+    ``cactive`` says which are (1.0) -- all of them for boundary constraints, the
+    active contacts for instruments. ``owner`` maps each to the constraint or
+    instrument its multiplier is reported under.
+    """
 
     asm: Assembly
     K: Float[Array, " nnz"]
     free: Float[Array, " ndof"]
-    cset: ConstraintSet
-    constraints: tuple
+    cdofs: np.ndarray
+    cactive: Float[Array, " nc"]
+    owner: Array
+    n_owner: int = eqx.field(static=True)
+    targets: eqx.Module
     f: Float[Array, " ndof"]
     E: Float[Array, " N"]
     r: Float[Array, " N"]
@@ -74,15 +93,15 @@ class _Common(eqx.Module):
         return self.asm.n_dof
 
     def target(self, t, ref):
-        return targets(self.constraints, self.cset, t, ref)
+        return self.targets(t, ref)
 
     def reactions_by_constraint(self, lam_c):
-        """Σ λ per (constraint, component): shape (n_constraints, dim)."""
+        """Σ λ per (owner, component): shape (n_owner, dim)."""
         d = self.asm.dim
-        comp = jnp.asarray(self.cset.cdofs) % d
-        seg = jnp.asarray(self.cset.owner) * d + comp
-        out = jax.ops.segment_sum(lam_c, seg, num_segments=len(self.constraints) * d)
-        return out.reshape(len(self.constraints), d)
+        comp = jnp.asarray(self.cdofs) % d
+        seg = jnp.asarray(self.owner) * d + comp
+        out = jax.ops.segment_sum(lam_c * self.cactive, seg, num_segments=self.n_owner * d)
+        return out.reshape(self.n_owner, d)
 
 
 class QuasiStaticTerm(_Common, AffineTerm):
@@ -103,8 +122,9 @@ class QuasiStaticTerm(_Common, AffineTerm):
         return self.H @ x_c[jnp.asarray(self.rep)]
 
     def _velocity(self, a, v_c):
-        c = jnp.asarray(self.cset.cdofs)
-        return -self.free * a + self._lift(a[c] + v_c) + _scatter(self.n_dof, c, v_c)
+        c = jnp.asarray(self.cdofs)
+        v_c = v_c * self.cactive
+        return -self.free * a + self._lift((a[c] + v_c) * self.cactive) + _scatter(self.n_dof, c, v_c)
 
     def _a(self, q):
         E, r, c3 = self.E, self.r, self.c3
@@ -116,7 +136,7 @@ class QuasiStaticTerm(_Common, AffineTerm):
 
     def velocity(self, t, y, ref=None):
         u, q = self._split(y)
-        c = jnp.asarray(self.cset.cdofs)
+        c = jnp.asarray(self.cdofs)
         d, dv = self.target(t, ref)
         v_c = dv - self.psi * (u[c] - d)
         return self._velocity(self._a(q), v_c)
@@ -132,7 +152,7 @@ class QuasiStaticTerm(_Common, AffineTerm):
     def resolve(self, theta, x, args):
         xu, xq = self._split(x)
         E, r, c3 = self.E, self.r, self.c3
-        c = jnp.asarray(self.cset.cdofs)
+        c = jnp.asarray(self.cdofs)
         w = 1.0 / (1.0 + theta * r)
         v_c = -self.psi * xu[c] / (1.0 + theta * self.psi)
         pos = c3 > 0
@@ -148,9 +168,9 @@ class QuasiStaticTerm(_Common, AffineTerm):
         """Elastic jump restoring free-dof equilibrium (springs respond instantly; with
         c3 > 0 the dashpot forbids a jump and the state is returned unchanged)."""
         u, q = self._split(y)
-        c = jnp.asarray(self.cset.cdofs)
+        c = jnp.asarray(self.cdofs)
         ysum = jnp.tensordot(self.E, q, axes=1)
-        delta = self.free * (self.g - ysum + self._lift(ysum[c])) / jnp.sum(self.E)
+        delta = self.free * (self.g - ysum + self._lift(ysum[c] * self.cactive)) / jnp.sum(self.E)
         delta = jnp.where(self.c3 > 0, 0.0, 1.0) * delta
         return {"u": (u + delta) / self.su, "q": (q + delta[None]) / self.su}
 
@@ -160,11 +180,11 @@ class QuasiStaticTerm(_Common, AffineTerm):
         u, q = self._split(y)
         v = self.velocity(t, y)
         z = jnp.tensordot(self.E, q, axes=1) + self.c3 * v
-        c = self.cset.cdofs
+        c = self.cdofs
         rows = np.isin(self.asm.rows, c)
         local = np.searchsorted(c, self.asm.rows[rows])
         Kz = jax.ops.segment_sum(self.K[np.flatnonzero(rows)] * z[self.asm.cols[rows]], local, num_segments=len(c))
-        lam_c = Kz - self.f[jnp.asarray(c)]
+        lam_c = (Kz - self.f[jnp.asarray(c)]) * self.cactive
         return _outputs(self, u, lam_c)
 
 
@@ -188,11 +208,11 @@ class DynamicTerm(_Common, AffineTerm):
 
     def acceleration(self, t, y, ref=None):
         u, v, q = self._split(y)
-        c = jnp.asarray(self.cset.cdofs)
+        c = jnp.asarray(self.cdofs)
         d, dv = self.target(t, ref)
         z = jnp.tensordot(self.E, q, axes=1) + self.c_v * v
         F = self.f - self.asm.matvec(self.K, z)
-        a_c = _scatter(self.n_dof, c, -2.0 * self.psi * (v[c] - dv) - self.psi**2 * (u[c] - d))
+        a_c = _scatter(self.n_dof, c, self.cactive * (-2.0 * self.psi * (v[c] - dv) - self.psi**2 * (u[c] - d)))
         if self.consistent:
             a = self.layout.solve(self.mass_factor, F - self._mass_mv(a_c), self.free) + a_c
         else:
@@ -221,10 +241,10 @@ class DynamicTerm(_Common, AffineTerm):
     def resolve(self, prepared, x, args):
         theta, A, fac = prepared
         xu, xv, xq = self._split(x)
-        c = jnp.asarray(self.cset.cdofs)
+        c = jnp.asarray(self.cdofs)
         w, s = self._shift(theta)
         psi = self.psi
-        wvc = (xv[c] - theta * psi**2 * xu[c]) / (1.0 + theta * psi) ** 2
+        wvc = self.cactive * (xv[c] - theta * psi**2 * xu[c]) / (1.0 + theta * psi) ** 2
         Wc = _scatter(self.n_dof, c, wvc)
         zb = jnp.tensordot(self.E * w, xq, axes=1)
         rhs = self._mass_mv(xv) - theta * self.asm.matvec(self.K, zb) - self.asm.matvec(A, Wc)
@@ -234,13 +254,13 @@ class DynamicTerm(_Common, AffineTerm):
     def outputs(self, t, y, args):
         u, _, _ = self._split(y)
         a, F = self.acceleration(t, y)
-        lam_c = (self._mass_mv(a) - F)[jnp.asarray(self.cset.cdofs)]
+        lam_c = (self._mass_mv(a) - F)[jnp.asarray(self.cdofs)] * self.cactive
         return _outputs(self, u, lam_c)
 
 
 def _outputs(term: _Common, u, lam_c):
     return {
         "u": u,
-        "lam": _scatter(term.n_dof, jnp.asarray(term.cset.cdofs), lam_c),
+        "lam": _scatter(term.n_dof, jnp.asarray(term.cdofs), lam_c),
         "reactions": term.reactions_by_constraint(lam_c),
     }

@@ -161,6 +161,8 @@ class Scenario(eqx.Module):
     su: float = eqx.field(static=True)
     sv: float = eqx.field(static=True)
     protocol_ref: Ref = eqx.field(static=True)
+    instruments: tuple = ()
+    contact: "ContactSetup | None" = None
 
     @classmethod
     def build(
@@ -181,6 +183,10 @@ class Scenario(eqx.Module):
         ts: Sequence[float] | int = 201,
         instrument: str | None = None,
         protocol: Protocol | None = None,
+        instruments: Sequence = (),
+        contact_nodes: np.ndarray | None = None,
+        penetration_tol: float | None = None,
+        max_events: int | None = None,
     ) -> Scenario:
         """Assemble and segment a scenario.
 
@@ -204,6 +210,11 @@ class Scenario(eqx.Module):
             instrument: name of the constraint whose force is ``Result.force``
                 (default: the first moving constraint).
             protocol: the protocol the constraints came from (kept for reference).
+            instruments: rigid instruments (:mod:`rheojax.contact`); contact with them is
+                event driven (see :mod:`rheojax.events`).
+            contact_nodes: nodes that may touch instruments (default: the boundary).
+            penetration_tol: contact activates at this penetration (m; default 1e-6 su).
+            max_events: bound on contact events (segments) per simulation.
         """
         if mode not in ("quasi-static", "dynamic"):
             raise ScenarioError(f"solver.mode must be quasi-static | dynamic, got {mode!r}")
@@ -219,20 +230,24 @@ class Scenario(eqx.Module):
         if int(max_steps) < 16:
             raise ScenarioError(f"max_steps must be >= 16, got {max_steps}")
         constraints = tuple(constraints)
+        instruments = tuple(instruments)
         names = [c.name for c in constraints]
-        if len(set(names)) != len(names):
-            raise ScenarioError(f"constraint names must be unique, got {names}")
-        moving = [c.name for c in constraints if c.moving]
+        inames = [i.name for i in instruments]
+        if len(set(names + inames)) != len(names) + len(inames):
+            raise ScenarioError(f"constraint and instrument names must be unique, got {names + inames}")
+        moving = [c.name for c in constraints if c.moving] + [i.name for i in instruments if i.moving]
         if instrument is None:
-            instrument = moving[0] if moving else None
-        elif instrument not in names:
-            raise ScenarioError(f"instrument {instrument!r} is not a constraint (have {names})")
+            instrument = moving[0] if moving else (inames[0] if inames else None)
+        elif instrument not in names + inames:
+            raise ScenarioError(f"instrument {instrument!r} is neither a constraint nor an instrument (have {names + inames})")
+        if mesh.dim != 2 and instruments:
+            raise ScenarioError("instruments are 2D for now")
 
         asm = assemble(mesh, body.thickness, body.density)
         layout = banded_layout(asm.rows, asm.cols, asm.n_dof, mesh.dim)
 
         T = float(end_time)
-        t_switch = _switch_time(switch, constraints, instrument, T)
+        t_switch = _switch_time(switch, constraints, instrument, T, inames)
         cuts = {0.0, T}
         for c in constraints:
             for t in (c.start, c.end):
@@ -252,7 +267,7 @@ class Scenario(eqx.Module):
                 raise ScenarioError("ts must be a 1D sequence of save times")
             if ts_arr.min() < 0 or ts_arr.max() > T:
                 raise ScenarioError(f"save times must lie in [0, end_time={T}]")
-        kinks_all = np.unique(np.concatenate([c.kinks() for c in constraints] + [np.zeros(0)]))
+        kinks_all = np.unique(np.concatenate([c.kinks() for c in constraints] + [i.kinks for i in instruments] + [np.zeros(0)]))
         ts_arr = np.unique(np.r_[ts_arr, cuts, kinks_all[(kinks_all > 0) & (kinks_all < T)]])
 
         segments, csets = [], {}
@@ -263,7 +278,8 @@ class Scenario(eqx.Module):
                 csets[active] = constraint_set(constraints, active, mesh.n_nodes, mesh.dim)
             cs = csets[active]
             kappa = -1.0 if (t_switch is not None and t_switch <= t0) else 1.0
-            kinks = tuple(float(x) for x in kinks_all if t0 < x < t1 and any(x in constraints[j].kinks() for j in active))
+            kinks = tuple(float(x) for x in kinks_all if t0 < x < t1 and (
+                any(x in constraints[j].kinks() for j in active) or any(x in i.kinks for i in instruments)))
             last = k == len(cuts) - 2
             next_active = None if last else tuple(
                 j for j, c in enumerate(constraints) if c.start <= 0.5 * (t1 + cuts[k + 2]) < c.end
@@ -278,7 +294,13 @@ class Scenario(eqx.Module):
             groups, n_groups = _lift_groups(cs, constraints, history)
             segments.append(Segment(t0, t1, kappa, kinks, cs, seg_ts, groups, n_groups))
         if mode == "quasi-static":
-            _check_quasi_static_support(mesh, csets.values(), constraints)
+            _check_quasi_static_support(mesh, csets.values(), constraints, bool(instruments))
+        contact = None
+        if instruments:
+            from .events import contact_setup
+
+            contact = contact_setup(mesh, constraints, instruments, segments, contact_nodes,
+                                    penetration_tol, max_events, switch, instrument)
 
         su, sv = _scales(mesh, constraints, float(psi))
         return cls(
@@ -302,6 +324,8 @@ class Scenario(eqx.Module):
             su=su,
             sv=sv,
             protocol_ref=Ref(protocol),
+            instruments=instruments,
+            contact=contact,
         )
 
     @property
@@ -314,7 +338,8 @@ class Scenario(eqx.Module):
 
     @property
     def switch_time(self) -> float | None:
-        return _switch_time(self.switch, self.constraints, self.instrument, self.end_time)
+        return _switch_time(self.switch, self.constraints, self.instrument, self.end_time,
+                            [i.name for i in self.instruments])
 
     def constraint(self, name: str) -> Constraint:
         for c in self.constraints:
@@ -328,6 +353,7 @@ class Scenario(eqx.Module):
             body=self.body, switch=self.switch, mode=self.mode, mass=self.mass,
             damping=self.damping, rtol=self.rtol, atol=self.atol, psi=self.psi,
             max_steps=self.max_steps, ts=self.ts, instrument=self.instrument, protocol=self.protocol,
+            instruments=self.instruments,
         )
         mesh = kw.pop("mesh", self.mesh)
         constraints = kw.pop("constraints", self.constraints)
@@ -338,9 +364,12 @@ class Scenario(eqx.Module):
         return Scenario.build(mesh, constraints, end_time, **args)
 
 
-def _switch_time(switch: Switch, constraints, instrument, T) -> float | None:
+def _switch_time(switch: Switch, constraints, instrument, T, instrument_names=()) -> float | None:
+    """Static switch time (None: never, or decided by a contact-loss event)."""
     if switch.criterion == "none":
         return None
+    if switch.criterion == "contact-loss" and (switch.instrument or instrument) in instrument_names:
+        return None  # an event during the run
     if switch.criterion == "time":
         if switch.time is not None:
             return float(switch.time)
@@ -372,16 +401,18 @@ def _scales(mesh: Mesh, constraints, psi: float) -> tuple[float, float]:
     return su, psi * su
 
 
-def _check_quasi_static_support(mesh: Mesh, csets, constraints) -> None:
+def _check_quasi_static_support(mesh: Mesh, csets, constraints, with_contact: bool = False) -> None:
     """The free-free stiffness block must be nonsingular: in every segment the
-    constraints must remove the rigid-body modes of the body."""
+    constraints must remove the rigid-body modes of the body (contacts come and go, so
+    they do not count)."""
     for cs in csets:
         if not _removes_rigid_modes(mesh, cs):
             names = [constraints[j].name for j in cs.active] or ["(none)"]
+            extra = " (contact with instruments does not count: it comes and goes)" if with_contact else ""
             raise ScenarioError(
                 "quasi-static mode needs the constraints to hold the body in place at all "
                 f"times, but with only {names} active it can move rigidly (no static "
-                "equilibrium). Add a fixed support, or use mode = 'dynamic'"
+                f"equilibrium){extra}. Add a fixed support, or use mode = 'dynamic'"
             )
 
 

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .dynamics import DynamicTerm, QuasiStaticTerm
+from .dynamics import DynamicTerm, QuasiStaticTerm, StaticTargets
 from .material import Material
 from .scenario import Ref, Scenario
 from .solvers import LinearESDIRK, QuantisedStepSize
@@ -54,6 +54,10 @@ class Result(eqx.Module):
         force: force on the instrument (N), compression positive, (T,).
         num_steps, num_rejected: solver step counts over all segments.
         kappa: κ at each save time.
+        instrument_forces: compressive contact force of each instrument (N), (T, n_inst).
+        switch_time: when κ switched (NaN: never); contact_lost: when each instrument
+            last lost contact (NaN: never); n_events: contact events.
+        names: constraint names, then instrument names (the columns of ``reactions``).
     """
 
     ts: Float[Array, " T"]
@@ -67,6 +71,11 @@ class Result(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)
     mesh_ref: Ref = eqx.field(static=True)
     mode: str = eqx.field(static=True)
+    instrument_forces: Array | None = None
+    switch_time: Array | None = None
+    contact_lost: Array | None = None
+    n_events: Array | None = None
+    instruments_ref: Ref | None = eqx.field(static=True, default=None)
 
     @property
     def mesh(self):
@@ -118,12 +127,27 @@ def _lifting(scenario: Scenario, K, f, seg):
     return -X[:, :-1], X[:, -1]
 
 
+def _lifting_columns(scenario: Scenario, K, f, free, cactive):
+    """Lifting with one column per superset dof (zero where inactive), for segments
+    whose constraint set is only known at run time (contact)."""
+    st = scenario.contact
+    n = scenario.asm.n_dof
+    lay = scenario.layout
+    fac = lay.factor(K, free)
+    P = jnp.zeros((n, len(st.S))).at[jnp.asarray(st.S), jnp.arange(len(st.S))].set(cactive)
+    rhs = jnp.concatenate([scenario.asm.matvec(K, P), f[:, None]], axis=1)
+    X = lay.solve(fac, rhs, free)
+    return -X[:, :-1], X[:, -1]
+
+
 def _term(material, scenario, seg, K, f, cache):
     kappa = seg.kappa
     r = material.rates(kappa)
+    cs = seg.cset
     common = dict(
-        asm=scenario.asm, K=K, free=jnp.asarray(seg.cset.free), cset=seg.cset,
-        constraints=scenario.constraints, f=f, E=material.E, r=r, c3=material.c3,
+        asm=scenario.asm, K=K, free=jnp.asarray(cs.free), cdofs=cs.cdofs, cactive=jnp.ones(cs.n_c),
+        owner=jnp.asarray(cs.owner), n_owner=len(scenario.constraints),
+        targets=StaticTargets(scenario.constraints, cs), f=f, E=material.E, r=r, c3=material.c3,
         psi=scenario.psi, su=scenario.su,
     )
     key = seg.cset.key
@@ -198,6 +222,8 @@ def _simulate(material: Material, scenario_ref: Ref, adjoint, progress: bool, th
     f = _body_force(scenario)
     cache: dict = {}
     y = _zeros(scenario, material)
+    if scenario.instruments:
+        return _result_events(material, scenario, K, f, y, adjoint, throw)
     outs, kappas, steps, rejected = [], [], [], []
     solver = LinearESDIRK()
     meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
@@ -252,4 +278,30 @@ def _simulate(material: Material, scenario_ref: Ref, adjoint, progress: bool, th
         names=names,
         mesh_ref=scenario.mesh_ref,
         mode=scenario.mode,
+    )
+
+
+def _result_events(material, scenario, K, f, y0, adjoint, throw) -> Result:
+    from .events import simulate_events
+
+    fin = simulate_events(material, scenario, K, f, y0, adjoint, throw)
+    acc = fin["acc"]
+    n, d = scenario.mesh.n_nodes, scenario.mesh.dim
+    names = tuple(c.name for c in scenario.constraints) + tuple(i.name for i in scenario.instruments)
+    inames = [i.name for i in scenario.instruments]
+    if scenario.instrument in inames:
+        force = acc["inst_force"][:, inames.index(scenario.instrument)]
+    elif scenario.instrument is not None:
+        con = scenario.constraint(scenario.instrument)
+        force = acc["reactions"][:, names.index(scenario.instrument)] @ jnp.asarray(con.push[:d])
+    else:
+        force = jnp.zeros(len(acc["ts"]))
+    ts = acc["ts"]
+    kappa = jnp.where(jnp.isnan(fin["t_switch"]) | (ts < fin["t_switch"]), 1.0, -1.0)
+    return Result(
+        ts=ts, u=acc["u"].reshape(-1, n, d), lam=acc["lam"].reshape(-1, n, d), reactions=acc["reactions"],
+        force=force, kappa=kappa, num_steps=fin["steps"], num_rejected=fin["rejected"], names=names,
+        mesh_ref=scenario.mesh_ref, mode=scenario.mode, instrument_forces=acc["inst_force"],
+        switch_time=fin["t_switch"], contact_lost=fin["t_lost"], n_events=fin["n_events"],
+        instruments_ref=Ref(scenario.instruments),
     )

@@ -1,0 +1,153 @@
+r"""Rigid instruments and contact with them.
+
+An :class:`Instrument` is a rigid convex polygon (or a half-plane) that translates
+along a piecewise-linear trajectory (or stays fixed). Contact between the body's
+boundary nodes and an instrument is a *constraint*, imposed with Lagrange multipliers
+and the CSM exactly like the boundary constraints: while a node is in contact, its
+displacement along the face normal follows the face,
+
+.. math:: n·u = n·(p(t) - X)  \qquad (+\ t·u \text{ follows the instrument tangentially when sticking}),
+
+and the multiplier is the contact force. A contact *activates* when a node reaches a
+face (gap g < -ε_g, the stated penetration tolerance) and *releases* when its
+multiplier would pull (compressive normal force < -ε_λ). Between such events the
+active set is fixed and the dynamics stay affine; the events are located by diffrax's
+event root finder (see :mod:`rheojax.simulate`).
+
+Faces must be axis-aligned (normals ±x or ±y): the constrained dof is then a node's
+x or y component, which is what the constraint machinery imposes. Slanted faces are
+not supported yet (they need rotated nodal frames).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .protocol import Trajectory
+
+__all__ = ["Instrument", "square", "rectangle_instrument", "halfplane"]
+
+
+class Instrument(eqx.Module):
+    """A rigid convex polygon (``vertices``, counter-clockwise, reference position) or
+    a half-plane (``normal`` pointing out of the instrument, ``point`` on its surface),
+    translated by ``trajectory`` (values (K, 2), metres; None: fixed).
+
+    Attributes:
+        name: label (forces are reported under it).
+        friction: ``"frictionless"`` or ``"stick"``.
+        faces_n: outward unit normals of the faces, (F, 2).
+        faces_c: face offsets: a point x is on the outer side of face f if
+            n_f · x > c_f, (F,).
+    """
+
+    name: str = eqx.field(static=True)
+    friction: str = eqx.field(static=True)
+    faces_n: np.ndarray
+    faces_c: np.ndarray
+    vertices: np.ndarray | None
+    trajectory: Trajectory | None
+
+    def __check_init__(self):
+        if self.friction not in ("frictionless", "stick"):
+            raise ValueError(f"instrument {self.name!r}: friction must be frictionless | stick, got {self.friction!r}")
+        n = np.asarray(self.faces_n)
+        if not np.all(np.isclose(np.abs(n).max(axis=1), 1.0) & np.isclose(np.abs(n).min(axis=1), 0.0)):
+            raise NotImplementedError(
+                f"instrument {self.name!r}: faces must be axis-aligned (normals ±x or ±y); "
+                "slanted faces need rotated nodal frames, which are not implemented"
+            )
+        if self.trajectory is not None and np.asarray(self.trajectory.values).reshape(len(self.trajectory.times), -1).shape[1] != 2:
+            raise ValueError(f"instrument {self.name!r}: the trajectory needs (K, 2) values (x, y displacement)")
+
+    @property
+    def kinks(self) -> np.ndarray:
+        return np.zeros(0) if self.trajectory is None else self.trajectory.kinks
+
+    @property
+    def axis(self) -> np.ndarray:
+        """Constrained component (0 = x, 1 = y) of each face."""
+        return np.argmax(np.abs(np.asarray(self.faces_n)), axis=1)
+
+    @property
+    def axis_j(self):
+        """Constrained component of each face (traceable)."""
+        return jnp.argmax(jnp.abs(jnp.asarray(self.faces_n)), axis=1)
+
+    @property
+    def moving(self) -> bool:
+        return self.trajectory is not None and bool(np.any(self.trajectory.values != 0))
+
+    def offset(self, t, ref=None):
+        """Translation (2,) and velocity (2,) at time t."""
+        if self.trajectory is None:
+            z = jnp.zeros(2)
+            return z, z
+        return jnp.ravel(self.trajectory.position(t, ref)), jnp.ravel(self.trajectory.velocity(t, ref))
+
+    def offset_np(self, t) -> np.ndarray:
+        if self.trajectory is None:
+            return np.zeros(np.shape(t) + (2,))
+        return self.trajectory.position_np(t).reshape(np.shape(t) + (2,))
+
+    def face_distances(self, x, t, ref=None):
+        """Signed distance of points x (..., 2) to every face's line, (..., F)."""
+        off, _ = self.offset(t, ref)
+        n = jnp.asarray(self.faces_n)
+        c = jnp.asarray(self.faces_c) + n @ off
+        return jnp.einsum("...d,fd->...f", x, n) - c
+
+    def gap(self, x, t, ref=None):
+        """Signed distance from the instrument (positive outside; for a convex
+        polygon: the largest face distance) and the index of that face."""
+        d = self.face_distances(x, t, ref)
+        return jnp.max(d, axis=-1), jnp.argmax(d, axis=-1)
+
+    def outline(self, t: float) -> np.ndarray | None:
+        """Polygon vertices at time t (for plots), None for a half-plane."""
+        if self.vertices is None:
+            return None
+        return np.asarray(self.vertices) + self.offset_np(np.asarray(float(t)))
+
+
+def _polygon(name, vertices, trajectory, friction) -> Instrument:
+    v = np.asarray(vertices, dtype=float)
+    area = 0.5 * np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1])
+    if area < 0:
+        v = v[::-1]
+    e = np.roll(v, -1, axis=0) - v
+    n = np.c_[e[:, 1], -e[:, 0]]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    c = np.einsum("fd,fd->f", n, v)
+    # convexity: every vertex inside every face's half-plane
+    if np.any(v @ n.T - c[None] > 1e-12 * np.abs(v).max()):
+        raise ValueError(f"instrument {name!r}: the polygon must be convex")
+    return Instrument(name, friction, n, c, v, trajectory)
+
+
+def rectangle_instrument(name: str, center: Sequence[float], width: float, height: float, *,
+                         trajectory: Trajectory | None = None, friction: str = "frictionless") -> Instrument:
+    """An axis-aligned rectangle centred at ``center``."""
+    if not (width > 0 and height > 0):
+        raise ValueError(f"instrument {name!r}: width and height must be > 0")
+    cx, cy = center
+    w, h = width / 2, height / 2
+    return _polygon(name, [(cx - w, cy - h), (cx + w, cy - h), (cx + w, cy + h), (cx - w, cy + h)], trajectory, friction)
+
+
+def square(name: str, center: Sequence[float], side: float, **kw) -> Instrument:
+    """An axis-aligned square of the given side centred at ``center``."""
+    return rectangle_instrument(name, center, side, side, **kw)
+
+
+def halfplane(name: str, point: Sequence[float], normal: Sequence[float], *, trajectory: Trajectory | None = None,
+              friction: str = "frictionless") -> Instrument:
+    """The half-plane behind ``point`` with outward ``normal`` (e.g. a floor:
+    point (0, 0), normal (0, 1))."""
+    n = np.asarray(normal, dtype=float)
+    n = n / np.linalg.norm(n)
+    return Instrument(name, friction, n[None], np.array([float(n @ np.asarray(point, float))]), None, trajectory)
