@@ -100,14 +100,13 @@ def geometry_factor(scenario: Scenario, poisson, *, residual: bool = True) -> Ge
     pc[plate_dofs] = 1.0
     pc = jnp.asarray(pc)
     free = jnp.asarray(cs.free)
-    fac = lay.factor(K, free)
-    p = pc - lay.solve(fac, asm.matvec(K, pc), free)
+    p = pc - lay.solve_values(K, asm.matvec(K, pc), free)
     Mp = asm.matvec(K, p)
     G = jnp.sum(Mp[jnp.asarray(plate_dofs)])
     after = [s for s in scenario.segments if j not in s.cset.active and s.t0 >= seg.t1]
     if residual and after:
         free2 = jnp.asarray(after[0].cset.free)
-        w = lay.solve(lay.factor(K, free2), Mp, free2)
+        w = lay.solve_values(K, Mp, free2)
     else:
         w = jnp.zeros(asm.n_dof)
     sign = float(con.push[axis]) if con.push is not None else -1.0

@@ -56,9 +56,24 @@ def cmd_simulate(args) -> int:
         "peak_force_N": float(np.max(res.force)),
         "material": mat.to_dict(),
     }
+    if res.instrument_forces is not None:
+        summary["events"] = int(res.n_events)
+        summary["switch_time_s"] = None if np.isnan(float(res.switch_time)) else float(res.switch_time)
+        summary["contact_lost_s"] = {
+            i.name: (None if np.isnan(float(t)) else float(t)) for i, t in zip(sc.instruments, np.asarray(res.contact_lost))
+        }
+        x = sc.mesh.nodes + np.asarray(res.u)[-1]
+        top = int(np.argmax(sc.mesh.nodes[:, 1]))
+        summary["final_top_height_m"] = float(x[top, 1])
+        summary["final_top_displacement_m"] = float(np.asarray(res.u)[-1, top, 1])
+        _instrument_csv(out / "instrument_forces.csv", res, sc)
     if not args.no_plots:
         res.plot(out / "simulation.png", times=sf.snapshots, title=Path(args.scenario).stem)
         _snapshots(res, sf.snapshots, out / "snapshots.png")
+        if sf.animation:
+            from .plot import animate
+
+            animate(res, out / sf.animation)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if not args.quiet:
         print(json.dumps(summary, indent=2))
@@ -66,10 +81,18 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _instrument_csv(path, res, sc):
+    import numpy as np
+
+    names = [i.name for i in sc.instruments]
+    data = np.c_[np.asarray(res.ts), np.asarray(res.instrument_forces)]
+    np.savetxt(path, data, delimiter=",", header="t," + ",".join(names), comments="")
+
+
 def _snapshots(res, times, path):
     import numpy as np
 
-    from .plot import _figure, _nearest, draw_mesh
+    from .plot import _figure, _limits, _nearest, draw_instruments, draw_mesh
 
     mesh = res.mesh
     if mesh.dim != 2:
@@ -78,10 +101,14 @@ def _snapshots(res, times, path):
     u = np.asarray(res.u)
     n = len(times)
     fig = _figure(figsize=(3.2 * n, 3))
+    lim = _limits(res)
     for k, t in enumerate(times):
         ax = fig.add_subplot(1, n, k + 1)
         i = _nearest(ts, t)
         draw_mesh(ax, mesh.nodes, mesh.elements, u[i])
+        ax.set_xlim(*lim[0])
+        ax.set_ylim(*lim[1])
+        draw_instruments(ax, res, ts[i], lim)
         ax.set_title(f"t = {ts[i]:.3g} s")
         ax.set_xticks([])
         ax.set_yticks([])

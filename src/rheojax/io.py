@@ -37,7 +37,7 @@ import numpy as np
 
 from . import mesh as meshlib
 from .material import Material, MaterialError
-from .protocol import Protocol, piecewise_linear, push_hold_release
+from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
 from .scenario import Body, Scenario, ScenarioError, Switch, flat_compression
 
 __all__ = [
@@ -62,6 +62,7 @@ class ScenarioFile:
     snapshots: list[float] = field(default_factory=list)
     path: Path | None = None
     raw: dict = field(default_factory=dict)
+    animation: str | None = None
 
 
 class _Section:
@@ -128,7 +129,7 @@ class _Section:
             raise self._err(extra[0], f"unknown key (allowed here: {', '.join(sorted(self.used))})")
 
 
-_SECTIONS = ("mesh", "material", "body", "protocol", "switch", "solver", "output", "data")
+_SECTIONS = ("mesh", "material", "body", "protocol", "switch", "solver", "output", "data", "fixed", "instrument")
 
 
 def _mesh(sec: _Section, base: Path | None) -> meshlib.Mesh:
@@ -173,8 +174,11 @@ def _material(sec: _Section) -> Material:
 
 
 def _protocol(sec: _Section) -> Protocol:
-    kind = sec.get("kind", str, "push-hold-release", choices=("push-hold-release", "piecewise-linear"))
+    kind = sec.get("kind", str, "push-hold-release", choices=("push-hold-release", "piecewise-linear", "instruments"))
     try:
+        if kind == "instruments":
+            T = sec.get("end_time", float, positive=True)
+            return Protocol(Trajectory([0.0], [0.0]), float("inf"), T)
         if kind == "push-hold-release":
             return push_hold_release(
                 sec.get("speed", float, positive=True), sec.get("push_time", float, positive=True),
@@ -201,7 +205,7 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
         raise ScenarioError(f"{where}missing section [mesh]")
     if "protocol" not in doc:
         raise ScenarioError(f"{where}missing section [protocol]")
-    secs = {k: _Section(k, doc.get(k, {}), where) for k in _SECTIONS if k != "data"}
+    secs = {k: _Section(k, doc.get(k, {}), where) for k in _SECTIONS if k not in ("data", "fixed", "instrument")}
     mesh = _mesh(secs["mesh"], base)
     material = _material(secs["material"]) if "material" in doc else None
     b = secs["body"]
@@ -216,16 +220,26 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
         raise
     pr = secs["protocol"]
     protocol = _protocol(pr)
-    plate = pr.get("plate", str, "stick", choices=("stick", "slip"))
-    top = pr.get("top", str, "top")
-    bottom = pr.get("bottom", str, "bottom")
-    for key, name in (("top", top), ("bottom", bottom)):
-        if name not in mesh.node_sets:
-            raise pr._err(key, f"no node set {name!r} on this mesh (have {sorted(mesh.node_sets)})")
+    with_instruments = pr.t.get("kind") == "instruments"
+    if with_instruments:
+        fixed_list = _fixed(doc.get("fixed", []), mesh, where)
+        instruments = _instruments(doc.get("instrument", []), where)
+        if not instruments:
+            raise ScenarioError(f"{where}protocol.kind = 'instruments' needs at least one [[instrument]]")
+    else:
+        for k in ("fixed", "instrument"):
+            if k in doc:
+                raise ScenarioError(f"{where}[[{k}]] needs protocol.kind = 'instruments'")
+        plate = pr.get("plate", str, "stick", choices=("stick", "slip"))
+        top = pr.get("top", str, "top")
+        bottom = pr.get("bottom", str, "bottom")
+        for key, name in (("top", top), ("bottom", bottom)):
+            if name not in mesh.node_sets:
+                raise pr._err(key, f"no node set {name!r} on this mesh (have {sorted(mesh.node_sets)})")
     sw = secs["switch"]
     crit = sw.get("criterion", str, "time" if np.isfinite(protocol.release_time) else "none",
                   choices=("time", "contact-loss", "none"))
-    switch = Switch(crit, sw.get("time", float, None))
+    switch = Switch(crit, sw.get("time", float, None), sw.get("instrument", str, None))
     so = secs["solver"]
     opts = dict(
         mode=so.get("mode", str, "quasi-static", choices=("quasi-static", "dynamic")),
@@ -240,15 +254,85 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
     times = out.floats("times", None)
     n_save = out.get("n_save", int, 201, positive=True)
     snaps = out.floats("snapshots", None)
+    animation = out.get("animation", str, None)
     for s in secs.values():
         s.finish()
+    ts = times if times is not None else n_save
     try:
-        sc = flat_compression(mesh, protocol, plate=plate, top=top, bottom=bottom, switch=switch, body=body,
-                              ts=times if times is not None else n_save, **opts)
-    except ScenarioError as e:
+        if with_instruments:
+            sc = Scenario.build(mesh, fixed_list, protocol.end_time, body=body, switch=switch, ts=ts,
+                                instruments=instruments, protocol=protocol, **opts)
+        else:
+            sc = flat_compression(mesh, protocol, plate=plate, top=top, bottom=bottom, switch=switch, body=body,
+                                  ts=ts, **opts)
+    except (ScenarioError, ValueError, NotImplementedError) as e:
         raise ScenarioError(f"{where}{e}") from None
     snapshots = list(map(float, snaps)) if snaps is not None else _default_snapshots(protocol)
-    return ScenarioFile(sc, material, snapshots, None, doc)
+    return ScenarioFile(sc, material, snapshots, None, doc, animation)
+
+
+def _fixed(items, mesh, where):
+    from .constraints import fixed
+
+    if isinstance(items, dict):
+        items = [items]
+    out = []
+    for k, item in enumerate(items):
+        sec = _Section(f"fixed[{k}]", item, where)
+        name = sec.get("node_set", str)
+        if name not in mesh.node_sets:
+            raise sec._err("node_set", f"no node set {name!r} on this mesh (have {sorted(mesh.node_sets)})")
+        comps = sec.get("components", list, ["x", "y", "z"][: mesh.dim])
+        axes = {"x": 0, "y": 1, "z": 2}
+        if any(c not in axes or axes[c] >= mesh.dim for c in comps):
+            raise sec._err("components", f"must be a list of {['x', 'y', 'z'][: mesh.dim]}, got {comps}")
+        label = sec.get("name", str, name)
+        sec.finish()
+        out.append(fixed(label, mesh.node_set(name), [axes[c] for c in comps]))
+    return out
+
+
+def _instruments(items, where):
+    from .contact import halfplane, rectangle_instrument, square
+
+    if isinstance(items, dict):
+        items = [items]
+    out = []
+    for k, item in enumerate(items):
+        sec = _Section(f"instrument[{k}]", item, where)
+        name = sec.get("name", str, f"instrument{k}")
+        shape = sec.get("shape", str, choices=("square", "rectangle", "halfplane"))
+        friction = sec.get("friction", str, "frictionless", choices=("frictionless", "stick"))
+        times = sec.floats("times", None)
+        traj = None
+        if times is not None:
+            x = sec.floats("x", np.zeros(len(times)))
+            y = sec.floats("y", np.zeros(len(times)))
+            if x.shape != times.shape or y.shape != times.shape:
+                raise sec._err("y", f"x and y need one value per time ({len(times)})")
+            try:
+                traj = Trajectory(times, np.c_[x, y])
+            except ValueError as e:
+                raise sec._err("times", str(e)) from None
+        try:
+            if shape == "halfplane":
+                inst = halfplane(name, sec.floats("point"), sec.floats("normal"), trajectory=traj, friction=friction)
+            else:
+                center = sec.floats("center")
+                if center.shape != (2,):
+                    raise sec._err("center", "must be [x, y]")
+                if shape == "square":
+                    inst = square(name, center, sec.get("side", float, positive=True), trajectory=traj, friction=friction)
+                else:
+                    inst = rectangle_instrument(name, center, sec.get("width", float, positive=True),
+                                                sec.get("height", float, positive=True), trajectory=traj, friction=friction)
+        except (ValueError, NotImplementedError) as e:
+            if isinstance(e, ScenarioError):
+                raise
+            raise ScenarioError(f"{where}instrument[{k}]: {e}") from None
+        sec.finish()
+        out.append(inst)
+    return out
 
 
 def _default_snapshots(p: Protocol) -> list[float]:

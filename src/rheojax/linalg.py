@@ -93,6 +93,35 @@ def factor_block_tridiagonal(D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b
     return BandedCholesky(G, Hf, Hb)
 
 
+def band_matvec(D, L, x):
+    """y = A x for the block-tridiagonal A (blocks D, L) in block layout."""
+    y = jnp.einsum("kij,kj...->ki...", D, x)
+    if D.shape[0] > 1:
+        y = y.at[1:].add(jnp.einsum("kij,kj...->ki...", L, x[:-1]))
+        y = y.at[:-1].add(jnp.einsum("kji,kj...->ki...", L, x[1:]))
+    return y
+
+
+@jax.custom_jvp
+def band_solve(D, L, rhs):
+    """A^{-1} rhs for the SPD block-tridiagonal A (blocks D, L), block layout.
+
+    Differentiated implicitly -- dx = A^{-1}(d rhs - dA x) -- so that neither forward
+    nor reverse mode differentiates through the factorisation's scan: reverse mode
+    costs one more solve and outer products on the band.
+    """
+    return factor_block_tridiagonal(D, L).solve(rhs)
+
+
+@band_solve.defjvp
+def _band_solve_jvp(primals, tangents):
+    D, L, rhs = primals
+    dD, dL, drhs = tangents
+    fac = factor_block_tridiagonal(D, L)
+    x = fac.solve(rhs)
+    return x, fac.solve(drhs - band_matvec(dD, dL, x))
+
+
 class BandedLayout(eqx.Module):
     """Renumbering and block structure of a symmetric sparse pattern.
 
@@ -135,11 +164,21 @@ class BandedLayout(eqx.Module):
     def factor(self, values: Float[Array, " nnz"], free: Float[Array, " ndof"]) -> BandedCholesky:
         """Factor the free-free block of the matrix (constrained and padded dofs become
         identity rows). ``free`` is 1.0 on free dofs and 0.0 on constrained ones."""
+        return factor_block_tridiagonal(*self.masked_band(values, free))
+
+    def masked_band(self, values, free):
         D, L = self.band(values)
         fb = self.to_blocks(jnp.asarray(free, D.dtype))
         D = D * fb[:, :, None] * fb[:, None, :] + jax.vmap(jnp.diag)(1.0 - fb)
         L = L * fb[1:, :, None] * fb[:-1, None, :]
-        return factor_block_tridiagonal(D, L)
+        return D, L
+
+    def solve_values(self, values, rhs, free):
+        """x_f = A_ff^{-1} rhs_f for A given by ``values``: factorise and solve in one
+        call, differentiated implicitly (:func:`band_solve`)."""
+        D, L = self.masked_band(values, free)
+        f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
+        return self.from_blocks(band_solve(D, L, self.to_blocks(rhs * f))) * f
 
     def solve(self, fac: BandedCholesky, rhs: Float[Array, "ndof ..."], free: Float[Array, " ndof"]) -> Float[Array, "ndof ..."]:
         """x_f = A_ff^{-1} rhs_f, x_c = 0 (rhs in dof layout, trailing dims allowed)."""

@@ -38,6 +38,34 @@ def draw_mesh(ax, nodes, elements, u=None, *, color="C0", ref=True, lw=0.5, scal
     ax.set_aspect("equal")
 
 
+def draw_instruments(ax, result, t: float, lim=None):
+    """Outlines of the result's instruments at time t (half-planes as a line)."""
+    ref = getattr(result, "instruments_ref", None)
+    if ref is None:
+        return
+    from matplotlib.patches import Polygon
+
+    for k, ins in enumerate(ref.obj):
+        poly = ins.outline(t)
+        if poly is not None:
+            ax.add_patch(Polygon(poly, closed=True, fc=f"C{k + 1}", ec="k", alpha=0.35, lw=0.8))
+        else:
+            n, c = np.asarray(ins.faces_n[0]), float(ins.faces_c[0]) + float(np.asarray(ins.faces_n[0]) @ ins.offset_np(np.asarray(t)))
+            xs = np.asarray(ax.get_xlim() if lim is None else lim[0])
+            if abs(n[1]) > 0.5:
+                ax.plot(xs, (c - n[0] * xs) / n[1], color=f"C{k + 1}", lw=2)
+            else:
+                ys = np.asarray(ax.get_ylim() if lim is None else lim[1])
+                ax.plot((c - n[1] * ys) / n[0], ys, color=f"C{k + 1}", lw=2)
+
+
+def _limits(result, pad=0.15):
+    x = np.asarray(result.mesh.nodes)[None] + np.asarray(result.u)
+    lo, hi = x.min(axis=(0, 1)), x.max(axis=(0, 1))
+    span = hi - lo
+    return (lo[0] - pad * span[0], hi[0] + pad * span[0]), (lo[1] - pad * span[1], hi[1] + pad * span[1])
+
+
 def plot_result(result, path=None, *, times: Sequence[float] | None = None, title: str | None = None):
     """Force curve (left) and deformed-mesh snapshots at ``times`` (default: start, end
     of push, before release, end)."""
@@ -52,7 +80,13 @@ def plot_result(result, path=None, *, times: Sequence[float] | None = None, titl
     fig = _figure(figsize=(5 + 3.2 * min(n, 4), 3.6))
     gs = fig.add_gridspec(1, 1 + min(n, 4), width_ratios=[1.6] + [1] * min(n, 4))
     ax = fig.add_subplot(gs[0, 0])
-    ax.plot(ts, force, color="C3", lw=1.5)
+    iref = getattr(result, "instruments_ref", None)
+    if iref is not None and result.instrument_forces is not None:
+        for k, ins in enumerate(iref.obj):
+            ax.plot(ts, np.asarray(result.instrument_forces)[:, k], lw=1.5, color=f"C{k + 1}", label=ins.name)
+        ax.legend()
+    else:
+        ax.plot(ts, force, color="C3", lw=1.5)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("instrument force (N, compression > 0)")
     ax.grid(alpha=0.3)
@@ -60,14 +94,48 @@ def plot_result(result, path=None, *, times: Sequence[float] | None = None, titl
         ax.axvline(t, color="0.6", lw=0.6, ls=":")
     ax.set_title(title or f"{result.mode} simulation")
     if mesh.dim == 2:
+        lim = _limits(result)
         for k, t in enumerate(times[:4]):
             a = fig.add_subplot(gs[0, 1 + k])
             i = _nearest(ts, t)
             draw_mesh(a, mesh.nodes, mesh.elements, u[i])
+            a.set_xlim(*lim[0])
+            a.set_ylim(*lim[1])
+            draw_instruments(a, result, ts[i], lim)
             a.set_title(f"t = {ts[i]:.3g} s")
             a.set_xticks([])
             a.set_yticks([])
     return _save(fig, path)
+
+
+def animate(result, path, *, fps: int = 20, max_frames: int = 160):
+    """GIF (or MP4, by extension) of the deformed mesh with the instruments."""
+    from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
+
+    ts = np.asarray(result.ts)
+    u = np.asarray(result.u)
+    mesh = result.mesh
+    idx = np.unique(np.linspace(0, len(ts) - 1, min(max_frames, len(ts))).astype(int))
+    fig = _figure(figsize=(5, 4))
+    ax = fig.add_subplot(1, 1, 1)
+    lim = _limits(result)
+
+    def frame(k):
+        ax.clear()
+        i = idx[k]
+        draw_mesh(ax, mesh.nodes, mesh.elements, u[i], ref=False)
+        ax.set_xlim(*lim[0])
+        ax.set_ylim(*lim[1])
+        draw_instruments(ax, result, ts[i], lim)
+        ax.set_title(f"t = {ts[i]:.2f} s")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        return []
+
+    anim = FuncAnimation(fig, frame, frames=len(idx), blit=False)
+    writer = FFMpegWriter(fps=fps) if str(path).endswith(".mp4") else PillowWriter(fps=fps)
+    anim.save(str(path), writer=writer, dpi=80)
+    return path
 
 
 def plot_force(curves: dict, path=None, *, title=None, ylabel="force (N)"):

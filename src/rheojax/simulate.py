@@ -119,11 +119,10 @@ def _lifting(scenario: Scenario, K, f, seg):
         return jnp.zeros((n, 0)), jnp.zeros(n)
     lay = scenario.layout
     free = jnp.asarray(cset.free)
-    fac = lay.factor(K, free)
     member = seg.groups >= 0
     P = jnp.zeros((n, seg.n_groups)).at[jnp.asarray(cset.cdofs[member]), jnp.asarray(seg.groups[member])].set(1.0)
     rhs = jnp.concatenate([scenario.asm.matvec(K, P), f[:, None]], axis=1)
-    X = lay.solve(fac, rhs, free)
+    X = lay.solve_values(K, rhs, free)
     return -X[:, :-1], X[:, -1]
 
 
@@ -133,10 +132,9 @@ def _lifting_columns(scenario: Scenario, K, f, free, cactive):
     st = scenario.contact
     n = scenario.asm.n_dof
     lay = scenario.layout
-    fac = lay.factor(K, free)
     P = jnp.zeros((n, len(st.S))).at[jnp.asarray(st.S), jnp.arange(len(st.S))].set(cactive)
     rhs = jnp.concatenate([scenario.asm.matvec(K, P), f[:, None]], axis=1)
-    X = lay.solve(fac, rhs, free)
+    X = lay.solve_values(K, rhs, free)
     return -X[:, :-1], X[:, -1]
 
 
