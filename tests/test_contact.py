@@ -1,0 +1,137 @@
+"""Contact with rigid instruments: equivalence with prescribed plates, no penetration
+and no pulling, event location, gravity on a contact floor, switching direction,
+gradients through contact-switched simulations."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import rel_err
+
+import rheojax as rj
+from rheojax import analytic as an
+from rheojax.contact import halfplane, rectangle_instrument, square
+
+BODY = rj.Body(thickness=0.03, density=1000.0)
+MESH = rj.mesh.rectangle(0.03, 0.015, 12, 6)
+
+
+def _plate_instrument(traj2, friction):
+    return rectangle_instrument("plate", (0.015, 0.015 + 0.005), 0.06, 0.01, trajectory=traj2, friction=friction)
+
+
+@pytest.mark.parametrize("friction, plate", [("frictionless", "slip"), ("stick", "stick")])
+@pytest.mark.parametrize("mode", ["quasi-static", "dynamic"])
+def test_wide_instrument_equals_prescribed_plate(friction, plate, mode):
+    """A flat sample pushed by a wide instrument through contact: same force and shape
+    as the prescribed-plate constraint (≤ 1e-3; in fact ~1e-6)."""
+    mat = rj.Material.preset("clay")
+    prot = rj.push_hold_release(1e-3, 5.0, 5.0, 10.0, release=False)
+    ts = np.linspace(0, 10, 21)
+    ref = rj.simulate(mat, rj.flat_compression(MESH, prot, body=BODY, plate=plate, switch=rj.Switch("none"), ts=ts, mode=mode))
+    traj = rj.Trajectory([0.0, 5.0], [[0.0, 0.0], [0.0, -5e-3]])
+    sc = rj.Scenario.build(MESH, [rj.fixed("bottom", MESH.node_set("bottom"))], 10.0, body=BODY, mode=mode,
+                           instruments=[_plate_instrument(traj, friction)], ts=ts)
+    res = rj.simulate(mat, sc)
+    t = np.asarray(res.ts)
+    sel = t > (0.1 if mode == "dynamic" else -1)
+    assert rel_err(res.force[sel], ref.force[sel]) <= 1e-3
+    assert rel_err(res.u, ref.u, ref=5e-3) <= 1e-3
+    assert int(res.n_events) == 0  # in contact from t = 0 to the end
+
+
+@pytest.fixture(scope="module")
+def semicircle():
+    m = rj.mesh.semicircle(0.04, 6)
+    traj = rj.Trajectory([0, 4, 8, 12, 16], [[0, 0], [0, -0.025], [0, -0.025], [0, 0], [0, 0]])
+    inst = square("square", (0.0, 0.0405 + 0.05), 0.1, trajectory=traj)
+    out = {}
+    for sw in ("contact-loss", "none"):
+        sc = rj.Scenario.build(m, [rj.fixed("floor", m.node_set("bottom"))], 16.0, body=rj.Body(thickness=0.03, density=1200.0),
+                               instruments=[inst], switch=rj.Switch(sw, instrument="square") if sw != "none" else rj.Switch("none"),
+                               ts=161)
+        out[sw] = (sc, rj.simulate(rj.Material.preset("sweets"), sc))
+    return m, inst, out
+
+
+def test_no_penetration_no_pulling(semicircle):
+    m, inst, out = semicircle
+    sc, res = out["contact-loss"]
+    x = m.nodes[None] + np.asarray(res.u)
+    face = 0.0405 + inst.offset_np(np.asarray(res.ts))[:, 1]
+    penetration = np.max(x[:, :, 1] - face[:, None])
+    assert penetration <= sc.contact.eps_g  # the stated tolerance (1e-6 of the 25 mm stroke)
+    F = np.asarray(res.instrument_forces)
+    assert F.min() >= -1e-8 and F.max() > 30  # contact forces only push
+    lam_y = np.asarray(res.lam)[:, :, 1]
+    top_side = m.nodes[:, 1] > 1e-9  # nodes that can touch the square (not the floor)
+    assert lam_y[:, top_side].max() <= 1e-8  # the square only ever pushes down on them
+    assert int(res.n_events) > 5 and not np.isnan(float(res.contact_lost[0]))
+
+
+def test_switching_leaves_more_residual_deformation(semicircle):
+    m, _, out = semicircle
+    top = m.node_set("top")[0]
+    sag = {k: -float(np.asarray(r.u)[-1, top, 1]) for k, (_, r) in out.items()}
+    assert sag["contact-loss"] > 1.5 * sag["none"] > 0  # measured: 15.6 mm vs 5.7 mm
+    sw, _ = out["contact-loss"]
+    r_sw = out["contact-loss"][1]
+    assert float(r_sw.switch_time) == pytest.approx(float(r_sw.contact_lost[0]))
+    assert np.isnan(float(out["none"][1].switch_time))
+
+
+def test_contact_loss_event_located():
+    """Retracting plate over a flat sample (frictionless contact = slip plate): contact
+    is lost when the analytic plate force (Eq. 5-6 generalised) returns to zero."""
+    mat = rj.Material(0.3, [3e4, 6e4], [3e5, 1.2e5], [1e5, 2e4])
+    d = 2e-3
+    traj = rj.Trajectory([0.0, 2.0, 6.0], [[0.0, 0.0], [0.0, -d], [0.0, d]])
+    sc = rj.Scenario.build(MESH, [rj.fixed("bottom", MESH.node_set("bottom"))], 6.0, body=BODY,
+                           instruments=[_plate_instrument(traj, "frictionless")], ts=61, rtol=1e-8,
+                           switch=rj.Switch("contact-loss", instrument="plate"))
+    res = rj.simulate(mat, sc)
+    t_loss = float(res.contact_lost[0])
+    # the same plate as a prescribed (slip) constraint: the analytic force and its root
+    plate = rj.prescribed("plate", MESH.node_set("top"), rj.Trajectory([0.0, 2.0, 6.0], [0.0, -d, d]), axis=1)
+    sc_p = rj.Scenario.build(MESH, [rj.fixed("bottom", MESH.node_set("bottom")), plate], 6.0, body=BODY)
+    geo = an.geometry_factor(sc_p, mat.poisson)
+    tt = np.linspace(2.0, 6.0, 400001)
+    F = np.asarray(an.plate_force(mat, geo, plate.trajectory, tt, 6.0))
+    k = np.flatnonzero((F[:-1] > 0) & (F[1:] <= 0))[0]
+    t_exact = tt[k] - F[k] * (tt[k + 1] - tt[k]) / (F[k + 1] - F[k])
+    assert 2.0 < t_exact < 4.0  # the body lags the plate: loss before the plate is back
+    assert abs(t_loss - t_exact) <= 1e-4
+    assert float(res.switch_time) == pytest.approx(t_loss)
+
+
+def test_gravity_on_a_contact_floor_equals_weight():
+    m = rj.mesh.rectangle(0.03, 0.015, 8, 4)
+    floor = halfplane("floor", (0.0, 0.0), (0.0, 1.0), friction="stick")
+    g = 9.81
+    sc = rj.Scenario.build(m, [], 1.5, body=rj.Body(thickness=0.03, density=1000.0, gravity=g), mode="dynamic",
+                           instruments=[floor], damping=1e-3, ts=31)
+    res = rj.simulate(rj.Material.preset("clay"), sc)
+    weight = 1000.0 * 0.03 * 0.03 * 0.015 * g
+    assert float(res.instrument_forces[-1, 0]) == pytest.approx(weight, rel=1e-6)
+    assert float(np.asarray(res.reaction("floor"))[-1, 1]) == pytest.approx(weight, rel=1e-6)
+
+
+def test_gradient_through_contact_switched_simulation(semicircle):
+    m, inst, out = semicircle
+    sc = out["contact-loss"][0].replace(rtol=1e-9, ts=np.linspace(0, 16, 17))
+    base = rj.Material.preset("sweets")
+    top = m.node_set("top")[0]
+
+    def loss(log_e):
+        mat = rj.Material(base.poisson, jnp.exp(log_e), base.c, base.alpha)
+        r = rj.simulate(mat, sc)
+        return jnp.sum(r.force**2) * 1e-3 + 1e4 * r.u[-1, top, 1] ** 2
+
+    x = jnp.log(base.E)
+    g = np.asarray(jax.jit(jax.grad(loss))(x))
+    f = jax.jit(loss)
+    h = 1e-5
+    for i in range(2):
+        e = jnp.zeros(2).at[i].set(h)
+        fd = (f(x + e) - f(x - e)) / (2 * h)
+        assert abs(fd - g[i]) <= 1e-4 * np.abs(g).max() + 1e-9, (i, fd, g[i])
