@@ -29,6 +29,8 @@ import subprocess
 import sys
 import time
 
+from _timing import compile_and_time
+
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -189,22 +191,13 @@ def run_case(nx: int, mode: str, repeats: int, baseline: bool) -> dict:
 
     mat, sc = _setup(nx, mode)
     out = {"mode": mode, "nodes": sc.mesh.n_nodes, "dofs": sc.asm.n_dof, "band_blocks": [sc.layout.nb, sc.layout.b]}
-    f = jax.jit(lambda m: rj.simulate(m, sc))
-    t0 = time.perf_counter()
-    lowered = f.lower(mat)
-    compiled = lowered.compile()
-    out["compile_s"] = round(time.perf_counter() - t0, 3)
-    mem = compiled.memory_analysis()
-    if mem is not None:
-        out["xla_temp_MB"] = round(mem.temp_size_in_bytes / 2**20, 2)
-    res = jax.block_until_ready(compiled(mat))
-    times = []
-    for _ in range(repeats):
-        t1 = time.perf_counter()
-        jax.block_until_ready(compiled(mat))
-        times.append(time.perf_counter() - t1)
-    out["forward_s_median"] = round(float(np.median(times)), 5)
-    out["forward_s_all"] = [round(t, 5) for t in times]
+    tm = compile_and_time(lambda m: rj.simulate(m, sc), mat, repeats)
+    res = tm["out"]
+    out["compile_s"] = tm["compile_s"]
+    if tm["xla_temp_MB"] is not None:
+        out["xla_temp_MB"] = tm["xla_temp_MB"]
+    out["forward_s_median"] = tm["median_s"]
+    out["forward_s_all"] = tm["all_s"]
     out["steps"] = int(res.num_steps)
     out["rejected"] = int(res.num_rejected)
     F = np.asarray(res.force)

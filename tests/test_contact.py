@@ -20,8 +20,11 @@ def _plate_instrument(traj2, friction):
     return rectangle_instrument("plate", (0.015, 0.015 + 0.005), 0.06, 0.01, trajectory=traj2, friction=friction)
 
 
-@pytest.mark.parametrize("friction, plate", [("frictionless", "slip"), ("stick", "stick")])
-@pytest.mark.parametrize("mode", ["quasi-static", "dynamic"])
+@pytest.mark.parametrize(
+    "friction, plate, mode",
+    [("frictionless", "slip", "quasi-static"), ("stick", "stick", "quasi-static"), ("frictionless", "slip", "dynamic"),
+     pytest.param("stick", "stick", "dynamic", marks=pytest.mark.slow)],
+)
 def test_wide_instrument_equals_prescribed_plate(friction, plate, mode):
     """A flat sample pushed by a wide instrument through contact: same force and shape
     as the prescribed-plate constraint (≤ 1e-3; in fact ~1e-6)."""

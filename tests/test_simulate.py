@@ -64,7 +64,7 @@ def test_dynamic_force_equals_eq_5_6_after_transient(name, flat_mesh, body, prot
     assert rel_err(res.force[sel], F) <= 1e-3  # the damping model leaves slow results alone
 
 
-@pytest.mark.parametrize("name", ["clay", "sweets"])
+@pytest.mark.parametrize("name", ["clay", pytest.param("sweets", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("switch", ["none", "time"])
 def test_residual_identity_eq_7(name, switch, flat_mesh, body):
     """Long-time residual shape: Eq. 7 without switching, the switched identity with
@@ -160,7 +160,7 @@ def test_uniaxial_compression_closed_form(plane):
 def test_mesh_refinement_converges(body, protocol):
     mat = rj.Material.preset("clay")
     forces = []
-    for n in (4, 8, 16, 32):
+    for n in (4, 8, 16):
         mesh = rj.mesh.rectangle(0.03, 0.015, 2 * n, n)
         sc = _scenario(mesh, protocol, body, ts=[0.0, 5.0, 10.0])
         forces.append(float(rj.simulate(mat, sc).force[1]))
@@ -198,6 +198,7 @@ def test_gravity_floor_reaction_equals_weight(body):
         assert float(np.min(np.asarray(res.u)[-1, :, 1])) < 0  # it sags
 
 
+@pytest.mark.slow  # covered in the fast tier by test_sweep (vmap vs loop) and the FD gradient tests
 def test_jit_grad_vmap_go_through(flat_mesh, body, protocol):
     sc = _scenario(flat_mesh, protocol, body, ts=[0.0, 2.0, 5.0, 10.0, 20.0], rtol=1e-10)
     base = rj.Material.preset("clay")

@@ -70,10 +70,15 @@ def cmd_simulate(args) -> int:
     if not args.no_plots:
         res.plot(out / "simulation.png", times=sf.snapshots, title=Path(args.scenario).stem)
         _snapshots(res, sf.snapshots, out / "snapshots.png")
-        if sf.animation:
+        if sf.animation and sc.mesh.dim == 2:
             from .plot import animate
 
             animate(res, out / sf.animation)
+    if sc.mesh.dim == 3:
+        from .io import write_vtu_series
+
+        pvd = write_vtu_series(res, out / "vtu", Path(args.scenario).stem, every=max(1, len(res.ts) // 100))
+        summary["vtu"] = str(pvd)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if not args.quiet:
         print(json.dumps(summary, indent=2))

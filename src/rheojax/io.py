@@ -3,8 +3,11 @@
 Scenario file (SI units; every key is checked, unknown ones are reported with their
 name)::
 
-    [mesh]      shape = "rectangle" | "disk" | "semicircle" | "polygon" | "file"
+    [mesh]      shape = "rectangle" | "disk" | "semicircle" | "polygon" | "file" |
+                        "box" | "cylinder" | "hemisphere" (3D, z up)
                 rectangle: width, height, nx, ny, diagonal = "right"|"left"|"alternate"|"crossed"
+                box: width, depth, height, nx, ny, nz; cylinder: radius, height, n_rings, nz;
+                hemisphere: radius, h (needs gmsh)
                 disk / semicircle: radius, n_rings, center = [x, y]
                 polygon: vertices = [[x, y], ...], h
                 file: path (relative to the scenario file), orient = false
@@ -41,7 +44,7 @@ from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
 from .scenario import Body, Scenario, ScenarioError, Switch, flat_compression
 
 __all__ = [
-    "write_experiment", "locate",
+    "write_experiment", "locate", "write_vtu_series",
     "ScenarioFile", "load_scenario", "parse_scenario", "write_force_csv", "write_result_npz",
     "Markers", "Experiment", "load_experiment", "read_force_csv", "read_markers_csv", "DataError",
 ]
@@ -133,8 +136,19 @@ _SECTIONS = ("mesh", "material", "body", "protocol", "switch", "solver", "output
 
 
 def _mesh(sec: _Section, base: Path | None) -> meshlib.Mesh:
-    shape = sec.get("shape", str, choices=("rectangle", "disk", "semicircle", "polygon", "file"))
+    shape = sec.get("shape", str, choices=("rectangle", "disk", "semicircle", "polygon", "file", "box", "cylinder", "hemisphere"))
     try:
+        if shape == "box":
+            return meshlib.box(
+                sec.get("width", float, positive=True), sec.get("depth", float, positive=True),
+                sec.get("height", float, positive=True), sec.get("nx", int, positive=True),
+                sec.get("ny", int, positive=True), sec.get("nz", int, positive=True),
+            )
+        if shape == "cylinder":
+            return meshlib.cylinder(sec.get("radius", float, positive=True), sec.get("height", float, positive=True),
+                                    sec.get("n_rings", int, 4, positive=True), sec.get("nz", int, 4, positive=True))
+        if shape == "hemisphere":
+            return meshlib.hemisphere(sec.get("radius", float, positive=True), sec.get("h", float, None, positive=True))
         if shape == "rectangle":
             return meshlib.rectangle(
                 sec.get("width", float, positive=True), sec.get("height", float, positive=True),
@@ -641,3 +655,28 @@ def json_str(s: str) -> str:
     import json
 
     return json.dumps(s)
+
+
+def write_vtu_series(result, directory, name: str = "rheojax", *, every: int = 1) -> Path:
+    """One .vtu file per saved time (point data ``displacement`` and ``multiplier``)
+    and a ParaView collection ``<name>.pvd`` that lists them with their times."""
+    meshio = meshlib._meshio()
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    mesh = result.mesh
+    cell = "triangle" if mesh.dim == 2 else "tetra"
+    pad = (lambda a: np.c_[a, np.zeros(len(a))]) if mesh.dim == 2 else (lambda a: a)
+    ts = np.asarray(result.ts)
+    u = np.asarray(result.u)
+    lam = np.asarray(result.lam)
+    entries = []
+    for k in range(0, len(ts), every):
+        fname = f"{name}_{k:05d}.vtu"
+        m = meshio.Mesh(pad(mesh.nodes), [(cell, mesh.elements)],
+                        point_data={"displacement": pad(u[k]), "multiplier": pad(lam[k])})
+        m.write(str(directory / fname))
+        entries.append(f'    <DataSet timestep="{float(ts[k])!r}" part="0" file="{fname}"/>')
+    pvd = directory / f"{name}.pvd"
+    pvd.write_text('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n  <Collection>\n'
+                   + "\n".join(entries) + "\n  </Collection>\n</VTKFile>\n")
+    return pvd

@@ -32,6 +32,9 @@ __all__ = [
     "disk",
     "semicircle",
     "polygon",
+    "box",
+    "cylinder",
+    "hemisphere",
     "read",
     "signed_volumes",
 ]
@@ -205,7 +208,11 @@ class Mesh(eqx.Module):
 
     # -- I/O --------------------------------------------------------------------------
     def write(self, path: str | Path, point_data: Mapping[str, np.ndarray] | None = None) -> None:
-        """Write through meshio (format from the extension: .msh, .vtu, .xdmf, ...)."""
+        """Write through meshio (format from the extension: .msh, .vtu, .xdmf, ...).
+
+        XDMF goes through h5py (meshio stores its heavy data in HDF5), which the
+        ``mesh`` extra installs.
+        """
         meshio = _meshio()
         cell = "triangle" if self.dim == 2 else "tetra"
         pts = self.nodes if self.dim == 3 else np.c_[self.nodes, np.zeros(self.n_nodes)]
@@ -288,7 +295,8 @@ def read(path: str | Path, *, orient: bool = False) -> Mesh:
 
 def _edge_sets(nodes: np.ndarray, tol: float) -> dict[str, np.ndarray]:
     lo, hi = nodes.min(0), nodes.max(0)
-    names = [("left", "right"), ("bottom", "top"), ("back", "front")]
+    # 2D: y is up (bottom/top); 3D: z is up, y is depth (front/back)
+    names = [("left", "right"), ("bottom", "top")] if nodes.shape[1] == 2 else [("left", "right"), ("front", "back"), ("bottom", "top")]
     out = {}
     for ax in range(nodes.shape[1]):
         out[names[ax][0]] = np.flatnonzero(np.abs(nodes[:, ax] - lo[ax]) <= tol)
@@ -514,3 +522,106 @@ def polygon(outline: Sequence[Sequence[float]], h: float) -> Mesh:
             "top": np.flatnonzero(np.abs(y - y.max()) <= tol),
         },
     )
+
+
+# ---------------------------------------------------------------------------------------
+# 3D generators (linear tetrahedra); z is up
+# ---------------------------------------------------------------------------------------
+
+# the six tetrahedra of a cube around its main diagonal 0 -> 7 (vertex bits: x, y, z);
+# every face diagonal runs from the lower to the higher corner, so neighbours conform
+_KUHN = np.array([[0, 1, 3, 7], [0, 1, 5, 7], [0, 2, 3, 7], [0, 2, 6, 7], [0, 4, 5, 7], [0, 4, 6, 7]])
+
+
+def box(width: float, depth: float, height: float, nx: int, ny: int, nz: int, *, origin=(0.0, 0.0, 0.0)) -> Mesh:
+    """Structured box [0, width] x [0, depth] x [0, height] (+ origin), nx x ny x nz
+    cubes each cut into six tetrahedra. Node sets: ``bottom``/``top`` (z),
+    ``left``/``right`` (x), ``front``/``back`` (y), ``boundary``."""
+    for name, v in (("width", width), ("depth", depth), ("height", height)):
+        if not v > 0:
+            raise MeshError(f"box {name} must be > 0, got {v}")
+    for name, v in (("nx", nx), ("ny", ny), ("nz", nz)):
+        if int(v) != v or v < 1:
+            raise MeshError(f"box needs integer {name} >= 1, got {v}")
+    nx, ny, nz = int(nx), int(ny), int(nz)
+    xs = origin[0] + np.linspace(0, width, nx + 1)
+    ys = origin[1] + np.linspace(0, depth, ny + 1)
+    zs = origin[2] + np.linspace(0, height, nz + 1)
+    Z, Y, X = np.meshgrid(zs, ys, xs, indexing="ij")
+    nodes = np.c_[X.ravel(), Y.ravel(), Z.ravel()]
+    idx = lambda i, j, k: (k * (ny + 1) + j) * (nx + 1) + i  # noqa: E731
+    k, j, i = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+    i, j, k = i.ravel(), j.ravel(), k.ravel()
+    corners = np.stack([idx(i + (b & 1), j + ((b >> 1) & 1), k + ((b >> 2) & 1)) for b in range(8)], axis=1)
+    tets = corners[:, _KUHN].reshape(-1, 4)
+    mesh = Mesh.oriented(nodes, tets, _edge_sets(nodes, 1e-9 * max(width, depth, height)))
+    return mesh.with_node_set("boundary", mesh.boundary_nodes())
+
+
+def cylinder(radius: float, height: float, n_rings: int = 4, nz: int = 4, *, center=(0.0, 0.0)) -> Mesh:
+    """Cylinder of the given radius and height (axis z, base at z = 0): the disk mesh
+    extruded in nz layers, each prism cut into three tetrahedra by the vertex-order
+    rule (conforming). Node sets: ``bottom``, ``top``, ``side``, ``boundary``."""
+    if not (radius > 0 and height > 0):
+        raise MeshError(f"cylinder needs radius > 0 and height > 0, got {radius}, {height}")
+    if int(nz) != nz or nz < 1:
+        raise MeshError(f"cylinder needs an integer nz >= 1, got {nz}")
+    base = disk(radius, n_rings, center=center)
+    n2 = base.n_nodes
+    nz = int(nz)
+    zs = np.linspace(0.0, height, nz + 1)
+    nodes = np.concatenate([np.c_[base.nodes, np.full(n2, z)] for z in zs])
+    tri = np.sort(base.elements, axis=1)
+    tets = []
+    for layer in range(nz):
+        a, b, c = (tri[:, m] + layer * n2 for m in range(3))
+        A, B, C = a + n2, b + n2, c + n2
+        tets += [np.c_[a, b, c, C], np.c_[a, b, B, C], np.c_[a, A, B, C]]
+    tets = np.concatenate(tets)
+    tol = 1e-9 * max(radius, height)
+    r = np.hypot(nodes[:, 0] - center[0], nodes[:, 1] - center[1])
+    sets = {
+        "bottom": np.flatnonzero(np.abs(nodes[:, 2]) <= tol),
+        "top": np.flatnonzero(np.abs(nodes[:, 2] - height) <= tol),
+        "side": np.flatnonzero(r >= radius * (1 - 1e-9)),
+    }
+    mesh = Mesh.oriented(nodes, tets, sets)
+    return mesh.with_node_set("boundary", mesh.boundary_nodes())
+
+
+def hemisphere(radius: float, h: float | None = None) -> Mesh:
+    """Hemisphere (flat side down on z = 0) meshed with gmsh (optional extra
+    ``rheojax-fe[mesh]``). Node sets: ``bottom`` (the flat face), ``top`` (the apex),
+    ``boundary``."""
+    try:
+        import gmsh
+    except ImportError as e:  # pragma: no cover - depends on the extra
+        raise ImportError("hemisphere meshes need gmsh: pip install 'rheojax-fe[mesh]'") from e
+    h = radius / 5 if h is None else h
+    gmsh.initialize(["-noenv"])
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("hemisphere")
+        s = gmsh.model.occ.addSphere(0, 0, 0, radius)
+        b = gmsh.model.occ.addBox(-radius, -radius, -radius, 2 * radius, 2 * radius, radius)
+        gmsh.model.occ.cut([(3, s)], [(3, b)])
+        gmsh.model.occ.synchronize()
+        gmsh.option.setNumber("Mesh.CharacteristicLengthMax", h)
+        gmsh.model.mesh.generate(3)
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        nodes = coords.reshape(-1, 3)
+        etypes, _, enodes = gmsh.model.mesh.getElements(3)
+        k = list(etypes).index(4)  # 4-node tetrahedra
+        tets = enodes[k].reshape(-1, 4)
+    finally:
+        gmsh.finalize()
+    remap = {int(t): i for i, t in enumerate(tags)}
+    tets = np.vectorize(remap.get)(tets)
+    used = np.unique(tets)
+    inv = -np.ones(len(nodes), dtype=np.int64)
+    inv[used] = np.arange(len(used))
+    nodes, tets = nodes[used], inv[tets]
+    tol = 1e-6 * radius
+    top = np.array([int(np.argmax(nodes[:, 2]))])
+    mesh = Mesh.oriented(nodes, tets, {"bottom": np.flatnonzero(np.abs(nodes[:, 2]) <= tol), "top": top})
+    return mesh.with_node_set("boundary", mesh.boundary_nodes())

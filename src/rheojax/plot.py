@@ -93,6 +93,12 @@ def plot_result(result, path=None, *, times: Sequence[float] | None = None, titl
     for t in times:
         ax.axvline(t, color="0.6", lw=0.6, ls=":")
     ax.set_title(title or f"{result.mode} simulation")
+    if mesh.dim == 3:
+        for k, t in enumerate(times[:4]):
+            a = fig.add_subplot(gs[0, 1 + k], projection="3d")
+            i = _nearest(ts, t)
+            draw_surface(a, mesh, u[i])
+            a.set_title(f"t = {ts[i]:.3g} s")
     if mesh.dim == 2:
         lim = _limits(result)
         for k, t in enumerate(times[:4]):
@@ -136,6 +142,26 @@ def animate(result, path, *, fps: int = 20, max_frames: int = 160):
     writer = FFMpegWriter(fps=fps) if str(path).endswith(".mp4") else PillowWriter(fps=fps)
     anim.save(str(path), writer=writer, dpi=80)
     return path
+
+
+def draw_surface(ax, mesh, u, *, cmap="viridis"):
+    """The deformed boundary of a 3D mesh, coloured by |u| (matplotlib 3D)."""
+    from matplotlib import colormaps
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    faces = mesh.boundary_facets()
+    x = mesh.nodes + u
+    mag = np.linalg.norm(u, axis=1)[faces].mean(axis=1)
+    colors = colormaps[cmap](mag / max(mag.max(), 1e-300))
+    ax.add_collection3d(Poly3DCollection(x[faces], facecolors=colors, edgecolors="k", linewidths=0.1))
+    lo, hi = mesh.nodes.min(0), mesh.nodes.max(0)
+    span = float(np.max(hi - lo))
+    c = 0.5 * (lo + hi)
+    for setter, ci in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), c):
+        setter(ci - 0.6 * span, ci + 0.6 * span)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_zticks([])
 
 
 def plot_force(curves: dict, path=None, *, title=None, ylabel="force (N)"):

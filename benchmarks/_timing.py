@@ -1,0 +1,29 @@
+"""Shared timing helper of the benchmark scripts (imported as a sibling module)."""
+
+from __future__ import annotations
+
+import time
+
+
+def compile_and_time(fn, arg, repeats: int) -> dict:
+    """Jit ``fn``, compile it for ``arg``, run once (warm-up), then ``repeats`` timed runs.
+
+    Returns ``out`` (the warm-up result), ``compile_s``, ``median_s``, ``all_s`` and
+    ``xla_temp_MB`` (XLA's planned temporary buffers; None if not reported).
+    """
+    import jax
+    import numpy as np
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(arg).compile()
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(compiled(arg))
+    times = []
+    for _ in range(repeats):
+        t1 = time.perf_counter()
+        jax.block_until_ready(compiled(arg))
+        times.append(time.perf_counter() - t1)
+    mem = compiled.memory_analysis()
+    temp = None if mem is None else round(mem.temp_size_in_bytes / 2**20, 2)
+    return {"out": out, "compile_s": round(compile_s, 3), "median_s": round(float(np.median(times)), 5),
+            "all_s": [round(t, 5) for t in times], "xla_temp_MB": temp}

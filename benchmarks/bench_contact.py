@@ -1,0 +1,99 @@
+"""Contact benchmark (issue: contact with rigid instruments). Prints one JSON line.
+
+The 16 s semicircle case of ``examples/semicircle_square*.toml`` (sweets, radius 40 mm,
+477 nodes; a square instrument down 25 mm in 4 s, hold 4 s, back in 4 s, 4 s more),
+with contact-loss switching and without, in both modes. For each case (own process,
+so peak RSS is per case): wall time after JIT (median of several runs), compile time,
+accepted/rejected steps, number of contact events, time of contact loss, switch time,
+peak instrument force and the final height change of the top point.
+
+The scenario is read from the example TOML and only ``solver.mode`` / ``solver.rtol``
+are overridden, so the benchmark measures exactly what ``rheojax simulate`` runs.
+
+Usage: python benchmarks/bench_contact.py [--repeats 3] [--rtols 1e-5,1e-6]
+       [--modes dynamic,quasi-static]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+from _timing import compile_and_time
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+FILES = {"switch": "semicircle_square.toml", "noswitch": "semicircle_square_noswitch.toml"}
+
+
+def run_case(variant: str, mode: str, rtol: float, repeats: int) -> dict:
+    import jax
+    import numpy as np
+
+    jax.config.update("jax_enable_x64", True)
+    import rheojax as rj
+    from rheojax.io import parse_scenario
+
+    path = EXAMPLES / FILES[variant]
+    doc = tomllib.loads(path.read_text())
+    doc["solver"]["mode"] = mode
+    doc["solver"]["rtol"] = rtol
+    sf = parse_scenario(doc, path.parent, f"{path.name}: ")
+    sc, mat = sf.scenario, sf.material
+    out = {"variant": variant, "mode": mode, "rtol": rtol, "nodes": sc.mesh.n_nodes}
+    tm = compile_and_time(lambda m: rj.simulate(m, sc), mat, repeats)
+    res = tm["out"]
+    out.update(compile_s=tm["compile_s"], wall_s_median=tm["median_s"], wall_s_all=tm["all_s"])
+    out["steps"] = int(res.num_steps)
+    out["rejected"] = int(res.num_rejected)
+    if res.n_events is not None:
+        out["events"] = int(res.n_events)
+    nan_none = lambda x: None if np.isnan(float(x)) else round(float(x), 6)  # noqa: E731
+    if res.contact_lost is not None:
+        out["contact_lost_s"] = nan_none(np.asarray(res.contact_lost).ravel()[0])
+    if res.switch_time is not None:
+        out["switch_time_s"] = nan_none(res.switch_time)
+    F = np.asarray(res.instrument_forces)
+    out["peak_force_N"] = round(float(F.max()), 4)
+    top = int(np.argmax(sc.mesh.nodes[:, 1]))
+    out["top_dy_final_mm"] = round(float(np.asarray(res.u)[-1, top, 1]) * 1e3, 4)
+    out["peak_rss_MB"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--rtols", default="1e-5,1e-6")
+    ap.add_argument("--modes", default="dynamic,quasi-static")
+    ap.add_argument("--case", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.case:
+        variant, mode, rtol = a.case.split(":")
+        print(json.dumps(run_case(variant, mode, float(rtol), a.repeats)))
+        return
+    results = []
+    for mode in a.modes.split(","):
+        for rtol in a.rtols.split(","):
+            for variant in FILES:
+                p = subprocess.run([sys.executable, __file__, "--case", f"{variant}:{mode}:{rtol}",
+                                    "--repeats", str(a.repeats)], capture_output=True, text=True)
+                if p.returncode != 0:
+                    results.append({"variant": variant, "mode": mode, "rtol": rtol, "error": p.stderr[-2000:]})
+                else:
+                    results.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    print(json.dumps({"benchmark": "contact_semicircle_16s", "targets": {"dynamic_500_nodes_s": 2.0},
+                      "cases": results}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,198 @@
+"""3D: tetrahedral meshes with the same physics, constraints, analytic model and
+estimation."""
+
+import numpy as np
+import pytest
+from conftest import rel_err
+
+import rheojax as rj
+from rheojax import analytic as an
+from rheojax.assembly import assemble, element_matrices
+from rheojax.material import lame_factors
+
+
+def rigid_modes_3d(nodes):
+    x = nodes - nodes.mean(0)
+    modes = []
+    for k in range(3):
+        m = np.zeros_like(x)
+        m[:, k] = 1
+        modes.append(m.ravel())
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        m = np.zeros_like(x)
+        m[:, i], m[:, j] = -x[:, j], x[:, i]
+        modes.append(m.ravel())
+    return np.stack(modes, axis=1)
+
+
+@pytest.mark.parametrize("make", [lambda: rj.mesh.box(0.03, 0.02, 0.015, 3, 2, 2), lambda: rj.mesh.cylinder(0.02, 0.01, 2, 2)])
+def test_rigid_null_space_is_six_dimensional(make):
+    mesh = make()
+    asm = assemble(mesh)
+    K = asm.dense(asm.stiffness(*lame_factors(0.3)))
+    assert np.allclose(K, K.T, atol=1e-14 * np.abs(K).max())
+    ev = np.linalg.eigvalsh(K)
+    assert ev.min() > -1e-10 * ev.max()
+    assert np.sum(ev < 1e-9 * ev.max()) == 6
+    assert np.abs(K @ rigid_modes_3d(mesh.nodes)).max() < 1e-10 * np.abs(K).max()
+
+
+def test_meshes_conform_and_fill_their_volume():
+    b = rj.mesh.box(0.03, 0.02, 0.015, 4, 3, 2)
+    assert np.isclose(b.volumes.sum(), 0.03 * 0.02 * 0.015)
+    assert len(b.boundary_facets()) == 4 * (4 * 3 + 4 * 2 + 3 * 2)  # conforming: no interior faces exposed
+    c = rj.mesh.cylinder(0.02, 0.01, 3, 2)
+    k = 18  # the outer ring of 3 rings: a regular 18-gon
+    assert np.isclose(c.volumes.sum(), 0.5 * k * 0.02**2 * np.sin(2 * np.pi / k) * 0.01)
+    n_tri = 6 * 3**2
+    assert len(c.boundary_facets()) == 2 * n_tri + 2 * k * 2
+
+
+def test_patch_test_3d():
+    mesh = rj.mesh.cylinder(0.02, 0.015, 3, 3)
+    asm = assemble(mesh)
+    K = asm.dense(asm.stiffness(*lame_factors(0.27)))
+    Fg = np.array([[1e-3, 4e-4, -2e-4], [-2e-4, -7e-4, 3e-4], [5e-4, 1e-4, 6e-4]])
+    u_exact = (mesh.nodes @ Fg.T).ravel()
+    b = mesh.boundary_nodes()
+    c = (b[:, None] * 3 + np.arange(3)).ravel()
+    f = np.setdiff1d(np.arange(asm.n_dof), c)
+    assert len(f) > 10
+    u = u_exact.copy()
+    u[f] = np.linalg.solve(K[np.ix_(f, f)], -K[np.ix_(f, c)] @ u_exact[c])
+    assert np.abs(u - u_exact).max() < 1e-9 * np.abs(u_exact).max()
+
+
+def test_tet_element_matrices_from_energy():
+    rng = np.random.default_rng(2)
+    nodes = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float) * 0.01 + rng.normal(0, 1e-3, (4, 3))
+    mesh = rj.Mesh.oriented(nodes, [[0, 1, 2, 3]])
+    Jl, Jm, Mc, Ml = element_matrices(mesh, density=900.0)
+    V = mesh.volumes[0]
+    X = np.c_[mesh.nodes, np.ones(4)]
+    for _ in range(3):
+        ue = rng.normal(size=12)
+        grad = np.linalg.solve(X, ue.reshape(4, 3))[:3].T
+        eps = 0.5 * (grad + grad.T)
+        assert np.isclose(ue @ Jl[0] @ ue, V * np.trace(eps) ** 2, rtol=1e-10)
+        assert np.isclose(ue @ Jm[0] @ ue, V * 2 * np.sum(eps * eps), rtol=1e-10)  # D_μ = diag(2,2,2,1,1,1)
+    assert np.isclose(Ml[0].sum(), 3 * 900.0 * V)
+
+
+def test_3d_force_equals_eq_5_6():
+    mesh = rj.mesh.box(0.03, 0.03, 0.015, 4, 4, 2)
+    mat = rj.Material.preset("clay")
+    prot = rj.push_hold_release(1e-3, 5.0, 5.0, 12.0)
+    sc = rj.flat_compression(mesh, prot, ts=61)
+    res = rj.simulate(mat, sc)
+    G = an.geometry_factor(sc, mat.poisson).G
+    ts = np.asarray(res.ts)
+    sel = ts < 10.0
+    assert rel_err(res.force[sel], an.push_hold_force(mat, G, 1e-3, 5.0, ts[sel])) <= 1e-4
+
+
+@pytest.mark.parametrize("lateral", ["free", "confined"])
+def test_uniaxial_box_closed_form(lateral):
+    """Frictionless top and bottom: a single spring branch gives the plate force
+    E A/H δ, times (1-ν)/((1+ν)(1-2ν)) when the side faces are held normally."""
+    W, D, H, nu = 0.03, 0.02, 0.015, 0.31
+    mesh = rj.mesh.box(W, D, H, 3, 2, 2)
+    bottom = mesh.node_set("bottom")
+    prot = rj.push_hold_release(1e-3, 2.0, 1.0)
+    cons = [rj.fixed("floor", bottom, (2,)),
+            rj.prescribed("plate", mesh.node_set("top"), prot.trajectory, axis=2)]
+    if lateral == "free":
+        corner = bottom[np.argmin(np.sum(mesh.nodes[bottom] ** 2, axis=1))]
+        other = bottom[np.argmax(mesh.nodes[bottom, 0] - mesh.nodes[bottom, 1])]
+        cons += [rj.fixed("anchor", [corner], (0, 1)), rj.fixed("anchor2", [other], (1,))]
+        factor = 1.0
+    else:
+        cons += [rj.fixed("x-sides", np.r_[mesh.node_set("left"), mesh.node_set("right")], (0,)),
+                 rj.fixed("y-sides", np.r_[mesh.node_set("front"), mesh.node_set("back")], (1,))]
+        factor = (1 - nu) / ((1 + nu) * (1 - 2 * nu))
+    sc = rj.Scenario.build(mesh, cons, 3.0)
+    G = float(an.geometry_factor(sc, nu).G)
+    assert G == pytest.approx(W * D / H * factor, rel=1e-10)
+    E = 5e4
+    mat = rj.Material(nu, [E], [1e16])  # a single spring branch (no relaxation over 3 s)
+    res = rj.simulate(mat, sc)
+    t = np.asarray(res.ts)
+    d = -np.asarray(prot.trajectory.position_np(t))
+    assert rel_err(res.force, E * W * D / H * factor * d) < 1e-6
+
+
+def test_3d_io_and_vtu_series(tmp_path):
+    pytest.importorskip("meshio")
+    from rheojax.io import write_vtu_series
+
+    mesh = rj.mesh.box(0.03, 0.02, 0.015, 2, 2, 1)
+    for ext in ("msh", "vtu", "xdmf"):
+        mesh.write(tmp_path / f"b.{ext}")
+        back = rj.mesh.read(tmp_path / f"b.{ext}")
+        assert back.dim == 3 and np.allclose(back.nodes, mesh.nodes) and np.array_equal(back.elements, mesh.elements)
+    bad = rj.Mesh.oriented(mesh.nodes, mesh.elements).elements.copy()
+    bad[3, [0, 1]] = bad[3, [1, 0]]
+    with pytest.raises(rj.MeshError, match=r"element 3 .* is inverted: signed volume"):
+        rj.Mesh(mesh.nodes, bad)
+    sc = rj.flat_compression(mesh, rj.push_hold_release(1e-3, 1.0, 1.0, 3.0), ts=7)
+    res = rj.simulate(rj.Material.preset("clay"), sc)
+    pvd = write_vtu_series(res, tmp_path / "vtu", "box")
+    text = pvd.read_text()
+    assert text.count("<DataSet") == len(res.ts) and 'timestep="1.0"' in text
+    import meshio
+
+    m = meshio.read(tmp_path / "vtu" / "box_00003.vtu")
+    assert np.allclose(m.point_data["displacement"], np.asarray(res.u)[3])
+
+
+def test_hemisphere_with_gmsh():
+    pytest.importorskip("gmsh")
+    h = rj.mesh.hemisphere(0.02, 0.005)
+    exact = 2 / 3 * np.pi * 0.02**3
+    assert 0.95 * exact < h.volumes.sum() < exact
+    assert np.all(h.volumes > 0) and len(h.node_set("bottom")) > 10
+
+
+MESH3 = rj.mesh.box(0.03, 0.03, 0.015, 3, 3, 2)
+TRUTH3 = rj.Material(0.33, [4e4, 1e5], [1.6e5, 4.5e4], [4e4, 5e3])
+MARKERS3 = np.array([[0.005, 0.01, 0.004], [0.015, 0.015, 0.0075], [0.025, 0.02, 0.011], [0.01, 0.025, 0.012]])
+FRAMES3 = [0.0, 9.9, 10.5, 11.5, 13.0, 16.0, 20.0]
+
+
+def test_3d_four_step_recovers_parameters():
+    """Synthetic 3D experiment (box, markers inside the body), no switching: the
+    four-step route (geometry factor from a 3D static solve) recovers γ, E_i and the
+    force set."""
+    import warnings
+
+    from rheojax.estimate import IdentifiabilityWarning, estimate_analytic
+    from rheojax.synthetic import synthetic_experiment
+
+    truth = TRUTH3
+    sc = rj.flat_compression(MESH3, rj.push_hold_release(1e-3, 5.0, 5.0, 20.0), rtol=1e-10, switch=rj.Switch("none"))
+    exp = synthetic_experiment(truth, sc, markers=MARKERS3, frame_times=FRAMES3, force_times=np.linspace(0, 20, 201))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
+        fs, _ = estimate_analytic(exp)
+    assert abs(float(fs.poisson) / 0.33 - 1) < 1e-3
+    assert rel_err(fs.E / truth.E, 1.0, ref=1.0) < 1e-3
+    assert rel_err(fs.eta_force / truth.force_set, 1.0, ref=1.0) < 1e-3
+
+
+@pytest.mark.slow  # the FE route is dimension-independent code, exercised in 2D in the fast tier
+def test_3d_fe_route_recovers_parameters():
+    import warnings
+
+    from rheojax.estimate import IdentifiabilityWarning, fit_fe
+    from rheojax.synthetic import synthetic_experiment
+
+    truth, markers, frames = TRUTH3, MARKERS3, FRAMES3
+    sc_sw = rj.flat_compression(MESH3, rj.push_hold_release(1e-3, 5.0, 5.0, 20.0), rtol=1e-10, switch=rj.Switch("time"))
+    exp_sw = synthetic_experiment(truth, sc_sw, markers=markers, frame_times=frames, force_times=np.linspace(0, 20, 201))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
+        fe = fit_fe(exp_sw, rtol=1e-8)
+    got, want = fe.material.to_dict(), truth.to_dict()
+    for k in want:
+        if k != "c3":
+            assert abs(got[k] / want[k] - 1) < 1e-2, (k, got[k], want[k])
