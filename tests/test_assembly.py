@@ -118,3 +118,21 @@ def test_matvec_matches_dense():
     K = asm.stiffness(0.4, 0.35)
     x = np.random.default_rng(0).normal(size=(asm.n_dof, 3))
     assert np.allclose(asm.matvec(jnp.asarray(K), jnp.asarray(x)), asm.dense(K) @ x, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("make", [lambda: rj.mesh.disk(1.0, 4), lambda: rj.mesh.box(1.0, 0.7, 0.5, 3, 2, 2)])
+def test_row_form_matvec_matches_dense(make):
+    """The ELLPACK row form used inside the time loop gives the same product, padding
+    included (rows of different length), for vectors and stacks of vectors."""
+    import jax.numpy as jnp
+
+    asm = assemble(make())
+    counts = np.bincount(asm.rows, minlength=asm.n_dof)
+    assert counts.min() < counts.max() == asm.ell_cols.shape[1]  # padding is exercised
+    K = jnp.asarray(asm.stiffness(0.4, 0.35))
+    A = asm.dense(K)
+    rng = np.random.default_rng(1)
+    for shape in ((asm.n_dof,), (asm.n_dof, 3)):
+        x = rng.normal(size=shape)
+        y = asm.ell_matvec(asm.ell(K), jnp.asarray(x))
+        assert np.allclose(y, A @ x, rtol=1e-12, atol=1e-12 * np.abs(A).max())

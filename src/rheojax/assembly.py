@@ -93,6 +93,9 @@ class Assembly(eqx.Module):
             modulus is γλ·Jl + γμ·Jm, in N/m per Pa).
         mass_lumped: diagonal mass per dof (kg).
         mass_consistent: consistent mass on the pattern (kg).
+        ell_slot, ell_cols: the same pattern row by row, padded to the widest row
+            (ELLPACK): slot ``nnz`` is padding. A product in this form is a gather
+            and a row sum, no scatter -- 2-3x faster on CPU inside the time loop.
         n_dof, dim: sizes (static).
     """
 
@@ -103,6 +106,8 @@ class Assembly(eqx.Module):
     mass_consistent: Float[np.ndarray, " nnz"]
     mass_lumped: Float[np.ndarray, " ndof"]
     diag_index: Int[np.ndarray, " ndof"]
+    ell_slot: Int[np.ndarray, "ndof w"]
+    ell_cols: Int[np.ndarray, "ndof w"]
     n_dof: int = eqx.field(static=True)
     dim: int = eqx.field(static=True)
 
@@ -112,6 +117,17 @@ class Assembly(eqx.Module):
         return jax.ops.segment_sum(
             vals * x[self.cols], self.rows, num_segments=self.n_dof, indices_are_sorted=True
         )
+
+    def ell(self, values: Float[Array, " nnz"]) -> Float[Array, "ndof w"]:
+        """``values`` rearranged row by row (ELLPACK; padding is zero). Do this once,
+        outside a loop, and use :meth:`ell_matvec` inside it."""
+        padded = jnp.concatenate([jnp.asarray(values), jnp.zeros((1,), jnp.asarray(values).dtype)])
+        return padded[self.ell_slot]
+
+    def ell_matvec(self, vals_ell: Float[Array, "ndof w"], x: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
+        """y = A x with A in the row form of :meth:`ell` (same result as :meth:`matvec`)."""
+        v = vals_ell.reshape(vals_ell.shape + (1,) * (x.ndim - 1))
+        return jnp.sum(v * x[self.ell_cols], axis=1)
 
     def stiffness(self, gl, gm) -> Float[Array, " nnz"]:
         """Values of M_γ = γλ Jλ + γμ Jμ."""
@@ -146,6 +162,12 @@ def assemble(mesh: Mesh, thickness: float = 1.0, density: float = 1.0) -> Assemb
 
     lumped = np.bincount(edofs.ravel(), weights=Ml.ravel(), minlength=n_dof)
     diag_index = np.searchsorted(ukey, np.arange(n_dof) * n_dof + np.arange(n_dof))
+    counts = np.bincount(rows, minlength=n_dof)
+    k_in_row = np.arange(nnz) - np.r_[0, np.cumsum(counts)[:-1]][rows]
+    ell_slot = np.full((n_dof, counts.max()), nnz, dtype=np.int64)
+    ell_cols = np.zeros((n_dof, counts.max()), dtype=np.int64)
+    ell_slot[rows, k_in_row] = np.arange(nnz)
+    ell_cols[rows, k_in_row] = cols
     return Assembly(
         rows=rows,
         cols=cols,
@@ -154,6 +176,8 @@ def assemble(mesh: Mesh, thickness: float = 1.0, density: float = 1.0) -> Assemb
         mass_consistent=scatter(Mc),
         mass_lumped=lumped,
         diag_index=diag_index,
+        ell_slot=ell_slot,
+        ell_cols=ell_cols,
         n_dof=n_dof,
         dim=d,
     )

@@ -196,6 +196,10 @@ class DynamicTerm(_Common, AffineTerm):
     layout: BandedLayout
     mass_factor: BandedCholesky | None
     c_v: Float[Array, ""]
+    K_ell: Float[Array, "ndof w"] | None = None  # K row by row (Assembly.ell), for the loop
+
+    def _K_mv(self, x):
+        return self.asm.matvec(self.K, x) if self.K_ell is None else self.asm.ell_matvec(self.K_ell, x)
 
     def _split(self, y):
         return y["u"] * self.su, y["v"] * self.sv, y["q"] * self.su
@@ -211,7 +215,7 @@ class DynamicTerm(_Common, AffineTerm):
         c = jnp.asarray(self.cdofs)
         d, dv = self.target(t, ref)
         z = jnp.tensordot(self.E, q, axes=1) + self.c_v * v
-        F = self.f - self.asm.matvec(self.K, z)
+        F = self.f - self._K_mv(z)
         a_c = _scatter(self.n_dof, c, self.cactive * (-2.0 * self.psi * (v[c] - dv) - self.psi**2 * (u[c] - d)))
         if self.consistent:
             a = self.layout.solve(self.mass_factor, F - self._mass_mv(a_c), self.free) + a_c
@@ -247,7 +251,8 @@ class DynamicTerm(_Common, AffineTerm):
         wvc = self.cactive * (xv[c] - theta * psi**2 * xu[c]) / (1.0 + theta * psi) ** 2
         Wc = _scatter(self.n_dof, c, wvc)
         zb = jnp.tensordot(self.E * w, xq, axes=1)
-        rhs = self._mass_mv(xv) - theta * self.asm.matvec(self.K, zb) - self.asm.matvec(A, Wc)
+        # A Wc = θ s K Wc + M Wc: one product with K for both terms
+        rhs = self._mass_mv(xv - Wc) - theta * self._K_mv(zb + s * Wc)
         Wv = self.layout.solve(fac, rhs, self.free) + Wc
         return self._pack(xu + theta * Wv, Wv, (xq + theta * Wv[None]) * w[:, None])
 

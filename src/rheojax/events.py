@@ -224,6 +224,8 @@ def simulate_events(material, scenario, K, f, y0, adjoint, throw):
     solver = LinearESDIRK()
     dyn_mass = jnp.asarray(scenario.asm.mass_consistent if scenario.mass == "consistent" else scenario.asm.mass_lumped)
 
+    K_ell = None if qs else scenario.asm.ell(K)
+
     def static_active_at(t):
         w = jnp.asarray(st.s_window)
         return ((w[:, 0] <= t) & (t < w[:, 1])).astype(float)
@@ -244,7 +246,7 @@ def simulate_events(material, scenario, K, f, y0, adjoint, throw):
         mfac = scenario.layout.factor(dyn_mass, free) if consistent else None
         c_v = material.c3 + scenario.damping * jnp.sum(material.E)
         return DynamicTerm(mass=dyn_mass, consistent=consistent, layout=scenario.layout, mass_factor=mfac, c_v=c_v,
-                           **common)
+                           K_ell=K_ell, **common)
 
     def outputs_fn(term, pairs):
         def fn(t, y, args):

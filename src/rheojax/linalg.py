@@ -186,9 +186,13 @@ class BandedLayout(eqx.Module):
         return self.from_blocks(fac.solve(self.to_blocks(rhs * f))) * f
 
 
-def banded_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int) -> BandedLayout:
+def banded_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int, min_block: int = 0) -> BandedLayout:
     """Reverse Cuthill--McKee node ordering and block-tridiagonal scatter map for the
-    pattern (rows, cols) of a symmetric matrix on ``n_dof = n_nodes * dim`` dofs."""
+    pattern (rows, cols) of a symmetric matrix on ``n_dof = n_nodes * dim`` dofs.
+
+    ``min_block``: lower bound on the block size b (default: the half-bandwidth).
+    Larger blocks mean fewer sequential block steps per factor/solve (each a loop
+    iteration with fixed overhead) for more flops per step."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import reverse_cuthill_mckee
 
@@ -201,7 +205,7 @@ def banded_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int) -> B
     pos = (node_pos[np.arange(n_dof) // dim] * dim + np.arange(n_dof) % dim).astype(np.int64)
     pr, pc = pos[rows], pos[cols]
     half_bw = int(np.max(np.abs(pr - pc))) if len(pr) else 0
-    b = max(dim, int(np.ceil(max(half_bw, 1) / dim)) * dim)
+    b = max(dim, int(np.ceil(max(half_bw, min_block, 1) / dim)) * dim)
     nb = int(np.ceil(n_dof / b))
     if nb == 1:
         b = n_dof

@@ -164,9 +164,11 @@ def _term(material, scenario, seg, K, f, cache):
     else:
         mass, mfac = jnp.asarray(scenario.asm.mass_lumped), None
     c_v = material.c3 + scenario.damping * jnp.sum(material.E)
+    if "K_ell" not in cache:
+        cache["K_ell"] = scenario.asm.ell(K)
     return DynamicTerm(
         sv=scenario.sv, mass=mass, consistent=consistent, layout=scenario.layout,
-        mass_factor=mfac, c_v=c_v, **common,
+        mass_factor=mfac, c_v=c_v, K_ell=cache["K_ell"], **common,
     )
 
 
