@@ -37,6 +37,18 @@ def test_example_scenarios_load():
     assert load_scenario(EX / "clay_flat_dynamic.toml").scenario.mode == "dynamic"
 
 
+def test_every_example_scenario_loads_and_says_how_to_run_it():
+    files = sorted(EX.glob("*.toml"))
+    assert len(files) >= 8
+    for f in files:
+        sf = load_scenario(f)
+        assert sf.material is not None
+        assert f"rheojax simulate examples/{f.name} " in f.read_text(), f"{f.name}: its Run line names another file"
+    sw, no = (load_scenario(EX / f"semicircle_square{s}.toml").scenario for s in ("", "_noswitch"))
+    assert (sw.switch.criterion, no.switch.criterion) == ("contact-loss", "none")
+    assert load_scenario(EX / "box_clay_3d.toml").scenario.mesh.dim == 3
+
+
 BASE = (EX / "clay_flat.toml").read_text()
 
 

@@ -2,6 +2,8 @@
 and no pulling, event location, gravity on a contact floor, switching direction,
 gradients through contact-switched simulations."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,6 +13,8 @@ from conftest import rel_err
 import rheojax as rj
 from rheojax import analytic as an
 from rheojax.contact import halfplane, rectangle_instrument, square
+
+ROOT = Path(__file__).resolve().parents[1]
 
 BODY = rj.Body(thickness=0.03, density=1000.0)
 MESH = rj.mesh.rectangle(0.03, 0.015, 12, 6)
@@ -138,3 +142,46 @@ def test_gradient_through_contact_switched_simulation(semicircle):
         e = jnp.zeros(2).at[i].set(h)
         fd = (f(x + e) - f(x - e)) / (2 * h)
         assert abs(fd - g[i]) <= 1e-4 * np.abs(g).max() + 1e-9, (i, fd, g[i])
+
+
+def test_dropped_disk_between_two_instruments_bounces_lands_and_switches_on_release(tmp_path):
+    """The disk example in small: free fall onto a lower instrument (chatter: many
+    events), an upper one that strikes, stops at a kink of its trajectory (an event on
+    the last step before a kink used to start a zero-length step: NaN), holds and
+    returns. Contact losses before ``after`` must not switch; the floor carries the
+    weight at the end."""
+    from rheojax.io import load_scenario
+
+    text = (ROOT / "examples" / "disk_two_instruments.toml").read_text()
+    text = text.replace("n_save = 201", "n_save = 51")  # the example mesh: its run hit the kink
+    results = {}
+    for crit in ("contact-loss", "none"):
+        t = text if crit != "none" else text.replace('criterion = "contact-loss"', 'criterion = "none"').replace(
+            'instrument = "upper"\nafter = 3.0', "")
+        (tmp_path / "d.toml").write_text(t)
+        sf = load_scenario(tmp_path / "d.toml")
+        res = rj.simulate(sf.material, sf.scenario)
+        F = np.asarray(res.instrument_forces)
+        assert np.all(np.isfinite(F)) and np.all(np.isfinite(np.asarray(res.u)))
+        assert int(res.n_events) > 10
+        results[crit] = res
+    sw, no = results["contact-loss"], results["none"]
+    lost_upper = float(np.asarray(sw.contact_lost)[1])
+    assert 5.0 < lost_upper < 7.0  # while the upper instrument moves back up
+    assert float(sw.switch_time) == pytest.approx(lost_upper, abs=1e-12)
+    assert np.isnan(float(no.switch_time))
+    mesh = sf.scenario.mesh
+    weight = 1200.0 * 0.03 * 9.81 * float(np.sum(mesh.volumes))
+    assert rel_err(np.asarray(sw.instrument_forces)[-1, 0], weight) < 1e-3
+    # t = 3 s is a kink of the upper trajectory: the saved state there is the pressed body
+    k = int(np.argmin(np.abs(np.asarray(sw.ts) - 3.0)))
+    assert float(np.asarray(sw.instrument_forces)[k, 1]) > 1.0
+    top = int(np.argmax(mesh.nodes[:, 1]))
+    assert float(sw.u[-1, top, 1]) < float(no.u[-1, top, 1]) < 0  # more residual with the switch
+
+
+def test_switch_after_is_validated():
+    with pytest.raises(rj.ScenarioError, match=r"switch.after applies to criterion 'contact-loss' only"):
+        rj.Switch("time", 1.0, after=2.0)
+    with pytest.raises(rj.ScenarioError, match=r"switch.after must be a finite time >= 0"):
+        rj.Switch("contact-loss", after=-1.0)

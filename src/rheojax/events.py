@@ -50,6 +50,7 @@ class ContactSetup(eqx.Module):
     eps_g: float = eqx.field(static=True)
     max_events: int = eqx.field(static=True)
     loss_instrument: int = eqx.field(static=True)  # index of the contact-loss instrument, -1: none
+    loss_after: float = eqx.field(static=True, default=0.0)  # losses before this time do not switch
 
 
 def contact_setup(mesh, constraints, instruments, segments, contact_nodes, penetration_tol, max_events, switch,
@@ -88,7 +89,19 @@ def contact_setup(mesh, constraints, instruments, segments, contact_nodes, penet
     n_pairs = len(cand) * len(instruments)
     bound = int(max_events) if max_events is not None else int(min(4 * n_pairs + 2 * len(segments) + 8, 2000))
     return ContactSetup(S, owner, col, window, s_cand, S % d, mesh.nodes[S // d, S % d] if len(S) else np.zeros(0),
-                        cand, bounds, kappa, eps, bound, loss)
+                        cand, bounds, kappa, eps, bound, loss, float(switch.after))
+
+
+class _StepBisection(optx.Bisection):
+    """Bisection of the step in which the event function crossed zero (falling, so
+    ``flip=True``: positive at the step's start). Unlike Newton -- which cycles on
+    the kinks of the minimum over pairs, seen when a falling body lands and
+    chatters -- it cannot fail: each iteration halves the bracket, ~30 cheap
+    dense-output evaluations per event. It stops on the bracket width alone (the
+    event function is a minimum over pairs with values of different units)."""
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return jnp.abs(state.lower - state.upper) < self.atol + self.rtol * jnp.abs(y), optx.RESULTS.successful
 
 
 def _tau(constraints, t, ref):
@@ -303,14 +316,23 @@ def simulate_events(material, scenario, K, f, y0, adjoint, throw):
 
     def body(carry, _):
         def run(c):
-            t0 = c["t"]
+            t0 = t_prev = c["t"]
+            if len(kinks):
+                # an event located on the last step before a kink ends at prevbefore(kink);
+                # start after the kink, as diffrax does for jump_ts (else the clipped
+                # first step has zero length)
+                kk = jnp.asarray(kinks)
+                k_near = kk[jnp.argmin(jnp.abs(kk - t0))]
+                near = (k_near >= t0) & (k_near - t0 <= 1e-12 * (1.0 + jnp.abs(t0)))
+                t0 = jnp.where(near, jnp.nextafter(jnp.nextafter(k_near, jnp.inf), jnp.inf), t0)
             pairs, kappa = c["pairs"], c["kappa"]
             term = make_term(pairs, kappa, t0)
             y = term.equilibrate(c["y"]) if qs else c["y"]
             j = jnp.clip(jnp.searchsorted(bounds, t0, side="right"), 1, len(st.bounds) - 1)
             t1 = bounds[j]
             cond = lambda t, y, args, **kw: jnp.min(event_value(term, pairs, t, y)) if P else 1.0
-            ev = diffrax.Event(cond, root_finder=optx.Newton(rtol=1e-12, atol=1e-12), direction=False)
+            ev = diffrax.Event(cond, root_finder=_StepBisection(rtol=0.0, atol=1e-10 * T, flip=True),
+                               direction=False)
             ctrl = diffrax.PIDController(rtol=scenario.rtol, atol=scenario.atol)
             if not qs:
                 ctrl = QuantisedStepSize(ctrl)
@@ -327,7 +349,7 @@ def simulate_events(material, scenario, K, f, y0, adjoint, throw):
             t_end = sol.ts[1][-1]
             y_end = jax.tree_util.tree_map(lambda a: a[-1], y_end)
             last = t_end >= T * (1 - 1e-14)
-            keep = (ts_all >= t0) & ((ts_all < t_end) | (last & (ts_all <= t_end)))
+            keep = (ts_all >= t_prev) & ((ts_all < t_end) | (last & (ts_all <= t_end)))
             acc = jax.tree_util.tree_map(
                 lambda a, o: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), o, a), c["acc"], out)
             fired = sol.event_mask if P else jnp.asarray(False)
@@ -340,7 +362,7 @@ def simulate_events(material, scenario, K, f, y0, adjoint, throw):
             t_lost = jnp.where(lost, t_end, c["t_lost"])
             t_sw = c["t_switch"]
             if st.loss_instrument >= 0:
-                sw = lost[st.loss_instrument] & (kap > 0)
+                sw = lost[st.loss_instrument] & (kap > 0) & (t_end >= st.loss_after)
                 t_sw = jnp.where(sw, t_end, t_sw)
                 kap = jnp.where(sw, -1.0, kap)
             t_sw = jnp.where((kap < kappa) & jnp.isnan(t_sw), t_end, t_sw)

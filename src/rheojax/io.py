@@ -253,7 +253,8 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
     sw = secs["switch"]
     crit = sw.get("criterion", str, "time" if np.isfinite(protocol.release_time) else "none",
                   choices=("time", "contact-loss", "none"))
-    switch = Switch(crit, sw.get("time", float, None), sw.get("instrument", str, None))
+    switch = Switch(crit, sw.get("time", float, None), sw.get("instrument", str, None),
+                    sw.get("after", float, 0.0, nonneg=True))
     so = secs["solver"]
     opts = dict(
         mode=so.get("mode", str, "quasi-static", choices=("quasi-static", "dynamic")),

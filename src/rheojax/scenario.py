@@ -68,18 +68,25 @@ class Switch:
 
     criterion: ``"time"`` (at ``time``), ``"none"`` (never: force set throughout) or
     ``"contact-loss"`` (when the named instrument lets go of the body; for a
-    prescribed plate, at its release).
+    prescribed plate, at its release). ``after``: contact losses before this time do
+    not switch -- in the dynamic mode an instrument that strikes a body can bounce off
+    it for a moment (a real loss of contact, but not the release one means).
     """
 
     criterion: str = "time"
     time: float | None = None
     instrument: str | None = None
+    after: float = 0.0
 
     def __post_init__(self):
         if self.criterion not in ("time", "none", "contact-loss"):
             raise ScenarioError(f"switch.criterion must be time | contact-loss | none, got {self.criterion!r}")
         if self.time is not None and not np.isfinite(self.time):
             raise ScenarioError(f"switch.time must be finite, got {self.time}")
+        if not (np.isfinite(self.after) and self.after >= 0):
+            raise ScenarioError(f"switch.after must be a finite time >= 0, got {self.after}")
+        if self.after > 0 and self.criterion != "contact-loss":
+            raise ScenarioError(f"switch.after applies to criterion 'contact-loss' only, not {self.criterion!r}")
 
 
 class Segment(eqx.Module):

@@ -210,7 +210,7 @@ class LinearESDIRK(diffrax.AbstractAdaptiveSolver):
         y1 = jtu.tree_map(lambda y, kb: y + jnp.tensordot(jnp.asarray(_B), kb, axes=1), y0, buf)
         y_error = jtu.tree_map(lambda kb: jnp.tensordot(jnp.asarray(_BERR), kb, axes=1), buf)
         # stiffly accurate: the last stage is y1, and its w = f(t1, y1)
-        f1 = jtu.tree_map(lambda kb: kb[6] / h, buf)
+        f1 = jtu.tree_map(lambda kb, f: jnp.where(h > 0, kb[6] / jnp.where(h > 0, h, 1.0), f), buf, f0)
         df1 = _df(term, t1, y1, f1, args, ref)
         dense_info = dict(y0=y0, y1=y1, f0=f0, df0=df0, f1=f1, df1=df1)
         return y1, y_error, dense_info, (f1, df1, theta, prepared), diffrax.RESULTS.successful
