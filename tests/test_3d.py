@@ -196,3 +196,115 @@ def test_3d_fe_route_recovers_parameters():
     for k in want:
         if k != "c3":
             assert abs(got[k] / want[k] - 1) < 1e-2, (k, got[k], want[k])
+
+
+BOX = rj.mesh.box(0.02, 0.02, 0.01, 3, 3, 2)
+
+
+@pytest.mark.parametrize("friction, plate, shape", [("frictionless", "slip", "box"), ("stick", "stick", "box"),
+                                                    ("frictionless", "slip", "halfspace")])
+def test_3d_wide_box_instrument_equals_prescribed_plate(friction, plate, shape):
+    """3D contact: a box wider than the sample (or a half-space), touching its top from
+    t = 0, pushes and holds; same force and shape as the prescribed plate (≤ 1e-3)."""
+    from rheojax.contact import box_instrument, halfspace
+
+    mat = rj.Material.preset("clay")
+    prot = rj.push_hold_release(1e-3, 2.0, 2.0, 4.0, release=False)
+    ts = np.linspace(0, 4, 9)
+    ref = rj.simulate(mat, rj.flat_compression(BOX, prot, plate=plate, switch=rj.Switch("none"), ts=ts))
+    traj = rj.Trajectory([0.0, 2.0], [[0.0, 0.0, 0.0], [0.0, 0.0, -2e-3]])
+    if shape == "box":
+        inst = box_instrument("plate", (0.01, 0.01, 0.01 + 0.005), (0.04, 0.04, 0.01), trajectory=traj, friction=friction)
+    else:
+        inst = halfspace("plate", (0.0, 0.0, 0.01), (0.0, 0.0, -1.0), trajectory=traj, friction=friction)
+    sc = rj.Scenario.build(BOX, [rj.fixed("bottom", BOX.node_set("bottom"))], 4.0, instruments=[inst], ts=ts)
+    res = rj.simulate(mat, sc)
+    assert rel_err(res.force, ref.force) <= 1e-3
+    assert rel_err(res.u, ref.u, ref=2e-3) <= 1e-3
+    assert int(res.n_events) == 0
+
+
+def test_3d_contact_events_and_contact_loss_switch():
+    """A box instrument 0.5 mm above the top of a 3D sample comes down at 1 mm/s,
+    pushes, holds and goes back: first contact at t = 0.5 s (all top nodes at once);
+    no penetration beyond the tolerance, no pulling; the force equals the prescribed
+    plate's; κ switches when contact is lost on the way back (the runs agree before).
+    """
+    from rheojax.contact import box_instrument
+
+    mat = rj.Material.preset("clay")
+    traj = rj.Trajectory([0.0, 2.5, 4.5, 6.5, 8.0], [[0, 0, 0], [0, 0, -2.5e-3], [0, 0, -2.5e-3], [0, 0, 0], [0, 0, 0]])
+    top = box_instrument("top", (0.01, 0.01, 0.0105 + 0.005), (0.04, 0.04, 0.01), trajectory=traj)
+    out = {}
+    for crit in ("contact-loss", "none"):
+        sw = rj.Switch(crit, instrument="top") if crit != "none" else rj.Switch("none")
+        sc = rj.Scenario.build(BOX, [rj.fixed("bottom", BOX.node_set("bottom"))], 8.0, instruments=[top], switch=sw,
+                               ts=81)
+        out[crit] = (sc, rj.simulate(mat, sc))
+    sc, res = out["contact-loss"]
+    F = np.asarray(res.instrument_forces)
+    t = np.asarray(res.ts)
+    first = t[np.flatnonzero(F[:, 0] > 0)[0]]
+    assert 0.5 <= first <= 0.6 + 1e-9  # saved every 0.1 s; touching (zero force) at 0.5
+    assert float(np.max(F[t < 0.5 - 1e-9, 0])) == 0.0
+    lost = float(np.asarray(res.contact_lost)[0])
+    assert 4.5 < lost < 6.5 and float(res.switch_time) == pytest.approx(lost, abs=1e-12)
+    # penetration of the top instrument: top nodes never above the instrument's face
+    z_face = 0.0105 + np.asarray(traj.position_np(t))[:, 2]
+    z_top = BOX.nodes[BOX.node_set("top"), 2][None] + np.asarray(res.u)[:, BOX.node_set("top"), 2]
+    assert np.max(z_top - z_face[:, None]) <= sc.contact.eps_g + 1e-12
+    assert np.all(F >= -1e-9)
+    # pushed 2 mm into the sample at 2.5 s (the first 0.5 mm closed the gap): the
+    # prescribed-plate force of a push starting at 0.5 s
+    ref = rj.simulate(mat, rj.flat_compression(BOX, rj.piecewise_linear([0.0, 0.5, 2.5], [0.0, 0.0, -2e-3], 2.5),
+                                               plate="slip", switch=rj.Switch("none"), ts=np.array([0.0, 1.5, 2.5])))
+    k = int(np.argmin(np.abs(t - 2.5)))
+    assert rel_err(F[k, 0], float(ref.force[-1])) <= 1e-3
+    # the two runs are the same run until the switch, and differ after it
+    u_sw, u_no = np.asarray(res.u), np.asarray(out["none"][1].u)
+    before = t < lost - 1e-9
+    assert np.max(np.abs(u_sw[before] - u_no[before])) <= 1e-9 * np.max(np.abs(u_no))
+    assert np.max(np.abs(u_sw[-1] - u_no[-1])) > 1e-2 * np.max(np.abs(u_no[-1]))
+
+
+def test_3d_instruments_in_scenario_files(tmp_path):
+    from rheojax.io import ScenarioError, load_scenario
+
+    text = """
+[mesh]
+shape = "box"
+width = 0.02
+depth = 0.02
+height = 0.01
+nx = 2
+ny = 2
+nz = 1
+[material]
+preset = "clay"
+[protocol]
+kind = "instruments"
+end_time = 4.0
+[[fixed]]
+node_set = "bottom"
+[[instrument]]
+name = "top"
+shape = "box"
+center = [0.01, 0.01, 0.0155]
+size = [0.04, 0.04, 0.01]
+times = [0.0, 2.0, 4.0]
+z = [0.0, -0.002, 0.0]
+[switch]
+criterion = "contact-loss"
+instrument = "top"
+"""
+    (tmp_path / "s.toml").write_text(text)
+    sc = load_scenario(tmp_path / "s.toml").scenario
+    (inst,) = sc.instruments
+    assert inst.dim == 3 and np.allclose(inst.offset_np(np.asarray(2.0)), [0, 0, -0.002])
+    assert sc.constraints[0].components == (0, 1, 2)  # [[fixed]] defaults to every direction
+    (tmp_path / "b.toml").write_text(text.replace('shape = "box"\ncenter', 'shape = "square"\ncenter'))
+    with pytest.raises(ScenarioError, match=r"instrument\[0\]\.shape: must be one of box \| halfspace"):
+        load_scenario(tmp_path / "b.toml")
+    (tmp_path / "c.toml").write_text(text.replace("center = [0.01, 0.01, 0.0155]", "center = [0.01, 0.0155]"))
+    with pytest.raises(ScenarioError, match=r"instrument\[0\]\.center: must be \[x, y, z\]"):
+        load_scenario(tmp_path / "c.toml")

@@ -34,7 +34,8 @@ class Constraint(eqx.Module):
     Attributes:
         name: label (reactions are reported under it).
         nodes: node indices.
-        components: constrained directions (0 = x, 1 = y, 2 = z).
+        components: constrained directions (0 = x, 1 = y, 2 = z); ``()`` for a fixed
+            constraint means every direction of the mesh (resolved by the scenario).
         trajectory: displacement of each constrained component, values of shape
             (K, len(components)); ``None`` means fixed at zero.
         start, end: active window (seconds); ``end`` is the release time.
@@ -53,7 +54,7 @@ class Constraint(eqx.Module):
     def __check_init__(self):
         if len(np.asarray(self.nodes)) == 0:
             raise ValueError(f"constraint {self.name!r} has no nodes")
-        if len(set(self.components)) != len(self.components) or not self.components:
+        if len(set(self.components)) != len(self.components) or (not self.components and self.trajectory is not None):
             raise ValueError(f"constraint {self.name!r}: components must be distinct, got {self.components}")
         if self.trajectory is not None:
             m = self.trajectory.values.reshape(len(self.trajectory.times), -1).shape[1]
@@ -63,6 +64,15 @@ class Constraint(eqx.Module):
                 )
         if not self.end > self.start:
             raise ValueError(f"constraint {self.name!r}: end ({self.end}) must be after start ({self.start})")
+
+    def for_dim(self, dim: int) -> "Constraint":
+        """This constraint on a ``dim``-dimensional mesh: ``()`` becomes every direction;
+        a component the mesh does not have is an error."""
+        if not self.components:
+            return Constraint(self.name, self.nodes, tuple(range(dim)), self.trajectory, self.start, self.end, self.push)
+        if max(self.components) >= dim:
+            raise ValueError(f"constraint {self.name!r}: component {max(self.components)} on a {dim}D mesh")
+        return self
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end
@@ -75,8 +85,8 @@ class Constraint(eqx.Module):
         return np.zeros(0) if self.trajectory is None else self.trajectory.kinks
 
 
-def fixed(name: str, nodes, components: Sequence[int] = (0, 1), *, start=-np.inf, end=np.inf) -> Constraint:
-    """Nodes held at zero displacement in ``components``."""
+def fixed(name: str, nodes, components: Sequence[int] = (), *, start=-np.inf, end=np.inf) -> Constraint:
+    """Nodes held at zero displacement in ``components`` (default: every direction)."""
     return Constraint(name, np.asarray(nodes, dtype=np.int64), tuple(int(c) for c in components), None, float(start), float(end))
 
 

@@ -14,9 +14,11 @@ multiplier would pull (compressive normal force < -ε_λ). Between such events t
 active set is fixed and the dynamics stay affine; the events are located by diffrax's
 event root finder (see :mod:`rheojax.simulate`).
 
-Faces must be axis-aligned (normals ±x or ±y): the constrained dof is then a node's
-x or y component, which is what the constraint machinery imposes. Slanted faces are
-not supported yet (they need rotated nodal frames).
+In 3D the same holds with half-spaces and axis-aligned boxes (:func:`box_instrument`).
+
+Faces must be axis-aligned (normals ±x, ±y or ±z): the constrained dof is then a
+node's x, y or z component, which is what the constraint machinery imposes. Slanted
+faces are not supported yet (they need rotated nodal frames).
 """
 
 from __future__ import annotations
@@ -29,13 +31,14 @@ import numpy as np
 
 from .protocol import Trajectory
 
-__all__ = ["Instrument", "square", "rectangle_instrument", "halfplane"]
+__all__ = ["Instrument", "square", "rectangle_instrument", "box_instrument", "halfplane", "halfspace"]
 
 
 class Instrument(eqx.Module):
-    """A rigid convex polygon (``vertices``, counter-clockwise, reference position) or
-    a half-plane (``normal`` pointing out of the instrument, ``point`` on its surface),
-    translated by ``trajectory`` (values (K, 2), metres; None: fixed).
+    """A rigid convex polygon (``vertices``, counter-clockwise, reference position), an
+    axis-aligned box (3D), or a half-plane / half-space (``normal`` pointing out of the
+    instrument, ``point`` on its surface), translated by ``trajectory`` (values
+    (K, dim), metres; None: fixed).
 
     Attributes:
         name: label (forces are reported under it).
@@ -58,11 +61,16 @@ class Instrument(eqx.Module):
         n = np.asarray(self.faces_n)
         if not np.all(np.isclose(np.abs(n).max(axis=1), 1.0) & np.isclose(np.abs(n).min(axis=1), 0.0)):
             raise NotImplementedError(
-                f"instrument {self.name!r}: faces must be axis-aligned (normals ±x or ±y); "
+                f"instrument {self.name!r}: faces must be axis-aligned (normals ±x, ±y or ±z); "
                 "slanted faces need rotated nodal frames, which are not implemented"
             )
-        if self.trajectory is not None and np.asarray(self.trajectory.values).reshape(len(self.trajectory.times), -1).shape[1] != 2:
-            raise ValueError(f"instrument {self.name!r}: the trajectory needs (K, 2) values (x, y displacement)")
+        d = n.shape[1]
+        if self.trajectory is not None and np.asarray(self.trajectory.values).reshape(len(self.trajectory.times), -1).shape[1] != d:
+            raise ValueError(f"instrument {self.name!r}: the trajectory needs (K, {d}) values (a displacement per axis)")
+
+    @property
+    def dim(self) -> int:
+        return int(np.asarray(self.faces_n).shape[1])
 
     @property
     def kinks(self) -> np.ndarray:
@@ -83,19 +91,19 @@ class Instrument(eqx.Module):
         return self.trajectory is not None and bool(np.any(self.trajectory.values != 0))
 
     def offset(self, t, ref=None):
-        """Translation (2,) and velocity (2,) at time t."""
+        """Translation (dim,) and velocity (dim,) at time t."""
         if self.trajectory is None:
-            z = jnp.zeros(2)
+            z = jnp.zeros(self.dim)
             return z, z
         return jnp.ravel(self.trajectory.position(t, ref)), jnp.ravel(self.trajectory.velocity(t, ref))
 
     def offset_np(self, t) -> np.ndarray:
         if self.trajectory is None:
-            return np.zeros(np.shape(t) + (2,))
-        return self.trajectory.position_np(t).reshape(np.shape(t) + (2,))
+            return np.zeros(np.shape(t) + (self.dim,))
+        return self.trajectory.position_np(t).reshape(np.shape(t) + (self.dim,))
 
     def face_distances(self, x, t, ref=None):
-        """Signed distance of points x (..., 2) to every face's line, (..., F)."""
+        """Signed distance of points x (..., dim) to every face's plane, (..., F)."""
         off, _ = self.offset(t, ref)
         n = jnp.asarray(self.faces_n)
         c = jnp.asarray(self.faces_c) + n @ off
@@ -108,8 +116,8 @@ class Instrument(eqx.Module):
         return jnp.max(d, axis=-1), jnp.argmax(d, axis=-1)
 
     def outline(self, t: float) -> np.ndarray | None:
-        """Polygon vertices at time t (for plots), None for a half-plane."""
-        if self.vertices is None:
+        """Polygon vertices at time t (for plots), None for a half-plane (and in 3D)."""
+        if self.vertices is None or self.dim != 2:
             return None
         return np.asarray(self.vertices) + self.offset_np(np.asarray(float(t)))
 
@@ -144,10 +152,26 @@ def square(name: str, center: Sequence[float], side: float, **kw) -> Instrument:
     return rectangle_instrument(name, center, side, side, **kw)
 
 
+def box_instrument(name: str, center: Sequence[float], size: Sequence[float], *,
+                   trajectory: Trajectory | None = None, friction: str = "frictionless") -> Instrument:
+    """An axis-aligned box (3D) centred at ``center`` with edge lengths ``size`` (x, y, z)."""
+    c, s = np.asarray(center, float), np.asarray(size, float)
+    if c.shape != (3,) or s.shape != (3,):
+        raise ValueError(f"instrument {name!r}: a box needs a 3D center and three edge lengths")
+    if not np.all(s > 0):
+        raise ValueError(f"instrument {name!r}: the box's edge lengths must be > 0, got {s.tolist()}")
+    n = np.concatenate([np.eye(3), -np.eye(3)])
+    off = np.einsum("fd,d->f", n, c) + np.r_[s, s] / 2
+    return Instrument(name, friction, n, off, None, trajectory)
+
+
 def halfplane(name: str, point: Sequence[float], normal: Sequence[float], *, trajectory: Trajectory | None = None,
               friction: str = "frictionless") -> Instrument:
-    """The half-plane behind ``point`` with outward ``normal`` (e.g. a floor:
-    point (0, 0), normal (0, 1))."""
+    """The half-plane (2D) or half-space (3D) behind ``point`` with outward ``normal``
+    (e.g. a floor: point (0, 0), normal (0, 1))."""
     n = np.asarray(normal, dtype=float)
     n = n / np.linalg.norm(n)
     return Instrument(name, friction, n[None], np.array([float(n @ np.asarray(point, float))]), None, trajectory)
+
+
+halfspace = halfplane

@@ -237,7 +237,7 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
     with_instruments = pr.t.get("kind") == "instruments"
     if with_instruments:
         fixed_list = _fixed(doc.get("fixed", []), mesh, where)
-        instruments = _instruments(doc.get("instrument", []), where)
+        instruments = _instruments(doc.get("instrument", []), where, mesh.dim)
         if not instruments:
             raise ScenarioError(f"{where}protocol.kind = 'instruments' needs at least one [[instrument]]")
     else:
@@ -307,37 +307,48 @@ def _fixed(items, mesh, where):
     return out
 
 
-def _instruments(items, where):
-    from .contact import halfplane, rectangle_instrument, square
+def _instruments(items, where, dim=2):
+    from .contact import box_instrument, halfplane, rectangle_instrument, square
 
     if isinstance(items, dict):
         items = [items]
+    shapes = ("square", "rectangle", "halfplane") if dim == 2 else ("box", "halfspace")
+    axes = "xyz"[:dim]
     out = []
     for k, item in enumerate(items):
         sec = _Section(f"instrument[{k}]", item, where)
         name = sec.get("name", str, f"instrument{k}")
-        shape = sec.get("shape", str, choices=("square", "rectangle", "halfplane"))
+        shape = sec.get("shape", str, choices=shapes)
         friction = sec.get("friction", str, "frictionless", choices=("frictionless", "stick"))
         times = sec.floats("times", None)
         traj = None
         if times is not None:
-            x = sec.floats("x", np.zeros(len(times)))
-            y = sec.floats("y", np.zeros(len(times)))
-            if x.shape != times.shape or y.shape != times.shape:
-                raise sec._err("y", f"x and y need one value per time ({len(times)})")
+            cols = [sec.floats(a, np.zeros(len(times))) for a in axes]
+            for a, col in zip(axes, cols):
+                if col.shape != times.shape:
+                    raise sec._err(a, f"{', '.join(axes)} need one value per time ({len(times)})")
             try:
-                traj = Trajectory(times, np.c_[x, y])
+                traj = Trajectory(times, np.stack(cols, axis=1))
             except ValueError as e:
                 raise sec._err("times", str(e)) from None
         try:
-            if shape == "halfplane":
-                inst = halfplane(name, sec.floats("point"), sec.floats("normal"), trajectory=traj, friction=friction)
+            if shape in ("halfplane", "halfspace"):
+                point, normal = sec.floats("point"), sec.floats("normal")
+                for key, v in (("point", point), ("normal", normal)):
+                    if v.shape != (dim,):
+                        raise sec._err(key, f"must have {dim} components")
+                inst = halfplane(name, point, normal, trajectory=traj, friction=friction)
             else:
                 center = sec.floats("center")
-                if center.shape != (2,):
-                    raise sec._err("center", "must be [x, y]")
+                if center.shape != (dim,):
+                    raise sec._err("center", f"must be [{', '.join(axes)}]")
                 if shape == "square":
                     inst = square(name, center, sec.get("side", float, positive=True), trajectory=traj, friction=friction)
+                elif shape == "box":
+                    size = sec.floats("size")
+                    if size.shape != (3,):
+                        raise sec._err("size", "must be [x, y, z] edge lengths")
+                    inst = box_instrument(name, center, size, trajectory=traj, friction=friction)
                 else:
                     inst = rectangle_instrument(name, center, sec.get("width", float, positive=True),
                                                 sec.get("height", float, positive=True), trajectory=traj, friction=friction)

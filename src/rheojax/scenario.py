@@ -236,7 +236,10 @@ class Scenario(eqx.Module):
             raise ScenarioError(f"damping must be >= 0, got {damping}")
         if int(max_steps) < 16:
             raise ScenarioError(f"max_steps must be >= 16, got {max_steps}")
-        constraints = tuple(constraints)
+        try:
+            constraints = tuple(c.for_dim(mesh.dim) for c in constraints)
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
         instruments = tuple(instruments)
         names = [c.name for c in constraints]
         inames = [i.name for i in instruments]
@@ -247,8 +250,9 @@ class Scenario(eqx.Module):
             instrument = moving[0] if moving else (inames[0] if inames else None)
         elif instrument not in names + inames:
             raise ScenarioError(f"instrument {instrument!r} is neither a constraint nor an instrument (have {names + inames})")
-        if mesh.dim != 2 and instruments:
-            raise ScenarioError("instruments are 2D for now")
+        for ins in instruments:
+            if ins.dim != mesh.dim:
+                raise ScenarioError(f"instrument {ins.name!r} is {ins.dim}D but the mesh is {mesh.dim}D")
 
         asm = assemble(mesh, body.thickness, body.density)
         layout = banded_layout(asm.rows, asm.cols, asm.n_dof, mesh.dim)
