@@ -70,7 +70,7 @@ class Instrument(eqx.Module):
 
     @property
     def dim(self) -> int:
-        return int(np.asarray(self.faces_n).shape[1])
+        return int(jnp.shape(self.faces_n)[1])  # a shape: fine under tracing too
 
     @property
     def kinks(self) -> np.ndarray:
