@@ -118,7 +118,7 @@ def test_fe_route_recovers_every_parameter_and_shows_the_four_step_bias(switched
 
 @pytest.mark.parametrize("mode", ["quasi-static", "dynamic"])
 def test_fe_gradients_match_finite_differences(mode):
-    import diffrax
+    from rheojax.simulate import reverse_adjoint
 
     mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
     prot = rj.push_hold_release(1e-3, 2.0, 3.0, 8.0)
@@ -126,7 +126,9 @@ def test_fe_gradients_match_finite_differences(mode):
     exp = synthetic_experiment(MATERIALS["clay"], sc, frame_times=[0.0, 4.9, 5.5, 6.5, 8.0],
                                force_times=np.linspace(0, 8, 41))
     theta = _material_to_theta(MATERIALS["clay"], False) + 0.05  # away from the optimum
-    rev = FEResiduals(exp, mode=mode, rtol=1e-10, adjoint=diffrax.RecursiveCheckpointAdjoint())
+    # the reverse-mode adjoint simulate uses by default (quasi-static: a checkpoint per
+    # step, 18 steps here; dynamic: diffrax's recomputing schedule)
+    rev = FEResiduals(exp, mode=mode, rtol=1e-10, adjoint=reverse_adjoint(sc.replace(mode=mode)))
     fwd = FEResiduals(exp, mode=mode, rtol=1e-10)
     loss = lambda th, R=rev: 0.5 * jnp.sum(R(th) ** 2)
     g = np.asarray(jax.jit(jax.grad(loss))(theta))

@@ -30,7 +30,7 @@ from .material import Material
 from .scenario import Ref, Scenario
 from .solvers import LinearESDIRK, QuantisedStepSize
 
-__all__ = ["simulate", "Result", "require_x64"]
+__all__ = ["simulate", "Result", "require_x64", "reverse_adjoint"]
 
 
 def require_x64() -> None:
@@ -180,6 +180,21 @@ def _zeros(scenario: Scenario, material: Material):
     return y
 
 
+def reverse_adjoint(scenario: Scenario) -> diffrax.RecursiveCheckpointAdjoint:
+    """The reverse-mode adjoint ``simulate`` uses by default.
+
+    Quasi-static solves take few steps per segment (12 for a push-hold-release), so
+    a checkpoint per step (32 slots: the state only, no factorisation is carried)
+    avoids the recomputation of diffrax's default schedule: one FE gradient at 1,035
+    nodes costs ~4x the forward solve instead of ~8x. Dynamic solves take hundreds of
+    steps per segment and carry a banded factor in the solver state, so they keep
+    diffrax's default (memory-bounded) schedule.
+    """
+    if scenario.mode == "quasi-static":
+        return diffrax.RecursiveCheckpointAdjoint(checkpoints=32)
+    return diffrax.RecursiveCheckpointAdjoint()
+
+
 def simulate(
     material: Material,
     scenario: Scenario,
@@ -193,8 +208,9 @@ def simulate(
     Args:
         material: the parameters (differentiable; batch with ``jax.vmap``).
         scenario: everything else (mesh, constraints, protocol, mode, tolerances).
-        adjoint: diffrax adjoint (default ``RecursiveCheckpointAdjoint``, the exact
-            gradient of the discrete solve; ``diffrax.ForwardMode()`` for ``jax.jacfwd``).
+        adjoint: diffrax adjoint (default :func:`reverse_adjoint`: ``RecursiveCheckpointAdjoint``,
+            the exact gradient of the discrete solve; ``diffrax.ForwardMode()`` for
+            ``jax.jacfwd``).
         progress: show a tqdm progress bar per segment (not under vmap).
         throw: raise if a solve fails (e.g. max_steps reached); else NaN-free
             partial results with ``num_steps`` at the limit.
@@ -209,7 +225,7 @@ def simulate(
         )
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be a rheojax.Scenario, got {type(scenario).__name__}")
-    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    adjoint = reverse_adjoint(scenario) if adjoint is None else adjoint
     return _simulate(material, Ref(scenario), adjoint, bool(progress), bool(throw))
 
 
