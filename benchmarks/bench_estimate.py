@@ -7,15 +7,16 @@
    evaluation of the same residuals, after JIT; also the forward-mode Jacobian the
    Levenberg-Marquardt route uses.
 3. Throughput of vmap against a Python loop over the same work, in the same run:
-   256 four-step fits (noise realisations of the example) and 64 FE simulations
-   (quasi-static, random materials).
+   64 four-step fits (noise realisations of the example; the issue asks for 256, but a
+   vmap of >= 128 of them hangs XLA's CPU runtime) and 64 FE simulations (quasi-static,
+   random materials).
 
-Usage: python benchmarks/bench_estimate.py [--repeats 7] [--n-fits 256] [--n-sims 64]
+Usage: python benchmarks/bench_estimate.py [--repeats 7] [--n-fits 64] [--n-sims 64]
        [--parts 1,2,3a,3b]
 
-XLA runs single-threaded for stable numbers unless XLA_FLAGS is set. (With these flags
-a vmap of 256 fits was once seen to hang at 0 % CPU; pass XLA_FLAGS="" to use XLA's
-default threading if it does.)
+XLA runs single-threaded for stable numbers unless XLA_FLAGS is set. A vmap of >= 128
+fits hangs XLA's CPU runtime (0 % CPU) with these flags, with XLA's default threading and
+with async dispatch off alike; 64 ran, but not reliably when repeated.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--nx", type=int, default=44)
-    ap.add_argument("--n-fits", type=int, default=256)
+    ap.add_argument("--n-fits", type=int, default=64)
     ap.add_argument("--n-sims", type=int, default=64)
     ap.add_argument("--parts", default="1,2,3a,3b")
     a = ap.parse_args()
@@ -90,6 +91,8 @@ def main():
                                      data.u_held, data.u_rec)
             for _ in range(a.n_fits)
         ]
+        # one vmap of >= 128 fits was seen to hang XLA's CPU runtime (see
+        # rheojax.sweep.sweep_four_step): 64 by default
         vest = jax.jit(jax.vmap(est))
         t_v, _ = timed(vest, stack(datas), repeats=3)
         t0 = time.perf_counter()

@@ -107,5 +107,12 @@ def sweep_analytic(materials: Material, geometry, trajectory, ts, t_release: flo
 
 
 def sweep_four_step(estimator: Callable, data, **kw):
-    """The four-step estimator over a batch of data sets (e.g. noise realisations)."""
+    """The four-step estimator over a batch of data sets (e.g. noise realisations).
+
+    On CPU a Python loop over the jitted estimator is faster (0.43x for vmap at 64
+    fits: every member iterates until the slowest has converged), and a vmap of the
+    estimator's Levenberg-Marquardt while-loops over 128 or more data sets was seen to
+    hang XLA's CPU runtime (0 % CPU, jax 0.10.2, with and without async dispatch;
+    an upstream problem, cf. jax-ml/jax#25861). Use it on accelerators, or in chunks.
+    """
     return batch_map(estimator, data, **kw)
