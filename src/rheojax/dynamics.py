@@ -196,10 +196,10 @@ class DynamicTerm(_Common, AffineTerm):
     layout: BandedLayout
     mass_factor: BandedCholesky | None
     c_v: Float[Array, ""]
-    K_ell: Float[Array, "ndof w"] | None = None  # K row by row (Assembly.ell), for the loop
+    K_ell: Float[Array, "ndof w"]  # K row by row (Assembly.ell, made once per simulation)
 
     def _K_mv(self, x):
-        return self.asm.matvec(self.K, x) if self.K_ell is None else self.asm.ell_matvec(self.K_ell, x)
+        return self.asm.ell_matvec(self.K_ell, x)
 
     def _split(self, y):
         return y["u"] * self.su, y["v"] * self.sv, y["q"] * self.su
