@@ -59,3 +59,28 @@ def test_gradient_and_vmap(setup):
     assert np.isclose(jax.grad(g)(nu), fd, rtol=1e-6)
     nus = jnp.array([0.1, 0.25, 0.45])
     assert np.allclose(jax.vmap(g)(nus), np.array([g(v) for v in nus]), rtol=1e-12)
+
+
+def test_band_gather_equals_scatter_and_single_block(setup):
+    """The band is gathered (unique pattern) or summed (repeated entries): same blocks;
+    a matrix that fits one block is solved by the same code path (nb = 1)."""
+    mesh, asm, lay, free = setup
+    K = jnp.asarray(asm.stiffness(*lame_factors(0.3)))
+    assert lay.gather is not None
+    rows2, cols2 = np.r_[asm.rows, asm.rows], np.r_[asm.cols, asm.cols]  # every entry twice
+    lay2 = banded_layout(rows2, cols2, asm.n_dof, 2)
+    assert lay2.gather is None
+    D, L = lay.band(K)
+    D2, L2 = lay2.band(jnp.concatenate([0.25 * K, 0.75 * K]))
+    assert np.allclose(D, D2, rtol=1e-14, atol=0) and np.allclose(L, L2, rtol=1e-14, atol=0)
+    small = rj.mesh.rectangle(0.01, 0.01, 2, 2)
+    asm_s = assemble(small)
+    lay_s = banded_layout(asm_s.rows, asm_s.cols, asm_s.n_dof, 2, min_block=asm_s.n_dof)
+    assert lay_s.nb == 1
+    Ks = asm_s.stiffness(*lame_factors(0.3))
+    free_s = np.ones(asm_s.n_dof)
+    free_s[:4] = 0
+    rhs = np.random.default_rng(2).normal(size=asm_s.n_dof)
+    x = lay_s.solve(lay_s.factor(jnp.asarray(Ks), jnp.asarray(free_s)), jnp.asarray(rhs), jnp.asarray(free_s))
+    xd = _dense_solve(asm_s.dense(Ks), rhs, free_s)
+    assert np.abs(np.asarray(x) - xd).max() < 1e-10 * np.abs(xd).max()

@@ -110,3 +110,66 @@ def test_gradient_through_solver_matches_finite_differences(problem):
     h = 1e-5
     fd = (loss(1.0 + h) - loss(1.0 - h)) / (2 * h)
     assert np.isclose(g, fd, rtol=1e-5)
+
+
+def test_reuse_or_compute_matches_cond_in_value_and_both_derivative_modes():
+    """The copy-free select behind the factorisation cache: same values, forward- and
+    reverse-mode derivatives as ``lax.cond``, for either branch and under vmap."""
+    from rheojax.solvers import reuse_or_compute
+
+    def heavy(a, x):
+        return {"m": jnp.outer(x, x) * a, "s": jnp.sin(a) * x}
+
+    def ours(a, x, skip):
+        prev = {"m": jnp.eye(3) * a**2, "s": x * 3.0}
+        out = reuse_or_compute(skip, prev, (a, x), fn=heavy)
+        return jnp.sum(out["m"] ** 2) + jnp.sum(out["s"] ** 3)
+
+    def ref(a, x, skip):
+        prev = {"m": jnp.eye(3) * a**2, "s": x * 3.0}
+        out = jax.lax.cond(skip, lambda: prev, lambda: heavy(a, x))
+        return jnp.sum(out["m"] ** 2) + jnp.sum(out["s"] ** 3)
+
+    a, x = 0.7, jnp.array([0.3, -1.2, 2.0])
+    for skip in (True, False):
+        s = jnp.asarray(skip)
+        assert np.isclose(ours(a, x, s), ref(a, x, s), rtol=1e-14)
+        g, gr = jax.grad(ours, argnums=(0, 1))(a, x, s), jax.grad(ref, argnums=(0, 1))(a, x, s)
+        assert np.allclose(g[0], gr[0], rtol=1e-13) and np.allclose(g[1], gr[1], rtol=1e-13)
+        jf = jax.jacfwd(ours, argnums=(0, 1))(a, x, s)
+        assert np.allclose(jf[0], gr[0], rtol=1e-13) and np.allclose(jf[1], gr[1], rtol=1e-13)
+    skips = jnp.array([True, False, True])
+    av = jnp.array([0.2, 0.7, 1.1])
+    batched = jax.vmap(lambda a, s: ours(a, x, s))(av, skips)
+    assert np.allclose(batched, [ref(ai, x, si) for ai, si in zip(av, skips)], rtol=1e-14)
+
+
+def test_both_derivative_modes_through_quantised_steps(problem):
+    """With QuantisedStepSize the solver reuses its prepared resolvent across steps
+    (the copy-free select); reverse and forward mode still match finite differences."""
+    from rheojax.solvers import QuantisedStepSize
+
+    J, b, c, y0 = problem
+    prepared = []
+
+    class Counting(DenseAffine):
+        def prepare(self, theta, ref, args):
+            jax.debug.callback(lambda th: prepared.append(float(th)), theta)
+            return theta
+
+    def loss(scale, adjoint=diffrax.RecursiveCheckpointAdjoint()):
+        term = Counting(jnp.asarray(J) * scale, jnp.asarray(b), jnp.asarray(c))
+        sol = diffrax.diffeqsolve(
+            term, LinearESDIRK(), 0.0, 2.0, 1e-4, jnp.asarray(y0), saveat=diffrax.SaveAt(t1=True),
+            stepsize_controller=QuantisedStepSize(diffrax.PIDController(rtol=1e-9, atol=1e-9)), max_steps=100000,
+            adjoint=adjoint,
+        )
+        return jnp.sum(sol.ys**2), sol.stats["num_accepted_steps"]
+
+    _, steps = jax.jit(loss)(1.0)
+    assert 0 < len(prepared) < int(steps) / 2  # the cache is used
+    f = lambda s: loss(s)[0]  # noqa: E731
+    h = 1e-5
+    fd = (f(1.0 + h) - f(1.0 - h)) / (2 * h)
+    assert np.isclose(jax.grad(f)(1.0), fd, rtol=1e-5)
+    assert np.isclose(jax.jacfwd(lambda s: loss(s, diffrax.ForwardMode())[0])(1.0), fd, rtol=1e-5)

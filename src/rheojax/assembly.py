@@ -125,9 +125,17 @@ class Assembly(eqx.Module):
         return padded[self.ell_slot]
 
     def ell_matvec(self, vals_ell: Float[Array, "ndof w"], x: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
-        """y = A x with A in the row form of :meth:`ell` (same result as :meth:`matvec`)."""
-        v = vals_ell.reshape(vals_ell.shape + (1,) * (x.ndim - 1))
-        return jnp.sum(v * x[self.ell_cols], axis=1)
+        """y = A x with A in the row form of :meth:`ell` (same result as :meth:`matvec`).
+
+        The sum over a row's w slots is written out term by term: XLA fuses the w
+        gathers, products and additions into one loop, ~5x faster on CPU than the
+        gather-then-reduce ``jnp.sum(vals * x[cols], axis=1)`` (measured, 2D P1: w = 14)."""
+        trail = (1,) * (x.ndim - 1)
+        y = None
+        for j in range(vals_ell.shape[1]):
+            term = vals_ell[:, j].reshape((-1,) + trail) * x[self.ell_cols[:, j]]
+            y = term if y is None else y + term
+        return y
 
     def stiffness(self, gl, gm) -> Float[Array, " nnz"]:
         """Values of M_γ = γλ Jλ + γμ Jμ."""

@@ -188,6 +188,13 @@ class QuasiStaticTerm(_Common, AffineTerm):
         return _outputs(self, u, lam_c)
 
 
+def dynamic_bands(asm: Assembly, layout: BandedLayout, K, mass, consistent: bool):
+    """K and the mass matrix in band form, for :class:`DynamicTerm` (once per simulation)."""
+    if not consistent:
+        mass = jnp.zeros(len(asm.rows), jnp.asarray(mass).dtype).at[jnp.asarray(asm.diag_index)].set(mass)
+    return layout.band(K), layout.band(mass)
+
+
 class DynamicTerm(_Common, AffineTerm):
     """Inertial model with CSM; state {"u", "v", "q"} (u, q in ``su``; v in ``sv``)."""
 
@@ -197,6 +204,8 @@ class DynamicTerm(_Common, AffineTerm):
     mass_factor: BandedCholesky | None
     c_v: Float[Array, ""]
     K_ell: Float[Array, "ndof w"]  # K row by row (Assembly.ell, made once per simulation)
+    K_band: tuple  # K and the mass matrix in band form (BandedLayout.band), made once
+    M_band: tuple
 
     def _K_mv(self, x):
         return self.asm.ell_matvec(self.K_ell, x)
@@ -235,15 +244,11 @@ class DynamicTerm(_Common, AffineTerm):
 
     def prepare(self, theta, ref, args):
         _, s = self._shift(theta)
-        A = theta * s * self.K
-        if self.consistent:
-            A = A + self.mass
-        else:
-            A = A.at[jnp.asarray(self.asm.diag_index)].add(self.mass)
-        return theta, A, self.layout.factor(A, self.free)
+        (KD, KL), (MD, ML) = self.K_band, self.M_band
+        return theta, self.layout.factor_band(theta * s * KD + MD, theta * s * KL + ML, self.free)
 
     def resolve(self, prepared, x, args):
-        theta, A, fac = prepared
+        theta, fac = prepared
         xu, xv, xq = self._split(x)
         c = jnp.asarray(self.cdofs)
         w, s = self._shift(theta)

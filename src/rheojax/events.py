@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .dynamics import DynamicTerm, QuasiStaticTerm, _scatter
+from .dynamics import DynamicTerm, QuasiStaticTerm, _scatter, dynamic_bands
 from .solvers import LinearESDIRK, QuantisedStepSize
 
 __all__ = ["ContactSetup", "contact_setup", "simulate_events"]
@@ -237,7 +237,9 @@ def simulate_events(material, scenario, K, f, y0, adjoint, throw):
     solver = LinearESDIRK()
     dyn_mass = jnp.asarray(scenario.asm.mass_consistent if scenario.mass == "consistent" else scenario.asm.mass_lumped)
 
+    consistent = scenario.mass == "consistent"
     K_ell = None if qs else scenario.asm.ell(K)
+    K_band, M_band = (None, None) if qs else dynamic_bands(scenario.asm, scenario.layout, K, dyn_mass, consistent)
 
     def static_active_at(t):
         w = jnp.asarray(st.s_window)
@@ -255,11 +257,10 @@ def simulate_events(material, scenario, K, f, y0, adjoint, throw):
         if qs:
             H, g = _lifting_columns(scenario, K, f, free, cact)
             return QuasiStaticTerm(H=H, g=g, rep=np.arange(len(st.S)), **common)
-        consistent = scenario.mass == "consistent"
         mfac = scenario.layout.factor(dyn_mass, free) if consistent else None
         c_v = material.c3 + scenario.damping * jnp.sum(material.E)
         return DynamicTerm(mass=dyn_mass, consistent=consistent, layout=scenario.layout, mass_factor=mfac, c_v=c_v,
-                           K_ell=K_ell, **common)
+                           K_ell=K_ell, K_band=K_band, M_band=M_band, **common)
 
     def outputs_fn(term, pairs):
         def fn(t, y, args):

@@ -29,39 +29,40 @@ __all__ = ["BandedLayout", "BandedCholesky", "banded_layout"]
 
 
 class BandedCholesky(eqx.Module):
-    """Block-bidiagonal Cholesky factor A = C C^T stored for matmul-only solves.
+    """Block LDLᵀ factor of an SPD block-tridiagonal matrix, stored for matmul-only solves.
 
-    ``G[k] = C_kk^{-1}``; ``Hf[k] = G[k+1] W[k+1]`` and ``Hb[k] = G[k]^T W[k+1]^T`` with
-    ``W[k+1] = C_{k+1,k}``.
+    With A_{k,k} = D_k and A_{k+1,k} = L_k, the Schur complements
+    S_k = D_k - L_{k-1} S_{k-1}^{-1} L_{k-1}ᵀ give A = (I + F) diag(S) (I + F)ᵀ, F
+    block-subdiagonal with ``F[k] = L_k S_k^{-1}``. Stored: ``Sinv[k] = S_k^{-1}`` and
+    ``F``: two b x b blocks per block row, and one matrix-vector product per block and
+    sweep in :meth:`solve`. (The Schur complements come from a block Cholesky
+    factorisation, so S_k is SPD by construction and no pivoting is needed.)
     """
 
-    G: Float[Array, "nb b b"]
-    Hf: Float[Array, "nb1 b b"]
-    Hb: Float[Array, "nb1 b b"]
+    Sinv: Float[Array, "nb b b"]
+    F: Float[Array, "nb1 b b"]
 
     def solve(self, rhs: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
         """x = A^{-1} rhs in block layout; rhs may have trailing (batch of rhs) dims."""
-        G, Hf, Hb = self.G, self.Hf, self.Hb
-        c = jnp.einsum("kij,kj...->ki...", G, rhs)
-        if G.shape[0] == 1:
-            return jnp.einsum("kji,kj...->ki...", G, c)
+        Sinv, F = self.Sinv, self.F
+        if Sinv.shape[0] == 1:
+            return jnp.einsum("kij,kj...->ki...", Sinv, rhs)
 
-        def fwd(y, xs):
-            ck, Hk = xs
-            yk = ck - _mm(Hk, y)
-            return yk, yk
+        def fwd(w, xs):  # (I + F) w = rhs
+            bk, Fk = xs
+            wk = bk - _mm(Fk, w)
+            return wk, wk
 
-        _, ys = jax.lax.scan(fwd, c[0], (c[1:], Hf))
-        ys = jnp.concatenate([c[:1], ys])
-        z = jnp.einsum("kji,kj...->ki...", G, ys)
+        _, ws = jax.lax.scan(fwd, rhs[0], (rhs[1:], F))
+        v = jnp.einsum("kij,kj...->ki...", Sinv, jnp.concatenate([rhs[:1], ws]))
 
-        def bwd(x, xs):
-            zk, Hk = xs
-            xk = zk - _mm(Hk, x)
+        def bwd(x, xs):  # (I + F)ᵀ x = diag(S)^{-1} w
+            vk, Fk = xs
+            xk = vk - _mm(Fk.T, x)
             return xk, xk
 
-        _, xs = jax.lax.scan(bwd, z[-1], (z[:-1], Hb), reverse=True)
-        return jnp.concatenate([xs, z[-1:]])
+        _, xs = jax.lax.scan(bwd, v[-1], (v[:-1], F), reverse=True)
+        return jnp.concatenate([xs, v[-1:]])
 
 
 def _mm(H, x):
@@ -69,28 +70,29 @@ def _mm(H, x):
 
 
 def factor_block_tridiagonal(D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"]) -> BandedCholesky:
-    """Cholesky factor of the SPD block-tridiagonal matrix with diagonal blocks D and
-    sub-diagonal blocks L (L[k] = A[k+1, k])."""
+    """LDLᵀ factor (:class:`BandedCholesky`) of the SPD block-tridiagonal matrix with
+    diagonal blocks D and sub-diagonal blocks L (L[k] = A[k+1, k]).
+
+    The sequential part is a block Cholesky factorisation (per block: two b x b
+    products, a Cholesky, a triangular inverse); S^{-1} = C^{-T} C^{-1} and F follow
+    in two batched products outside the loop."""
     b = D.shape[-1]
     eye = jnp.eye(b, dtype=D.dtype)
-    C0 = jnp.linalg.cholesky(D[0])
-    G0 = solve_triangular(C0, eye, lower=True)
+    G0 = solve_triangular(jnp.linalg.cholesky(D[0]), eye, lower=True)  # C_0^{-1}
     if D.shape[0] == 1:
-        z = jnp.zeros((0, b, b), D.dtype)
-        return BandedCholesky(G0[None], z, z)
+        return BandedCholesky(jnp.einsum("ji,jl->il", G0, G0)[None], jnp.zeros((0, b, b), D.dtype))
 
     def step(G, xs):
         Dk, Lk = xs
-        W = Lk @ G.T
-        Ck = jnp.linalg.cholesky(Dk - W @ W.T)
-        Gk = solve_triangular(Ck, eye, lower=True)
-        return Gk, (Gk, W)
+        W = Lk @ G.T  # C_{k,k-1} = L_{k-1} C_{k-1}^{-T}
+        Gk = solve_triangular(jnp.linalg.cholesky(Dk - W @ W.T), eye, lower=True)
+        return Gk, Gk
 
-    _, (Gs, Ws) = jax.lax.scan(step, G0, (D[1:], L))
+    _, Gs = jax.lax.scan(step, G0, (D[1:], L))
     G = jnp.concatenate([G0[None], Gs])
-    Hf = jnp.einsum("kij,kjl->kil", G[1:], Ws)
-    Hb = jnp.einsum("kji,klj->kil", G[:-1], Ws)
-    return BandedCholesky(G, Hf, Hb)
+    Sinv = jnp.einsum("kji,kjl->kil", G, G)
+    F = jnp.einsum("kij,kjl->kil", L, Sinv[:-1])
+    return BandedCholesky(Sinv, F)
 
 
 def band_matvec(D, L, x):
@@ -129,12 +131,16 @@ class BandedLayout(eqx.Module):
         perm: padded dof index at each block position (``n_dof`` marks padding), (nb*b,).
         pos: block position of each dof, (n_dof,).
         scatter: for each pattern entry, its flat index in [D blocks | L blocks | dump].
+        gather: the inverse map, for each flat band slot the pattern entry it holds
+            (``nnz``: none); None when the pattern has repeated entries (then the band
+            is summed with ``scatter``). A gather is much cheaper than a scatter-add on CPU.
         n_dof, nb, b: sizes (static).
     """
 
     perm: Int[np.ndarray, " npad"]
     pos: Int[np.ndarray, " ndof"]
     scatter: Int[np.ndarray, " nnz"]
+    gather: Int[np.ndarray, " nband"] | None  # pattern entry of each band slot (nnz: none)
     n_dof: int = eqx.field(static=True)
     nb: int = eqx.field(static=True)
     b: int = eqx.field(static=True)
@@ -156,7 +162,11 @@ class BandedLayout(eqx.Module):
         """Diagonal and sub-diagonal blocks of the matrix with ``values`` on the pattern."""
         nb, b = self.nb, self.b
         size = (2 * nb - 1) * b * b
-        flat = jax.ops.segment_sum(values, self.scatter, num_segments=size + 1)[:size]
+        values = jnp.asarray(values)
+        if self.gather is not None:
+            flat = jnp.concatenate([values, jnp.zeros((1,), values.dtype)])[self.gather]
+        else:
+            flat = jax.ops.segment_sum(values, self.scatter, num_segments=size + 1)[:size]
         D = flat[: nb * b * b].reshape(nb, b, b)
         L = flat[nb * b * b :].reshape(nb - 1, b, b)
         return D, L
@@ -166,8 +176,15 @@ class BandedLayout(eqx.Module):
         identity rows). ``free`` is 1.0 on free dofs and 0.0 on constrained ones."""
         return factor_block_tridiagonal(*self.masked_band(values, free))
 
+    def factor_band(self, D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], free: Float[Array, " ndof"]) -> BandedCholesky:
+        """:meth:`factor` for a matrix already in band form (:meth:`band`): inside a
+        loop, keep the band of each constant matrix and combine bands, not values."""
+        return factor_block_tridiagonal(*self._mask(D, L, free))
+
     def masked_band(self, values, free):
-        D, L = self.band(values)
+        return self._mask(*self.band(values), free)
+
+    def _mask(self, D, L, free):
         fb = self.to_blocks(jnp.asarray(free, D.dtype))
         D = D * fb[:, :, None] * fb[:, None, :] + jax.vmap(jnp.diag)(1.0 - fb)
         L = L * fb[1:, :, None] * fb[:-1, None, :]
@@ -220,4 +237,9 @@ def banded_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int, min_
     sub = bi == bj + 1
     scatter[sub] = nb * b * b + bj[sub] * b * b + ii[sub] * b + jj[sub]
     assert np.all(np.abs(bi - bj) <= 1)
-    return BandedLayout(perm=perm, pos=pos, scatter=scatter, n_dof=n_dof, nb=nb, b=b)
+    used = scatter[scatter < size]
+    gather = None
+    if len(np.unique(used)) == len(used):
+        gather = np.full(size, len(pr), dtype=np.int64)
+        gather[used] = np.flatnonzero(scatter < size)
+    return BandedLayout(perm=perm, pos=pos, scatter=scatter, gather=gather, n_dof=n_dof, nb=nb, b=b)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .dynamics import DynamicTerm, QuasiStaticTerm, StaticTargets
+from .dynamics import DynamicTerm, QuasiStaticTerm, StaticTargets, dynamic_bands
 from .material import Material
 from .scenario import Ref, Scenario
 from .solvers import LinearESDIRK, QuantisedStepSize
@@ -166,9 +166,11 @@ def _term(material, scenario, seg, K, f, cache):
     c_v = material.c3 + scenario.damping * jnp.sum(material.E)
     if "K_ell" not in cache:
         cache["K_ell"] = scenario.asm.ell(K)
+        cache["bands"] = dynamic_bands(scenario.asm, scenario.layout, K, mass, consistent)
+    K_band, M_band = cache["bands"]
     return DynamicTerm(
         sv=scenario.sv, mass=mass, consistent=consistent, layout=scenario.layout,
-        mass_factor=mfac, c_v=c_v, K_ell=cache["K_ell"], **common,
+        mass_factor=mfac, c_v=c_v, K_ell=cache["K_ell"], K_band=K_band, M_band=M_band, **common,
     )
 
 

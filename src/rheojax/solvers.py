@@ -27,6 +27,7 @@ from collections.abc import Callable
 from typing import Any, ClassVar
 
 import diffrax
+import equinox as eqx
 from diffrax._term import WrapTerm  # diffeqsolve wraps every term to normalise time direction
 import jax
 import jax.numpy as jnp
@@ -183,15 +184,13 @@ class LinearESDIRK(diffrax.AbstractAdaptiveSolver):
         ref = t0 + 0.5 * h
         theta = _g * h
         f_prev, df_prev, theta_prev, prep_prev = solver_state
-        f0, df0 = jax.lax.cond(
-            made_jump,
-            lambda: _f_and_df(term, t0, y0, args, ref),
-            lambda: (f_prev, df_prev),
-        )
+        # after a jump (or a rejected step: FSAL values are then those of y0 anyway)
+        f0, df0 = reuse_or_compute(jnp.logical_not(made_jump), (f_prev, df_prev), (term, t0, y0, args, ref),
+                                   fn=_f_and_df)
         # J is constant over the solve, so what `prepare` makes depends on θ alone: keep
         # the last one while the step size is unchanged (see QuantisedStepSize)
         same = jnp.abs(theta - theta_prev) <= 1e-9 * jnp.abs(theta)
-        prepared = jax.lax.cond(same, lambda: prep_prev, lambda: term.prepare(theta, ref, args))
+        prepared = reuse_or_compute(same, prep_prev, (term, theta, ref, args), fn=_prepare)
         theta = jnp.where(same, theta_prev, theta)
         # stages 1..6 in a scan over a buffer of all 7 increments k_j = h f_j (rows of A
         # are zero past the diagonal): one traced copy of rhs + resolve, not six
@@ -214,6 +213,47 @@ class LinearESDIRK(diffrax.AbstractAdaptiveSolver):
         df1 = _df(term, t1, y1, f1, args, ref)
         dense_info = dict(y0=y0, y1=y1, f0=f0, df0=df0, f1=f1, df1=df1)
         return y1, y_error, dense_info, (f1, df1, theta, prepared), diffrax.RESULTS.successful
+
+
+def _prepare(term, theta, ref, args):
+    return term.prepare(theta, ref, args)
+
+
+def _while_select(skip, prev, operands, fn):
+    # a while loop of zero or one trip: XLA updates its carry in place, whereas a
+    # `lax.cond` copies its operands and results (~0.2 ms a step for a banded factor
+    # of 1 MB, a third of the step)
+    def body(state):
+        return jnp.zeros_like(state[0]), fn(*operands)
+
+    return jax.lax.while_loop(lambda state: state[0], body, (jnp.logical_not(skip), prev))[1]
+
+
+@eqx.filter_custom_jvp
+def reuse_or_compute(skip, prev, operands, *, fn):
+    """``prev if skip else fn(*operands)``, without the copies of a ``lax.cond``.
+
+    ``fn(*operands)`` must return a pytree like ``prev``. A zero-or-one-trip
+    ``lax.while_loop`` in the primal (cheap: no copies; but while loops have no
+    reverse-mode derivative), a ``lax.cond`` on the tangents (linear, so it
+    transposes): forward and reverse mode both work, and give what the ``cond`` gives.
+    """
+    return _while_select(skip, prev, operands, fn)
+
+
+@reuse_or_compute.def_jvp
+def _reuse_or_compute_jvp(primals, tangents, *, fn):
+    skip, prev, operands = primals
+    _, dprev, doperands = tangents
+    out = _while_select(skip, prev, operands, fn)
+    zeros = lambda t, p: jnp.zeros_like(p) if t is None else t  # noqa: E731
+    dprev = jtu.tree_map(zeros, dprev, prev, is_leaf=lambda x: x is None)
+
+    def tangent_new():
+        _, dout = eqx.filter_jvp(lambda ops: fn(*ops), (operands,), (doperands,))
+        return jtu.tree_map(zeros, dout, out, is_leaf=lambda x: x is None)
+
+    return out, jax.lax.cond(skip, lambda: dprev, tangent_new)
 
 
 def _df(term, t, y, f, args, ref):
