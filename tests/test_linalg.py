@@ -61,15 +61,13 @@ def test_gradient_and_vmap(setup):
     assert np.allclose(jax.vmap(g)(nus), np.array([g(v) for v in nus]), rtol=1e-12)
 
 
-def test_band_gather_equals_scatter_and_single_block(setup):
-    """The band is gathered (unique pattern) or summed (repeated entries): same blocks;
-    a matrix that fits one block is solved by the same code path (nb = 1)."""
+def test_repeated_pattern_entries_sum_and_single_block(setup):
+    """A pattern with repeated entries sums them into the band; a matrix that fits one
+    block is solved by the same code path (nb = 1)."""
     mesh, asm, lay, free = setup
     K = jnp.asarray(asm.stiffness(*lame_factors(0.3)))
-    assert lay.gather is not None
     rows2, cols2 = np.r_[asm.rows, asm.rows], np.r_[asm.cols, asm.cols]  # every entry twice
     lay2 = banded_layout(rows2, cols2, asm.n_dof, 2)
-    assert lay2.gather is None
     D, L = lay.band(K)
     D2, L2 = lay2.band(jnp.concatenate([0.25 * K, 0.75 * K]))
     assert np.allclose(D, D2, rtol=1e-14, atol=0) and np.allclose(L, L2, rtol=1e-14, atol=0)

@@ -138,6 +138,12 @@ def test_reuse_or_compute_matches_cond_in_value_and_both_derivative_modes():
         assert np.allclose(g[0], gr[0], rtol=1e-13) and np.allclose(g[1], gr[1], rtol=1e-13)
         jf = jax.jacfwd(ours, argnums=(0, 1))(a, x, s)
         assert np.allclose(jf[0], gr[0], rtol=1e-13) and np.allclose(jf[1], gr[1], rtol=1e-13)
+    # prev independent of the differentiated input (its tangent is a symbolic zero)
+    const = lambda a, skip: jnp.sum(  # noqa: E731
+        reuse_or_compute(skip, {"m": jnp.eye(3), "s": x}, (a, x), fn=heavy)["s"] ** 2)
+    for skip in (True, False):
+        assert np.isclose(jax.grad(const)(a, jnp.asarray(skip)), 0.0 if skip else 2 * np.cos(a) * np.sin(a) * np.sum(x**2))
+        assert np.isclose(jax.jacfwd(const)(a, jnp.asarray(skip)), jax.grad(const)(a, jnp.asarray(skip)))
     skips = jnp.array([True, False, True])
     av = jnp.array([0.2, 0.7, 1.1])
     batched = jax.vmap(lambda a, s: ours(a, x, s))(av, skips)

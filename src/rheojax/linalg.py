@@ -2,11 +2,11 @@
 
 The stiffness and mass matrices of a mesh are banded once the nodes are renumbered by
 reverse Cuthill--McKee. Cut the band into blocks of size b >= the half-bandwidth and
-the matrix is *block tridiagonal*; its Cholesky factor is block bidiagonal and costs
-O(n b^2) to compute and O(n b) to apply, with the sequential part a ``lax.scan`` over
-n / b blocks of small dense operations. None of jax, lineax or jax.experimental.sparse
-offers a sparse direct solver that runs on CPU inside jit/vmap/grad without a host
-callback, so this module provides the one the method needs.
+the matrix is *block tridiagonal*; its block LDLᵀ (Cholesky) factor is block
+bidiagonal and costs O(n b^2) to compute and O(n b) to apply, with the sequential part
+a ``lax.scan`` over n / b blocks of small dense operations. None of jax, lineax or
+jax.experimental.sparse offers a sparse direct solver that runs on CPU inside
+jit/vmap/grad without a host callback, so this module provides the one the method needs.
 
 Constraints are imposed by masking: for a free-dof mask f (1 free, 0 constrained),
 ``A_masked = diag(f) A diag(f) + diag(1 - f)``. The band structure does not depend on
@@ -131,16 +131,12 @@ class BandedLayout(eqx.Module):
         perm: padded dof index at each block position (``n_dof`` marks padding), (nb*b,).
         pos: block position of each dof, (n_dof,).
         scatter: for each pattern entry, its flat index in [D blocks | L blocks | dump].
-        gather: the inverse map, for each flat band slot the pattern entry it holds
-            (``nnz``: none); None when the pattern has repeated entries (then the band
-            is summed with ``scatter``). A gather is much cheaper than a scatter-add on CPU.
         n_dof, nb, b: sizes (static).
     """
 
     perm: Int[np.ndarray, " npad"]
     pos: Int[np.ndarray, " ndof"]
     scatter: Int[np.ndarray, " nnz"]
-    gather: Int[np.ndarray, " nband"] | None  # pattern entry of each band slot (nnz: none)
     n_dof: int = eqx.field(static=True)
     nb: int = eqx.field(static=True)
     b: int = eqx.field(static=True)
@@ -162,11 +158,10 @@ class BandedLayout(eqx.Module):
         """Diagonal and sub-diagonal blocks of the matrix with ``values`` on the pattern."""
         nb, b = self.nb, self.b
         size = (2 * nb - 1) * b * b
-        values = jnp.asarray(values)
-        if self.gather is not None:
-            flat = jnp.concatenate([values, jnp.zeros((1,), values.dtype)])[self.gather]
-        else:
-            flat = jax.ops.segment_sum(values, self.scatter, num_segments=size + 1)[:size]
+        # a scatter-add: its transpose (reverse mode) is a cheap gather; the other way
+        # round costs reverse mode a scatter per factorisation (measured: +35 % on the
+        # FE gradient). Inside loops, keep bands of constant matrices (factor_band).
+        flat = jax.ops.segment_sum(jnp.asarray(values), self.scatter, num_segments=size + 1)[:size]
         D = flat[: nb * b * b].reshape(nb, b, b)
         L = flat[nb * b * b :].reshape(nb - 1, b, b)
         return D, L
@@ -237,9 +232,4 @@ def banded_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int, min_
     sub = bi == bj + 1
     scatter[sub] = nb * b * b + bj[sub] * b * b + ii[sub] * b + jj[sub]
     assert np.all(np.abs(bi - bj) <= 1)
-    used = scatter[scatter < size]
-    gather = None
-    if len(np.unique(used)) == len(used):
-        gather = np.full(size, len(pr), dtype=np.int64)
-        gather[used] = np.flatnonzero(scatter < size)
-    return BandedLayout(perm=perm, pos=pos, scatter=scatter, gather=gather, n_dof=n_dof, nb=nb, b=b)
+    return BandedLayout(perm=perm, pos=pos, scatter=scatter, n_dof=n_dof, nb=nb, b=b)

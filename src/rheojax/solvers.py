@@ -35,7 +35,7 @@ import jax.tree_util as jtu
 import numpy as np
 from diffrax import AbstractTerm
 
-__all__ = ["AffineTerm", "LinearESDIRK", "QuinticHermiteInterpolation", "QuantisedStepSize"]
+__all__ = ["AffineTerm", "LinearESDIRK", "QuinticHermiteInterpolation", "QuantisedStepSize", "reuse_or_compute"]
 
 _g = 0.26
 _A = np.array(
@@ -221,8 +221,8 @@ def _prepare(term, theta, ref, args):
 
 def _while_select(skip, prev, operands, fn):
     # a while loop of zero or one trip: XLA updates its carry in place, whereas a
-    # `lax.cond` copies its operands and results (~0.2 ms a step for a banded factor
-    # of 1 MB, a third of the step)
+    # `lax.cond` copies its operands and results (measured on XLA:CPU: ~0.2 ms a step,
+    # a third of a dynamic step at 477 nodes, for the banded factor and the term's bands)
     def body(state):
         return jnp.zeros_like(state[0]), fn(*operands)
 
@@ -233,7 +233,7 @@ def _while_select(skip, prev, operands, fn):
 def reuse_or_compute(skip, prev, operands, *, fn):
     """``prev if skip else fn(*operands)``, without the copies of a ``lax.cond``.
 
-    ``fn(*operands)`` must return a pytree like ``prev``. A zero-or-one-trip
+    ``fn(*operands)`` must return a pytree like ``prev`` (floating-point leaves). A zero-or-one-trip
     ``lax.while_loop`` in the primal (cheap: no copies; but while loops have no
     reverse-mode derivative), a ``lax.cond`` on the tangents (linear, so it
     transposes): forward and reverse mode both work, and give what the ``cond`` gives.
@@ -246,7 +246,8 @@ def _reuse_or_compute_jvp(primals, tangents, *, fn):
     skip, prev, operands = primals
     _, dprev, doperands = tangents
     out = _while_select(skip, prev, operands, fn)
-    zeros = lambda t, p: jnp.zeros_like(p) if t is None else t  # noqa: E731
+    # symbolic zeros (None) may stand for a leaf or a whole subtree
+    zeros = lambda t, p: jtu.tree_map(jnp.zeros_like, p) if t is None else t  # noqa: E731
     dprev = jtu.tree_map(zeros, dprev, prev, is_leaf=lambda x: x is None)
 
     def tangent_new():
