@@ -308,3 +308,26 @@ instrument = "top"
     (tmp_path / "c.toml").write_text(text.replace("center = [0.01, 0.01, 0.0155]", "center = [0.01, 0.0155]"))
     with pytest.raises(ScenarioError, match=r"instrument\[0\]\.center: must be \[x, y, z\]"):
         load_scenario(tmp_path / "c.toml")
+
+
+def test_3d_sticking_contact_made_during_the_run_holds_both_tangential_directions():
+    """A sticking box instrument meets the top of a 3D sample mid-run and pushes down: the
+    top nodes keep the x and y positions they had when they touched (zero lateral
+    displacement, the body was unloaded), and the force equals that of a sticking plate
+    prescribed from the start with the same delayed push."""
+    from rheojax.contact import box_instrument
+
+    mat = rj.Material.preset("clay")
+    traj = rj.Trajectory([0.0, 2.5], [[0, 0, 0], [0, 0, -2.5e-3]])  # touches at t = 0.5 s
+    top = box_instrument("top", (0.01, 0.01, 0.0105 + 0.005), (0.04, 0.04, 0.01), trajectory=traj, friction="stick")
+    ts = np.linspace(0, 2.5, 11)
+    sc = rj.Scenario.build(BOX, [rj.fixed("bottom", BOX.node_set("bottom"))], 2.5, instruments=[top], ts=ts)
+    res = rj.simulate(mat, sc)
+    assert int(res.n_events) >= 1
+    top_nodes = BOX.node_set("top")
+    u = np.asarray(res.u)
+    assert np.abs(u[:, top_nodes, :2]).max() < 1e-9  # stuck where they touched
+    plate = rj.prescribed("plate", top_nodes, rj.Trajectory([0.0, 0.5, 2.5], [0.0, 0.0, -2e-3]), axis=2,
+                          hold_axes=(0, 1))
+    ref = rj.simulate(mat, rj.Scenario.build(BOX, [rj.fixed("bottom", BOX.node_set("bottom")), plate], 2.5, ts=ts))
+    assert rel_err(np.asarray(res.instrument_forces)[:, 0], ref.force) <= 1e-3

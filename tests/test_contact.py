@@ -185,3 +185,101 @@ def test_switch_after_is_validated():
         rj.Switch("time", 1.0, after=2.0)
     with pytest.raises(rj.ScenarioError, match=r"switch.after must be a finite time >= 0"):
         rj.Switch("contact-loss", after=-1.0)
+
+
+def _rotated(phi):
+    c, s = np.cos(phi), np.sin(phi)
+    return np.array([[c, -s], [s, c]])
+
+
+@pytest.mark.parametrize("phi_deg", [0.0, 30.0])
+def test_sticking_contact_on_slanted_faces_is_rotation_invariant(phi_deg):
+    """Sticking contact holds every component, so it works on faces of any orientation:
+    the flat sample pressed by a sticking plate that touches it mid-run (and lifted off
+    again), with mesh, instrument and stroke all rotated by φ, gives the unrotated
+    run's displacements rotated by φ and the same normal force; no penetration beyond
+    ε_g, no pulling. A frictionless slanted face is refused with a clear error."""
+    from rheojax.contact import polygon_instrument
+
+    mat = rj.Material.preset("clay")
+    R = _rotated(np.deg2rad(phi_deg))
+    times = [0.0, 2.5, 4.0, 6.0]
+    stroke = np.array([[0.0, 0.0], [0.0, -2.5e-3], [0.0, -2.5e-3], [0.0, 0.0]])  # touches at 0.5 s
+    verts = np.array([[-0.015, 0.0155], [0.045, 0.0155], [0.045, 0.0255], [-0.015, 0.0255]])
+
+    def run(Rm):
+        mesh = rj.mesh.Mesh(MESH.nodes @ Rm.T, MESH.elements, MESH.node_sets)
+        inst = polygon_instrument("plate", verts @ Rm.T, trajectory=rj.Trajectory(times, stroke @ Rm.T),
+                                  friction="stick")
+        sc = rj.Scenario.build(mesh, [rj.fixed("bottom", mesh.node_set("bottom"))], 6.0, body=BODY,
+                               instruments=[inst], ts=25, rtol=1e-8)
+        return mesh, inst, sc, rj.simulate(mat, sc)
+
+    _, _, _, ref = run(np.eye(2))
+    mesh, inst, sc, res = run(R)
+    u_back = np.asarray(res.u) @ R  # rows: R^T u
+    assert rel_err(u_back, ref.u) <= 1e-6
+    F, F_ref = np.asarray(res.instrument_forces)[:, 0], np.asarray(ref.instrument_forces)[:, 0]
+    assert F_ref.max() > 1.0 and rel_err(F, F_ref) <= 1e-6
+    assert F.min() >= -1e-8  # only pushes
+    assert not np.isnan(float(res.contact_lost[0]))  # lifted off again
+    # no node inside the instrument by more than the stated tolerance
+    x = mesh.nodes[None] + np.asarray(res.u)
+    gaps = np.stack([np.asarray(inst.gap(jnp.asarray(x[k]), float(t))[0]) for k, t in enumerate(np.asarray(res.ts))])
+    assert gaps.min() >= -sc.contact.eps_g - 1e-12
+    if phi_deg:
+        with pytest.raises(NotImplementedError, match="frictionless contact needs axis-aligned faces"):
+            polygon_instrument("plate", verts @ R.T, friction="frictionless")
+
+
+def test_polygon_instrument_in_scenario_files(tmp_path):
+    """``shape = "polygon"`` with ``vertices``: a sticking wedge parses (either vertex
+    orientation); bad vertices, a non-convex polygon and a frictionless slanted face
+    are reported with the file and the key."""
+    from rheojax.io import load_scenario
+
+    base = """
+[mesh]
+shape = "rectangle"
+width = 0.03
+height = 0.015
+nx = 6
+ny = 3
+[material]
+preset = "clay"
+[protocol]
+kind = "instruments"
+end_time = 2.0
+[[fixed]]
+node_set = "bottom"
+[[instrument]]
+name = "wedge"
+shape = "polygon"
+vertices = VERTS
+friction = "FRICTION"
+times = [0.0, 2.0]
+y = [0.0, -0.002]
+"""
+    wedge = "[[0.015, 0.0155], [0.03, 0.03], [0.0, 0.03]]"
+
+    def load(verts, friction="stick"):
+        p = tmp_path / "s.toml"
+        p.write_text(base.replace("VERTS", verts).replace("FRICTION", friction))
+        return load_scenario(p)
+
+    sf = load(wedge)
+    inst = sf.scenario.instruments[0]
+    assert inst.name == "wedge" and len(inst.faces_n) == 3
+    assert np.allclose(np.linalg.norm(inst.faces_n, axis=1), 1.0)
+    g = np.asarray(inst.gap(jnp.array([[0.015, 0.0155], [0.015, 0.0145], [0.015, 0.02]]), 0.0)[0])
+    assert abs(g[0]) < 1e-15 and g[1] > 0 > g[2]  # on the tip, below it, inside
+    assert np.allclose(load("[[0.0, 0.03], [0.03, 0.03], [0.015, 0.0155]]").scenario.instruments[0].faces_c.sum(),
+                       inst.faces_c.sum())
+    for verts, friction, msg in [
+        ("[[0.0, 0.0], [1.0, 0.0]]", "stick", r"instrument\[0\].vertices: must be at least three"),
+        ('"abc"', "stick", r"instrument\[0\].vertices"),
+        ("[[0, 0], [2, 0], [1, 0.2], [1, 1]]", "stick", r"instrument\[0\]: .*must be convex"),
+        (wedge, "frictionless", r"instrument\[0\]: .*frictionless contact needs axis-aligned faces"),
+    ]:
+        with pytest.raises(rj.ScenarioError, match=msg):
+            load(verts, friction)

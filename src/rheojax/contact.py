@@ -16,9 +16,12 @@ event root finder (see :mod:`rheojax.simulate`).
 
 In 3D the same holds with half-spaces and axis-aligned boxes (:func:`box_instrument`).
 
-Faces must be axis-aligned (normals ±x, ±y or ±z): the constrained dof is then a
-node's x, y or z component, which is what the constraint machinery imposes. Slanted
-faces are not supported yet (they need rotated nodal frames).
+A *sticking* contact holds every component of the node (it moves with the instrument
+from where it touched), so any face will do: convex polygons (:func:`polygon_instrument`)
+and half-planes / half-spaces of any orientation. A *frictionless* contact constrains
+the normal component only, which the dof-wise constraint machinery can impose when the
+face is axis-aligned (normals ±x, ±y or ±z); frictionless slanted faces would need
+rotated nodal frames and are refused with an error.
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ import numpy as np
 
 from .protocol import Trajectory
 
-__all__ = ["Instrument", "square", "rectangle_instrument", "box_instrument", "halfplane", "halfspace"]
+__all__ = ["Instrument", "polygon_instrument", "square", "rectangle_instrument", "box_instrument", "halfplane",
+           "halfspace"]
 
 
 class Instrument(eqx.Module):
@@ -59,10 +63,12 @@ class Instrument(eqx.Module):
         if self.friction not in ("frictionless", "stick"):
             raise ValueError(f"instrument {self.name!r}: friction must be frictionless | stick, got {self.friction!r}")
         n = np.asarray(self.faces_n)
-        if not np.all(np.isclose(np.abs(n).max(axis=1), 1.0) & np.isclose(np.abs(n).min(axis=1), 0.0)):
+        aligned = np.isclose(np.abs(n).max(axis=1), 1.0) & np.isclose(np.abs(n).min(axis=1), 0.0)
+        if self.friction == "frictionless" and not np.all(aligned):
             raise NotImplementedError(
-                f"instrument {self.name!r}: faces must be axis-aligned (normals ±x, ±y or ±z); "
-                "slanted faces need rotated nodal frames, which are not implemented"
+                f"instrument {self.name!r}: frictionless contact needs axis-aligned faces (normals ±x, ±y or ±z); "
+                "slanted faces would need rotated nodal frames, which are not implemented "
+                '(friction = "stick" works with any face)'
             )
         d = n.shape[1]
         if self.trajectory is not None and np.asarray(self.trajectory.values).reshape(len(self.trajectory.times), -1).shape[1] != d:
@@ -128,6 +134,8 @@ def _polygon(name, vertices, trajectory, friction) -> Instrument:
     if area < 0:
         v = v[::-1]
     e = np.roll(v, -1, axis=0) - v
+    if abs(area) <= 1e-12 * max(np.abs(v).max(), 1e-300) ** 2 or np.any(np.linalg.norm(e, axis=1) == 0):
+        raise ValueError(f"instrument {name!r}: the polygon is degenerate (zero area or repeated vertices)")
     n = np.c_[e[:, 1], -e[:, 0]]
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     c = np.einsum("fd,fd->f", n, v)
@@ -135,6 +143,17 @@ def _polygon(name, vertices, trajectory, friction) -> Instrument:
     if np.any(v @ n.T - c[None] > 1e-12 * np.abs(v).max()):
         raise ValueError(f"instrument {name!r}: the polygon must be convex")
     return Instrument(name, friction, n, c, v, trajectory)
+
+
+def polygon_instrument(name: str, vertices: Sequence[Sequence[float]], *, trajectory: Trajectory | None = None,
+                       friction: str = "frictionless") -> Instrument:
+    """A rigid convex polygon (2D) with the given vertices (either orientation), at its
+    reference position. Frictionless contact needs axis-aligned edges; sticking
+    contact works with any convex polygon."""
+    v = np.asarray(vertices, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3:
+        raise ValueError(f"instrument {name!r}: vertices must be at least three [x, y] points, got shape {v.shape}")
+    return _polygon(name, v, trajectory, friction)
 
 
 def rectangle_instrument(name: str, center: Sequence[float], width: float, height: float, *,

@@ -117,7 +117,7 @@ def _tau(constraints, t, ref):
 class PairState(eqx.Module):
     active: jax.Array  # (P,) float 0/1
     face: jax.Array  # (P,) int
-    tbase: jax.Array  # (P,) tangential offset for sticking
+    tbase: jax.Array  # (P, dim) where a sticking node met the instrument, relative to its offset
 
 
 class EventTargets(eqx.Module):
@@ -145,11 +145,14 @@ class EventTargets(eqx.Module):
             p = k * ni + i
             act = (self.pairs.active[p] > 0.5) & has
             axis = inst.axis_j[self.pairs.face[p]]
+            stick = inst.friction == "stick"
             normal = axis == comp
-            cons = act & (normal | (inst.friction == "stick"))
+            cons = act & (normal | stick)
             inst_pick = jnp.where(cons, i, inst_pick)
             pair_pick = jnp.where(cons, p, pair_pick)
-            normal_pick = jnp.where(cons, normal, normal_pick)
+            # a sticking node keeps where it touched in every direction (any face);
+            # a frictionless one follows the (axis-aligned) face along its normal
+            normal_pick = jnp.where(cons, normal & (not stick), normal_pick)
         return inst_pick, pair_pick, normal_pick
 
     def active_mask(self):
@@ -176,7 +179,7 @@ class EventTargets(eqx.Module):
             c = jnp.asarray(ins.faces_c)[f]
             sigma = jnp.take_along_axis(n, comp[:, None], axis=1)[:, 0]
             d_norm = sigma * c + off[comp] - jnp.asarray(st.s_X)
-            d_tan = self.pairs.tbase[p] + off[comp]
+            d_tan = self.pairs.tbase[p, comp] + off[comp]
             di = jnp.where(normal, d_norm, d_tan)
             sel = inst == i
             d_c = jnp.where(sel, di, d_c)
@@ -206,11 +209,10 @@ def _pair_force(scenario, pairs, lam):
     nodes = jnp.repeat(jnp.asarray(st.cand_nodes), ni)
     inst = jnp.tile(jnp.arange(ni), len(st.cand_nodes))
     out = jnp.zeros(len(nodes))
+    lam_node = lam.reshape(-1, d)[nodes]  # (P, d)
     for i, ins in enumerate(scenario.instruments):
-        n = jnp.asarray(ins.faces_n)[pairs.face]
-        axis = jnp.argmax(jnp.abs(n), axis=1)
-        sigma = jnp.take_along_axis(n, axis[:, None], axis=1)[:, 0]
-        f = sigma * lam[nodes * d + axis]
+        n = jnp.asarray(ins.faces_n)[pairs.face]  # outward normal of the face touched
+        f = jnp.sum(n * lam_node, axis=1)
         out = jnp.where(inst == i, f, out)
     return out * pairs.active
 
@@ -286,17 +288,15 @@ def simulate_events(material, scenario, K, f, y0, adjoint, throw):
         gap, face = _pair_geometry(scenario, u, t)
         activate = hit & (pairs.active < 0.5)
         release = hit & (pairs.active > 0.5)
-        # sticking: remember where the node met the instrument (tangential offset)
+        # sticking: remember where the node met the instrument, relative to the
+        # instrument's offset, in every direction (the tangential ones are used)
         ud = u.reshape(-1, d)[jnp.repeat(jnp.asarray(st.cand_nodes), ni)]
         inst_idx = jnp.tile(jnp.arange(ni), len(st.cand_nodes))
         tb = pairs.tbase
         fc = jnp.where(activate, face, pairs.face)
         for i, ins in enumerate(scenario.instruments):
             off, _ = ins.offset(t)
-            axis = ins.axis_j[fc]
-            tang = 1 - axis
-            val = jnp.take_along_axis(ud, tang[:, None], axis=1)[:, 0] - off[tang]
-            tb = jnp.where(activate & (inst_idx == i), val, tb)
+            tb = jnp.where((activate & (inst_idx == i))[:, None], ud - off[None, :], tb)
         act = jnp.where(activate, 1.0, jnp.where(release, 0.0, pairs.active))
         return PairState(act, fc, tb)
 
@@ -305,7 +305,7 @@ def simulate_events(material, scenario, K, f, y0, adjoint, throw):
 
     # initial contacts: pairs touching at t = 0
     gap0, face0 = _pair_geometry(scenario, jnp.zeros(n), 0.0)
-    pairs0 = PairState((gap0 <= eps_g).astype(float), face0, jnp.zeros(P))
+    pairs0 = PairState((gap0 <= eps_g).astype(float), face0, jnp.zeros((P, d)))
     kappa0 = jnp.asarray(float(st.seg_kappa[0]))
     shapes = jax.eval_shape(lambda: outputs_fn(make_term(pairs0, kappa0, 0.0), pairs0)(0.0, y0, None))
     acc0 = jax.tree_util.tree_map(lambda s: jnp.zeros((len(ts_all),) + s.shape, s.dtype), shapes)

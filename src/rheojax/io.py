@@ -19,7 +19,14 @@ name)::
                 kind = "piecewise-linear": times, displacements (plate y, m), end_time,
                        release_time (optional)
                 plate = "stick" | "slip"; top = "top", bottom = "bottom" (node sets)
-    [switch]    criterion = "time" | "contact-loss" | "none"; time (default: release)
+                kind = "instruments": with [[fixed]] (node_set, components) and
+                [[instrument]] tables: name, shape = "square" (center, side) |
+                "rectangle" (center, width, height) | "polygon" (vertices, convex) |
+                "halfplane" (point, normal) | 3D: "box" (center, size) | "halfspace";
+                friction = "frictionless" (axis-aligned faces) | "stick" (any face);
+                times with x, y (, z) displacements (piecewise linear; none: fixed)
+    [switch]    criterion = "time" | "contact-loss" | "none"; time (default: release);
+                instrument (contact-loss), after (losses before it are ignored)
     [solver]    mode = "quasi-static" | "dynamic"; rtol, atol, psi, mass =
                 "lumped"|"consistent", damping (β_K, s), max_steps
     [output]    n_save (number of save times) or times = [...]; snapshots = [t, ...]
@@ -308,11 +315,11 @@ def _fixed(items, mesh, where):
 
 
 def _instruments(items, where, dim=2):
-    from .contact import box_instrument, halfplane, rectangle_instrument, square
+    from .contact import box_instrument, halfplane, polygon_instrument, rectangle_instrument, square
 
     if isinstance(items, dict):
         items = [items]
-    shapes = ("square", "rectangle", "halfplane") if dim == 2 else ("box", "halfspace")
+    shapes = ("square", "rectangle", "polygon", "halfplane") if dim == 2 else ("box", "halfspace")
     axes = "xyz"[:dim]
     out = []
     for k, item in enumerate(items):
@@ -338,6 +345,15 @@ def _instruments(items, where, dim=2):
                     if v.shape != (dim,):
                         raise sec._err(key, f"must have {dim} components")
                 inst = halfplane(name, point, normal, trajectory=traj, friction=friction)
+            elif shape == "polygon":
+                verts = sec.get("vertices", list)
+                try:
+                    verts = np.asarray(verts, dtype=float)
+                except (TypeError, ValueError):
+                    raise sec._err("vertices", "must be a list of [x, y] points") from None
+                if verts.ndim != 2 or verts.shape[1] != 2 or len(verts) < 3:
+                    raise sec._err("vertices", f"must be at least three [x, y] points, got shape {verts.shape}")
+                inst = polygon_instrument(name, verts, trajectory=traj, friction=friction)
             else:
                 center = sec.floats("center")
                 if center.shape != (dim,):
