@@ -237,9 +237,8 @@ def simulate_events(material, scenario, K, f, y0, adjoint, throw):
     kinks = np.unique(np.concatenate([np.asarray(seg.kinks) for seg in scenario.segments] + [np.zeros(0)]))
     qs = scenario.mode == "quasi-static"
     solver = LinearESDIRK()
-    dyn_mass = jnp.asarray(scenario.asm.mass_consistent if scenario.mass == "consistent" else scenario.asm.mass_lumped)
-
     consistent = scenario.mass == "consistent"
+    dyn_mass = jnp.asarray(scenario.asm.mass_consistent if consistent else scenario.asm.mass_lumped)
     K_ell = None if qs else scenario.asm.ell(K)
     K_band, M_band = (None, None) if qs else dynamic_bands(scenario.asm, scenario.layout, K, dyn_mass, consistent)
 
