@@ -38,11 +38,11 @@ def run_case(n: int, repeats: int, grad: bool) -> dict:
     t0 = time.perf_counter()
     mesh = rj.mesh.box(0.03, 0.03, 0.015, n, n, max(n // 2, 1))
     prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
-    sc = rj.flat_compression(mesh, prot, mode="quasi-static")
+    sc = rj.flat_compression(mesh, prot, mode=rj.QuasiStatic())
     build_s = time.perf_counter() - t0
     mat = rj.Material.preset("clay")
-    out = {"nodes": mesh.n_nodes, "tets": int(mesh.elements.shape[0]), "dofs": sc.asm.n_dof,
-           "band_blocks": [sc.layout.nb, sc.layout.b], "build_s": round(build_s, 2)}
+    out = {"nodes": mesh.n_nodes, "tets": int(mesh.elements.shape[0]), "dofs": sc.discretisation.asm.n_dof,
+           "band_blocks": [sc.discretisation.layout.nb, sc.discretisation.layout.b], "build_s": round(build_s, 2)}
     tm = compile_and_time(lambda m: rj.simulate(m, sc), mat, repeats)
     res, med = tm["out"], tm["median_s"]
     out.update(compile_s=tm["compile_s"], forward_s_median=med, forward_s_all=tm["all_s"],

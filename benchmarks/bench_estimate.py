@@ -37,7 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import rheojax as rj  # noqa: E402
-from rheojax.estimate import FEResiduals, _material_to_theta, four_step_estimator  # noqa: E402
+from rheojax.estimate import FEResiduals, material_to_theta, four_step_estimator  # noqa: E402
 from rheojax.io import load_experiment  # noqa: E402
 from rheojax.sweep import stack  # noqa: E402
 from rheojax.synthetic import synthetic_experiment  # noqa: E402
@@ -135,7 +135,7 @@ def fe_gradient(a, out, truth):
     prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
     sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03), switch=rj.Switch("time"))
     big = synthetic_experiment(truth, sc, force_times=np.linspace(0, 20, 201))
-    theta = _material_to_theta(truth, False) + 0.01
+    theta = material_to_theta(truth, False) + 0.01
     R_rev = FEResiduals(big, adjoint=reverse_adjoint(sc))  # what simulate uses by default
     R_fwd = FEResiduals(big)
     fwd = jax.jit(lambda th: R_rev(th))

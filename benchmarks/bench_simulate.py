@@ -41,7 +41,8 @@ def _setup(nx: int, mode: str, rtol: float = 1e-6):
 
     mesh = rj.mesh.rectangle(0.03, 0.015, nx, nx // 2)
     prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
-    sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03, density=1000.0), mode=mode, rtol=rtol)
+    sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03, density=1000.0),
+                             mode=rj.modes.mode_from_name(mode), rtol=rtol)
     return rj.Material.preset("clay"), sc
 
 
@@ -52,8 +53,7 @@ def _targets_np(traj, col, t):
     import numpy as np
 
     vals = np.r_[0.0, np.ravel(traj.position_np(t))]
-    j = np.searchsorted(traj.times, t, side="right")
-    slopes = np.r_[0.0, traj._slope[j]]
+    slopes = np.r_[0.0, np.ravel(traj.velocity_np(t))]
     return vals[col], slopes[col]
 
 
@@ -63,24 +63,24 @@ def scipy_baseline(mat, sc, rtol, atol):
     from scipy.integrate import solve_ivp
     from scipy.sparse.linalg import splu
 
-    asm = sc.asm
+    asm = sc.discretisation.asm
     N = asm.n_dof
     gl, gm = mat.lame(sc.body.plane)
     K = sp.csr_matrix((np.asarray(asm.stiffness(gl, gm)), (asm.rows, asm.cols)), shape=(N, N))
     E = np.asarray(mat.E)
     nb = len(E)
     Et = E.sum()
-    psi = sc.psi
+    psi = sc.options.psi
     plate = sc.constraint("plate")
     traj = plate.trajectory
     top_y = np.asarray(plate.nodes) * 2 + 1
     j_plate = [k.name for k in sc.constraints].index("plate")
-    su, sv = sc.su, sc.sv
+    su, sv = sc.schedule.su, sc.sv
     F_out, u_out, t_out = [], [], []
     nfev = 0
-    if sc.mode == "quasi-static":
+    if sc.mode.name == "quasi-static":
         y = np.zeros(N * (1 + nb))  # u, F_1..F_nb
-        for seg in sc.segments:
+        for seg in sc.schedule.segments:
             cs = seg.cset
             c, f = cs.cdofs, np.flatnonzero(cs.free)
             r = E / np.asarray(mat.viscosity(seg.kappa))
@@ -124,10 +124,10 @@ def scipy_baseline(mat, sc, rtol, atol):
                 t_out.append(sol.t[k])
     else:
         m = asm.mass_lumped
-        cv = float(mat.c3) + sc.damping * Et
+        cv = float(mat.c3) + sc.mode.damping * Et
         y = np.zeros(N * (2 + nb))  # u, v, F_1..F_nb
         I = sp.identity(N, format="csr")
-        for seg in sc.segments:
+        for seg in sc.schedule.segments:
             cs = seg.cset
             c = cs.cdofs
             fm = cs.free
@@ -190,7 +190,8 @@ def run_case(nx: int, mode: str, repeats: int, baseline: bool) -> dict:
     import rheojax as rj
 
     mat, sc = _setup(nx, mode)
-    out = {"mode": mode, "nodes": sc.mesh.n_nodes, "dofs": sc.asm.n_dof, "band_blocks": [sc.layout.nb, sc.layout.b]}
+    out = {"mode": mode, "nodes": sc.mesh.n_nodes, "dofs": sc.discretisation.asm.n_dof,
+           "band_blocks": [sc.discretisation.layout.nb, sc.discretisation.layout.b]}
     tm = compile_and_time(lambda m: rj.simulate(m, sc), mat, repeats)
     res = tm["out"]
     out["compile_s"] = tm["compile_s"]
@@ -214,7 +215,7 @@ def run_case(nx: int, mode: str, repeats: int, baseline: bool) -> dict:
         spent = 0.0
         for k in (1.0, 0.1, 0.01, 1e-3, 1e-4):
             t1 = time.perf_counter()
-            _, F_b, u_b, nfev = scipy_baseline(mat, sc, sc.rtol * k, sc.atol * k)
+            _, F_b, u_b, nfev = scipy_baseline(mat, sc, sc.options.rtol * k, sc.options.atol * k)
             dt = time.perf_counter() - t1
             spent += dt
             err = _errors(F_b, u_b, ref) if len(F_b) == len(F) else {"force_rel_err": float("nan")}

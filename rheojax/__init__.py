@@ -11,14 +11,16 @@ from . import mesh
 from .constraints import Constraint, fixed, prescribed
 from .material import Material, MaterialError, lame_factors
 from .mesh import Mesh, MeshError
+from .modes import AbstractMode, Dynamic, QuasiStatic
 from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
+from .result import Result
 from .scenario import Body, Scenario, ScenarioError, Switch, flat_compression
-from .simulate import Result, simulate
+from .simulate import simulate
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "mesh", "Mesh", "MeshError", "Material", "MaterialError", "lame_factors",
+    "mesh", "Mesh", "MeshError", "AbstractMode", "QuasiStatic", "Dynamic", "Material", "MaterialError", "lame_factors",
     "Constraint", "fixed", "prescribed", "Protocol", "Trajectory", "piecewise_linear",
     "push_hold_release", "Body", "Scenario", "ScenarioError", "Switch",
     "flat_compression", "Result", "simulate",

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .lifting import lift_pattern
 from .material import Material, lame_factors
 from .scenario import Scenario, ScenarioError
 
@@ -75,9 +76,9 @@ class GeometryFactor(eqx.Module):
 
 
 def _plate(scenario: Scenario):
-    if scenario.instrument is None:
-        raise ScenarioError("the analytic model needs a scenario with a moving plate (instrument)")
-    j = [c.name for c in scenario.constraints].index(scenario.instrument)
+    if scenario.force_on is None or scenario.force_on not in [c.name for c in scenario.constraints]:
+        raise ScenarioError("the analytic model needs a scenario with a moving plate (a prescribed constraint)")
+    j = [c.name for c in scenario.constraints].index(scenario.force_on)
     con = scenario.constraints[j]
     return j, con
 
@@ -86,12 +87,13 @@ def geometry_factor(scenario: Scenario, poisson, *, residual: bool = True) -> Ge
     """One static FE solve for the plate pattern p̂ (and one more for the residual
     pattern w with the plate released, unless ``residual=False``)."""
     j, con = _plate(scenario)
-    asm, lay = scenario.asm, scenario.layout
+    asm, lay = scenario.discretisation.asm, scenario.discretisation.layout
     d = asm.dim
     axis = con.components[0]
     gl, gm = lame_factors(poisson, scenario.body.plane)
     K = asm.stiffness(gl, gm)
-    seg = next((s for s in scenario.segments if j in s.cset.active), None)
+    segments = scenario.schedule.segments
+    seg = next((s for s in segments if j in s.cset.active), None)
     if seg is None:
         raise ScenarioError(f"plate {con.name!r} is never active")
     cs = seg.cset
@@ -100,10 +102,10 @@ def geometry_factor(scenario: Scenario, poisson, *, residual: bool = True) -> Ge
     pc[plate_dofs] = 1.0
     pc = jnp.asarray(pc)
     free = jnp.asarray(cs.free)
-    p = pc - lay.solve_values(K, asm.matvec(K, pc), free)
+    p = lift_pattern(asm, lay, K, free, pc)
     Mp = asm.matvec(K, p)
     G = jnp.sum(Mp[jnp.asarray(plate_dofs)])
-    after = [s for s in scenario.segments if j not in s.cset.active and s.t0 >= seg.t1]
+    after = [s for s in segments if j not in s.cset.active and s.t0 >= seg.t1]
     if residual and after:
         free2 = jnp.asarray(after[0].cset.free)
         w = lay.solve_values(K, Mp, free2)
@@ -123,7 +125,7 @@ def _pieces(trajectory, t_end: float, t_switch: float | None):
         b.add(float(t_switch))
     b = np.array(sorted(b))
     mid = 0.5 * (b[:-1] + b[1:])
-    slope = np.asarray(trajectory._slope)[np.searchsorted(trajectory.times, mid, side="right"), 0]
+    slope = trajectory.velocity_np(mid).reshape(len(mid), -1)[:, 0]
     kappa = np.where((t_switch is not None) & (mid >= (t_switch if t_switch is not None else np.inf)), -1.0, 1.0)
     return b, slope, kappa
 
@@ -175,8 +177,8 @@ def plate_force(material: Material, geometry: GeometryFactor, trajectory, ts, t_
     """Analytic plate force (N, compression positive) at ``ts`` < t_release:
     F = s G (Σ_i E_i a_i + c3 d')."""
     a, _ = branch_amplitudes(material, trajectory, ts, t_release, t_switch)
-    j = jnp.searchsorted(jnp.asarray(trajectory.times), jnp.asarray(ts), side="right")
-    dv = jnp.asarray(trajectory._slope)[j, 0]
+    ts = jnp.asarray(ts)
+    dv = trajectory.velocity(ts).reshape(ts.shape[0], -1)[:, 0]
     return geometry.sign * geometry.G * (a @ material.E + material.c3 * dv)
 
 
@@ -242,8 +244,7 @@ def recovery_scale(material: Material, trajectory, t_release: float, ts, t_switc
         z = jax.scipy.linalg.expm(M * tau) @ jnp.concatenate([b_plus, jnp.zeros(1)])
         return beta_plus + z[N]
 
-    j = jnp.searchsorted(jnp.asarray(trajectory.times), ts, side="right")
-    d_t = jnp.asarray(trajectory._anchor_v)[j, 0] + jnp.asarray(trajectory._slope)[j, 0] * (ts - jnp.asarray(trajectory._anchor_t)[j])
+    d_t = trajectory.position(ts).reshape(ts.shape[0], -1)[:, 0]
     tau = jnp.maximum(ts - t_release, 0.0)
     beta_after = jax.vmap(after)(tau)
     return jnp.where(ts < t_release, d_t, beta_after)

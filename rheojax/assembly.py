@@ -148,6 +148,11 @@ class Assembly(eqx.Module):
         return A
 
 
+def scatter_dofs(n: int, idx, vals: Float[Array, "k ..."]) -> Float[Array, "n ..."]:
+    """A length-``n`` array (trailing dims as ``vals``) holding ``vals`` at ``idx``, zero elsewhere."""
+    return jnp.zeros((n,) + vals.shape[1:], vals.dtype).at[idx].set(vals)
+
+
 def assemble(mesh: Mesh, thickness: float = 1.0, density: float = 1.0) -> Assembly:
     """Assemble Jλ, Jμ and both mass matrices of ``mesh`` (vectorised, numpy)."""
     if mesh.dim == 2 and not thickness > 0:

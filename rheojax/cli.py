@@ -25,12 +25,14 @@ def cmd_simulate(args) -> int:
 
     from .io import load_scenario, write_force_csv, write_result_npz
     from .material import Material
+    from .modes import mode_from_name
+    from .plot import animate, plot_snapshots
     from .simulate import simulate
 
     sf = load_scenario(args.scenario)
     sc = sf.scenario
     if args.mode:
-        sc = sc.replace(mode=args.mode)
+        sc = sc.replace(mode=mode_from_name(args.mode))
     mat = sf.material
     if mat is None:
         if not args.preset:
@@ -47,7 +49,7 @@ def cmd_simulate(args) -> int:
     write_result_npz(out / "result.npz", res)
     summary = {
         "scenario": str(args.scenario),
-        "mode": sc.mode,
+        "mode": sc.mode.name,
         "nodes": sc.mesh.n_nodes,
         "elements": sc.mesh.n_elements,
         "steps": int(res.num_steps),
@@ -69,9 +71,8 @@ def cmd_simulate(args) -> int:
         _instrument_csv(out / "instrument_forces.csv", res, sc)
     if not args.no_plots:
         res.plot(out / "simulation.png", times=sf.snapshots, title=Path(args.scenario).stem)
-        _snapshots(res, sf.snapshots, out / "snapshots.png")
+        plot_snapshots(res, sf.snapshots, out / "snapshots.png")
         if sf.animation and sc.mesh.dim == 2:
-            from .plot import animate
 
             animate(res, out / sf.animation)
     if sc.mesh.dim == 3:
@@ -94,32 +95,6 @@ def _instrument_csv(path, res, sc):
     np.savetxt(path, data, delimiter=",", header="t," + ",".join(names), comments="")
 
 
-def _snapshots(res, times, path):
-    import numpy as np
-
-    from .plot import _figure, _limits, _nearest, draw_instruments, draw_mesh
-
-    mesh = res.mesh
-    if mesh.dim != 2:
-        return
-    ts = np.asarray(res.ts)
-    u = np.asarray(res.u)
-    n = len(times)
-    fig = _figure(figsize=(3.2 * n, 3))
-    lim = _limits(res)
-    for k, t in enumerate(times):
-        ax = fig.add_subplot(1, n, k + 1)
-        i = _nearest(ts, t)
-        draw_mesh(ax, mesh.nodes, mesh.elements, u[i])
-        ax.set_xlim(*lim[0])
-        ax.set_ylim(*lim[1])
-        draw_instruments(ax, res, ts[i], lim)
-        ax.set_title(f"t = {ts[i]:.3g} s")
-        ax.set_xticks([])
-        ax.set_yticks([])
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-
-
 def cmd_demo(args) -> int:
     """Flat clay sample: simulate (quasi-static and dynamic), compare with Eq. 5-6; then
     fit a synthetic experiment with both estimation routes."""
@@ -130,6 +105,7 @@ def cmd_demo(args) -> int:
     from .io import write_force_csv, write_result_npz
     from .material import Material
     from .mesh import rectangle
+    from .modes import mode_from_name
     from .plot import plot_force
     from .protocol import push_hold_release
     from .scenario import Body, flat_compression
@@ -143,7 +119,7 @@ def cmd_demo(args) -> int:
     body = Body(thickness=0.03, density=1000.0)
     curves = {}
     for mode in ("quasi-static", "dynamic"):
-        sc = flat_compression(mesh, prot, body=body, mode=mode)
+        sc = flat_compression(mesh, prot, body=body, mode=mode_from_name(mode))
         t0 = time.perf_counter()
         res = jax.block_until_ready(simulate(mat, sc))
         print(f"{mode:>12}: {int(res.num_steps)} steps, {time.perf_counter() - t0:.2f} s (incl. compile)")
@@ -202,8 +178,10 @@ def cmd_fit(args) -> int:
     from .estimate import estimate_analytic, fit_fe, initial_guess
     from .io import load_experiment
     from .material import Material
+    from .modes import mode_from_name
 
     exp = load_experiment(args.experiment)
+    mode = mode_from_name(args.mode) if args.mode else None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     truth = Material.from_dict(json.loads(Path(args.truth).read_text())) if args.truth else None
@@ -212,7 +190,7 @@ def cmd_fit(args) -> int:
         f"{0 if exp.markers is None else len(exp.markers.times)} marker frames; {exp.note}")
     if args.route == "both":
         say("running both routes (the FE route compiles the simulation and its Jacobian first: ~1 min)...")
-        res = compare(exp, truth=truth, mode=args.mode, n_branches=args.branches, fit_c3=args.fit_c3, verbose=not args.quiet)
+        res = compare(exp, truth=truth, mode=mode, n_branches=args.branches, fit_c3=args.fit_c3, verbose=not args.quiet)
         params = dict(res["routes"]["fe"]["params"])
         params["routes"] = {k: {**v["params"], "force_rms_N": v["force_rms_N"], "shape_rms_m": v["shape_rms_m"],
                                 "wall_s": v["wall_s"]} for k, v in res["routes"].items()}
@@ -228,7 +206,7 @@ def cmd_fit(args) -> int:
             params["wall_s_after_jit"] = wall
         else:
             say("FE route: compiling the simulation and its Jacobian (~1 min), then Levenberg-Marquardt...")
-            fe = fit_fe(exp, initial_guess(exp, n_branches=args.branches, fit_c3=args.fit_c3), mode=args.mode,
+            fe = fit_fe(exp, initial_guess(exp, n_branches=args.branches, fit_c3=args.fit_c3), mode=mode,
                         n_branches=args.branches, fit_c3=args.fit_c3, verbose=not args.quiet)
             params, mat = fe.to_dict(), fe.material
             params["wall_s"] = fe.wall_s

@@ -16,8 +16,9 @@ import jax
 import numpy as np
 
 from .estimate import estimate_analytic, fit_fe, initial_guess
-from .io import Experiment
+from .experiment import Experiment, right_limit_index
 from .material import PARAM_NAMES, Material
+from .modes import AbstractMode
 from .simulate import simulate
 
 __all__ = ["compare", "evaluate", "format_table", "plot_comparison"]
@@ -32,11 +33,11 @@ def evaluate(material: Material, experiment: Experiment) -> dict:
     sc = experiment.scenario.replace(ts=np.unique(np.r_[experiment.t, frames]))
     res = jax.block_until_ready(simulate(material, sc))
     ts = np.asarray(res.ts)
-    fi = np.searchsorted(ts, experiment.t, side="right") - 1
+    fi = right_limit_index(ts, experiment.t)
     F = np.asarray(res.force)[fi]
     out = {"force_rms_N": float(np.sqrt(np.mean((F - experiment.force) ** 2))), "t": experiment.t, "force": F}
     if mk is not None:
-        ui = np.searchsorted(ts, mk.times, side="right") - 1
+        ui = right_limit_index(ts, mk.times)
         u = np.asarray(experiment.interpolate(np.asarray(res.u)[ui]))
         out["shape_rms_m"] = float(np.sqrt(np.mean((u - mk.displacements) ** 2)))
         out["marker_disp"] = u
@@ -48,7 +49,7 @@ def evaluate(material: Material, experiment: Experiment) -> dict:
     return out
 
 
-def compare(experiment: Experiment, *, truth: Material | None = None, mode: str | None = None,
+def compare(experiment: Experiment, *, truth: Material | None = None, mode: AbstractMode | None = None,
             n_branches: int = 2, fit_c3: bool = False, verbose: bool = False) -> dict:
     """Run both routes and evaluate them (see module docstring)."""
     t0 = time.perf_counter()
@@ -112,9 +113,9 @@ def format_table(result: dict) -> str:
 
 def plot_comparison(result: dict, experiment: Experiment, path=None):
     """Force (data and both fits) and a marker displacement track over time."""
-    from .plot import _figure, _save
+    from .plot import figure, save_figure
 
-    fig = _figure(figsize=(11, 4))
+    fig = figure(figsize=(11, 4))
     ax = fig.add_subplot(1, 2, 1)
     ax.plot(experiment.t, experiment.force, ".", ms=3, color="0.3", label="data")
     for k, (name, r) in enumerate(result["routes"].items()):
@@ -137,4 +138,4 @@ def plot_comparison(result: dict, experiment: Experiment, path=None):
         ax.set_ylabel("vertical displacement (mm)")
         ax.grid(alpha=0.3)
         ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -25,7 +25,8 @@ import numpy as np
 
 from .protocol import Trajectory
 
-__all__ = ["Constraint", "ConstraintSet", "fixed", "prescribed", "constraint_set"]
+__all__ = ["Constraint", "ConstraintSet", "StaticTargets", "fixed", "prescribed", "constraint_set", "target_vector",
+           "targets"]
 
 
 class Constraint(eqx.Module):
@@ -73,9 +74,6 @@ class Constraint(eqx.Module):
         if max(self.components) >= dim:
             raise ValueError(f"constraint {self.name!r}: component {max(self.components)} on a {dim}D mesh")
         return self
-
-    def active(self, t: float) -> bool:
-        return self.start <= t < self.end
 
     @property
     def moving(self) -> bool:
@@ -175,14 +173,31 @@ def constraint_set(constraints: Sequence[Constraint], active: Sequence[int], n_n
     return ConstraintSet(tuple(int(a) for a in active), cdofs, owner[cdofs], col[cdofs], free)
 
 
-def targets(constraints: Sequence[Constraint], cset: ConstraintSet, t, ref=None):
-    """(d, d') at the constrained dofs of ``cset`` at time t (piece chosen at ``ref``)."""
+def target_vector(constraints: Sequence[Constraint], indices: Sequence[int], t, ref=None):
+    """τ(t) = [0, traj_j(t) for j in indices with a trajectory] and its time derivative:
+    the vector that a constrained dof's target column (``ConstraintSet.col``,
+    ``ContactSetup.s_col``) indexes (piece of each trajectory chosen at ``ref``)."""
     pos, vel = [jnp.zeros(1)], [jnp.zeros(1)]
-    for j in cset.active:
+    for j in indices:
         traj = constraints[j].trajectory
         if traj is not None:
             pos.append(jnp.ravel(traj.position(t, ref)))
             vel.append(jnp.ravel(traj.velocity(t, ref)))
-    pos, vel = jnp.concatenate(pos), jnp.concatenate(vel)
+    return jnp.concatenate(pos), jnp.concatenate(vel)
+
+
+def targets(constraints: Sequence[Constraint], cset: ConstraintSet, t, ref=None):
+    """(d, d') at the constrained dofs of ``cset`` at time t (piece chosen at ``ref``)."""
+    pos, vel = target_vector(constraints, cset.active, t, ref)
     col = jnp.asarray(cset.col)
     return pos[col], vel[col]
+
+
+class StaticTargets(eqx.Module):
+    """Targets of a fixed constraint set: d(t), d'(t) at its constrained dofs."""
+
+    constraints: tuple[Constraint, ...]
+    cset: ConstraintSet
+
+    def __call__(self, t, ref=None):
+        return targets(self.constraints, self.cset, t, ref)

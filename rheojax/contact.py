@@ -29,13 +29,18 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float, Int
 
-from .protocol import Trajectory
+from .constraints import Constraint, target_vector
+from .mesh import Mesh
+from .protocol import Trajectory, displacement_scale
 
 __all__ = ["Instrument", "polygon_instrument", "square", "rectangle_instrument", "box_instrument", "halfplane",
-           "halfspace"]
+           "halfspace", "ContactSetup", "contact_setup", "PairState", "ContactTargets", "pair_geometry",
+           "pair_force", "instrument_totals"]
 
 
 class Instrument(eqx.Module):
@@ -194,3 +199,217 @@ def halfplane(name: str, point: Sequence[float], normal: Sequence[float], *, tra
 
 
 halfspace = halfplane
+
+
+# ---------------------------------------------------------------------------------------
+# The contact problem of a scenario: which dofs may be constrained, and by what
+# ---------------------------------------------------------------------------------------
+
+
+class ContactSetup(eqx.Module):
+    """Static (numpy) description of the contact problem of a scenario.
+
+    The *superset* S holds every dof that may be constrained at some time: those of the
+    boundary constraints and all components of the candidate nodes (the nodes that may
+    touch an instrument). A pair p = k·n_instruments + i is candidate node k against
+    instrument i.
+    """
+
+    S: np.ndarray  # superset of dofs that may be constrained, sorted
+    s_owner: np.ndarray  # static constraint of each (or -1)
+    s_col: np.ndarray  # its column in τ_all(t) (0: zero target)
+    s_window: np.ndarray  # (n_S, 2) activity window of the static constraint
+    s_cand: np.ndarray  # candidate index of the node (or -1)
+    s_comp: np.ndarray
+    s_X: np.ndarray  # reference coordinate of the dof
+    cand_nodes: np.ndarray
+    bounds: np.ndarray  # static segment boundaries (0 ... T)
+    seg_kappa: np.ndarray  # κ of each static segment (time switch)
+    eps_g: float = eqx.field(static=True)
+    max_events: int = eqx.field(static=True)
+    loss_instrument: int = eqx.field(static=True)  # index of the contact-loss instrument, -1: none
+    loss_after: float = eqx.field(static=True, default=0.0)  # losses before this time do not switch
+
+    def pair_instrument(self, n_instruments: int) -> Int[Array, " P"]:
+        """Instrument index of every pair."""
+        return jnp.tile(jnp.arange(n_instruments), len(self.cand_nodes))
+
+    def pair_nodes(self, n_instruments: int) -> Int[Array, " P"]:
+        """Node index of every pair."""
+        return jnp.repeat(jnp.asarray(self.cand_nodes), n_instruments)
+
+    def static_active(self, t) -> Float[Array, " nS"]:
+        """1.0 where the superset dof's boundary constraint is active at time t."""
+        w = jnp.asarray(self.s_window)
+        return ((w[:, 0] <= t) & (t < w[:, 1])).astype(float)
+
+
+def contact_setup(
+    mesh: Mesh,
+    constraints: Sequence[Constraint],
+    instruments: Sequence[Instrument],
+    bounds: np.ndarray,
+    seg_kappa: np.ndarray,
+    *,
+    contact_nodes: np.ndarray | None = None,
+    penetration_tol: float | None = None,
+    max_events: int | None = None,
+    loss_instrument: int = -1,
+    loss_after: float = 0.0,
+) -> ContactSetup:
+    """The contact problem of a scenario.
+
+    Args:
+        bounds, seg_kappa: boundaries (0 ... T) of the static segments and κ on each.
+        contact_nodes: nodes that may touch instruments (default: the boundary, less
+            nodes fixed in every direction throughout).
+        penetration_tol: contact activates at this penetration (m; default 1e-6 of the
+            largest prescribed or instrument displacement, see
+            :func:`rheojax.protocol.displacement_scale`).
+        max_events: bound on contact events (segments) per simulation.
+        loss_instrument, loss_after: the instrument whose contact loss switches κ
+            (-1: none), and the time before which losses do not switch.
+    """
+    d = mesh.dim
+    always_fixed = set()
+    for c in constraints:
+        if c.trajectory is None and not np.isfinite(c.start) and not np.isfinite(c.end) and len(c.components) == d:
+            always_fixed |= set(np.asarray(c.nodes).tolist())
+    cand = mesh.boundary_nodes() if contact_nodes is None else np.asarray(contact_nodes)
+    cand = np.array([n for n in cand if n not in always_fixed], dtype=np.int64)
+    static_dofs = {}
+    offset = 1
+    for j, c in enumerate(constraints):
+        for k, comp in enumerate(c.components):
+            for n in np.asarray(c.nodes):
+                static_dofs.setdefault(int(n) * d + comp, (j, offset + k if c.trajectory is not None else 0))
+        if c.trajectory is not None:
+            offset += len(c.components)
+    S = np.unique(np.r_[np.array(list(static_dofs), dtype=np.int64), (cand[:, None] * d + np.arange(d)).ravel()])
+    owner = np.array([static_dofs.get(int(s), (-1, 0))[0] for s in S], dtype=np.int64)
+    col = np.array([static_dofs.get(int(s), (-1, 0))[1] for s in S], dtype=np.int64)
+    window = np.array([[constraints[o].start, constraints[o].end] if o >= 0 else [np.inf, np.inf] for o in owner])
+    cand_index = {int(n): k for k, n in enumerate(cand)}
+    s_cand = np.array([cand_index.get(int(s) // d, -1) for s in S], dtype=np.int64)
+    if penetration_tol is None:
+        su = displacement_scale(mesh.size, [c.trajectory for c in constraints] + [i.trajectory for i in instruments])
+        eps = 1e-6 * su
+    else:
+        eps = float(penetration_tol)
+    n_pairs = len(cand) * len(instruments)
+    n_segments = len(bounds) - 1
+    bound = int(max_events) if max_events is not None else int(min(4 * n_pairs + 2 * n_segments + 8, 2000))
+    return ContactSetup(S, owner, col, window, s_cand, S % d, mesh.nodes[S // d, S % d] if len(S) else np.zeros(0),
+                        cand, np.asarray(bounds, float), np.asarray(seg_kappa, float), eps, bound,
+                        int(loss_instrument), float(loss_after))
+
+
+class PairState(eqx.Module):
+    """Contact state of every pair (node, instrument), changed only at events."""
+
+    active: Float[Array, " P"]  # 0/1
+    face: Int[Array, " P"]  # the instrument face the node touches
+    tbase: Float[Array, "P dim"]  # where a sticking node met the instrument, relative to its offset
+
+
+class ContactTargets(eqx.Module):
+    """Targets d(t), d'(t) and activity of the superset dofs for one contact segment:
+    boundary constraints where they are active, else the instrument a pair touches."""
+
+    constraints: tuple[Constraint, ...]
+    instruments: tuple[Instrument, ...]
+    setup: ContactSetup
+    pairs: PairState
+    static_active: Float[Array, " nS"]
+
+    def pair_dofs(self):
+        """For each superset dof: the instrument whose active pair constrains it
+        (-1: none), that pair's index, and whether it is the normal direction."""
+        st = self.setup
+        ni = len(self.instruments)
+        k = jnp.maximum(jnp.asarray(st.s_cand), 0)
+        has = jnp.asarray(st.s_cand) >= 0
+        comp = jnp.asarray(st.s_comp)
+        inst_pick = -jnp.ones(len(st.S), dtype=jnp.int32)
+        pair_pick = jnp.zeros(len(st.S), dtype=jnp.int32)
+        normal_pick = jnp.zeros(len(st.S), dtype=bool)
+        for i in reversed(range(ni)):  # the lowest instrument index wins
+            inst = self.instruments[i]
+            p = k * ni + i
+            act = (self.pairs.active[p] > 0.5) & has
+            axis = inst.axis_j[self.pairs.face[p]]
+            stick = inst.friction == "stick"
+            normal = axis == comp
+            cons = act & (normal | stick)
+            inst_pick = jnp.where(cons, i, inst_pick)
+            pair_pick = jnp.where(cons, p, pair_pick)
+            # a sticking node keeps where it touched in every direction (any face);
+            # a frictionless one follows the (axis-aligned) face along its normal
+            normal_pick = jnp.where(cons, normal & (not stick), normal_pick)
+        return inst_pick, pair_pick, normal_pick
+
+    def active_mask(self) -> Float[Array, " nS"]:
+        inst, _, _ = self.pair_dofs()
+        return jnp.maximum(self.static_active, (inst >= 0).astype(float))
+
+    def owner(self, n_con: int) -> Int[Array, " nS"]:
+        """Constraint (0..n_con-1) or instrument (n_con + i) each superset dof reports to."""
+        inst, _, _ = self.pair_dofs()
+        static = jnp.maximum(jnp.asarray(self.setup.s_owner), 0)
+        return jnp.where(self.static_active > 0.5, static, jnp.where(inst >= 0, n_con + inst, 0))
+
+    def __call__(self, t, ref=None):
+        st = self.setup
+        pos, vel = target_vector(self.constraints, range(len(self.constraints)), t, ref)
+        d_s, v_s = pos[jnp.asarray(st.s_col)], vel[jnp.asarray(st.s_col)]
+        inst, p, normal = self.pair_dofs()
+        comp = jnp.asarray(st.s_comp)
+        d_c = jnp.zeros(len(st.S))
+        v_c = jnp.zeros(len(st.S))
+        for i, ins in enumerate(self.instruments):
+            off, doff = ins.offset(t, ref)
+            f = self.pairs.face[p]
+            n = jnp.asarray(ins.faces_n)[f]  # (n_S, 2)
+            c = jnp.asarray(ins.faces_c)[f]
+            sigma = jnp.take_along_axis(n, comp[:, None], axis=1)[:, 0]
+            d_norm = sigma * c + off[comp] - jnp.asarray(st.s_X)
+            d_tan = self.pairs.tbase[p, comp] + off[comp]
+            di = jnp.where(normal, d_norm, d_tan)
+            sel = inst == i
+            d_c = jnp.where(sel, di, d_c)
+            v_c = jnp.where(sel, doff[comp], v_c)
+        use_static = self.static_active > 0.5
+        return jnp.where(use_static, d_s, d_c), jnp.where(use_static, v_s, v_c)
+
+
+def pair_geometry(setup: ContactSetup, instruments: Sequence[Instrument], nodes: np.ndarray,
+                  u: Float[Array, " ndof"], t) -> tuple[Float[Array, " P"], Int[Array, " P"]]:
+    """Gap and contacted face of every pair, for displacement u (n_dof,) of a body
+    with reference ``nodes`` (n, dim)."""
+    d = nodes.shape[1]
+    x = jnp.asarray(nodes[setup.cand_nodes]) + u.reshape(-1, d)[jnp.asarray(setup.cand_nodes)]
+    gaps, faces = [], []
+    for ins in instruments:
+        g, f = ins.gap(x, t)
+        gaps.append(g)
+        faces.append(f)
+    return jnp.stack(gaps, axis=1).ravel(), jnp.stack(faces, axis=1).ravel()  # p = k * ni + i
+
+
+def pair_force(setup: ContactSetup, instruments: Sequence[Instrument], pairs: PairState,
+               lam: Float[Array, " ndof"], dim: int) -> Float[Array, " P"]:
+    """Compressive normal force of every pair, from the multipliers (n_dof,)."""
+    ni = len(instruments)
+    inst = setup.pair_instrument(ni)
+    out = jnp.zeros(len(setup.cand_nodes) * ni)
+    lam_node = lam.reshape(-1, dim)[setup.pair_nodes(ni)]  # (P, d)
+    for i, ins in enumerate(instruments):
+        n = jnp.asarray(ins.faces_n)[pairs.face]  # outward normal of the face touched
+        f = jnp.sum(n * lam_node, axis=1)
+        out = jnp.where(inst == i, f, out)
+    return out * pairs.active
+
+
+def instrument_totals(setup: ContactSetup, values: Float[Array, " P"], n_instruments: int) -> Float[Array, " ni"]:
+    """Per-instrument sums of a per-pair quantity (forces, active counts)."""
+    return jax.ops.segment_sum(values, setup.pair_instrument(n_instruments), num_segments=n_instruments)

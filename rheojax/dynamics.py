@@ -13,7 +13,8 @@ Dynamic mode (state u, v, q):
 
 with the constrained dofs following the CSM error dynamics
 a_c = d'' - 2ψ (v_c - d') - ψ² (u_c - d) and λ the multipliers. β_K is the
-stiffness-proportional damping (METHOD.md §8): waves die out, slow results do not move.
+stiffness-proportional damping: an extra dashpot β_K Σ E_i in parallel, which damps
+elastic waves (their rate grows with frequency) and leaves slow responses alone.
 
 Quasi-static mode (state u, q), the limit M -> 0: the free-dof equilibrium
 P_f (M_γ z - f) = 0 determines v. With H = -K_ff^{-1} K_fc (K = M_γ; the static
@@ -41,26 +42,41 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .assembly import Assembly
-from .constraints import ConstraintSet, targets
+from .assembly import Assembly, scatter_dofs
 from .linalg import BandedCholesky, BandedLayout
 from .solvers import AffineTerm
 
-__all__ = ["QuasiStaticTerm", "DynamicTerm", "StaticTargets"]
+__all__ = ["State", "Outputs", "QuasiStaticTerm", "DynamicTerm", "dynamic_bands"]
+
+class State(eqx.Module):
+    """The solver state, in the units of the scenario (u, q in ``su``; v in ``sv``).
+
+    Attributes:
+        u: nodal displacements, (ndof,).
+        q: spring elongation field of each Maxwell branch, (N, ndof).
+        v: nodal velocities (dynamic mode; ``None`` in the quasi-static one).
+    """
+
+    u: Float[Array, " ndof"]
+    q: Float[Array, "N ndof"]
+    v: Float[Array, " ndof"] | None = None
 
 
-def _scatter(n, idx, vals):
-    return jnp.zeros((n,) + vals.shape[1:], vals.dtype).at[idx].set(vals)
+class Outputs(eqx.Module):
+    """What is saved at each save time.
 
+    Attributes:
+        u: displacements (m), (ndof,).
+        lam: multipliers = reaction forces on the body (N), (ndof,); zero off the
+            constrained dofs.
+        reactions: total reaction per constraint (and instrument) and component (N).
+        inst_force: compressive contact force of each instrument (N), or None.
+    """
 
-class StaticTargets(eqx.Module):
-    """Targets of a fixed constraint set: d(t), d'(t) at its constrained dofs."""
-
-    constraints: tuple
-    cset: ConstraintSet
-
-    def __call__(self, t, ref=None):
-        return targets(self.constraints, self.cset, t, ref)
+    u: Float[Array, " ndof"]
+    lam: Float[Array, " ndof"]
+    reactions: Float[Array, "c d"]
+    inst_force: Float[Array, " ni"] | None = None
 
 
 class _Common(eqx.Module):
@@ -105,17 +121,17 @@ class _Common(eqx.Module):
 
 
 class QuasiStaticTerm(_Common, AffineTerm):
-    """Massless limit; state {"u": (ndof,), "q": (N, ndof)} in units of ``su``."""
+    """Massless limit; :class:`State` (u, q) in units of ``su``."""
 
     H: Float[Array, "ndof ng"]
     g: Float[Array, " ndof"]
     rep: np.ndarray  # one constrained-dof position per lifting group
 
     def _split(self, y):
-        return y["u"] * self.su, y["q"] * self.su
+        return y.u * self.su, y.q * self.su
 
     def _pack(self, du, dq):
-        return {"u": du / self.su, "q": dq / self.su}
+        return State(du / self.su, dq / self.su)
 
     def _lift(self, x_c):
         """H x_c, using that x_c is constant on each lifting group (zero off them)."""
@@ -124,7 +140,7 @@ class QuasiStaticTerm(_Common, AffineTerm):
     def _velocity(self, a, v_c):
         c = jnp.asarray(self.cdofs)
         v_c = v_c * self.cactive
-        return -self.free * a + self._lift((a[c] + v_c) * self.cactive) + _scatter(self.n_dof, c, v_c)
+        return -self.free * a + self._lift((a[c] + v_c) * self.cactive) + scatter_dofs(self.n_dof, c, v_c)
 
     def _a(self, q):
         E, r, c3 = self.E, self.r, self.c3
@@ -172,7 +188,7 @@ class QuasiStaticTerm(_Common, AffineTerm):
         ysum = jnp.tensordot(self.E, q, axes=1)
         delta = self.free * (self.g - ysum + self._lift(ysum[c] * self.cactive)) / jnp.sum(self.E)
         delta = jnp.where(self.c3 > 0, 0.0, 1.0) * delta
-        return {"u": (u + delta) / self.su, "q": (q + delta[None]) / self.su}
+        return State((u + delta) / self.su, (q + delta[None]) / self.su)
 
     def outputs(self, t, y, args):
         """Displacements and multipliers λ_c = (M_γ z - f)_c (reaction forces on the
@@ -196,7 +212,7 @@ def dynamic_bands(asm: Assembly, layout: BandedLayout, K, mass, consistent: bool
 
 
 class DynamicTerm(_Common, AffineTerm):
-    """Inertial model with CSM; state {"u", "v", "q"} (u, q in ``su``; v in ``sv``)."""
+    """Inertial model with CSM; :class:`State` (u, q in ``su``; v in ``sv``)."""
 
     mass: Float[Array, " n"]  # lumped (ndof,) or consistent (nnz,) values
     consistent: bool = eqx.field(static=True)
@@ -211,10 +227,10 @@ class DynamicTerm(_Common, AffineTerm):
         return self.asm.ell_matvec(self.K_ell, x)
 
     def _split(self, y):
-        return y["u"] * self.su, y["v"] * self.sv, y["q"] * self.su
+        return y.u * self.su, y.v * self.sv, y.q * self.su
 
     def _pack(self, du, dv, dq):
-        return {"u": du / self.su, "v": dv / self.sv, "q": dq / self.su}
+        return State(du / self.su, dq / self.su, dv / self.sv)
 
     def _mass_mv(self, x):
         return self.asm.matvec(self.mass, x) if self.consistent else self.mass * x
@@ -225,7 +241,7 @@ class DynamicTerm(_Common, AffineTerm):
         d, dv = self.target(t, ref)
         z = jnp.tensordot(self.E, q, axes=1) + self.c_v * v
         F = self.f - self._K_mv(z)
-        a_c = _scatter(self.n_dof, c, self.cactive * (-2.0 * self.psi * (v[c] - dv) - self.psi**2 * (u[c] - d)))
+        a_c = scatter_dofs(self.n_dof, c, self.cactive * (-2.0 * self.psi * (v[c] - dv) - self.psi**2 * (u[c] - d)))
         if self.consistent:
             a = self.layout.solve(self.mass_factor, F - self._mass_mv(a_c), self.free) + a_c
         else:
@@ -254,7 +270,7 @@ class DynamicTerm(_Common, AffineTerm):
         w, s = self._shift(theta)
         psi = self.psi
         wvc = self.cactive * (xv[c] - theta * psi**2 * xu[c]) / (1.0 + theta * psi) ** 2
-        Wc = _scatter(self.n_dof, c, wvc)
+        Wc = scatter_dofs(self.n_dof, c, wvc)
         zb = jnp.tensordot(self.E * w, xq, axes=1)
         # A Wc = θ s K Wc + M Wc: one product with K for both terms
         rhs = self._mass_mv(xv - Wc) - theta * self._K_mv(zb + s * Wc)
@@ -268,9 +284,5 @@ class DynamicTerm(_Common, AffineTerm):
         return _outputs(self, u, lam_c)
 
 
-def _outputs(term: _Common, u, lam_c):
-    return {
-        "u": u,
-        "lam": _scatter(term.n_dof, jnp.asarray(term.cdofs), lam_c),
-        "reactions": term.reactions_by_constraint(lam_c),
-    }
+def _outputs(term: _Common, u, lam_c) -> Outputs:
+    return Outputs(u, scatter_dofs(term.n_dof, jnp.asarray(term.cdofs), lam_c), term.reactions_by_constraint(lam_c))

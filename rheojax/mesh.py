@@ -213,7 +213,7 @@ class Mesh(eqx.Module):
         XDMF goes through h5py (meshio stores its heavy data in HDF5), which the
         ``mesh`` extra installs.
         """
-        meshio = _meshio()
+        meshio = require_meshio()
         cell = "triangle" if self.dim == 2 else "tetra"
         pts = self.nodes if self.dim == 3 else np.c_[self.nodes, np.zeros(self.n_nodes)]
         m = meshio.Mesh(pts, [(cell, self.elements)], point_data=dict(point_data or {}))
@@ -224,7 +224,7 @@ class Mesh(eqx.Module):
         m.write(str(path))
 
 
-def _meshio():
+def require_meshio():
     try:
         import meshio
     except ImportError as e:  # pragma: no cover - exercised only without the extra
@@ -242,7 +242,7 @@ def read(path: str | Path, *, orient: bool = False) -> Mesh:
     groups on points/lines become node sets too. ``orient=True`` flips negatively
     oriented elements instead of rejecting them.
     """
-    meshio = _meshio()
+    meshio = require_meshio()
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"mesh file {path} does not exist")

@@ -11,19 +11,19 @@ from collections.abc import Sequence
 import numpy as np
 
 
-def _figure(*args, **kw):
+def figure(*args, **kw):
     from matplotlib.figure import Figure
 
     return Figure(*args, **kw)
 
 
-def _save(fig, path):
+def save_figure(fig, path):
     if path is not None:
         fig.savefig(path, dpi=120, bbox_inches="tight")
     return fig
 
 
-def _nearest(ts: np.ndarray, t: float) -> int:
+def nearest_index(ts: np.ndarray, t: float) -> int:
     return int(np.argmin(np.abs(ts - t)))
 
 
@@ -59,7 +59,7 @@ def draw_instruments(ax, result, t: float, lim=None):
                 ax.plot((c - n[1] * ys) / n[0], ys, color=f"C{k + 1}", lw=2)
 
 
-def _limits(result, pad=0.15):
+def deformed_limits(result, pad=0.15):
     x = np.asarray(result.mesh.nodes)[None] + np.asarray(result.u)
     lo, hi = x.min(axis=(0, 1)), x.max(axis=(0, 1))
     span = hi - lo
@@ -77,7 +77,7 @@ def plot_result(result, path=None, *, times: Sequence[float] | None = None, titl
         times = [ts[0], ts[int(np.argmax(force))] if np.any(force) else ts[len(ts) // 2], ts[-1]]
     times = list(times)
     n = len(times)
-    fig = _figure(figsize=(5 + 3.2 * min(n, 4), 3.6))
+    fig = figure(figsize=(5 + 3.2 * min(n, 4), 3.6))
     gs = fig.add_gridspec(1, 1 + min(n, 4), width_ratios=[1.6] + [1] * min(n, 4))
     ax = fig.add_subplot(gs[0, 0])
     iref = getattr(result, "instruments_ref", None)
@@ -96,14 +96,14 @@ def plot_result(result, path=None, *, times: Sequence[float] | None = None, titl
     if mesh.dim == 3:
         for k, t in enumerate(times[:4]):
             a = fig.add_subplot(gs[0, 1 + k], projection="3d")
-            i = _nearest(ts, t)
+            i = nearest_index(ts, t)
             draw_surface(a, mesh, u[i])
             a.set_title(f"t = {ts[i]:.3g} s")
     if mesh.dim == 2:
-        lim = _limits(result)
+        lim = deformed_limits(result)
         for k, t in enumerate(times[:4]):
             a = fig.add_subplot(gs[0, 1 + k])
-            i = _nearest(ts, t)
+            i = nearest_index(ts, t)
             draw_mesh(a, mesh.nodes, mesh.elements, u[i])
             a.set_xlim(*lim[0])
             a.set_ylim(*lim[1])
@@ -111,7 +111,7 @@ def plot_result(result, path=None, *, times: Sequence[float] | None = None, titl
             a.set_title(f"t = {ts[i]:.3g} s")
             a.set_xticks([])
             a.set_yticks([])
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def animate(result, path, *, fps: int = 20, max_frames: int = 160):
@@ -122,9 +122,9 @@ def animate(result, path, *, fps: int = 20, max_frames: int = 160):
     u = np.asarray(result.u)
     mesh = result.mesh
     idx = np.unique(np.linspace(0, len(ts) - 1, min(max_frames, len(ts))).astype(int))
-    fig = _figure(figsize=(5, 4))
+    fig = figure(figsize=(5, 4))
     ax = fig.add_subplot(1, 1, 1)
-    lim = _limits(result)
+    lim = deformed_limits(result)
 
     def frame(k):
         ax.clear()
@@ -167,7 +167,7 @@ def draw_surface(ax, mesh, u, *, cmap="viridis"):
 def plot_force(curves: dict, path=None, *, title=None, ylabel="force (N)"):
     """Several force curves: ``{label: (t, f)}``; labels starting with "data" are
     drawn as points."""
-    fig = _figure(figsize=(6.4, 4))
+    fig = figure(figsize=(6.4, 4))
     ax = fig.add_subplot(1, 1, 1)
     for k, (label, (t, f)) in enumerate(curves.items()):
         if label.startswith("data"):
@@ -180,4 +180,28 @@ def plot_force(curves: dict, path=None, *, title=None, ylabel="force (N)"):
     ax.legend()
     if title:
         ax.set_title(title)
-    return _save(fig, path)
+    return save_figure(fig, path)
+
+
+def plot_snapshots(result, times: Sequence[float], path=None):
+    """Deformed mesh (and instrument outlines) at the save times nearest ``times``,
+    side by side on common axes (2D results; ``None`` for 3D)."""
+    mesh = result.mesh
+    if mesh.dim != 2:
+        return None
+    ts = np.asarray(result.ts)
+    u = np.asarray(result.u)
+    n = len(times)
+    fig = figure(figsize=(3.2 * n, 3))
+    lim = deformed_limits(result)
+    for k, t in enumerate(times):
+        ax = fig.add_subplot(1, n, k + 1)
+        i = nearest_index(ts, t)
+        draw_mesh(ax, mesh.nodes, mesh.elements, u[i])
+        ax.set_xlim(*lim[0])
+        ax.set_ylim(*lim[1])
+        draw_instruments(ax, result, ts[i], lim)
+        ax.set_title(f"t = {ts[i]:.3g} s")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    return save_figure(fig, path)

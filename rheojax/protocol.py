@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-__all__ = ["Trajectory", "Protocol", "push_hold_release", "piecewise_linear"]
+__all__ = ["Trajectory", "Protocol", "push_hold_release", "piecewise_linear", "displacement_scale"]
 
 
 class Trajectory(eqx.Module):
@@ -69,14 +69,19 @@ class Trajectory(eqx.Module):
         return jnp.searchsorted(jnp.asarray(self.times), ref, side="right")
 
     def position(self, t, ref=None) -> Float[Array, "..."]:
+        """d(t) on the piece containing ``ref`` (default: t); t a time or an array of
+        times, shape ``t.shape + values.shape[1:]``."""
+        t = jnp.asarray(t)
         j = self._piece(t if ref is None else ref)
         at, av, s = jnp.asarray(self._anchor_t), jnp.asarray(self._anchor_v), jnp.asarray(self._slope)
-        out = av[j] + s[j] * (t - at[j])
-        return out.reshape(self.values.shape[1:])
+        out = av[j] + s[j] * (t - at[j])[..., None]
+        return out.reshape(t.shape + self.values.shape[1:])
 
     def velocity(self, t, ref=None) -> Float[Array, "..."]:
+        """d'(t), constant on each piece (the piece containing ``ref``, default t)."""
+        t = jnp.asarray(t)
         j = self._piece(t if ref is None else ref)
-        return jnp.asarray(self._slope)[j].reshape(self.values.shape[1:])
+        return jnp.asarray(self._slope)[j].reshape(t.shape + self.values.shape[1:])
 
     def position_np(self, t) -> np.ndarray:
         """numpy evaluation on an array of times (for plots and checks)."""
@@ -84,6 +89,20 @@ class Trajectory(eqx.Module):
         j = np.searchsorted(self.times, t, side="right")
         out = self._anchor_v[j] + self._slope[j] * (t - self._anchor_t[j])[..., None]
         return out.reshape(t.shape + self.values.shape[1:])
+
+    def velocity_np(self, t) -> np.ndarray:
+        """numpy d'(t) on an array of times (right-continuous at the knots)."""
+        t = np.asarray(t, dtype=float)
+        j = np.searchsorted(self.times, t, side="right")
+        return self._slope[j].reshape(t.shape + self.values.shape[1:])
+
+
+def displacement_scale(size: float, trajectories) -> float:
+    """The largest displacement of any of ``trajectories`` (None entries skipped), but
+    at least 1e-3 of the body's ``size``: the unit of the solver state and of the
+    contact tolerance."""
+    amp = max((float(np.max(np.abs(tr.values))) for tr in trajectories if tr is not None), default=0.0)
+    return max(amp, 1e-3 * size)
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,19 @@
 """Scenarios: everything about a simulation except the material parameters.
 
-A :class:`Scenario` is the static half of ``simulate(material, scenario)``: the mesh,
-its assembled matrices and band layout, the constraints, the time segments (the
-constraint set and κ are constant on each), the body (thickness, density, gravity),
-the mode and the solver options. Building one does all the mesh work (assembly,
-reordering, scatter maps) once, in numpy; ``simulate`` then only touches parameters.
+A :class:`Scenario` is the static half of ``simulate(material, scenario)``, in four
+parts, the way ``diffrax.diffeqsolve`` takes its solver, controller and saveat apart:
+
+- :class:`Discretisation`: the mesh, its assembled matrices and band layout, the body
+  (thickness, density, gravity, plane hypothesis) -- all the mesh work, done once in
+  numpy;
+- :class:`Schedule`: the constraints and instruments, the time segments (the
+  constraint set and κ are constant on each), the save times, the κ switch;
+- the mode (:class:`rheojax.modes.QuasiStatic`, :class:`rheojax.modes.Dynamic`);
+- :class:`SolverOptions`: tolerances, the CSM frequency ψ, the step limit.
+
+:meth:`Scenario.replace` rebuilds only the part a change touches: a new tolerance or
+mode reuses the discretisation and the schedule; new save times or a new switch reuse
+the discretisation.
 
 Segments. The simulation is cut at every time where the constraint set changes
 (a release) or κ switches (time criterion). On each segment the vector field is affine
@@ -14,19 +23,24 @@ kinks inside it.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
 from .assembly import Assembly, assemble
-from .constraints import Constraint, ConstraintSet, constraint_set, fixed, prescribed
+from .constraints import Constraint, ConstraintSet, StaticTargets, constraint_set, fixed, prescribed
+from .contact import ContactSetup, Instrument, contact_setup
 from .linalg import BandedLayout, banded_layout
 from .mesh import Mesh
-from .protocol import Protocol
+from .modes import AbstractMode, ConstraintView, QuasiStatic
+from .protocol import Protocol, displacement_scale
 
-__all__ = ["Body", "Switch", "Segment", "Scenario", "flat_compression", "ScenarioError", "Ref"]
+__all__ = ["Body", "Switch", "Segment", "Discretisation", "Schedule", "SolverOptions", "Scenario",
+           "flat_compression", "ScenarioError", "Ref"]
 
 
 class ScenarioError(ValueError):
@@ -103,8 +117,19 @@ class Segment(eqx.Module):
     def lift_key(self):
         return (self.cset.key, tuple(int(g) for g in self.groups))
 
+    def view(self, constraints: tuple[Constraint, ...]) -> ConstraintView:
+        """The segment's constraints as the vector fields see them (:mod:`rheojax.modes`)."""
+        cs = self.cset
+        member = self.groups >= 0
+        rep = np.array([int(np.flatnonzero(self.groups == k)[0]) for k in range(self.n_groups)], dtype=np.int64)
+        return ConstraintView(
+            free=jnp.asarray(cs.free), cdofs=cs.cdofs, cactive=jnp.ones(cs.n_c), owner=jnp.asarray(cs.owner),
+            n_owner=len(constraints), targets=StaticTargets(constraints, cs), lift_dofs=cs.cdofs[member],
+            lift_cols=self.groups[member], n_lift=self.n_groups, rep=rep, lift_key=self.lift_key,
+        )
 
-def _lift_groups(cs: ConstraintSet, constraints, history: dict) -> tuple[np.ndarray, int]:
+
+def _lift_groups(cs: ConstraintSet, history: dict) -> tuple[np.ndarray, int]:
     """Group constrained dofs whose state is provably identical.
 
     A dof held by the same (constraint, component) in every segment since t = 0
@@ -141,35 +166,68 @@ class Ref:
         return isinstance(other, Ref) and other.obj is self.obj
 
 
-class Scenario(eqx.Module):
-    """Static description of one simulation (see module docstring).
+class Discretisation(eqx.Module):
+    """The mesh work of a scenario: assembly and band layout of the body's mesh.
 
-    Build with :func:`flat_compression`, :meth:`Scenario.build`, or from a TOML file
-    with :func:`rheojax.io.load_scenario`.
+    Attributes:
+        asm: Jλ, Jμ and mass matrices on one sparse pattern (:mod:`rheojax.assembly`).
+        layout: block-banded layout of that pattern (:mod:`rheojax.linalg`).
+        body: thickness, density, gravity, plane hypothesis.
     """
 
     mesh_ref: Ref = eqx.field(static=True)
     asm: Assembly
     layout: BandedLayout
+    body: Body = eqx.field(static=True)
+
+    @classmethod
+    def build(cls, mesh: Mesh, body: Body = Body()) -> Discretisation:
+        asm = assemble(mesh, body.thickness, body.density)
+        return cls(Ref(mesh), asm, banded_layout(asm.rows, asm.cols, asm.n_dof, mesh.dim), body)
+
+    @property
+    def mesh(self) -> Mesh:
+        return self.mesh_ref.obj
+
+    @property
+    def gravity(self) -> np.ndarray:
+        return self.body.gravity_vector(self.asm.dim)
+
+    def body_force(self) -> np.ndarray:
+        """Weight of the lumped nodal masses, per dof (N)."""
+        return self.asm.mass_lumped * np.tile(self.gravity, self.asm.n_dof // self.asm.dim)
+
+
+class Schedule(eqx.Module):
+    """What happens when: constraints, instruments, segments, save times, κ switch.
+
+    Attributes:
+        constraints: boundary constraints (fixed and prescribed node sets).
+        instruments: rigid instruments (:mod:`rheojax.contact`); contact with them is
+            event driven (:mod:`rheojax.events`).
+        segments: time segments on which the constraint set and κ are constant.
+        ts: save times (a release time appears in two segments: left and right limit).
+        end_time: simulation end (s).
+        switch: the κ switching criterion.
+        force_on: name of the constraint or instrument whose force is ``Result.force``.
+        contact: the contact problem (None without instruments).
+        su: displacement unit of the state (m): the largest prescribed displacement,
+            or 1e-3 of the body's size.
+    """
+
     constraints: tuple[Constraint, ...]
+    instruments: tuple[Instrument, ...]
     segments: tuple[Segment, ...]
     ts: np.ndarray
-    body: Body = eqx.field(static=True)
-    switch: Switch = eqx.field(static=True)
-    mode: str = eqx.field(static=True)
-    mass: str = eqx.field(static=True)
-    damping: float = eqx.field(static=True)
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
-    psi: float = eqx.field(static=True)
-    max_steps: int = eqx.field(static=True)
-    instrument: str | None = eqx.field(static=True)
     end_time: float = eqx.field(static=True)
+    switch: Switch = eqx.field(static=True)
+    force_on: str | None = eqx.field(static=True)
+    contact: ContactSetup | None
     su: float = eqx.field(static=True)
-    sv: float = eqx.field(static=True)
     protocol_ref: Ref = eqx.field(static=True)
-    instruments: tuple = ()
-    contact: "ContactSetup | None" = None
+    contact_nodes: np.ndarray | None = None
+    penetration_tol: float | None = eqx.field(static=True, default=None)
+    max_events: int | None = eqx.field(static=True, default=None)
 
     @classmethod
     def build(
@@ -178,64 +236,19 @@ class Scenario(eqx.Module):
         constraints: Sequence[Constraint],
         end_time: float,
         *,
-        body: Body = Body(),
         switch: Switch = Switch("none"),
-        mode: str = "quasi-static",
-        mass: str = "lumped",
-        damping: float = 1e-4,
-        rtol: float = 1e-6,
-        atol: float | None = None,
-        psi: float = 2000.0,
-        max_steps: int = 16384,
         ts: Sequence[float] | int = 201,
-        instrument: str | None = None,
+        force_on: str | None = None,
         protocol: Protocol | None = None,
-        instruments: Sequence = (),
+        instruments: Sequence[Instrument] = (),
         contact_nodes: np.ndarray | None = None,
         penetration_tol: float | None = None,
         max_events: int | None = None,
-    ) -> Scenario:
-        """Assemble and segment a scenario.
-
-        Args:
-            mesh: the body.
-            constraints: fixed and prescribed node sets (their windows define releases).
-            end_time: simulation end (s).
-            body: thickness, density, gravity, plane strain/stress.
-            switch: κ switching criterion.
-            mode: ``"quasi-static"`` or ``"dynamic"``.
-            mass: ``"lumped"`` or ``"consistent"`` (dynamic mode).
-            damping: stiffness-proportional damping β_K (s) of the dynamic mode: an
-                extra dashpot β_K·ΣE_i in parallel, which makes elastic waves die out
-                (0 disables it).
-            rtol, atol: step-size tolerances; the state is in units of the scenario's
-                displacement scale ``su`` (and velocity scale ``sv``), so ``atol`` is
-                relative to those (default: ``rtol``).
-            psi: CSM angular frequency ψ (1/s).
-            max_steps: per segment.
-            ts: save times, or their number (evenly spaced on [0, end_time]).
-            instrument: name of the constraint whose force is ``Result.force``
-                (default: the first moving constraint).
-            protocol: the protocol the constraints came from (kept for reference).
-            instruments: rigid instruments (:mod:`rheojax.contact`); contact with them is
-                event driven (see :mod:`rheojax.events`).
-            contact_nodes: nodes that may touch instruments (default: the boundary).
-            penetration_tol: contact activates at this penetration (m; default 1e-6 su).
-            max_events: bound on contact events (segments) per simulation.
-        """
-        if mode not in ("quasi-static", "dynamic"):
-            raise ScenarioError(f"solver.mode must be quasi-static | dynamic, got {mode!r}")
-        if mass not in ("lumped", "consistent"):
-            raise ScenarioError(f"mass must be lumped | consistent, got {mass!r}")
-        for name, v in (("end_time", end_time), ("rtol", rtol), ("psi", psi)):
-            if not (np.isfinite(v) and v > 0):
-                raise ScenarioError(f"{name} must be a finite number > 0, got {v}")
-        if atol is not None and not atol > 0:
-            raise ScenarioError(f"atol must be > 0, got {atol}")
-        if not damping >= 0:
-            raise ScenarioError(f"damping must be >= 0, got {damping}")
-        if int(max_steps) < 16:
-            raise ScenarioError(f"max_steps must be >= 16, got {max_steps}")
+    ) -> Schedule:
+        """Check the constraints and instruments against the mesh, cut the time axis
+        into segments and set up the contact problem (see :meth:`Scenario.build`)."""
+        if not (np.isfinite(end_time) and end_time > 0):
+            raise ScenarioError(f"end_time must be a finite number > 0, got {end_time}")
         try:
             constraints = tuple(c.for_dim(mesh.dim) for c in constraints)
         except ValueError as e:
@@ -246,19 +259,16 @@ class Scenario(eqx.Module):
         if len(set(names + inames)) != len(names) + len(inames):
             raise ScenarioError(f"constraint and instrument names must be unique, got {names + inames}")
         moving = [c.name for c in constraints if c.moving] + [i.name for i in instruments if i.moving]
-        if instrument is None:
-            instrument = moving[0] if moving else (inames[0] if inames else None)
-        elif instrument not in names + inames:
-            raise ScenarioError(f"instrument {instrument!r} is neither a constraint nor an instrument (have {names + inames})")
+        if force_on is None:
+            force_on = moving[0] if moving else (inames[0] if inames else None)
+        elif force_on not in names + inames:
+            raise ScenarioError(f"instrument {force_on!r} is neither a constraint nor an instrument (have {names + inames})")
         for ins in instruments:
             if ins.dim != mesh.dim:
                 raise ScenarioError(f"instrument {ins.name!r} is {ins.dim}D but the mesh is {mesh.dim}D")
 
-        asm = assemble(mesh, body.thickness, body.density)
-        layout = banded_layout(asm.rows, asm.cols, asm.n_dof, mesh.dim)
-
         T = float(end_time)
-        t_switch = _switch_time(switch, constraints, instrument, T, inames)
+        t_switch = _switch_time(switch, constraints, force_on, T, inames)
         cuts = {0.0, T}
         for c in constraints:
             for t in (c.start, c.end):
@@ -302,41 +312,24 @@ class Scenario(eqx.Module):
             else:
                 now = {int(d): (int(j), int(c)) for d, j, c in zip(cs.cdofs, cs.owner, cs.col)}
                 history = {d: v for d, v in history.items() if now.get(d) == v}
-            groups, n_groups = _lift_groups(cs, constraints, history)
+            groups, n_groups = _lift_groups(cs, history)
             segments.append(Segment(t0, t1, kappa, kinks, cs, seg_ts, groups, n_groups))
-        if mode == "quasi-static":
-            _check_quasi_static_support(mesh, csets.values(), constraints, bool(instruments))
         contact = None
         if instruments:
-            from .events import contact_setup
-
-            contact = contact_setup(mesh, constraints, instruments, segments, contact_nodes,
-                                    penetration_tol, max_events, switch, instrument)
-
-        su, sv = _scales(mesh, constraints, float(psi))
+            loss_name = switch.instrument or force_on
+            loss = inames.index(loss_name) if switch.criterion == "contact-loss" and loss_name in inames else -1
+            contact = contact_setup(
+                mesh, constraints, instruments, np.array([segments[0].t0] + [s.t1 for s in segments]),
+                np.array([s.kappa for s in segments]), contact_nodes=contact_nodes,
+                penetration_tol=penetration_tol, max_events=max_events, loss_instrument=loss,
+                loss_after=switch.after,
+            )
+        su = displacement_scale(mesh.size, [c.trajectory for c in constraints])
         return cls(
-            mesh_ref=Ref(mesh),
-            asm=asm,
-            layout=layout,
-            constraints=constraints,
-            segments=tuple(segments),
-            ts=np.concatenate([s.ts for s in segments]),
-            body=body,
-            switch=switch,
-            mode=mode,
-            mass=mass,
-            damping=float(damping),
-            rtol=float(rtol),
-            atol=float(rtol if atol is None else atol),
-            psi=float(psi),
-            max_steps=int(max_steps),
-            instrument=instrument,
-            end_time=T,
-            su=su,
-            sv=sv,
-            protocol_ref=Ref(protocol),
-            instruments=instruments,
-            contact=contact,
+            constraints=constraints, instruments=instruments, segments=tuple(segments),
+            ts=np.concatenate([s.ts for s in segments]), end_time=T, switch=switch, force_on=force_on,
+            contact=contact, su=su, protocol_ref=Ref(protocol), contact_nodes=contact_nodes,
+            penetration_tol=penetration_tol, max_events=max_events,
         )
 
     @property
@@ -344,13 +337,186 @@ class Scenario(eqx.Module):
         return self.protocol_ref.obj
 
     @property
+    def switch_time(self) -> float | None:
+        """The static switch time (None: never, or at a contact-loss event)."""
+        return _switch_time(self.switch, self.constraints, self.force_on, self.end_time,
+                            [i.name for i in self.instruments])
+
+    @property
+    def kinks(self) -> np.ndarray:
+        """Every velocity kink of the forcing inside a segment, sorted."""
+        return np.unique(np.concatenate([np.asarray(seg.kinks) for seg in self.segments] + [np.zeros(0)]))
+
+    def rebuild(self, mesh: Mesh, **kw) -> Schedule:
+        """This schedule with some of its inputs changed."""
+        args = dict(
+            switch=self.switch, ts=self.ts, force_on=self.force_on, protocol=self.protocol,
+            instruments=self.instruments, contact_nodes=self.contact_nodes,
+            penetration_tol=self.penetration_tol, max_events=self.max_events,
+        )
+        constraints = kw.pop("constraints", self.constraints)
+        end_time = kw.pop("end_time", self.end_time)
+        args.update(kw)
+        return Schedule.build(mesh, constraints, end_time, **args)
+
+
+class SolverOptions(eqx.Module):
+    """Step-size tolerances, CSM frequency and step limit.
+
+    Attributes:
+        rtol, atol: step-size tolerances; the state is in units of the schedule's
+            displacement scale ``su`` (and velocity scale ψ·su), so ``atol`` is
+            relative to those.
+        psi: CSM angular frequency ψ (1/s).
+        max_steps: per segment.
+    """
+
+    rtol: float = eqx.field(static=True, default=1e-6)
+    atol: float = eqx.field(static=True, default=1e-6)
+    psi: float = eqx.field(static=True, default=2000.0)
+    max_steps: int = eqx.field(static=True, default=16384)
+
+    def __check_init__(self):
+        for name in ("rtol", "atol", "psi"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ScenarioError(f"{name} must be a finite number > 0, got {v}")
+        if int(self.max_steps) < 16:
+            raise ScenarioError(f"max_steps must be >= 16, got {self.max_steps}")
+
+
+_OPTIONS = ("rtol", "atol", "psi", "max_steps")
+_SCHEDULE = ("constraints", "end_time", "switch", "ts", "force_on", "protocol", "instruments", "contact_nodes",
+             "penetration_tol", "max_events")
+_DISCRETISATION = ("mesh", "body")
+
+
+class Scenario(eqx.Module):
+    """Static description of one simulation (see the module docstring).
+
+    Build with :func:`flat_compression`, :meth:`Scenario.build`, or from a TOML file
+    with :func:`rheojax.io.load_scenario`.
+    """
+
+    discretisation: Discretisation
+    schedule: Schedule
+    mode: AbstractMode = eqx.field(static=True)
+    options: SolverOptions = eqx.field(static=True)
+
+    def __check_init__(self):
+        if not isinstance(self.mode, AbstractMode):
+            raise ScenarioError(
+                f"mode must be rheojax.QuasiStatic() or rheojax.Dynamic(...), got {self.mode!r} "
+                "(scenario files and the CLI take the names 'quasi-static' | 'dynamic')"
+            )
+        if isinstance(self.mode, QuasiStatic):
+            _check_quasi_static_support(self.mesh, self.schedule)
+
+    @classmethod
+    def build(
+        cls,
+        mesh: Mesh,
+        constraints: Sequence[Constraint],
+        end_time: float,
+        *,
+        body: Body = Body(),
+        mode: AbstractMode = QuasiStatic(),
+        rtol: float = 1e-6,
+        atol: float | None = None,
+        psi: float = 2000.0,
+        max_steps: int = 16384,
+        **schedule,
+    ) -> Scenario:
+        """Assemble and segment a scenario.
+
+        Args:
+            mesh: the body.
+            constraints: fixed and prescribed node sets (their windows define releases).
+            end_time: simulation end (s).
+            body: thickness, density, gravity, plane strain/stress.
+            mode: :class:`rheojax.QuasiStatic` () or :class:`rheojax.Dynamic` (mass, damping).
+            rtol, atol: step-size tolerances (:class:`SolverOptions`; atol defaults to rtol).
+            psi: CSM angular frequency ψ (1/s).
+            max_steps: per segment.
+            **schedule: for :meth:`Schedule.build`: ``switch`` (κ criterion), ``ts``
+                (save times, or their number, evenly spaced on [0, end_time]),
+                ``force_on`` (the constraint or instrument whose force is
+                ``Result.force``; default: the first moving one), ``protocol`` (kept
+                for reference), ``instruments`` (rigid instruments), ``contact_nodes``
+                (default: the boundary), ``penetration_tol`` (m), ``max_events``.
+        """
+        unknown = set(schedule) - set(_SCHEDULE)
+        if unknown:
+            raise TypeError(f"Scenario.build got unexpected keyword(s) {sorted(unknown)}")
+        options = SolverOptions(float(rtol), float(rtol if atol is None else atol), float(psi), int(max_steps))
+        sched = Schedule.build(mesh, constraints, end_time, **schedule)
+        return cls(Discretisation.build(mesh, body), sched, mode, options)
+
+    def replace(self, **kw) -> Scenario:
+        """This scenario with some inputs changed, rebuilding only what they touch:
+        ``mode`` and the solver options (rtol -- atol follows it unless given --, atol,
+        psi, max_steps) reuse everything; schedule inputs (ts, switch, constraints,
+        instruments, end_time, ...) reuse the discretisation; ``mesh`` or ``body``
+        rebuild all."""
+        unknown = set(kw) - set(_OPTIONS) - set(_SCHEDULE) - set(_DISCRETISATION) - {"mode"}
+        if unknown:
+            raise TypeError(f"Scenario.replace got unexpected keyword(s) {sorted(unknown)}")
+        if "rtol" in kw and "atol" not in kw:
+            kw["atol"] = kw["rtol"]
+        opts = {k: kw.pop(k) for k in _OPTIONS if k in kw}
+        options = dataclasses.replace(self.options, **opts) if opts else self.options
+        mode = kw.pop("mode", self.mode)
+        disc = self.discretisation
+        if any(k in kw for k in _DISCRETISATION):
+            disc = Discretisation.build(kw.pop("mesh", self.mesh), kw.pop("body", self.body))
+        schedule = self.schedule.rebuild(disc.mesh, **kw) if (kw or disc is not self.discretisation) else self.schedule
+        return Scenario(disc, schedule, mode, options)
+
+    # -- shortcuts ------------------------------------------------------------------
+    @property
     def mesh(self) -> Mesh:
-        return self.mesh_ref.obj
+        return self.discretisation.mesh
+
+    @property
+    def body(self) -> Body:
+        return self.discretisation.body
+
+    @property
+    def constraints(self) -> tuple[Constraint, ...]:
+        return self.schedule.constraints
+
+    @property
+    def instruments(self) -> tuple[Instrument, ...]:
+        return self.schedule.instruments
+
+    @property
+    def ts(self) -> np.ndarray:
+        return self.schedule.ts
+
+    @property
+    def end_time(self) -> float:
+        return self.schedule.end_time
+
+    @property
+    def protocol(self) -> Protocol | None:
+        return self.schedule.protocol
+
+    @property
+    def force_on(self) -> str | None:
+        return self.schedule.force_on
+
+    @property
+    def switch(self) -> Switch:
+        return self.schedule.switch
 
     @property
     def switch_time(self) -> float | None:
-        return _switch_time(self.switch, self.constraints, self.instrument, self.end_time,
-                            [i.name for i in self.instruments])
+        return self.schedule.switch_time
+
+    @property
+    def sv(self) -> float:
+        """Velocity unit of the state: ψ·su (m/s)."""
+        return self.options.psi * self.schedule.su
 
     def constraint(self, name: str) -> Constraint:
         for c in self.constraints:
@@ -358,28 +524,12 @@ class Scenario(eqx.Module):
                 return c
         raise KeyError(f"no constraint {name!r}; have {[c.name for c in self.constraints]}")
 
-    def replace(self, **kw) -> Scenario:
-        """Rebuild with some options changed (mode, rtol, ts, switch, ...)."""
-        args = dict(
-            body=self.body, switch=self.switch, mode=self.mode, mass=self.mass,
-            damping=self.damping, rtol=self.rtol, atol=self.atol, psi=self.psi,
-            max_steps=self.max_steps, ts=self.ts, instrument=self.instrument, protocol=self.protocol,
-            instruments=self.instruments,
-        )
-        mesh = kw.pop("mesh", self.mesh)
-        constraints = kw.pop("constraints", self.constraints)
-        end_time = kw.pop("end_time", self.end_time)
-        if "rtol" in kw and "atol" not in kw:
-            args["atol"] = None
-        args.update(kw)
-        return Scenario.build(mesh, constraints, end_time, **args)
 
-
-def _switch_time(switch: Switch, constraints, instrument, T, instrument_names=()) -> float | None:
+def _switch_time(switch: Switch, constraints, force_on, T, instrument_names=()) -> float | None:
     """Static switch time (None: never, or decided by a contact-loss event)."""
     if switch.criterion == "none":
         return None
-    if switch.criterion == "contact-loss" and (switch.instrument or instrument) in instrument_names:
+    if switch.criterion == "contact-loss" and (switch.instrument or force_on) in instrument_names:
         return None  # an event during the run
     if switch.criterion == "time":
         if switch.time is not None:
@@ -388,7 +538,7 @@ def _switch_time(switch: Switch, constraints, instrument, T, instrument_names=()
         if not ends:
             raise ScenarioError("switch.criterion = 'time' needs switch.time (there is no release to default to)")
         return float(min(ends))
-    name = switch.instrument or instrument
+    name = switch.instrument or force_on
     try:
         con = next(c for c in constraints if c.name == name)
     except StopIteration:
@@ -400,26 +550,15 @@ def _switch_time(switch: Switch, constraints, instrument, T, instrument_names=()
     return float(con.end)
 
 
-def _scales(mesh: Mesh, constraints, psi: float) -> tuple[float, float]:
-    """State units: displacements in su (the largest prescribed displacement, or 1e-3 of
-    the body's size), velocities in sv = ψ su, so that a velocity error of atol·sv
-    moves the body by about atol·su over the CSM time 1/ψ."""
-    amp = 0.0
-    for c in constraints:
-        if c.trajectory is not None:
-            amp = max(amp, float(np.max(np.abs(c.trajectory.values))))
-    su = max(amp, 1e-3 * mesh.size)
-    return su, psi * su
-
-
-def _check_quasi_static_support(mesh: Mesh, csets, constraints, with_contact: bool = False) -> None:
+def _check_quasi_static_support(mesh: Mesh, schedule: Schedule) -> None:
     """The free-free stiffness block must be nonsingular: in every segment the
     constraints must remove the rigid-body modes of the body (contacts come and go, so
     they do not count)."""
-    for cs in csets:
+    csets = {seg.cset.key: seg.cset for seg in schedule.segments}
+    for cs in csets.values():
         if not _removes_rigid_modes(mesh, cs):
-            names = [constraints[j].name for j in cs.active] or ["(none)"]
-            extra = " (contact with instruments does not count: it comes and goes)" if with_contact else ""
+            names = [schedule.constraints[j].name for j in cs.active] or ["(none)"]
+            extra = " (contact with instruments does not count: it comes and goes)" if schedule.instruments else ""
             raise ScenarioError(
                 "quasi-static mode needs the constraints to hold the body in place at all "
                 f"times, but with only {names} active it can move rigidly (no static "
@@ -471,4 +610,4 @@ def flat_compression(
     ]
     if switch is None:
         switch = Switch("time") if np.isfinite(protocol.release_time) else Switch("none")
-    return Scenario.build(mesh, cons, protocol.end_time, switch=switch, protocol=protocol, instrument="plate", **kw)
+    return Scenario.build(mesh, cons, protocol.end_time, switch=switch, protocol=protocol, force_on="plate", **kw)

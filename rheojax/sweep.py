@@ -112,7 +112,7 @@ def sweep_four_step(estimator: Callable, data, **kw):
     On CPU a Python loop over the jitted estimator is faster (0.43x for vmap at 64
     fits: every member iterates until the slowest has converged), and a vmap of the
     estimator's Levenberg-Marquardt while-loops over 128 or more data sets was seen to
-    hang XLA's CPU runtime (0 % CPU, jax 0.10.2, with and without async dispatch;
-    an upstream problem, cf. jax-ml/jax#25861). Use it on accelerators, or in chunks.
+    hang on XLA's CPU runtime (0 % CPU, jax 0.10.2, with and without async dispatch;
+    the cause is not yet known). Use it on accelerators, or in chunks.
     """
     return batch_map(estimator, data, **kw)

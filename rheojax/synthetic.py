@@ -10,7 +10,7 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from .io import Experiment, Markers, locate
+from .experiment import Experiment, Markers, locate, marker_values, right_limit_index
 from .material import Material
 from .scenario import Scenario
 from .simulate import simulate
@@ -80,16 +80,10 @@ def synthetic_experiment(
     force = np.asarray(res.force)
     u = np.asarray(res.u)
 
-    def at(times, left: bool):
-        # a time that appears twice (a release) is taken as its right limit
-        idx = np.searchsorted(ts, times, side="left" if left else "right") - (0 if left else 1)
-        return idx
-
-    fi = at(ft, left=False)
-    ui = at(frames, left=False)
+    fi = right_limit_index(ts, ft)
+    ui = right_limit_index(ts, frames)
     el, w = locate(scenario.mesh, markers, what="marker")
-    nodes = scenario.mesh.elements[el]
-    disp = np.einsum("kmjd,mj->kmd", u[ui][:, nodes, :], w)
+    disp = np.asarray(marker_values(scenario.mesh, el, w, u[ui]))
     rng = np.random.default_rng(seed)
     f = force[fi] + force_noise * np.max(np.abs(force)) * rng.normal(size=len(fi))
     pos = markers[None] + disp
@@ -99,7 +93,7 @@ def synthetic_experiment(
     mk = Markers(np.arange(len(markers)), frames, pos)
     if note is None:
         note = (
-            f"synthetic: simulated ({scenario.mode}) with {material.to_dict()}, "
+            f"synthetic: simulated ({scenario.mode.name}) with {material.to_dict()}, "
             f"force noise {force_noise:g} x peak, marker noise {marker_noise:g} m, seed {seed}"
         )
     return Experiment(scenario, ft, f, mk, el, w, note)

@@ -252,7 +252,7 @@ def test_3d_contact_events_and_contact_loss_switch():
     # penetration of the top instrument: top nodes never above the instrument's face
     z_face = 0.0105 + np.asarray(traj.position_np(t))[:, 2]
     z_top = BOX.nodes[BOX.node_set("top"), 2][None] + np.asarray(res.u)[:, BOX.node_set("top"), 2]
-    assert np.max(z_top - z_face[:, None]) <= sc.contact.eps_g + 1e-12
+    assert np.max(z_top - z_face[:, None]) <= sc.schedule.contact.eps_g + 1e-12
     assert np.all(F >= -1e-9)
     # pushed 2 mm into the sample at 2.5 s (the first 0.5 mm closed the gap): the
     # prescribed-plate force of a push starting at 0.5 s

@@ -34,7 +34,7 @@ def test_example_scenarios_load():
     for name in ("clay_flat", "sweets_flat", "clay_flat_dynamic"):
         sf = load_scenario(EX / f"{name}.toml")
         assert sf.material is not None and sf.scenario.mesh.n_nodes == 91
-    assert load_scenario(EX / "clay_flat_dynamic.toml").scenario.mode == "dynamic"
+    assert load_scenario(EX / "clay_flat_dynamic.toml").scenario.mode == rj.Dynamic()
 
 
 def test_every_example_scenario_loads_and_says_how_to_run_it():

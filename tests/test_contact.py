@@ -26,8 +26,8 @@ def _plate_instrument(traj2, friction):
 
 @pytest.mark.parametrize(
     "friction, plate, mode",
-    [("frictionless", "slip", "quasi-static"), ("stick", "stick", "quasi-static"), ("frictionless", "slip", "dynamic"),
-     pytest.param("stick", "stick", "dynamic", marks=pytest.mark.slow)],
+    [("frictionless", "slip", rj.QuasiStatic()), ("stick", "stick", rj.QuasiStatic()),
+     ("frictionless", "slip", rj.Dynamic()), pytest.param("stick", "stick", rj.Dynamic(), marks=pytest.mark.slow)],
 )
 def test_wide_instrument_equals_prescribed_plate(friction, plate, mode):
     """A flat sample pushed by a wide instrument through contact: same force and shape
@@ -41,7 +41,7 @@ def test_wide_instrument_equals_prescribed_plate(friction, plate, mode):
                            instruments=[_plate_instrument(traj, friction)], ts=ts)
     res = rj.simulate(mat, sc)
     t = np.asarray(res.ts)
-    sel = t > (0.1 if mode == "dynamic" else -1)
+    sel = t > (0.1 if isinstance(mode, rj.Dynamic) else -1)
     assert rel_err(res.force[sel], ref.force[sel]) <= 1e-3
     assert rel_err(res.u, ref.u, ref=5e-3) <= 1e-3
     assert int(res.n_events) == 0  # in contact from t = 0 to the end
@@ -67,7 +67,7 @@ def test_no_penetration_no_pulling(semicircle):
     x = m.nodes[None] + np.asarray(res.u)
     face = 0.0405 + inst.offset_np(np.asarray(res.ts))[:, 1]
     penetration = np.max(x[:, :, 1] - face[:, None])
-    assert penetration <= sc.contact.eps_g  # the stated tolerance (1e-6 of the 25 mm stroke)
+    assert penetration <= sc.schedule.contact.eps_g  # the stated tolerance (1e-6 of the 25 mm stroke)
     F = np.asarray(res.instrument_forces)
     assert F.min() >= -1e-8 and F.max() > 30  # contact forces only push
     lam_y = np.asarray(res.lam)[:, :, 1]
@@ -115,8 +115,8 @@ def test_gravity_on_a_contact_floor_equals_weight():
     m = rj.mesh.rectangle(0.03, 0.015, 8, 4)
     floor = halfplane("floor", (0.0, 0.0), (0.0, 1.0), friction="stick")
     g = 9.81
-    sc = rj.Scenario.build(m, [], 1.5, body=rj.Body(thickness=0.03, density=1000.0, gravity=g), mode="dynamic",
-                           instruments=[floor], damping=1e-3, ts=31)
+    sc = rj.Scenario.build(m, [], 1.5, body=rj.Body(thickness=0.03, density=1000.0, gravity=g), mode=rj.Dynamic(damping=1e-3),
+                           instruments=[floor], ts=31)
     res = rj.simulate(rj.Material.preset("clay"), sc)
     weight = 1000.0 * 0.03 * 0.03 * 0.015 * g
     assert float(res.instrument_forces[-1, 0]) == pytest.approx(weight, rel=1e-6)
@@ -226,7 +226,7 @@ def test_sticking_contact_on_slanted_faces_is_rotation_invariant(phi_deg):
     # no node inside the instrument by more than the stated tolerance
     x = mesh.nodes[None] + np.asarray(res.u)
     gaps = np.stack([np.asarray(inst.gap(jnp.asarray(x[k]), float(t))[0]) for k, t in enumerate(np.asarray(res.ts))])
-    assert gaps.min() >= -sc.contact.eps_g - 1e-12
+    assert gaps.min() >= -sc.schedule.contact.eps_g - 1e-12
     if phi_deg:
         with pytest.raises(NotImplementedError, match="frictionless contact needs axis-aligned faces"):
             polygon_instrument("plate", verts @ R.T, friction="frictionless")

@@ -13,7 +13,7 @@ import rheojax as rj
 from rheojax import analytic as an
 from rheojax.compare import compare, format_table, plot_comparison
 from rheojax.estimate import (
-    FEResiduals, IdentifiabilityWarning, _material_to_theta, data_warnings, estimate_analytic,
+    FEResiduals, IdentifiabilityWarning, material_to_theta, data_warnings, estimate_analytic,
     four_step_estimator,
 )
 from rheojax.sweep import stack
@@ -116,7 +116,7 @@ def test_fe_route_recovers_every_parameter_and_shows_the_four_step_bias(switched
     assert (tmp_path / "cmp.png").stat().st_size > 10000
 
 
-@pytest.mark.parametrize("mode", ["quasi-static", "dynamic"])
+@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()])
 def test_fe_gradients_match_finite_differences(mode):
     from rheojax.simulate import reverse_adjoint
 
@@ -125,7 +125,7 @@ def test_fe_gradients_match_finite_differences(mode):
     sc = rj.flat_compression(mesh, prot, body=BODY, switch=rj.Switch("time"), rtol=1e-10)
     exp = synthetic_experiment(MATERIALS["clay"], sc, frame_times=[0.0, 4.9, 5.5, 6.5, 8.0],
                                force_times=np.linspace(0, 8, 41))
-    theta = _material_to_theta(MATERIALS["clay"], False) + 0.05  # away from the optimum
+    theta = material_to_theta(MATERIALS["clay"], False) + 0.05  # away from the optimum
     # the reverse-mode adjoint simulate uses by default (quasi-static: a checkpoint per
     # step, 18 steps here; dynamic: diffrax's recomputing schedule)
     rev = FEResiduals(exp, mode=mode, rtol=1e-10, adjoint=reverse_adjoint(sc.replace(mode=mode)))
@@ -174,13 +174,14 @@ def test_identifiability_warnings():
     assert data_warnings(track) == []
     # the FE route's information matrix says which data determine which parameter
     R = FEResiduals(track, rtol=1e-6)
-    theta = _material_to_theta(MATERIALS["sweets"], False)
+    theta = material_to_theta(MATERIALS["sweets"], False)
     J = np.asarray(jax.jit(jax.jacfwd(lambda th: R(th)))(theta))
-    from rheojax.estimate import _diagnostics, _param_names
+    from rheojax.estimate import param_names
+    from rheojax.uncertainty import grouped_sandwich
 
     r = np.asarray(R(theta)) + 1e-6  # unit noise level per group
-    _, _, _, info = _diagnostics(J, r, R.group_index(), R.groups, _param_names(2, False), theta, lambda t: t)
-    names = _param_names(2, False)
+    _, _, _, info = grouped_sandwich(J, r, R.group_index(), len(R.groups), theta, lambda t: t)
+    names = param_names(2, False)
     after = R.groups.index("markers after release")
     for k, n in enumerate(names):
         if n.startswith("eta_deformation"):

@@ -54,7 +54,7 @@ def test_quasi_static_with_parallel_dashpot_and_three_branches(flat_mesh, body, 
 @pytest.mark.parametrize("name", ["clay", "sweets"])
 def test_dynamic_force_equals_eq_5_6_after_transient(name, flat_mesh, body, protocol):
     mat = rj.Material.preset(name)
-    sc = _scenario(flat_mesh, protocol, body, mode="dynamic")
+    sc = _scenario(flat_mesh, protocol, body, mode=rj.Dynamic())
     res = rj.simulate(mat, sc)
     G = an.geometry_factor(sc, mat.poisson).G
     ts = np.asarray(res.ts)
@@ -80,8 +80,8 @@ def test_residual_identity_eq_7(name, switch, flat_mesh, body):
     assert rel_err(res.u[-1], u_inf) <= 1e-3
     # the identity itself: M_γ u(∞) = ∫F dt / Σc on the dofs free after release
     if switch == "none":
-        K = sc.asm.dense(sc.asm.stiffness(*mat.lame()))
-        free = sc.segments[-1].cset.free.astype(bool)
+        K = sc.discretisation.asm.dense(sc.discretisation.asm.stiffness(*mat.lame()))
+        free = sc.schedule.segments[-1].cset.free.astype(bool)
         _, A = an.branch_amplitudes(mat, sc.constraint("plate").trajectory, [0.0], 10.0)
         integral = float(A @ mat.E) * np.asarray(geo.Mp)  # ∫F dt = (Σ E_i A_i) M_γ p̂
         lhs = (K @ np.asarray(res.u[-1]).ravel())[free]
@@ -100,7 +100,7 @@ def test_switching_leaves_more_residual_deformation(flat_mesh, body):
     assert h["time"] > 2 * h["none"] > 0  # measured: 3.66 mm vs 0.81 mm at t = 20 s
 
 
-@pytest.mark.parametrize("mode", ["dynamic", "quasi-static"])
+@pytest.mark.parametrize("mode", [rj.Dynamic(), rj.QuasiStatic()])
 def test_csm_constraint_error_decay(mode, flat_mesh, body):
     """Start the plate 0.1 mm below the body: the constrained dofs' error obeys
     (1 + ψt) e^{-ψt} (dynamic, Eq. 3) or e^{-ψt} (first-order CSM, quasi-static)."""
@@ -111,10 +111,10 @@ def test_csm_constraint_error_decay(mode, flat_mesh, body):
     ts = np.linspace(0, 5e-3, 26)
     sc = rj.Scenario.build(flat_mesh, cons, 0.01, body=body, mode=mode, ts=ts, rtol=1e-8)
     res = rj.simulate(rj.Material.preset("clay"), sc)
-    psi = sc.psi
+    psi = sc.options.psi
     t = np.asarray(res.ts)
     err = np.asarray(res.u)[:, flat_mesh.node_set("top"), 1] + delta
-    expect = delta * ((1 + psi * t) if mode == "dynamic" else 1.0) * np.exp(-psi * t)
+    expect = delta * ((1 + psi * t) if isinstance(mode, rj.Dynamic) else 1.0) * np.exp(-psi * t)
     assert np.abs(err - expect[:, None]).max() <= 1e-4 * delta
 
 
@@ -123,10 +123,10 @@ def test_reactions_balance_and_equal_internal_forces(flat_mesh, body, protocol):
     mat = rj.Material(0.3, [2e4, 5e4], [1e14, 1e14])
     sc = _scenario(flat_mesh, protocol, body, switch=rj.Switch("none"))
     res = rj.simulate(mat, sc)
-    K = sc.asm.dense(sc.asm.stiffness(*mat.lame()))
+    K = sc.discretisation.asm.dense(sc.discretisation.asm.stiffness(*mat.lame()))
     i = int(np.argmin(np.abs(np.asarray(res.ts) - 7.0)))
     Ku = 7e4 * K @ np.asarray(res.u[i]).ravel()
-    c = sc.segments[0].cset.cdofs
+    c = sc.schedule.segments[0].cset.cdofs
     lam = np.asarray(res.lam[i]).ravel()
     assert rel_err(lam[c], Ku[c]) < 1e-6
     # Newton's third law: plate + floor reactions cancel (no body force)
@@ -177,7 +177,7 @@ def test_dynamic_recovery_matches_quasi_static(flat_mesh, body, protocol):
     t = np.asarray(qs.ts)
     late = t > protocol.release_time + 0.2
     for mass in ("lumped", "consistent"):
-        dy = rj.simulate(mat, _scenario(flat_mesh, protocol, body, mode="dynamic", mass=mass))
+        dy = rj.simulate(mat, _scenario(flat_mesh, protocol, body, mode=rj.Dynamic(mass=mass)))
         assert rel_err(dy.u[late], qs.u[late], ref=5e-3) < 1e-3
         sel = (t > 0.1) & (t < protocol.release_time)
         assert rel_err(dy.force[sel], qs.force[sel]) < 1e-3
@@ -189,9 +189,8 @@ def test_gravity_floor_reaction_equals_weight(body):
     cons = [rj.fixed("floor", mesh.node_set("bottom"))]
     g = 9.81
     weight = 1000.0 * 0.03 * 0.03 * 0.015 * g
-    for mode in ("quasi-static", "dynamic"):
-        sc = rj.Scenario.build(mesh, cons, 2.0, body=rj.Body(thickness=0.03, density=1000.0, gravity=g), mode=mode,
-                               damping=1e-3)
+    for mode in (rj.QuasiStatic(), rj.Dynamic(damping=1e-3)):
+        sc = rj.Scenario.build(mesh, cons, 2.0, body=rj.Body(thickness=0.03, density=1000.0, gravity=g), mode=mode)
         res = rj.simulate(mat, sc)
         Ry = np.asarray(res.reaction("floor"))[-1, 1]
         assert Ry == pytest.approx(weight, rel=1e-6)

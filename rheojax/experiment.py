@@ -1,0 +1,250 @@
+"""Experiments: what was measured in a compression test, and its data files.
+
+An :class:`Experiment` is a scenario (the setup: mesh, constraints, protocol; no
+material -- that is what is estimated) with a force record and, optionally, marker
+frames: material points tracked by a camera. This module reads and writes the two CSV
+formats (force: ``t, force``; markers: ``t, id, x, y[, z]``), with errors that name the
+file and the line, and locates markers in the mesh. The experiment *file* (TOML) is
+read by :mod:`rheojax.schema`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .mesh import Mesh
+from .protocol import Protocol
+from .scenario import Scenario
+
+__all__ = ["DataError", "TIME_UNITS", "FORCE_UNITS", "LENGTH_UNITS", "read_force_csv", "write_force_csv",
+           "Markers", "read_markers_csv", "Experiment", "locate", "marker_values", "right_limit_index",
+           "write_experiment"]
+
+
+class DataError(ValueError):
+    """An experiment data file is malformed; the message names the file and line."""
+
+
+TIME_UNITS = {"s": 1.0, "ms": 1e-3}
+FORCE_UNITS = {"N": 1.0, "mN": 1e-3, "kN": 1e3}
+LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6}
+
+
+def _read_csv(path: Path, columns: Sequence[str]):
+    """Rows of the named columns, as floats; errors name the file and the line."""
+    if not path.exists():
+        raise DataError(f"{path}: file not found")
+    with open(path, newline="") as fh:
+        lines = [ln for ln in fh.read().splitlines()]
+    body = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
+    if not body:
+        raise DataError(f"{path}: empty file")
+    hline, header = body[0]
+    names = [h.strip() for h in next(csv.reader([header]))]
+    missing = [c for c in columns if c not in names]
+    if missing:
+        raise DataError(f"{path} line {hline}: missing column {missing[0]!r} (the header has: {', '.join(names)})")
+    idx = [names.index(c) for c in columns]
+    out = {c: [] for c in columns}
+    lineno = []
+    for n, ln in body[1:]:
+        row = next(csv.reader([ln]))
+        if len(row) < len(names):
+            raise DataError(f"{path} line {n}: {len(row)} fields, the header has {len(names)}")
+        for c, k in zip(columns, idx):
+            txt = row[k].strip()
+            try:
+                v = float(txt)
+            except ValueError:
+                raise DataError(f"{path} line {n}: {c} = {txt!r} is not a number") from None
+            if not np.isfinite(v):
+                raise DataError(f"{path} line {n}: {c} is {txt} (must be finite)")
+            out[c].append(v)
+        lineno.append(n)
+    if not lineno:
+        raise DataError(f"{path}: no data rows")
+    return {c: np.asarray(v) for c, v in out.items()}, np.asarray(lineno)
+
+
+def read_force_csv(path, *, time_column="t", force_column="force", time_unit="s", force_unit="N"):
+    """Force-time CSV -> (t in s, force in N, compression positive). Time must increase
+    strictly."""
+    path = Path(path)
+    rows, lines = _read_csv(path, [time_column, force_column])
+    t = rows[time_column] * TIME_UNITS[time_unit]
+    f = rows[force_column] * FORCE_UNITS[force_unit]
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        k = int(bad[0])
+        raise DataError(
+            f"{path} line {lines[k + 1]}: time {rows[time_column][k + 1]} does not increase "
+            f"(previous row, line {lines[k]}: {rows[time_column][k]})"
+        )
+    return t, f
+
+
+class Markers(eqx.Module):
+    """Marker (material point) positions over frames.
+
+    Attributes:
+        ids: marker ids, (M,).
+        times: frame times (s), (K,), increasing; times[0] = 0 is the initial shape.
+        positions: absolute positions (m), (K, M, d).
+    """
+
+    ids: np.ndarray
+    times: np.ndarray
+    positions: np.ndarray
+
+    @property
+    def displacements(self) -> np.ndarray:
+        return self.positions - self.positions[:1]
+
+    def frame_before(self, t: float) -> int:
+        """Index of the last frame strictly before t."""
+        k = np.flatnonzero(self.times < t)
+        if not k.size:
+            raise DataError(f"no marker frame before t = {t}")
+        return int(k[-1])
+
+
+def read_markers_csv(path, *, columns=("t", "id", "x", "y"), time_unit="s", length_unit="m", dim=2) -> Markers:
+    """Marker CSV (columns t, id, x, y[, z]) -> :class:`Markers`. Every frame must hold
+    the same marker ids as the first, which must be at t = 0; rows sorted by time."""
+    path = Path(path)
+    columns = list(columns)
+    rows, lines = _read_csv(path, columns)
+    tcol, icol, xcols = columns[0], columns[1], columns[2:]
+    t = rows[tcol] * TIME_UNITS[time_unit]
+    ids = rows[icol]
+    if np.any(ids != np.round(ids)):
+        k = int(np.flatnonzero(ids != np.round(ids))[0])
+        raise DataError(f"{path} line {lines[k]}: marker id {ids[k]} is not an integer")
+    ids = ids.astype(np.int64)
+    bad = np.flatnonzero(np.diff(t) < 0)
+    if bad.size:
+        k = int(bad[0])
+        raise DataError(f"{path} line {lines[k + 1]}: time {t[k + 1]} is before the previous row's {t[k]} (sort rows by time)")
+    frames = np.unique(t)
+    if frames[0] != 0.0:
+        raise DataError(f"{path} line {lines[0]}: the first frame must be at t = 0 (the initial shape), got t = {frames[0]}")
+    first = np.sort(ids[t == frames[0]])
+    if len(np.unique(first)) != len(first):
+        raise DataError(f"{path}: duplicate marker ids in the t = 0 frame")
+    pos = np.zeros((len(frames), len(first), dim))
+    for k, tf in enumerate(frames):
+        sel = np.flatnonzero(t == tf)
+        fid = ids[sel]
+        extra = np.setdiff1d(fid, first)
+        if extra.size:
+            n = lines[sel[np.flatnonzero(fid == extra[0])[0]]]
+            raise DataError(f"{path} line {n}: marker id {extra[0]} at t = {tf} is not in the t = 0 frame")
+        if len(np.unique(fid)) != len(fid):
+            n = lines[sel[0]]
+            raise DataError(f"{path} line {n}: duplicate marker ids in the frame t = {tf}")
+        if len(fid) != len(first):
+            lack = np.setdiff1d(first, fid)
+            raise DataError(f"{path} line {lines[sel[0]]}: the frame t = {tf} lacks marker id(s) {lack.tolist()}")
+        order = np.searchsorted(first, fid)
+        for j, c in enumerate(xcols[:dim]):
+            pos[k, order, j] = rows[c][sel] * LENGTH_UNITS[length_unit]
+    return Markers(first, frames, pos)
+
+
+class Experiment(eqx.Module):
+    """A compression experiment: the scenario it was run in, and its data.
+
+    Attributes:
+        scenario: mesh, constraints, protocol (the file's sections without [material]).
+        t, force: force record (s, N; compression positive).
+        markers: marker frames, or None.
+        marker_elements, marker_weights: containing element and barycentric weights of
+            each marker's initial position, (M,) and (M, d+1).
+        note: free text from the file ([data] note), e.g. "synthetic: ...".
+    """
+
+    scenario: Scenario
+    t: np.ndarray
+    force: np.ndarray
+    markers: Markers | None
+    marker_elements: np.ndarray | None
+    marker_weights: np.ndarray | None
+    note: str = ""
+
+    @property
+    def protocol(self) -> Protocol:
+        return self.scenario.protocol
+
+    def interpolate(self, u: Float[Array, "... n d"]) -> Float[Array, "... M d"]:
+        """Displacement field(s) (..., n_nodes, d) at the markers -> (..., M, d)."""
+        if self.marker_elements is None or self.marker_weights is None:
+            raise DataError("this experiment has no markers")
+        return marker_values(self.scenario.mesh, self.marker_elements, self.marker_weights, u)
+
+
+def marker_values(mesh: Mesh, elements: np.ndarray, weights: np.ndarray,
+                  u: Float[Array, "... n d"]) -> Float[Array, "... M d"]:
+    """A nodal field (..., n_nodes, d) at points given by their containing ``elements``
+    (M,) and barycentric ``weights`` (M, d+1) (see :func:`locate`): (..., M, d)."""
+    nodes = mesh.elements[np.asarray(elements)]  # (M, k)
+    return jnp.einsum("...mkd,mk->...md", jnp.asarray(u)[..., nodes, :], jnp.asarray(weights))
+
+
+def right_limit_index(ts: np.ndarray, times) -> np.ndarray:
+    """Index into sorted save times ``ts`` of each of ``times``; a time saved twice (a
+    release: left and right limit) gives its right limit."""
+    return np.searchsorted(np.asarray(ts), times, side="right") - 1
+
+
+def locate(mesh: Mesh, points: np.ndarray, *, what="point"):
+    """Containing element and barycentric weights of each point; error if outside."""
+    X = mesh.nodes[mesh.elements]  # (m, k, d)
+    T = np.transpose(X[:, 1:, :] - X[:, :1, :], (0, 2, 1))  # (m, d, d)
+    Tinv = np.linalg.inv(T)
+    lam = np.einsum("mij,pmj->pmi", Tinv, points[:, None, :] - X[None, :, 0, :])  # (p, m, d)
+    bary = np.concatenate([1 - lam.sum(-1, keepdims=True), lam], axis=-1)  # (p, m, k)
+    score = bary.min(-1)
+    el = np.argmax(score, axis=1)
+    ok = score[np.arange(len(points)), el] >= -1e-9
+    if not np.all(ok):
+        k = int(np.flatnonzero(~ok)[0])
+        raise DataError(f"{what} {k} at {points[k].tolist()} lies outside the mesh")
+    return el, bary[np.arange(len(points)), el]
+
+
+def write_force_csv(path: str | Path, ts, force) -> None:
+    """``t,force`` (s, N; compression positive)."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t", "force"])
+        for t, f in zip(np.asarray(ts), np.asarray(force)):
+            w.writerow([repr(float(t)), repr(float(f))])
+
+
+def write_experiment(directory, scenario_toml: str, t, force, markers: Markers | None = None, note: str = "") -> Path:
+    """Write an experiment folder: experiment.toml (``scenario_toml`` plus a [data]
+    section), force.csv and markers.csv."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    write_force_csv(directory / "force.csv", t, force)
+    data = ["[data]", 'force = "force.csv"']
+    if markers is not None:
+        with open(directory / "markers.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["t", "id", "x", "y"] + (["z"] if markers.positions.shape[-1] == 3 else []))
+            for k, tf in enumerate(markers.times):
+                for j, mid in enumerate(markers.ids):
+                    w.writerow([repr(float(tf)), int(mid)] + [repr(float(v)) for v in markers.positions[k, j]])
+        data.append('markers = "markers.csv"')
+    if note:
+        data.append(f"note = {json.dumps(note)}")
+    (directory / "experiment.toml").write_text(scenario_toml.rstrip() + "\n\n" + "\n".join(data) + "\n")
+    return directory / "experiment.toml"

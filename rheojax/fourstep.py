@@ -1,0 +1,449 @@
+r"""The paper's four-step analytic route (Wang & Hirai §III-C), jitted end to end.
+
+1. :func:`step1_poisson`: Poisson's ratio γ from the held shape. In the quasi-static
+   regime the held displacement is d(t) p̂(γ), so γ minimises |u_held - d_held L p̂(γ)|
+   over the markers (L interpolates nodal fields at the markers; p̂ from one banded
+   solve per γ).
+2. :func:`step2_force_set`: the force set (E_i, η_i⁺ = c_i + α_i, optionally c3) from
+   Eq. 5-6 with the geometry factor G(γ). For fixed relaxation rates the force is
+   *linear* in the η_i, so a grid of rate combinations with linear least squares gives
+   the start (variable projection) and Levenberg-Marquardt (optimistix) refines all
+   parameters.
+3. :func:`step3_sum_c`: Σc from Eq. 7: the recovered shape is ρ L w(γ) with
+   ρ = ∫F dt / (s G Σc); fitting ρ to the recovered frame gives
+   Σc = (Σ_i E_i A_i + c3 d(t_r)) / ρ.
+4. :func:`step4_deformation_set`: the deformation set η_i⁻: refit the force with the
+   E_i (and c3) of step 2 and Σ η_i⁻ + c3 = Σc fixed (a softmax parametrisation keeps
+   every η_i⁻ positive and the sum exact). Then c_i = (η_i⁺ + η_i⁻)/2 and
+   α_i = (η_i⁺ - η_i⁻)/2 (Table I's columns).
+
+Positivity is by reparametrisation (logs, softmax, a logistic map for γ), never by
+clipping. Standard errors come from the Gauss-Newton Hessian of each step.
+
+The route is an approximation: step 3 uses the *unswitched* identity and takes the last
+recorded frame for u(∞). :func:`rheojax.compare.compare` measures its bias beside the
+FE route.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import time
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from . import analytic
+from .experiment import Experiment, marker_values
+from .material import Material
+from .protocol import Trajectory
+from .scenario import Scenario
+from .uncertainty import IdentifiabilityWarning, gauss_newton_covariance
+
+__all__ = [
+    "FourStepData", "FourStepResult", "FourStepSetup", "MarkerGeometry", "four_step", "four_step_estimator",
+    "estimate_analytic", "four_step_warnings", "step1_poisson", "step2_force_set", "step3_sum_c",
+    "step4_deformation_set", "poisson_from_logit", "logit_from_poisson", "least_squares",
+]
+
+_GAMMA_LO, _GAMMA_HI = -0.9, 0.499
+
+
+def poisson_from_logit(s):
+    """The logistic map from R onto Poisson's ratios in (-0.9, 0.499)."""
+    return _GAMMA_LO + (_GAMMA_HI - _GAMMA_LO) * jax.nn.sigmoid(s)
+
+
+def logit_from_poisson(g):
+    """Inverse of :func:`poisson_from_logit`."""
+    x = (g - _GAMMA_LO) / (_GAMMA_HI - _GAMMA_LO)
+    return jnp.log(x) - jnp.log1p(-x)
+
+
+def _rms(x, w=None):
+    if w is None:
+        return jnp.sqrt(jnp.mean(x**2))
+    return jnp.sqrt(jnp.sum(w * x**2) / jnp.maximum(jnp.sum(w), 1.0))
+
+
+def least_squares(fn, y0, args=None, rtol=1e-10, atol=1e-12, max_steps=256):
+    """Levenberg-Marquardt (optimistix) on residuals ``fn(y, args)``; the solution."""
+    sol = optx.least_squares(
+        fn, optx.LevenbergMarquardt(rtol=rtol, atol=atol), y0, args, max_steps=max_steps, throw=False
+    )
+    return sol.value
+
+
+class FourStepData(eqx.Module):
+    """The data the four-step route uses (batchable with ``jax.vmap``).
+
+    Attributes:
+        t, force: force record (s, N).
+        weight: per-sample weights (1: the samples are the push/hold record, t < release).
+        u_held: marker displacements in the last frame before release, (M, d).
+        u_rec: marker displacements in the last frame, (M, d).
+    """
+
+    t: Float[Array, " n"]
+    force: Float[Array, " n"]
+    weight: Float[Array, " n"]
+    u_held: Float[Array, "M d"]
+    u_rec: Float[Array, "M d"]
+
+
+class FourStepResult(eqx.Module):
+    """Estimates of the four-step route (SI units).
+
+    ``losses``: RMS residual of each step -- (1) held shape (m), (2) force with the force
+    set (N), (3) recovered shape (m), (4) force with the deformation set (N).
+    ``se``: standard errors of γ, E_i, η_i⁺ (and c3) from the Gauss-Newton Hessians
+    of steps 1-2; ``cond``: condition number of step 2's JᵀJ.
+    """
+
+    poisson: Float[Array, ""]
+    E: Float[Array, " N"]
+    eta_force: Float[Array, " N"]
+    eta_deformation: Float[Array, " N"]
+    c3: Float[Array, ""]
+    sum_c: Float[Array, ""]
+    G: Float[Array, ""]
+    rho: Float[Array, ""]
+    losses: Float[Array, " 4"]
+    se_poisson: Float[Array, ""]
+    se_E: Float[Array, " N"]
+    se_eta_force: Float[Array, " N"]
+    se_c3: Float[Array, ""]
+    cond: Float[Array, ""]
+
+    @property
+    def c(self):
+        return 0.5 * (self.eta_force + self.eta_deformation)
+
+    @property
+    def alpha(self):
+        return 0.5 * (self.eta_force - self.eta_deformation)
+
+    @property
+    def material(self) -> Material:
+        return Material(self.poisson, self.E, self.c, self.alpha, self.c3)
+
+    def to_dict(self) -> dict:
+        out = self.material.to_dict()
+        out["sum_c"] = float(self.sum_c)
+        out["losses"] = {f"step{k + 1}": float(v) for k, v in enumerate(np.asarray(self.losses))}
+        se = {"poisson": float(self.se_poisson)}
+        for i in range(len(self.E)):
+            se[f"E{i + 1}"] = float(self.se_E[i])
+            se[f"eta_force{i + 1}"] = float(self.se_eta_force[i])
+        if float(self.c3) > 0 or float(self.se_c3) > 0:
+            se["c3"] = float(self.se_c3)
+        out["standard_errors"] = se
+        out["force_set"] = [float(x) for x in self.eta_force]
+        out["deformation_set"] = [float(x) for x in self.eta_deformation]
+        return out
+
+
+class MarkerGeometry(eqx.Module):
+    """The analytic patterns of a scenario (:func:`rheojax.analytic.geometry_factor`)
+    at the markers."""
+
+    scenario: Scenario
+    elements: np.ndarray
+    weights: np.ndarray
+
+    def at_markers(self, field: Float[Array, " ndof"]) -> Float[Array, "M d"]:
+        d = self.scenario.mesh.dim
+        return marker_values(self.scenario.mesh, self.elements, self.weights, field.reshape(-1, d))
+
+    def held(self, gamma):
+        """G, the plate pattern p̂ at the markers, and the push direction s."""
+        geo = analytic.geometry_factor(self.scenario, gamma, residual=False)
+        return geo.G, self.at_markers(geo.p), geo.sign
+
+    def residual_pattern(self, gamma):
+        geo = analytic.geometry_factor(self.scenario, gamma)
+        return self.at_markers(geo.w)
+
+
+class FourStepSetup(eqx.Module):
+    """What the four steps need from the experiment's setup (not its data).
+
+    Attributes:
+        geometry: patterns at the markers.
+        trajectory: the plate's trajectory.
+        t_release: release time (s).
+        d_held, d_release: plate displacement at the held frame and at release (m).
+        dv: plate velocity at the force samples (for c3's term).
+        grid: relaxation-rate grid of step 2's start (1/s); combos: its N-subsets.
+        n_branches, fit_c3: the model.
+    """
+
+    geometry: MarkerGeometry
+    trajectory: Trajectory
+    t_release: float = eqx.field(static=True)
+    d_held: float = eqx.field(static=True)
+    d_release: float = eqx.field(static=True)
+    dv: Float[Array, " n"]
+    grid: np.ndarray
+    combos: np.ndarray
+    n_branches: int = eqx.field(static=True)
+    fit_c3: bool = eqx.field(static=True)
+
+    def basis(self, data: FourStepData, G, sign, rates):
+        """Force per unit η of each branch with the given rates, and ∫ E a per unit η."""
+        a, A = analytic.rate_response(rates, self.trajectory, data.t, self.t_release)
+        return sign * G * rates * a, rates * A
+
+
+def step1_poisson(setup: FourStepSetup, data: FourStepData):
+    """Step 1: γ from the held shape. Returns (γ, G, s, RMS residual (m), SE of γ)."""
+    geom = setup.geometry
+    uscale = jnp.maximum(jnp.max(jnp.abs(data.u_held)), 1e-30)
+
+    def res1(s, _):
+        _, Lp, _ = geom.held(poisson_from_logit(s))
+        return ((data.u_held - setup.d_held * Lp) / uscale).ravel()
+
+    s_grid = logit_from_poisson(jnp.array([0.05, 0.2, 0.35, 0.45]))
+    costs = jax.vmap(lambda s: jnp.sum(res1(s, None) ** 2))(s_grid)
+    s1 = least_squares(res1, s_grid[jnp.argmin(costs)])
+    gamma = poisson_from_logit(s1)
+    G, _, sign = geom.held(gamma)
+    loss1 = _rms(res1(s1, None)) * uscale
+    J1 = jax.jacfwd(lambda s: res1(s, None))(s1)[:, None]
+    cov1, _ = gauss_newton_covariance(J1, res1(s1, None))
+    se_gamma = jnp.sqrt(cov1[0, 0]) * jax.grad(poisson_from_logit)(s1)
+    return gamma, G, sign, loss1, se_gamma
+
+
+class ForceSet(eqx.Module):
+    """Step 2's result: E_i, η_i⁺ = E_i / r_i, c3, the RMS force residual (N), standard
+    errors and the condition number of JᵀJ."""
+
+    rates: Float[Array, " N"]
+    E: Float[Array, " N"]
+    eta: Float[Array, " N"]
+    c3: Float[Array, ""]
+    loss: Float[Array, ""]
+    se_E: Float[Array, " N"]
+    se_eta: Float[Array, " N"]
+    se_c3: Float[Array, ""]
+    cond: Float[Array, ""]
+
+
+def _from_phys(ph, N):
+    """(log E, log η, [log c3]) -> (log r, log η, [log c3])."""
+    return jnp.concatenate([ph[:N] - ph[N : 2 * N], ph[N:]])
+
+
+def step2_force_set(setup: FourStepSetup, data: FourStepData, G, sign) -> ForceSet:
+    """Step 2: the force set by variable projection on a rate grid, then LM."""
+    N, fit_c3, dv = setup.n_branches, setup.fit_c3, setup.dv
+    w = data.weight
+    fscale = jnp.max(jnp.abs(data.force * w))
+    grid, combos = setup.grid, setup.combos
+
+    def basis(rates):
+        return setup.basis(data, G, sign, rates)
+
+    Bg, _ = basis(jnp.asarray(grid))
+    cols = [Bg[:, combos[:, i]] for i in range(N)]
+    X = jnp.stack(cols, axis=-1)  # (n, C, N)
+    if fit_c3:
+        X = jnp.concatenate([X, jnp.broadcast_to((sign * G * dv)[:, None, None], X.shape[:2] + (1,))], axis=-1)
+    Xw = X * jnp.sqrt(w)[:, None, None]
+    yw = data.force * jnp.sqrt(w)
+    XtX = jnp.einsum("ncp,ncq->cpq", Xw, Xw)
+    Xty = jnp.einsum("ncp,n->cp", Xw, yw)
+    reg = 1e-12 * jnp.trace(XtX, axis1=1, axis2=2)[:, None, None] * jnp.eye(XtX.shape[-1])
+    coef = jnp.linalg.solve(XtX + reg, Xty[..., None])[..., 0]  # (C, N(+1)): normal equations
+    resid = jnp.sum(yw**2) - 2 * jnp.sum(coef * Xty, axis=1) + jnp.einsum("cp,cpq,cq->c", coef, XtX, coef)
+    resid = jnp.where(jnp.all(coef > 0, axis=1), resid, jnp.inf)
+    best = jnp.argmin(resid)
+    eta0 = jnp.maximum(coef[best, :N], 1e-12 * jnp.max(coef[best, :N]))
+    theta0 = jnp.concatenate([jnp.log(jnp.asarray(grid)[jnp.asarray(combos)[best]]), jnp.log(eta0)])
+    if fit_c3:
+        theta0 = jnp.concatenate([theta0, jnp.log(jnp.maximum(coef[best, N:], 1e-6 * jnp.max(eta0)))])
+
+    def model2(theta):
+        r, eta = jnp.exp(theta[:N]), jnp.exp(theta[N : 2 * N])
+        B, _ = basis(r)
+        F = B @ eta
+        c3 = jnp.exp(theta[2 * N]) if fit_c3 else jnp.zeros(())
+        return F + c3 * sign * G * dv, c3
+
+    def res2(theta, _):
+        F, _ = model2(theta)
+        return (F - data.force) * jnp.sqrt(w) / fscale
+
+    # variable projection: for given rates the η (and c3) are a linear least-squares
+    # solution, so Levenberg-Marquardt runs on the N log-rates alone -- far better
+    # conditioned than the joint problem -- and a short joint polish keeps every
+    # parameter positive by its log-parametrisation
+    def design(log_r):
+        B, _ = basis(jnp.exp(log_r))
+        if fit_c3:
+            B = jnp.concatenate([B, (sign * G * dv)[:, None]], axis=1)
+        return B * jnp.sqrt(w)[:, None]
+
+    def projected(log_r):
+        X = design(log_r)
+        coef = jnp.linalg.solve(X.T @ X + 1e-300 * jnp.eye(X.shape[1]), X.T @ yw)
+        return coef, X @ coef - yw
+
+    rates_vp = least_squares(lambda lr, _: projected(lr)[1] / fscale, theta0[:N], max_steps=200)
+    coef_vp, _ = projected(rates_vp)
+    ok = jnp.all(coef_vp > 0)
+    theta_vp = jnp.concatenate([rates_vp, jnp.log(jnp.abs(coef_vp) + 1e-300)])
+    theta2 = least_squares(res2, jnp.where(ok, theta_vp, theta0), max_steps=200)
+    r_f, eta_f = jnp.exp(theta2[:N]), jnp.exp(theta2[N : 2 * N])
+    E = r_f * eta_f
+    _, c3 = model2(theta2)
+    loss2 = _rms(res2(theta2, None) * fscale / jnp.sqrt(jnp.maximum(w, 1e-300)) * (w > 0), w)
+    # standard errors in (log E, log η, log c3)
+    to_phys = lambda th: jnp.concatenate([th[:N] + th[N : 2 * N], th[N:]])  # noqa: E731  log r + log η = log E
+    J2 = jax.jacfwd(lambda ph: res2(_from_phys(ph, N), None))(to_phys(theta2))
+    keep = w > 0
+    cov2, cond2 = gauss_newton_covariance(J2 * keep[:, None], res2(theta2, None) * keep)
+    se_log = jnp.sqrt(jnp.clip(jnp.diag(cov2), 0.0))
+    se_c3 = c3 * se_log[2 * N] if fit_c3 else jnp.zeros(())
+    return ForceSet(r_f, E, eta_f, c3, loss2, E * se_log[:N], eta_f * se_log[N : 2 * N], se_c3, cond2)
+
+
+def step3_sum_c(setup: FourStepSetup, data: FourStepData, gamma, G, sign, fset: ForceSet):
+    """Step 3: Σc from Eq. 7 and the recovered frame. Returns (Σc, ρ, RMS residual (m))."""
+    Lw = setup.geometry.residual_pattern(gamma)
+    rho = jnp.sum(Lw * data.u_rec) / jnp.sum(Lw * Lw)
+    loss3 = _rms(data.u_rec - rho * Lw)
+    _, IA = setup.basis(data, G, sign, fset.rates)
+    sum_c = (jnp.sum(IA * fset.eta) + fset.c3 * setup.d_release) / rho
+    return sum_c, rho, loss3
+
+
+def step4_deformation_set(setup: FourStepSetup, data: FourStepData, G, sign, fset: ForceSet, sum_c):
+    """Step 4: the deformation set with E_i, c3 and Σc fixed. Returns (η⁻, RMS force
+    residual (N))."""
+    N, dv = setup.n_branches, setup.dv
+    w = data.weight
+    fscale = jnp.max(jnp.abs(data.force * w))
+    E, c3 = fset.E, fset.c3
+    budget = sum_c - c3
+
+    def eta_def(phi):
+        return budget * jax.nn.softmax(jnp.concatenate([phi, jnp.zeros(1)]))
+
+    def res4(phi, _):
+        eta = eta_def(phi)
+        B, _ = setup.basis(data, G, sign, E / eta)
+        return (B @ eta + c3 * sign * G * dv - data.force) * jnp.sqrt(w) / fscale
+
+    if N > 1:
+        phi0 = jnp.log(fset.eta[:-1]) - jnp.log(fset.eta[-1])
+        phi = least_squares(res4, phi0)
+    else:
+        phi = jnp.zeros(0)
+    eta_d = eta_def(phi)
+    loss4 = _rms(res4(phi, None) * fscale / jnp.sqrt(jnp.maximum(w, 1e-300)) * (w > 0), w)
+    return eta_d, loss4
+
+
+def four_step(setup: FourStepSetup, data: FourStepData) -> FourStepResult:
+    """The four steps in order (pure; jit and vmap over ``data``)."""
+    gamma, G, sign, loss1, se_gamma = step1_poisson(setup, data)
+    fset = step2_force_set(setup, data, G, sign)
+    sum_c, rho, loss3 = step3_sum_c(setup, data, gamma, G, sign, fset)
+    eta_d, loss4 = step4_deformation_set(setup, data, G, sign, fset, sum_c)
+    return FourStepResult(
+        poisson=gamma, E=fset.E, eta_force=fset.eta, eta_deformation=eta_d, c3=fset.c3, sum_c=sum_c, G=G, rho=rho,
+        losses=jnp.stack([loss1, fset.loss, loss3, loss4]), se_poisson=se_gamma, se_E=fset.se_E,
+        se_eta_force=fset.se_eta, se_c3=fset.se_c3, cond=fset.cond,
+    )
+
+
+def four_step_estimator(
+    experiment: Experiment,
+    *,
+    n_branches: int = 2,
+    fit_c3: bool = False,
+    rate_grid: int = 24,
+):
+    """Build the jitted four-step estimator for an experiment's setup.
+
+    Returns ``(estimate, data)``: ``estimate(data) -> FourStepResult`` is a pure,
+    jitted function of :class:`FourStepData` (vmap it over batches of data sets), and
+    ``data`` is the experiment's own data.
+    """
+    sc = experiment.scenario
+    prot = sc.protocol
+    if prot is None or not np.isfinite(prot.release_time):
+        raise ValueError("the four-step route needs a push-hold-release protocol (a release)")
+    if experiment.markers is None or experiment.marker_elements is None or experiment.marker_weights is None:
+        raise ValueError("the four-step route needs marker frames (held and recovered shapes)")
+    mk = experiment.markers
+    t_r = float(prot.release_time)
+    k_held = mk.frame_before(t_r)
+    if mk.times[-1] <= t_r:
+        raise ValueError("the four-step route needs a recovered frame after the release")
+    traj = sc.constraint(sc.force_on).trajectory
+    keep = np.asarray(experiment.t) < t_r  # the route uses the push and hold only
+    t = np.asarray(experiment.t)[keep]
+    data = FourStepData(
+        t=jnp.asarray(t),
+        force=jnp.asarray(np.asarray(experiment.force)[keep]),
+        weight=jnp.ones(len(t)),
+        u_held=jnp.asarray(mk.displacements[k_held]),
+        u_rec=jnp.asarray(mk.displacements[-1]),
+    )
+    t_p = float(prot.push_time) if prot.push_time is not None else t_r
+    setup = FourStepSetup(
+        geometry=MarkerGeometry(sc, np.asarray(experiment.marker_elements), np.asarray(experiment.marker_weights)),
+        trajectory=traj,
+        t_release=t_r,
+        d_held=float(np.ravel(traj.position_np(mk.times[k_held]))[0]),
+        d_release=float(np.ravel(traj.position_np(t_r))[0]),
+        # d'(t) at the data times (for c3's term): piecewise constant
+        dv=jnp.asarray(traj.velocity_np(t).reshape(len(t), -1)[:, 0]),
+        grid=np.geomspace(0.01 / t_r, 50.0 / max(t_p, 1e-12), rate_grid),
+        combos=np.array(list(itertools.combinations(range(rate_grid), int(n_branches)))),
+        n_branches=int(n_branches),
+        fit_c3=bool(fit_c3),
+    )
+    return jax.jit(functools.partial(four_step, setup)), data
+
+
+def estimate_analytic(experiment: Experiment, *, warn: bool = True, **kw) -> tuple[FourStepResult, float]:
+    """Run the four-step route on an experiment; returns (result, wall seconds after
+    JIT). Warns (:class:`IdentifiabilityWarning`) when step 2 is ill-conditioned or a
+    parameter's relative standard error exceeds 0.5."""
+    est, data = four_step_estimator(experiment, **kw)
+    res = jax.block_until_ready(est(data))
+    t0 = time.perf_counter()
+    res = jax.block_until_ready(est(data))
+    wall = time.perf_counter() - t0
+    if warn:
+        for w in four_step_warnings(res):
+            warnings.warn(w, IdentifiabilityWarning, stacklevel=2)
+    return res, wall
+
+
+def four_step_warnings(res: FourStepResult) -> list[str]:
+    out = []
+    if float(res.cond) > 1e8:
+        out.append(
+            f"four-step route, step 2: the force set is poorly conditioned (correlation condition number "
+            f"{float(res.cond):.3g}): relaxation times much longer than the record are not resolved"
+        )
+    for name, v, se in [("poisson", res.poisson, res.se_poisson)] + [
+        (f"E{i + 1}", res.E[i], res.se_E[i]) for i in range(len(res.E))
+    ] + [(f"eta_force{i + 1}", res.eta_force[i], res.se_eta_force[i]) for i in range(len(res.E))]:
+        if float(se) > 0.5 * abs(float(v)):
+            out.append(f"four-step route: {name} is poorly determined (relative standard error {float(se / v):.2g})")
+    return out
+
+

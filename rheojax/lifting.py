@@ -1,0 +1,58 @@
+r"""The static lifting: how constrained values spread into the body.
+
+With the free/constrained split of the stiffness K = M_γ, the static response of the
+free dofs to values x_c on the constrained ones and to a body force f is
+
+.. math:: u_f = H x_c + g, \qquad H = -K_{ff}^{-1} K_{fc}, \qquad g = K_{ff}^{-1} f_f .
+
+The quasi-static vector field needs only products with H (see
+:mod:`rheojax.dynamics`), so H is formed once per constraint set, for the columns a
+*selection* P (n_dof × k) picks: one column per group of constrained dofs that provably
+share a value (static constraint sets), or one per dof of a superset (contact, where the
+active set is only known at run time). The analytic model's geometry factor is the
+same solve for the plate pattern (:func:`lift_pattern`).
+
+Each is one banded solve of K_ff with k + 1 right-hand sides.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .assembly import Assembly
+from .linalg import BandedLayout
+
+__all__ = ["selection", "lifting", "lift_pattern"]
+
+
+def selection(n_dof: int, dofs, columns, n_columns: int, values=1.0) -> Float[Array, "ndof k"]:
+    """P with ``values`` at (dofs[j], columns[j]) and zeros elsewhere."""
+    return jnp.zeros((n_dof, n_columns)).at[jnp.asarray(dofs), jnp.asarray(columns)].set(values)
+
+
+def lifting(
+    asm: Assembly,
+    layout: BandedLayout,
+    K: Float[Array, " nnz"],
+    f: Float[Array, " ndof"],
+    free: Float[Array, " ndof"],
+    P: Float[Array, "ndof k"],
+) -> tuple[Float[Array, "ndof k"], Float[Array, " ndof"]]:
+    """(H P, g) = (-K_ff^{-1} K_fc P, K_ff^{-1} f_f), zero on constrained rows."""
+    rhs = jnp.concatenate([asm.matvec(K, P), f[:, None]], axis=1)
+    X = layout.solve_values(K, rhs, free)
+    return -X[:, :-1], X[:, -1]
+
+
+def lift_pattern(
+    asm: Assembly,
+    layout: BandedLayout,
+    K: Float[Array, " nnz"],
+    free: Float[Array, " ndof"] | np.ndarray,
+    pattern: Float[Array, " ndof"],
+) -> Float[Array, " ndof"]:
+    """The static displacement field that equals ``pattern`` on the constrained dofs
+    (and is in equilibrium without load on the free ones): pattern + H pattern."""
+    return pattern - layout.solve_values(K, asm.matvec(K, pattern), jnp.asarray(free))

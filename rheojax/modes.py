@@ -1,0 +1,276 @@
+r"""Simulation modes: quasi-static and dynamic, as types.
+
+A mode owns everything that differs between the massless limit and the inertial model
+(the vector fields themselves are in :mod:`rheojax.dynamics`):
+
+- the state it integrates (:meth:`AbstractMode.initial_state`),
+- the term of a segment (:meth:`AbstractMode.term`) from the per-simulation
+  :class:`Operators` and a segment's :class:`ConstraintView`,
+- what happens when a segment starts (:meth:`AbstractMode.start_segment`): in the
+  quasi-static mode the springs re-equilibrate instantly with the new free set,
+- the first step, the step-size controller and the reverse-mode adjoint.
+
+Both simulation drivers (:mod:`rheojax.simulate` for static constraint sets,
+:mod:`rheojax.events` for contact) build their terms here, so the two cannot drift.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Hashable
+from typing import Any, ClassVar, Literal
+
+import diffrax
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from .assembly import Assembly
+from .dynamics import DynamicTerm, QuasiStaticTerm, State, dynamic_bands
+from .lifting import lifting, selection
+from .linalg import BandedLayout
+from .material import Material
+from .solvers import AffineTerm, QuantisedStepSize
+
+__all__ = ["AbstractMode", "QuasiStatic", "Dynamic", "Operators", "ConstraintView", "mode_from_name"]
+
+
+class Operators(eqx.Module):
+    """What a simulation computes once from the material: stiffness values, body force,
+    and the scales of the state.
+
+    Attributes:
+        asm, layout: the discretisation's assembly and band layout.
+        K: values of M_γ = γλ Jλ + γμ Jμ on the assembly's pattern (m; times a branch
+            modulus E_i it is that branch's stiffness).
+        f: body force per dof (N).
+        material: the parameters.
+        psi: CSM frequency (1/s); su, sv: units of displacement and velocity states.
+        gravity: whether ``f`` is nonzero (static).
+    """
+
+    asm: Assembly
+    layout: BandedLayout
+    K: Float[Array, " nnz"]
+    f: Float[Array, " ndof"]
+    material: Material
+    psi: float
+    su: float
+    sv: float
+    gravity: bool = eqx.field(static=True)
+
+
+class ConstraintView(eqx.Module):
+    """The constraints of one segment as the vector fields see them.
+
+    Attributes:
+        free: 1.0 on free dofs (ndof,).
+        cdofs: dofs that may be constrained during the segment (static).
+        cactive: which of them are (1.0): all for boundary constraints, the active
+            contacts for instruments.
+        owner: the constraint or instrument each one's multiplier is reported under.
+        n_owner: number of owners.
+        targets: ``targets(t, ref) -> (d, d')`` at ``cdofs``.
+        lift_dofs, lift_cols, lift_vals, n_lift: the lifting selection P
+            (:func:`rheojax.lifting.selection`); ``rep``: one position in ``cdofs``
+            per column of P (a constrained value is constant on a column's dofs).
+        lift_key: a hashable key under which the segment's lifting may be shared with
+            other segments of the same simulation (None: not shared).
+    """
+
+    free: Float[Array, " ndof"]
+    cdofs: np.ndarray
+    cactive: Float[Array, " nc"]
+    owner: Int[Array, " nc"]
+    n_owner: int = eqx.field(static=True)
+    targets: Any = None
+    lift_dofs: Any = None
+    lift_cols: Any = None
+    lift_vals: Any = 1.0
+    n_lift: int = eqx.field(static=True, default=0)
+    rep: np.ndarray | None = None
+    lift_key: Hashable | None = eqx.field(static=True, default=None)
+
+
+class DynamicBands(eqx.Module):
+    """The dynamic mode's per-simulation constants: K in row (ELLPACK) form for the
+    products inside the time loop, K and M in band form for the factorisations."""
+
+    K_ell: Float[Array, "ndof w"]
+    K_band: tuple
+    M_band: tuple
+
+
+class AbstractMode(eqx.Module):
+    """A simulation mode (see the module docstring). Final subclasses:
+    :class:`QuasiStatic`, :class:`Dynamic`."""
+
+    name: ClassVar[str]
+
+    @abc.abstractmethod
+    def initial_state(self, n_dof: int, n_branches: int) -> State:
+        """The body at rest and undeformed."""
+
+    def prepare(self, ops: Operators) -> Any:
+        """What every segment's term shares, computed once per simulation (outside any
+        loop over segments)."""
+        return None
+
+    @abc.abstractmethod
+    def term(self, ops: Operators, prepared: Any, kappa, view: ConstraintView, cache: dict) -> AffineTerm:
+        """The vector field of one segment. ``prepared`` is :meth:`prepare`'s; ``cache``
+        memoises, within one trace, what segments with the same ``view.lift_key``
+        share (liftings, mass factors)."""
+
+    @abc.abstractmethod
+    def start_segment(self, term: AffineTerm, y: State) -> State:
+        """The state a segment starts from, given where the previous one ended."""
+
+    @abc.abstractmethod
+    def dt0(self, t0, t1, *, after_event: bool = False):
+        """The first step of a segment [t0, t1]."""
+
+    @abc.abstractmethod
+    def controller(self, rtol: float, atol: float) -> diffrax.AbstractAdaptiveStepSizeController:
+        """The step-size controller (before clipping to the protocol's kinks)."""
+
+    @abc.abstractmethod
+    def adjoint(self) -> diffrax.AbstractAdjoint:
+        """The reverse-mode adjoint ``simulate`` uses by default."""
+
+    def step_controller(self, rtol: float, atol: float, kinks) -> diffrax.AbstractStepSizeController:
+        """:meth:`controller`, told the velocity kinks of the forcing (``jump_ts``)
+        so that no step straddles one."""
+        ctrl = self.controller(rtol, atol)
+        if len(kinks):
+            ctrl = diffrax.ClipStepSizeController(ctrl, jump_ts=kinks)
+        return ctrl
+
+    @staticmethod
+    def common(ops: Operators, kappa, view: ConstraintView) -> dict:
+        return dict(
+            asm=ops.asm, K=ops.K, free=view.free, cdofs=view.cdofs, cactive=view.cactive, owner=view.owner,
+            n_owner=view.n_owner, targets=view.targets, f=ops.f, E=ops.material.E,
+            r=ops.material.rates(kappa), c3=ops.material.c3, psi=ops.psi, su=ops.su, sv=ops.sv,
+        )
+
+
+class QuasiStatic(AbstractMode):
+    """The massless limit: the free dofs are in equilibrium at every instant; the state
+    is (u, q). A release makes the springs jump to the new equilibrium."""
+
+    name: ClassVar[str] = "quasi-static"
+
+    def initial_state(self, n_dof: int, n_branches: int) -> State:
+        return State(jnp.zeros(n_dof), jnp.zeros((n_branches, n_dof)))
+
+    def lifting(self, ops: Operators, view: ConstraintView, cache: dict):
+        key = ("lifting", view.lift_key)
+        if view.lift_key is not None and key in cache:
+            return cache[key]
+        n = ops.asm.n_dof
+        if view.n_lift == 0 and not ops.gravity:
+            out = (jnp.zeros((n, 0)), jnp.zeros(n))
+        else:
+            P = selection(n, view.lift_dofs, view.lift_cols, view.n_lift, view.lift_vals)
+            out = lifting(ops.asm, ops.layout, ops.K, ops.f, view.free, P)
+        if view.lift_key is not None:
+            cache[key] = out
+        return out
+
+    def term(self, ops: Operators, prepared: None, kappa, view: ConstraintView, cache: dict) -> QuasiStaticTerm:
+        H, g = self.lifting(ops, view, cache)
+        return QuasiStaticTerm(H=H, g=g, rep=view.rep, **self.common(ops, kappa, view))
+
+    def start_segment(self, term: QuasiStaticTerm, y: State) -> State:
+        return term.equilibrate(y)
+
+    def dt0(self, t0, t1, *, after_event: bool = False):
+        # a segment that starts at a contact event starts at a kink of the solution
+        return 1e-5 * (t1 - t0) if after_event else (t1 - t0) * 1e-3
+
+    def controller(self, rtol: float, atol: float) -> diffrax.PIDController:
+        return diffrax.PIDController(rtol=rtol, atol=atol)
+
+    def adjoint(self) -> diffrax.RecursiveCheckpointAdjoint:
+        # Quasi-static solves take few steps per segment (12 for a push-hold-release):
+        # a checkpoint per step (32 slots: the state only, no factorisation is carried)
+        # avoids the recomputation of diffrax's default schedule (an FE gradient at
+        # 1,035 nodes: ~3x the forward solve instead of ~8x).
+        return diffrax.RecursiveCheckpointAdjoint(checkpoints=32)
+
+
+class Dynamic(AbstractMode):
+    """The inertial model with CSM; the state is (u, q, v).
+
+    Attributes:
+        mass: ``"lumped"`` (diagonal, the default) or ``"consistent"``.
+        damping: stiffness-proportional damping β_K (s): an extra dashpot β_K·ΣE_i in
+            parallel, which makes elastic waves die out (0 disables it).
+    """
+
+    mass: Literal["lumped", "consistent"] = eqx.field(static=True, default="lumped")
+    damping: float = eqx.field(static=True, default=1e-4)
+    name: ClassVar[str] = "dynamic"
+
+    def __check_init__(self):
+        if self.mass not in ("lumped", "consistent"):
+            raise ValueError(f"mass must be lumped | consistent, got {self.mass!r}")
+        if not (np.isfinite(self.damping) and self.damping >= 0):
+            raise ValueError(f"damping must be a finite number >= 0, got {self.damping}")
+
+    @property
+    def consistent(self) -> bool:
+        return self.mass == "consistent"
+
+    def initial_state(self, n_dof: int, n_branches: int) -> State:
+        return State(jnp.zeros(n_dof), jnp.zeros((n_branches, n_dof)), jnp.zeros(n_dof))
+
+    def mass_values(self, asm: Assembly) -> Float[Array, " n"]:
+        return jnp.asarray(asm.mass_consistent if self.consistent else asm.mass_lumped)
+
+    def prepare(self, ops: Operators) -> DynamicBands:
+        """K row by row, K and the mass matrix in band form: once per simulation."""
+        mass = self.mass_values(ops.asm)
+        K_band, M_band = dynamic_bands(ops.asm, ops.layout, ops.K, mass, self.consistent)
+        return DynamicBands(ops.asm.ell(ops.K), K_band, M_band)
+
+    def term(self, ops: Operators, prepared: DynamicBands, kappa, view: ConstraintView, cache: dict) -> DynamicTerm:
+        mass = self.mass_values(ops.asm)
+        mfac = None
+        if self.consistent:
+            key = ("mass factor", view.lift_key)
+            mfac = cache.get(key) if view.lift_key is not None else None
+            if mfac is None:
+                mfac = ops.layout.factor(mass, view.free)
+                if view.lift_key is not None:
+                    cache[key] = mfac
+        c_v = ops.material.c3 + self.damping * jnp.sum(ops.material.E)
+        return DynamicTerm(
+            mass=mass, consistent=self.consistent, layout=ops.layout, mass_factor=mfac, c_v=c_v,
+            K_ell=prepared.K_ell, K_band=prepared.K_band, M_band=prepared.M_band, **self.common(ops, kappa, view),
+        )
+
+    def start_segment(self, term: DynamicTerm, y: State) -> State:
+        return y
+
+    def dt0(self, t0, t1, *, after_event: bool = False):
+        return jnp.minimum(1e-5, 1e-3 * (t1 - t0)) if after_event else min(1e-5, (t1 - t0) * 1e-3)
+
+    def controller(self, rtol: float, atol: float) -> QuantisedStepSize:
+        return QuantisedStepSize(diffrax.PIDController(rtol=rtol, atol=atol))
+
+    def adjoint(self) -> diffrax.RecursiveCheckpointAdjoint:
+        # hundreds of steps per segment and a banded factor in the solver state: keep
+        # diffrax's default (memory-bounded) checkpoint schedule
+        return diffrax.RecursiveCheckpointAdjoint()
+
+
+def mode_from_name(name: str, *, mass: str = "lumped", damping: float = 1e-4) -> AbstractMode:
+    """``"quasi-static"`` or ``"dynamic"`` (scenario files, the CLI) as a mode."""
+    if name == QuasiStatic.name:
+        return QuasiStatic()
+    if name == Dynamic.name:
+        return Dynamic(mass=mass, damping=float(damping))
+    raise ValueError(f"mode must be quasi-static | dynamic, got {name!r}")

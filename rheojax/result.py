@@ -1,0 +1,109 @@
+"""The result of a simulation, and the one place that builds it (both drivers)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from .dynamics import Outputs
+from .scenario import Ref, Scenario
+
+__all__ = ["Result", "build_result"]
+
+
+class Result(eqx.Module):
+    """Output of :func:`rheojax.simulate`.
+
+    Attributes:
+        ts: save times (s), (T,). A time where the constraint set changes (a release)
+            appears twice: the left and the right limit.
+        u: nodal displacements (m), (T, n_nodes, d).
+        lam: Lagrange multipliers = reaction forces on the body (N), (T, n_nodes, d);
+            zero on unconstrained dofs.
+        reactions: total reaction of each constraint (N), (T, n_constraints, d).
+        force: force on the instrument (N), compression positive, (T,).
+        num_steps, num_rejected: solver step counts over all segments.
+        kappa: κ at each save time.
+        instrument_forces: compressive contact force of each instrument (N), (T, n_inst).
+        switch_time: when κ switched (NaN: never); contact_lost: when each instrument
+            last lost contact (NaN: never); n_events: contact events.
+        names: constraint names, then instrument names (the columns of ``reactions``).
+        mode: the mode's name (``"quasi-static"`` or ``"dynamic"``).
+    """
+
+    ts: Float[Array, " T"]
+    u: Float[Array, "T n d"]
+    lam: Float[Array, "T n d"]
+    reactions: Float[Array, "T c d"]
+    force: Float[Array, " T"]
+    kappa: Float[Array, " T"]
+    num_steps: Int[Array, ""]
+    num_rejected: Int[Array, ""]
+    names: tuple[str, ...] = eqx.field(static=True)
+    mesh_ref: Ref = eqx.field(static=True)
+    mode: str = eqx.field(static=True)
+    instrument_forces: Float[Array, "T ni"] | None = None
+    switch_time: Float[Array, ""] | None = None
+    contact_lost: Float[Array, " ni"] | None = None
+    n_events: Int[Array, ""] | None = None
+    instruments_ref: Ref | None = eqx.field(static=True, default=None)
+
+    @property
+    def mesh(self):
+        return self.mesh_ref.obj
+
+    def reaction(self, name: str) -> Float[Array, "T d"]:
+        """Total reaction force of the named constraint on the body."""
+        try:
+            return self.reactions[..., self.names.index(name), :]
+        except ValueError:
+            raise KeyError(f"no constraint {name!r}; have {list(self.names)}") from None
+
+    def positions(self) -> Float[Array, "T n d"]:
+        """Deformed node positions."""
+        return jnp.asarray(self.mesh.nodes) + self.u
+
+    def plot(self, path=None, *, times=None, title=None):
+        """Force curve and deformed-mesh snapshots (matplotlib); saved if ``path``."""
+        from .plot import plot_result
+
+        return plot_result(self, path, times=times, title=title)
+
+
+def build_result(
+    scenario: Scenario,
+    ts: Float[Array, " T"],
+    out: Outputs,
+    kappa: Float[Array, " T"],
+    num_steps: Int[Array, ""],
+    num_rejected: Int[Array, ""],
+    *,
+    switch_time: Float[Array, ""] | None = None,
+    contact_lost: Float[Array, " ni"] | None = None,
+    n_events: Int[Array, ""] | None = None,
+) -> Result:
+    """A :class:`Result` from the outputs saved at ``ts``. ``Result.force`` is the force
+    on the scenario's ``force_on``: an instrument's contact force, or a constraint's
+    reaction along its push direction (default -y / -z), compression positive."""
+    mesh = scenario.mesh
+    n, d = mesh.n_nodes, mesh.dim
+    instruments = scenario.instruments
+    inames = [i.name for i in instruments]
+    names = tuple(c.name for c in scenario.constraints) + tuple(inames)
+    name = scenario.force_on
+    if name in inames:
+        force = out.inst_force[:, inames.index(name)]
+    elif name is not None:
+        con = scenario.constraint(name)
+        push = jnp.asarray(con.push[:d]) if con.push is not None else jnp.zeros(d).at[-1].set(-1.0)
+        force = out.reactions[:, names.index(name)] @ push
+    else:
+        force = jnp.zeros(len(ts))
+    return Result(
+        ts=jnp.asarray(ts), u=out.u.reshape(-1, n, d), lam=out.lam.reshape(-1, n, d), reactions=out.reactions,
+        force=force, kappa=jnp.asarray(kappa), num_steps=num_steps, num_rejected=num_rejected, names=names,
+        mesh_ref=scenario.discretisation.mesh_ref, mode=scenario.mode.name, instrument_forces=out.inst_force,
+        switch_time=switch_time, contact_lost=contact_lost, n_events=n_events,
+        instruments_ref=Ref(instruments) if instruments else None,
+    )
