@@ -25,5 +25,10 @@ def compile_and_time(fn, arg, repeats: int) -> dict:
         times.append(time.perf_counter() - t1)
     mem = compiled.memory_analysis()
     temp = None if mem is None else round(mem.temp_size_in_bytes / 2**20, 2)
-    return {"out": out, "compile_s": round(compile_s, 3), "median_s": round(float(np.median(times)), 5),
-            "all_s": [round(t, 5) for t in times], "xla_temp_MB": temp}
+    return {
+        "out": out,
+        "compile_s": round(compile_s, 3),
+        "median_s": round(float(np.median(times)), 5),
+        "all_s": [round(t, 5) for t in times],
+        "xla_temp_MB": temp,
+    }

@@ -41,13 +41,24 @@ def run_case(n: int, repeats: int, grad: bool) -> dict:
     sc = rj.flat_compression(mesh, prot, mode=rj.QuasiStatic())
     build_s = time.perf_counter() - t0
     mat = rj.Material.preset("clay")
-    out = {"nodes": mesh.n_nodes, "tets": int(mesh.elements.shape[0]), "dofs": sc.discretisation.asm.n_dof,
-           "band_blocks": [sc.discretisation.layout.nb, sc.discretisation.layout.b], "build_s": round(build_s, 2)}
+    out = {
+        "nodes": mesh.n_nodes,
+        "tets": int(mesh.elements.shape[0]),
+        "dofs": sc.discretisation.asm.n_dof,
+        "band_blocks": [sc.discretisation.layout.nb, sc.discretisation.layout.b],
+        "build_s": round(build_s, 2),
+    }
     tm = compile_and_time(lambda m: rj.simulate(m, sc), mat, repeats)
     res, med = tm["out"], tm["median_s"]
-    out.update(compile_s=tm["compile_s"], forward_s_median=med, forward_s_all=tm["all_s"],
-               xla_temp_MB=tm["xla_temp_MB"], steps=int(res.num_steps), rejected=int(res.num_rejected),
-               peak_force_N=round(float(res.force.max()), 4))
+    out.update(
+        compile_s=tm["compile_s"],
+        forward_s_median=med,
+        forward_s_all=tm["all_s"],
+        xla_temp_MB=tm["xla_temp_MB"],
+        steps=int(res.num_steps),
+        rejected=int(res.num_rejected),
+        peak_force_N=round(float(res.force.max()), 4),
+    )
     if grad:
         target = res.force * 1.01
 
@@ -56,9 +67,14 @@ def run_case(n: int, repeats: int, grad: bool) -> dict:
 
         tg = compile_and_time(jax.grad(loss), mat, repeats)
         g, gmed = tg["out"], tg["median_s"]
-        out.update(grad_compile_s=tg["compile_s"], grad_s_median=gmed, grad_s_all=tg["all_s"],
-                   grad_xla_temp_MB=tg["xla_temp_MB"], grad_over_forward=round(gmed / med, 2),
-                   grad_finite=bool(all(jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(g))))
+        out.update(
+            grad_compile_s=tg["compile_s"],
+            grad_s_median=gmed,
+            grad_s_all=tg["all_s"],
+            grad_xla_temp_MB=tg["xla_temp_MB"],
+            grad_over_forward=round(gmed / med, 2),
+            grad_finite=bool(all(jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(g))),
+        )
     out["peak_rss_MB"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return out
 

@@ -85,14 +85,18 @@ def main():
     for mode in a.modes.split(","):
         for rtol in a.rtols.split(","):
             for variant in FILES:
-                p = subprocess.run([sys.executable, __file__, "--case", f"{variant}:{mode}:{rtol}",
-                                    "--repeats", str(a.repeats)], capture_output=True, text=True)
+                p = subprocess.run(
+                    [sys.executable, __file__, "--case", f"{variant}:{mode}:{rtol}", "--repeats", str(a.repeats)],
+                    capture_output=True,
+                    text=True,
+                )
                 if p.returncode != 0:
                     results.append({"variant": variant, "mode": mode, "rtol": rtol, "error": p.stderr[-2000:]})
                 else:
                     results.append(json.loads(p.stdout.strip().splitlines()[-1]))
-    print(json.dumps({"benchmark": "contact_semicircle_16s", "targets": {"dynamic_500_nodes_s": 2.0},
-                      "cases": results}))
+    print(
+        json.dumps({"benchmark": "contact_semicircle_16s", "targets": {"dynamic_500_nodes_s": 2.0}, "cases": results})
+    )
 
 
 if __name__ == "__main__":

@@ -37,7 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import rheojax as rj  # noqa: E402
-from rheojax.estimate import FEResiduals, material_to_theta, four_step_estimator  # noqa: E402
+from rheojax.estimate import FEResiduals, four_step_estimator, material_to_theta  # noqa: E402
 from rheojax.io import load_experiment  # noqa: E402
 from rheojax.sweep import stack  # noqa: E402
 from rheojax.synthetic import synthetic_experiment  # noqa: E402
@@ -87,8 +87,9 @@ def main():
         # 3a. four-step fits (noise realisations): vmap vs loop
         scale = 0.002 * float(np.max(np.abs(data.force)))
         datas = [
-            rj.estimate.FourStepData(data.t, data.force + scale * rng.normal(size=data.force.shape), data.weight,
-                                     data.u_held, data.u_rec)
+            rj.estimate.FourStepData(
+                data.t, data.force + scale * rng.normal(size=data.force.shape), data.weight, data.u_held, data.u_rec
+            )
             for _ in range(a.n_fits)
         ]
         # one vmap of >= 128 fits was seen to hang XLA's CPU runtime (see

@@ -41,8 +41,9 @@ def _setup(nx: int, mode: str, rtol: float = 1e-6):
 
     mesh = rj.mesh.rectangle(0.03, 0.015, nx, nx // 2)
     prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
-    sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03, density=1000.0),
-                             mode=rj.modes.mode_from_name(mode), rtol=rtol)
+    sc = rj.flat_compression(
+        mesh, prot, body=rj.Body(thickness=0.03, density=1000.0), mode=rj.modes.mode_from_name(mode), rtol=rtol
+    )
     return rj.Material.preset("clay"), sc
 
 
@@ -102,7 +103,7 @@ def scipy_baseline(mat, sc, rtol, atol):
             def rhs(t, y):
                 nonlocal nfev
                 nfev += 1
-                u, Fs = y[:N], y[N:].reshape(nb, N)
+                Fs = y[N:].reshape(nb, N)
                 d, dv = target(t)
                 v = np.zeros(N)
                 v[c] = dv  # exact constraint (CSM would make RK45 stiff at rate psi)
@@ -112,8 +113,9 @@ def scipy_baseline(mat, sc, rtol, atol):
 
             scale = np.r_[np.full(N, su), np.full(nb * N, su * Et)]
             teval = seg.ts
-            sol = solve_ivp(rhs, (seg.t0, seg.t1), y, method="RK45", t_eval=teval, rtol=rtol,
-                            atol=atol * scale, dense_output=False)
+            sol = solve_ivp(
+                rhs, (seg.t0, seg.t1), y, method="RK45", t_eval=teval, rtol=rtol, atol=atol * scale, dense_output=False
+            )
             y = sol.y[:, -1] if len(sol.t) else y
             if seg.t1 not in teval:
                 y = solve_ivp(rhs, (teval[-1], seg.t1), y, method="RK45", rtol=rtol, atol=atol * scale).y[:, -1]
@@ -126,7 +128,7 @@ def scipy_baseline(mat, sc, rtol, atol):
         m = asm.mass_lumped
         cv = float(mat.c3) + sc.mode.damping * Et
         y = np.zeros(N * (2 + nb))  # u, v, F_1..F_nb
-        I = sp.identity(N, format="csr")
+        Id = sp.identity(N, format="csr")
         for seg in sc.schedule.segments:
             cs = seg.cset
             c = cs.cdofs
@@ -136,11 +138,11 @@ def scipy_baseline(mat, sc, rtol, atol):
             Pc = sp.diags(1.0 - fm)
             Z = sp.csr_matrix((N, N))
             rows = [
-                [Z, I] + [Z] * nb,
-                [-psi**2 * Pc, -2 * psi * Pc - Pf @ (cv * K)] + [-Pf] * nb,
+                [Z, Id] + [Z] * nb,
+                [-(psi**2) * Pc, -2 * psi * Pc - Pf @ (cv * K)] + [-Pf] * nb,
             ]
             for i in range(nb):
-                rows.append([Z, E[i] * K] + [(-r[i] * I if j == i else Z) for j in range(nb)])
+                rows.append([Z, E[i] * K] + [(-r[i] * Id if j == i else Z) for j in range(nb)])
             J = sp.bmat(rows, format="csr")
             col = cs.col
 
@@ -157,10 +159,24 @@ def scipy_baseline(mat, sc, rtol, atol):
 
             scale = np.r_[np.full(N, su), np.full(N, sv), np.full(nb * N, su * Et)]
             teval = seg.ts
-            sol = solve_ivp(rhs, (seg.t0, seg.t1), y, method="BDF", jac=J, t_eval=teval, rtol=rtol,
-                            atol=atol * scale, first_step=1e-5)
-            y = solve_ivp(rhs, (teval[-1], seg.t1), sol.y[:, -1], method="BDF", jac=J, rtol=rtol,
-                          atol=atol * scale).y[:, -1] if teval[-1] < seg.t1 else sol.y[:, -1]
+            sol = solve_ivp(
+                rhs,
+                (seg.t0, seg.t1),
+                y,
+                method="BDF",
+                jac=J,
+                t_eval=teval,
+                rtol=rtol,
+                atol=atol * scale,
+                first_step=1e-5,
+            )
+            y = (
+                solve_ivp(rhs, (teval[-1], seg.t1), sol.y[:, -1], method="BDF", jac=J, rtol=rtol, atol=atol * scale).y[
+                    :, -1
+                ]
+                if teval[-1] < seg.t1
+                else sol.y[:, -1]
+            )
             for k in range(len(sol.t)):
                 yk = sol.y[:, k]
                 a = J @ yk + forcing(sol.t[k])
@@ -190,8 +206,12 @@ def run_case(nx: int, mode: str, repeats: int, baseline: bool) -> dict:
     import rheojax as rj
 
     mat, sc = _setup(nx, mode)
-    out = {"mode": mode, "nodes": sc.mesh.n_nodes, "dofs": sc.discretisation.asm.n_dof,
-           "band_blocks": [sc.discretisation.layout.nb, sc.discretisation.layout.b]}
+    out = {
+        "mode": mode,
+        "nodes": sc.mesh.n_nodes,
+        "dofs": sc.discretisation.asm.n_dof,
+        "band_blocks": [sc.discretisation.layout.nb, sc.discretisation.layout.b],
+    }
     tm = compile_and_time(lambda m: rj.simulate(m, sc), mat, repeats)
     res = tm["out"]
     out["compile_s"] = tm["compile_s"]
@@ -248,8 +268,11 @@ def main():
         nodes = (nx + 1) * (nx // 2 + 1)
         for mode in a.modes.split(","):
             base = "1" if nodes <= a.baseline_max_nodes else "0"
-            p = subprocess.run([sys.executable, __file__, "--case", f"{nx}:{mode}:{base}", "--repeats", str(a.repeats)],
-                               capture_output=True, text=True)
+            p = subprocess.run(
+                [sys.executable, __file__, "--case", f"{nx}:{mode}:{base}", "--repeats", str(a.repeats)],
+                capture_output=True,
+                text=True,
+            )
             if p.returncode != 0:
                 results.append({"nx": nx, "mode": mode, "error": p.stderr[-2000:]})
             else:

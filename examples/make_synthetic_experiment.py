@@ -64,10 +64,17 @@ def main(out=HERE / "experiment_clay", force_noise=0.002, marker_noise=5e-6, see
     truth = rj.Material.preset("clay")
     frames = np.r_[0.0, 9.9, 10.0 + np.geomspace(0.2, 290.0, 12)]
     force_times = np.r_[np.linspace(0, 20, 1001), np.linspace(20, 300, 141)[1:]]
-    exp = synthetic_experiment(truth, sc, force_times=force_times, frame_times=frames,
-                               force_noise=force_noise, marker_noise=marker_noise, seed=seed,
-                               note=f"SYNTHETIC: simulated with Table I clay (truth.json), force noise "
-                                    f"{force_noise:g} x peak, marker noise {marker_noise:g} m, seed {seed}")
+    exp = synthetic_experiment(
+        truth,
+        sc,
+        force_times=force_times,
+        frame_times=frames,
+        force_noise=force_noise,
+        marker_noise=marker_noise,
+        seed=seed,
+        note=f"SYNTHETIC: simulated with Table I clay (truth.json), force noise "
+        f"{force_noise:g} x peak, marker noise {marker_noise:g} m, seed {seed}",
+    )
     write_experiment(out, SCENARIO, exp.t, exp.force, exp.markers, note=exp.note)
     (out / "truth.json").write_text(json.dumps(truth.to_dict(), indent=2) + "\n")
     print(f"wrote {out}/experiment.toml, force.csv, markers.csv, truth.json")

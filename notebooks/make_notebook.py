@@ -1,4 +1,5 @@
 """Writes fit_experiment.ipynb (kept as code so the notebook stays reviewable)."""
+
 import nbformat as nbf
 
 cells = []
@@ -40,7 +41,8 @@ ax[0].plot(exp.t, exp.force, ".", ms=2)
 ax[0].set(xlabel="time (s)", ylabel="plate force (N)", xlim=(0, 20), title="force (first 20 s)")
 mk = exp.markers
 for k, t in enumerate(mk.times):
-    ax[1].plot(*(1e3 * mk.positions[k]).T, "o", ms=3, label=f"t = {t:.3g} s" if k in (0, 1, len(mk.times) - 1) else None)
+    label = f"t = {t:.3g} s" if k in (0, 1, len(mk.times) - 1) else None
+    ax[1].plot(*(1e3 * mk.positions[k]).T, "o", ms=3, label=label)
 ax[1].set(xlabel="x (mm)", ylabel="y (mm)", title="markers: initial, held, recovery track", aspect="equal")
 ax[1].legend(fontsize=8);""")
 md("""## Both routes
@@ -73,7 +75,8 @@ code("""plot_comparison(res, exp)""")
 md("## Deformed shapes with the fitted parameters, against the markers")
 code("""sc = exp.scenario.replace(ts=exp.markers.times)
 fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
-for ax, (label, mat) in zip(axes[1:], [("four-step", res["routes"]["analytic"]["material"]), ("FE route", res["routes"]["fe"]["material"])]):
+routes = [("four-step", res["routes"]["analytic"]["material"]), ("FE route", res["routes"]["fe"]["material"])]
+for ax, (label, mat) in zip(axes[1:], routes):
     r = rj.simulate(mat, sc)
     ts = np.asarray(r.ts)
     for t, color in [(9.9, "C0"), (exp.markers.times[-1], "C3")]:
@@ -88,6 +91,8 @@ for name, r in res["routes"].items():
 axes[0].set(xlim=(0, 20), xlabel="time (s)", ylabel="force (N)")
 axes[0].legend();""")
 
-nb = nbf.v4.new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}})
+nb = nbf.v4.new_notebook(
+    cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}}
+)
 nbf.write(nb, "fit_experiment.ipynb")
 print("wrote fit_experiment.ipynb")

@@ -173,7 +173,9 @@ def rate_response(rates, trajectory, ts, t_end: float):
     return _piecewise_amplitudes(rates, b, slope, ts)
 
 
-def plate_force(material: Material, geometry: GeometryFactor, trajectory, ts, t_release: float, t_switch: float | None = None):
+def plate_force(
+    material: Material, geometry: GeometryFactor, trajectory, ts, t_release: float, t_switch: float | None = None
+):
     """Analytic plate force (N, compression positive) at ``ts`` < t_release:
     F = s G (Σ_i E_i a_i + c3 d')."""
     a, _ = branch_amplitudes(material, trajectory, ts, t_release, t_switch)
@@ -207,7 +209,6 @@ def push_hold_force(material: Material, G, speed: float, push_time: float, ts):
     push = jnp.sum(eta * -jnp.expm1(-r * ts[:, None]), axis=1) + material.c3
     hold = jnp.sum(eta * -jnp.expm1(-r * push_time) * jnp.exp(-r * (ts[:, None] - push_time)), axis=1)
     return speed * G * jnp.where(ts <= push_time, push, hold)
-
 
 
 def recovery_scale(material: Material, trajectory, t_release: float, ts, t_switch: float | None = None):

@@ -114,9 +114,7 @@ class Assembly(eqx.Module):
     def matvec(self, values: Float[Array, " nnz"], x: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
         """y = A x for A given by ``values`` on this pattern (x may have trailing dims)."""
         vals = values.reshape(values.shape + (1,) * (x.ndim - 1))
-        return jax.ops.segment_sum(
-            vals * x[self.cols], self.rows, num_segments=self.n_dof, indices_are_sorted=True
-        )
+        return jax.ops.segment_sum(vals * x[self.cols], self.rows, num_segments=self.n_dof, indices_are_sorted=True)
 
     def ell(self, values: Float[Array, " nnz"]) -> Float[Array, "ndof w"]:
         """``values`` rearranged row by row (ELLPACK; padding is zero). Do this once,

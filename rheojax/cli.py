@@ -62,7 +62,8 @@ def cmd_simulate(args) -> int:
         summary["events"] = int(res.n_events)
         summary["switch_time_s"] = None if np.isnan(float(res.switch_time)) else float(res.switch_time)
         summary["contact_lost_s"] = {
-            i.name: (None if np.isnan(float(t)) else float(t)) for i, t in zip(sc.instruments, np.asarray(res.contact_lost))
+            i.name: (None if np.isnan(float(t)) else float(t))
+            for i, t in zip(sc.instruments, np.asarray(res.contact_lost))
         }
         x = sc.mesh.nodes + np.asarray(res.u)[-1]
         top = int(np.argmax(sc.mesh.nodes[:, 1]))
@@ -73,7 +74,6 @@ def cmd_simulate(args) -> int:
         res.plot(out / "simulation.png", times=sf.snapshots, title=Path(args.scenario).stem)
         plot_snapshots(res, sf.snapshots, out / "snapshots.png")
         if sf.animation and sc.mesh.dim == 2:
-
             animate(res, out / sf.animation)
     if sc.mesh.dim == 3:
         from .io import write_vtu_series
@@ -142,8 +142,9 @@ def cmd_demo(args) -> int:
     sc = flat_compression(mesh, prot, body=body, rtol=1e-8)
     frames = np.r_[0.0, 9.9, 10.0 + np.geomspace(0.2, 110.0, 10)]
     ft = np.r_[np.linspace(0, 20, 501), np.linspace(20, 120, 51)[1:]]
-    exp = synthetic_experiment(mat, sc.replace(rtol=1e-10), frame_times=frames, force_times=ft,
-                               force_noise=0.002, marker_noise=5e-6, seed=1)
+    exp = synthetic_experiment(
+        mat, sc.replace(rtol=1e-10), frame_times=frames, force_times=ft, force_noise=0.002, marker_noise=5e-6, seed=1
+    )
     import warnings
 
     with warnings.catch_warnings(record=True) as caught:
@@ -186,14 +187,18 @@ def cmd_fit(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     truth = Material.from_dict(json.loads(Path(args.truth).read_text())) if args.truth else None
     say = (lambda *a: None) if args.quiet else print
-    say(f"experiment {args.experiment}: {len(exp.t)} force samples, "
-        f"{0 if exp.markers is None else len(exp.markers.times)} marker frames; {exp.note}")
+    say(
+        f"experiment {args.experiment}: {len(exp.t)} force samples, "
+        f"{0 if exp.markers is None else len(exp.markers.times)} marker frames; {exp.note}"
+    )
     if args.route == "both":
         say("running both routes (the FE route compiles the simulation and its Jacobian first: ~1 min)...")
         res = compare(exp, truth=truth, mode=mode, n_branches=args.branches, fit_c3=args.fit_c3, verbose=not args.quiet)
         params = dict(res["routes"]["fe"]["params"])
-        params["routes"] = {k: {**v["params"], "force_rms_N": v["force_rms_N"], "shape_rms_m": v["shape_rms_m"],
-                                "wall_s": v["wall_s"]} for k, v in res["routes"].items()}
+        params["routes"] = {
+            k: {**v["params"], "force_rms_N": v["force_rms_N"], "shape_rms_m": v["shape_rms_m"], "wall_s": v["wall_s"]}
+            for k, v in res["routes"].items()
+        }
         table = format_table(res)
         say(table)
         (out / "comparison.txt").write_text(table + "\n")
@@ -206,8 +211,14 @@ def cmd_fit(args) -> int:
             params["wall_s_after_jit"] = wall
         else:
             say("FE route: compiling the simulation and its Jacobian (~1 min), then Levenberg-Marquardt...")
-            fe = fit_fe(exp, initial_guess(exp, n_branches=args.branches, fit_c3=args.fit_c3), mode=mode,
-                        n_branches=args.branches, fit_c3=args.fit_c3, verbose=not args.quiet)
+            fe = fit_fe(
+                exp,
+                initial_guess(exp, n_branches=args.branches, fit_c3=args.fit_c3),
+                mode=mode,
+                n_branches=args.branches,
+                fit_c3=args.fit_c3,
+                verbose=not args.quiet,
+            )
             params, mat = fe.to_dict(), fe.material
             params["wall_s"] = fe.wall_s
         ev = evaluate(mat, exp)

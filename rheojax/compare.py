@@ -49,18 +49,36 @@ def evaluate(material: Material, experiment: Experiment) -> dict:
     return out
 
 
-def compare(experiment: Experiment, *, truth: Material | None = None, mode: AbstractMode | None = None,
-            n_branches: int = 2, fit_c3: bool = False, verbose: bool = False) -> dict:
+def compare(
+    experiment: Experiment,
+    *,
+    truth: Material | None = None,
+    mode: AbstractMode | None = None,
+    n_branches: int = 2,
+    fit_c3: bool = False,
+    verbose: bool = False,
+) -> dict:
     """Run both routes and evaluate them (see module docstring)."""
     t0 = time.perf_counter()
     fs, wall_jit = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3)
     t_analytic = time.perf_counter() - t0
     t0 = time.perf_counter()
-    fe = fit_fe(experiment, initial_guess(experiment, n_branches=n_branches, fit_c3=fit_c3), mode=mode,
-                n_branches=n_branches, fit_c3=fit_c3, verbose=verbose)
+    fe = fit_fe(
+        experiment,
+        initial_guess(experiment, n_branches=n_branches, fit_c3=fit_c3),
+        mode=mode,
+        n_branches=n_branches,
+        fit_c3=fit_c3,
+        verbose=verbose,
+    )
     t_fe = time.perf_counter() - t0
     routes = {
-        "analytic": {"params": fs.to_dict(), "material": fs.material, "wall_s": t_analytic, "wall_s_after_jit": wall_jit},
+        "analytic": {
+            "params": fs.to_dict(),
+            "material": fs.material,
+            "wall_s": t_analytic,
+            "wall_s_after_jit": wall_jit,
+        },
         "fe": {"params": fe.to_dict(), "material": fe.material, "wall_s": t_fe, "steps": fe.steps, "fit": fe},
     }
     for r in routes.values():
@@ -103,9 +121,18 @@ def format_table(result: dict) -> str:
                 flag = "   <- not determined by these data" if s_ > 0.5 * abs(float(val)) else ""
                 lines.append(f"  {key:>18} = {float(val):11.4g} ± {s_:9.3g}{flag}")
         lines.append("-" * len(head))
-    lines.append(f"{'force RMS':>10} " + (" " * 13 if truth else "") + f"{ra['force_rms_N']:12.4g} {rf['force_rms_N']:12.4g}  N")
-    lines.append(f"{'shape RMS':>10} " + (" " * 13 if truth else "") + f"{ra['shape_rms_m']:12.4g} {rf['shape_rms_m']:12.4g}  m")
-    lines.append(f"{'wall time':>10} " + (" " * 13 if truth else "") + f"{ra['wall_s']:12.3g} {rf['wall_s']:12.3g}  s (incl. compilation; four-step after JIT {ra['wall_s_after_jit'] * 1e3:.1f} ms)")
+    lines.append(
+        f"{'force RMS':>10} " + (" " * 13 if truth else "") + f"{ra['force_rms_N']:12.4g} {rf['force_rms_N']:12.4g}  N"
+    )
+    lines.append(
+        f"{'shape RMS':>10} " + (" " * 13 if truth else "") + f"{ra['shape_rms_m']:12.4g} {rf['shape_rms_m']:12.4g}  m"
+    )
+    lines.append(
+        f"{'wall time':>10} "
+        + (" " * 13 if truth else "")
+        + f"{ra['wall_s']:12.3g} {rf['wall_s']:12.3g}  s (incl. compilation; "
+        + f"four-step after JIT {ra['wall_s_after_jit'] * 1e3:.1f} ms)"
+    )
     losses = ra["params"]["losses"]
     lines.append("four-step losses: " + ", ".join(f"{k} {v:.3g}" for k, v in losses.items()))
     return "\n".join(lines)
@@ -132,8 +159,13 @@ def plot_comparison(result: dict, experiment: Experiment, path=None):
         ax.plot(mk.times, 1e3 * mk.displacements[:, j, -1], "o", color="0.3", label=f"data (marker {mk.ids[j]})")
         for k, (name, r) in enumerate(result["routes"].items()):
             ev = r["eval"]
-            ax.plot(ev["frames"], 1e3 * ev["marker_disp"][:, j, -1], "-", color=f"C{k}",
-                    label=f"{name} (shape RMS {1e6 * ev['shape_rms_m']:.3g} µm)")
+            ax.plot(
+                ev["frames"],
+                1e3 * ev["marker_disp"][:, j, -1],
+                "-",
+                color=f"C{k}",
+                label=f"{name} (shape RMS {1e6 * ev['shape_rms_m']:.3g} µm)",
+            )
         ax.set_xlabel("time (s)")
         ax.set_ylabel("vertical displacement (mm)")
         ax.grid(alpha=0.3)

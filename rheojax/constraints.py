@@ -19,14 +19,23 @@ one time segment and where their targets come from.
 from __future__ import annotations
 
 from collections.abc import Sequence
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 from .protocol import Trajectory
 
-__all__ = ["Constraint", "ConstraintSet", "StaticTargets", "fixed", "prescribed", "constraint_set", "target_vector",
-           "targets"]
+__all__ = [
+    "Constraint",
+    "ConstraintSet",
+    "StaticTargets",
+    "fixed",
+    "prescribed",
+    "constraint_set",
+    "target_vector",
+    "targets",
+]
 
 
 class Constraint(eqx.Module):
@@ -66,11 +75,13 @@ class Constraint(eqx.Module):
         if not self.end > self.start:
             raise ValueError(f"constraint {self.name!r}: end ({self.end}) must be after start ({self.start})")
 
-    def for_dim(self, dim: int) -> "Constraint":
+    def for_dim(self, dim: int) -> Constraint:
         """This constraint on a ``dim``-dimensional mesh: ``()`` becomes every direction;
         a component the mesh does not have is an error."""
         if not self.components:
-            return Constraint(self.name, self.nodes, tuple(range(dim)), self.trajectory, self.start, self.end, self.push)
+            return Constraint(
+                self.name, self.nodes, tuple(range(dim)), self.trajectory, self.start, self.end, self.push
+            )
         if max(self.components) >= dim:
             raise ValueError(f"constraint {self.name!r}: component {max(self.components)} on a {dim}D mesh")
         return self
@@ -85,7 +96,9 @@ class Constraint(eqx.Module):
 
 def fixed(name: str, nodes, components: Sequence[int] = (), *, start=-np.inf, end=np.inf) -> Constraint:
     """Nodes held at zero displacement in ``components`` (default: every direction)."""
-    return Constraint(name, np.asarray(nodes, dtype=np.int64), tuple(int(c) for c in components), None, float(start), float(end))
+    return Constraint(
+        name, np.asarray(nodes, dtype=np.int64), tuple(int(c) for c in components), None, float(start), float(end)
+    )
 
 
 def prescribed(

@@ -38,9 +38,22 @@ from .constraints import Constraint, target_vector
 from .mesh import Mesh
 from .protocol import Trajectory, displacement_scale
 
-__all__ = ["Instrument", "polygon_instrument", "square", "rectangle_instrument", "box_instrument", "halfplane",
-           "halfspace", "ContactSetup", "contact_setup", "PairState", "ContactTargets", "pair_geometry",
-           "pair_force", "instrument_totals"]
+__all__ = [
+    "Instrument",
+    "polygon_instrument",
+    "square",
+    "rectangle_instrument",
+    "box_instrument",
+    "halfplane",
+    "halfspace",
+    "ContactSetup",
+    "contact_setup",
+    "PairState",
+    "ContactTargets",
+    "pair_geometry",
+    "pair_force",
+    "instrument_totals",
+]
 
 
 class Instrument(eqx.Module):
@@ -76,8 +89,13 @@ class Instrument(eqx.Module):
                 '(friction = "stick" works with any face)'
             )
         d = n.shape[1]
-        if self.trajectory is not None and np.asarray(self.trajectory.values).reshape(len(self.trajectory.times), -1).shape[1] != d:
-            raise ValueError(f"instrument {self.name!r}: the trajectory needs (K, {d}) values (a displacement per axis)")
+        if (
+            self.trajectory is not None
+            and np.asarray(self.trajectory.values).reshape(len(self.trajectory.times), -1).shape[1] != d
+        ):
+            raise ValueError(
+                f"instrument {self.name!r}: the trajectory needs (K, {d}) values (a displacement per axis)"
+            )
 
     @property
     def dim(self) -> int:
@@ -150,8 +168,13 @@ def _polygon(name, vertices, trajectory, friction) -> Instrument:
     return Instrument(name, friction, n, c, v, trajectory)
 
 
-def polygon_instrument(name: str, vertices: Sequence[Sequence[float]], *, trajectory: Trajectory | None = None,
-                       friction: str = "frictionless") -> Instrument:
+def polygon_instrument(
+    name: str,
+    vertices: Sequence[Sequence[float]],
+    *,
+    trajectory: Trajectory | None = None,
+    friction: str = "frictionless",
+) -> Instrument:
     """A rigid convex polygon (2D) with the given vertices (either orientation), at its
     reference position. Frictionless contact needs axis-aligned edges; sticking
     contact works with any convex polygon."""
@@ -161,14 +184,23 @@ def polygon_instrument(name: str, vertices: Sequence[Sequence[float]], *, trajec
     return _polygon(name, v, trajectory, friction)
 
 
-def rectangle_instrument(name: str, center: Sequence[float], width: float, height: float, *,
-                         trajectory: Trajectory | None = None, friction: str = "frictionless") -> Instrument:
+def rectangle_instrument(
+    name: str,
+    center: Sequence[float],
+    width: float,
+    height: float,
+    *,
+    trajectory: Trajectory | None = None,
+    friction: str = "frictionless",
+) -> Instrument:
     """An axis-aligned rectangle centred at ``center``."""
     if not (width > 0 and height > 0):
         raise ValueError(f"instrument {name!r}: width and height must be > 0")
     cx, cy = center
     w, h = width / 2, height / 2
-    return _polygon(name, [(cx - w, cy - h), (cx + w, cy - h), (cx + w, cy + h), (cx - w, cy + h)], trajectory, friction)
+    return _polygon(
+        name, [(cx - w, cy - h), (cx + w, cy - h), (cx + w, cy + h), (cx - w, cy + h)], trajectory, friction
+    )
 
 
 def square(name: str, center: Sequence[float], side: float, **kw) -> Instrument:
@@ -176,8 +208,14 @@ def square(name: str, center: Sequence[float], side: float, **kw) -> Instrument:
     return rectangle_instrument(name, center, side, side, **kw)
 
 
-def box_instrument(name: str, center: Sequence[float], size: Sequence[float], *,
-                   trajectory: Trajectory | None = None, friction: str = "frictionless") -> Instrument:
+def box_instrument(
+    name: str,
+    center: Sequence[float],
+    size: Sequence[float],
+    *,
+    trajectory: Trajectory | None = None,
+    friction: str = "frictionless",
+) -> Instrument:
     """An axis-aligned box (3D) centred at ``center`` with edge lengths ``size`` (x, y, z)."""
     c, s = np.asarray(center, float), np.asarray(size, float)
     if c.shape != (3,) or s.shape != (3,):
@@ -189,8 +227,14 @@ def box_instrument(name: str, center: Sequence[float], size: Sequence[float], *,
     return Instrument(name, friction, n, off, None, trajectory)
 
 
-def halfplane(name: str, point: Sequence[float], normal: Sequence[float], *, trajectory: Trajectory | None = None,
-              friction: str = "frictionless") -> Instrument:
+def halfplane(
+    name: str,
+    point: Sequence[float],
+    normal: Sequence[float],
+    *,
+    trajectory: Trajectory | None = None,
+    friction: str = "frictionless",
+) -> Instrument:
     """The half-plane (2D) or half-space (3D) behind ``point`` with outward ``normal``
     (e.g. a floor: point (0, 0), normal (0, 1))."""
     n = np.asarray(normal, dtype=float)
@@ -299,9 +343,22 @@ def contact_setup(
     n_pairs = len(cand) * len(instruments)
     n_segments = len(bounds) - 1
     bound = int(max_events) if max_events is not None else int(min(4 * n_pairs + 2 * n_segments + 8, 2000))
-    return ContactSetup(S, owner, col, window, s_cand, S % d, mesh.nodes[S // d, S % d] if len(S) else np.zeros(0),
-                        cand, np.asarray(bounds, float), np.asarray(seg_kappa, float), eps, bound,
-                        int(loss_instrument), float(loss_after))
+    return ContactSetup(
+        S,
+        owner,
+        col,
+        window,
+        s_cand,
+        S % d,
+        mesh.nodes[S // d, S % d] if len(S) else np.zeros(0),
+        cand,
+        np.asarray(bounds, float),
+        np.asarray(seg_kappa, float),
+        eps,
+        bound,
+        int(loss_instrument),
+        float(loss_after),
+    )
 
 
 class PairState(eqx.Module):
@@ -382,8 +439,9 @@ class ContactTargets(eqx.Module):
         return jnp.where(use_static, d_s, d_c), jnp.where(use_static, v_s, v_c)
 
 
-def pair_geometry(setup: ContactSetup, instruments: Sequence[Instrument], nodes: np.ndarray,
-                  u: Float[Array, " ndof"], t) -> tuple[Float[Array, " P"], Int[Array, " P"]]:
+def pair_geometry(
+    setup: ContactSetup, instruments: Sequence[Instrument], nodes: np.ndarray, u: Float[Array, " ndof"], t
+) -> tuple[Float[Array, " P"], Int[Array, " P"]]:
     """Gap and contacted face of every pair, for displacement u (n_dof,) of a body
     with reference ``nodes`` (n, dim)."""
     d = nodes.shape[1]
@@ -396,8 +454,9 @@ def pair_geometry(setup: ContactSetup, instruments: Sequence[Instrument], nodes:
     return jnp.stack(gaps, axis=1).ravel(), jnp.stack(faces, axis=1).ravel()  # p = k * ni + i
 
 
-def pair_force(setup: ContactSetup, instruments: Sequence[Instrument], pairs: PairState,
-               lam: Float[Array, " ndof"], dim: int) -> Float[Array, " P"]:
+def pair_force(
+    setup: ContactSetup, instruments: Sequence[Instrument], pairs: PairState, lam: Float[Array, " ndof"], dim: int
+) -> Float[Array, " P"]:
     """Compressive normal force of every pair, from the multipliers (n_dof,)."""
     ni = len(instruments)
     inst = setup.pair_instrument(ni)

@@ -48,6 +48,7 @@ from .solvers import AffineTerm
 
 __all__ = ["State", "Outputs", "QuasiStaticTerm", "DynamicTerm", "dynamic_bands"]
 
+
 class State(eqx.Module):
     """The solver state, in the units of the scenario (u, q in ``su``; v in ``sv``).
 
@@ -214,7 +215,7 @@ def dynamic_bands(asm: Assembly, layout: BandedLayout, K, mass, consistent: bool
 class DynamicTerm(_Common, AffineTerm):
     """Inertial model with CSM; :class:`State` (u, q in ``su``; v in ``sv``)."""
 
-    mass: Float[Array, " n"]  # lumped (ndof,) or consistent (nnz,) values
+    mass_values: Float[Array, " n"]  # lumped (ndof,) or consistent (nnz,) values
     consistent: bool = eqx.field(static=True)
     layout: BandedLayout
     mass_factor: BandedCholesky | None
@@ -233,7 +234,7 @@ class DynamicTerm(_Common, AffineTerm):
         return State(du / self.su, dq / self.su, dv / self.sv)
 
     def _mass_mv(self, x):
-        return self.asm.matvec(self.mass, x) if self.consistent else self.mass * x
+        return self.asm.matvec(self.mass_values, x) if self.consistent else self.mass_values * x
 
     def acceleration(self, t, y, ref=None):
         u, v, q = self._split(y)
@@ -245,7 +246,7 @@ class DynamicTerm(_Common, AffineTerm):
         if self.consistent:
             a = self.layout.solve(self.mass_factor, F - self._mass_mv(a_c), self.free) + a_c
         else:
-            a = self.free * F / self.mass + a_c
+            a = self.free * F / self.mass_values + a_c
         return a, F
 
     def rhs(self, t, y, args, ref=None):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 import warnings
+
 import diffrax
 import equinox as eqx
 import jax
@@ -65,8 +66,10 @@ def data_warnings(experiment: Experiment, n_branches: int = 2) -> list[str]:
     prot = experiment.scenario.protocol
     t_r = prot.release_time if prot is not None else np.inf
     if mk is None:
-        out.append("no marker frames: Poisson's ratio and the deformation set are determined by the force alone "
-                   "(Poisson's ratio only through the geometry factor; the deformation set not at all)")
+        out.append(
+            "no marker frames: Poisson's ratio and the deformation set are determined by the force alone "
+            "(Poisson's ratio only through the geometry factor; the deformation set not at all)"
+        )
         return out
     if not np.any((mk.times > 0) & (mk.times < t_r)):
         out.append("no marker frame before release: Poisson's ratio is determined only through the force")
@@ -91,7 +94,12 @@ def theta_to_material(theta, N, fit_c3, c3_fixed):
 
 
 def material_to_theta(m: Material, fit_c3: bool):
-    parts = [jnp.atleast_1d(logit_from_poisson(m.poisson)), jnp.log(m.E), jnp.log(m.force_set), jnp.log(m.deformation_set)]
+    parts = [
+        jnp.atleast_1d(logit_from_poisson(m.poisson)),
+        jnp.log(m.E),
+        jnp.log(m.force_set),
+        jnp.log(m.deformation_set),
+    ]
     if fit_c3:
         parts.append(jnp.atleast_1d(jnp.log(jnp.maximum(m.c3, 1e-3))))
     return jnp.concatenate(parts)
@@ -149,9 +157,19 @@ class FEResiduals:
     marker frame after t = 0), normalised per data group so that each group has
     comparable weight; a pure function of the unconstrained parameters."""
 
-    def __init__(self, experiment: Experiment, *, mode: AbstractMode | None = None, n_branches: int = 2,
-                 fit_c3: bool = False, c3: float = 0.0, force_weight: float = 1.0, marker_weight: float = 1.0,
-                 rtol: float | None = None, adjoint: diffrax.AbstractAdjoint | None = None):
+    def __init__(
+        self,
+        experiment: Experiment,
+        *,
+        mode: AbstractMode | None = None,
+        n_branches: int = 2,
+        fit_c3: bool = False,
+        c3: float = 0.0,
+        force_weight: float = 1.0,
+        marker_weight: float = 1.0,
+        rtol: float | None = None,
+        adjoint: diffrax.AbstractAdjoint | None = None,
+    ):
         sc = experiment.scenario
         frames = experiment.markers.times if experiment.markers is not None else np.zeros(0)
         ts = np.unique(np.r_[experiment.t, frames])
@@ -226,8 +244,13 @@ def initial_guess(experiment: Experiment, *, n_branches: int = 2, fit_c3: bool =
     t_sw = sc.switch_time
 
     def res(log_eta_d, _):
-        m = Material(fs.poisson, fs.E, 0.5 * (fs.eta_force + jnp.exp(log_eta_d)),
-                     0.5 * (fs.eta_force - jnp.exp(log_eta_d)), fs.c3)
+        m = Material(
+            fs.poisson,
+            fs.E,
+            0.5 * (fs.eta_force + jnp.exp(log_eta_d)),
+            0.5 * (fs.eta_force - jnp.exp(log_eta_d)),
+            fs.c3,
+        )
         beta = analytic.recovery_scale(m, traj, t_r, mk.times[after], t_sw)
         return ((beta[:, None, None] * Lp[None] - u_after) / scale).ravel()
 
@@ -267,8 +290,16 @@ def fit_fe(
         init = initial_guess(experiment, n_branches=n_branches, fit_c3=fit_c3)
     if init.n_branches != n_branches:
         raise ValueError(f"init has {init.n_branches} branches, n_branches={n_branches}")
-    resid = FEResiduals(experiment, mode=mode, n_branches=n_branches, fit_c3=fit_c3, c3=float(init.c3),
-                        force_weight=force_weight, marker_weight=marker_weight, rtol=rtol)
+    resid = FEResiduals(
+        experiment,
+        mode=mode,
+        n_branches=n_branches,
+        fit_c3=fit_c3,
+        c3=float(init.c3),
+        force_weight=force_weight,
+        marker_weight=marker_weight,
+        rtol=rtol,
+    )
     theta0 = material_to_theta(init, fit_c3)
     solver = optx.LevenbergMarquardt(rtol=1e-7, atol=1e-9, verbose=bool(verbose))
     fn = eqx.filter_jit(lambda th, args: resid(th, args))
@@ -302,7 +333,17 @@ def fit_fe(
     force_rms = float(np.sqrt(np.mean((r[:f_n] / resid.wf * resid.fscale) ** 2)))
     shape_rms = float(np.sqrt(np.mean((r[f_n:] / resid.wm * resid.uscale) ** 2))) if mk is not None else float("nan")
     return FEFit(
-        material=resid.material(theta), theta=theta, names=tuple(names), se=jnp.asarray(se), cov=jnp.asarray(cov),
-        cond=cond, information=info, groups=tuple(resid.groups), force_rms=force_rms, shape_rms=shape_rms,
-        steps=int(sol.stats["num_steps"]), wall_s=time.perf_counter() - t0, warnings=tuple(warns),
+        material=resid.material(theta),
+        theta=theta,
+        names=tuple(names),
+        se=jnp.asarray(se),
+        cov=jnp.asarray(cov),
+        cond=cond,
+        information=info,
+        groups=tuple(resid.groups),
+        force_rms=force_rms,
+        shape_rms=shape_rms,
+        steps=int(sol.stats["num_steps"]),
+        wall_s=time.perf_counter() - t0,
+        warnings=tuple(warns),
     )

@@ -119,9 +119,17 @@ class EventLoop(eqx.Module):
         cact = targets.active_mask()
         n_con = len(sc.constraints)
         return ConstraintView(
-            free=1.0 - scatter_dofs(self.ops.asm.n_dof, jnp.asarray(st.S), cact), cdofs=st.S, cactive=cact,
-            owner=targets.owner(n_con), n_owner=n_con + self.n_instruments, targets=targets, lift_dofs=st.S,
-            lift_cols=np.arange(len(st.S)), lift_vals=cact, n_lift=len(st.S), rep=np.arange(len(st.S)),
+            free=1.0 - scatter_dofs(self.ops.asm.n_dof, jnp.asarray(st.S), cact),
+            cdofs=st.S,
+            cactive=cact,
+            owner=targets.owner(n_con),
+            n_owner=n_con + self.n_instruments,
+            targets=targets,
+            lift_dofs=st.S,
+            lift_cols=np.arange(len(st.S)),
+            lift_vals=cact,
+            n_lift=len(st.S),
+            rep=np.arange(len(st.S)),
         )
 
     def term(self, pairs: PairState, kappa, t_start):
@@ -193,9 +201,18 @@ class EventLoop(eqx.Module):
         shapes = jax.eval_shape(lambda: self.outputs(self.term(pairs0, kappa0, 0.0), pairs0, 0.0, y0))
         acc0 = jax.tree_util.tree_map(lambda s: jnp.zeros((len(self.save_times),) + s.shape, s.dtype), shapes)
         return EventCarry(
-            t=jnp.asarray(0.0), y=y0, pairs=pairs0, kappa=kappa0, done=jnp.asarray(False), acc=acc0,
-            had=instrument_totals(st, pairs0.active, ni) > 0, t_switch=jnp.asarray(jnp.nan),
-            t_lost=jnp.full(ni, jnp.nan), steps=jnp.asarray(0), rejected=jnp.asarray(0), n_events=jnp.asarray(0),
+            t=jnp.asarray(0.0),
+            y=y0,
+            pairs=pairs0,
+            kappa=kappa0,
+            done=jnp.asarray(False),
+            acc=acc0,
+            had=instrument_totals(st, pairs0.active, ni) > 0,
+            t_switch=jnp.asarray(jnp.nan),
+            t_lost=jnp.full(ni, jnp.nan),
+            steps=jnp.asarray(0),
+            rejected=jnp.asarray(0),
+            n_events=jnp.asarray(0),
         )
 
     def segment(self, c: EventCarry) -> EventCarry:
@@ -220,17 +237,34 @@ class EventLoop(eqx.Module):
         ev = diffrax.Event(cond, root_finder=StepBisection(rtol=0.0, atol=1e-10 * T, flip=True), direction=False)
         ctrl = mode.step_controller(opts.rtol, opts.atol, jnp.asarray(sc.schedule.kinks))
         save_ts = jnp.clip(ts_all, t0, t1)
-        saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.outputs(term, pairs, t, y)),
-                                      diffrax.SubSaveAt(t1=True)])
-        sol = diffrax.diffeqsolve(term, LinearESDIRK(), t0, t1, mode.dt0(t0, t1, after_event=True), y, saveat=saveat,
-                                  stepsize_controller=ctrl, max_steps=opts.max_steps, adjoint=self.adjoint,
-                                  event=ev if P else None, throw=self.throw)
+        saveat = diffrax.SaveAt(
+            subs=[
+                diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.outputs(term, pairs, t, y)),
+                diffrax.SubSaveAt(t1=True),
+            ]
+        )
+        sol = diffrax.diffeqsolve(
+            term,
+            LinearESDIRK(),
+            t0,
+            t1,
+            mode.dt0(t0, t1, after_event=True),
+            y,
+            saveat=saveat,
+            stepsize_controller=ctrl,
+            max_steps=opts.max_steps,
+            adjoint=self.adjoint,
+            event=ev if P else None,
+            throw=self.throw,
+        )
         out, y_end = sol.ys
         t_end = sol.ts[1][-1]
         y_end = jax.tree_util.tree_map(lambda a: a[-1], y_end)
         last = t_end >= T * (1 - 1e-14)
         keep = (ts_all >= t_prev) & ((ts_all < t_end) | (last & (ts_all <= t_end)))
-        acc = jax.tree_util.tree_map(lambda a, o: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), o, a), c.acc, out)
+        acc = jax.tree_util.tree_map(
+            lambda a, o: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), o, a), c.acc, out
+        )
         fired = sol.event_mask if P else jnp.asarray(False)
         new_pairs = jax.lax.cond(fired, lambda: self.flip(pairs, t_end, y_end, term), lambda: pairs)
         # κ: static schedule at boundaries, contact loss at events
@@ -246,9 +280,18 @@ class EventLoop(eqx.Module):
             kap = jnp.where(sw, -1.0, kap)
         t_sw = jnp.where((kap < kappa) & jnp.isnan(t_sw), t_end, t_sw)
         return EventCarry(
-            t=t_end, y=y_end, pairs=new_pairs, kappa=kap, done=last, acc=acc, had=c.had | (count > 0),
-            t_switch=t_sw, t_lost=t_lost, steps=c.steps + sol.stats["num_steps"],
-            rejected=c.rejected + sol.stats["num_rejected_steps"], n_events=c.n_events + fired.astype(int),
+            t=t_end,
+            y=y_end,
+            pairs=new_pairs,
+            kappa=kap,
+            done=last,
+            acc=acc,
+            had=c.had | (count > 0),
+            t_switch=t_sw,
+            t_lost=t_lost,
+            steps=c.steps + sol.stats["num_steps"],
+            rejected=c.rejected + sol.stats["num_rejected_steps"],
+            n_events=c.n_events + fired.astype(int),
         )
 
     def run(self) -> EventCarry:
@@ -265,5 +308,14 @@ def simulate_events(ops: Operators, scenario: Scenario, adjoint: diffrax.Abstrac
     fin = loop.run()
     ts = loop.save_times
     kappa = jnp.where(jnp.isnan(fin.t_switch) | (ts < fin.t_switch), 1.0, -1.0)
-    return build_result(scenario, ts, fin.acc, kappa, fin.steps, fin.rejected, switch_time=fin.t_switch,
-                        contact_lost=fin.t_lost, n_events=fin.n_events)
+    return build_result(
+        scenario,
+        ts,
+        fin.acc,
+        kappa,
+        fin.steps,
+        fin.rejected,
+        switch_time=fin.t_switch,
+        contact_lost=fin.t_lost,
+        n_events=fin.n_events,
+    )

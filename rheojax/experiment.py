@@ -24,9 +24,21 @@ from .mesh import Mesh
 from .protocol import Protocol
 from .scenario import Scenario
 
-__all__ = ["DataError", "TIME_UNITS", "FORCE_UNITS", "LENGTH_UNITS", "read_force_csv", "write_force_csv",
-           "Markers", "read_markers_csv", "Experiment", "locate", "marker_values", "right_limit_index",
-           "write_experiment"]
+__all__ = [
+    "DataError",
+    "TIME_UNITS",
+    "FORCE_UNITS",
+    "LENGTH_UNITS",
+    "read_force_csv",
+    "write_force_csv",
+    "Markers",
+    "read_markers_csv",
+    "Experiment",
+    "locate",
+    "marker_values",
+    "right_limit_index",
+    "write_experiment",
+]
 
 
 class DataError(ValueError):
@@ -132,10 +144,14 @@ def read_markers_csv(path, *, columns=("t", "id", "x", "y"), time_unit="s", leng
     bad = np.flatnonzero(np.diff(t) < 0)
     if bad.size:
         k = int(bad[0])
-        raise DataError(f"{path} line {lines[k + 1]}: time {t[k + 1]} is before the previous row's {t[k]} (sort rows by time)")
+        raise DataError(
+            f"{path} line {lines[k + 1]}: time {t[k + 1]} is before the previous row's {t[k]} (sort rows by time)"
+        )
     frames = np.unique(t)
     if frames[0] != 0.0:
-        raise DataError(f"{path} line {lines[0]}: the first frame must be at t = 0 (the initial shape), got t = {frames[0]}")
+        raise DataError(
+            f"{path} line {lines[0]}: the first frame must be at t = 0 (the initial shape), got t = {frames[0]}"
+        )
     first = np.sort(ids[t == frames[0]])
     if len(np.unique(first)) != len(first):
         raise DataError(f"{path}: duplicate marker ids in the t = 0 frame")
@@ -190,8 +206,9 @@ class Experiment(eqx.Module):
         return marker_values(self.scenario.mesh, self.marker_elements, self.marker_weights, u)
 
 
-def marker_values(mesh: Mesh, elements: np.ndarray, weights: np.ndarray,
-                  u: Float[Array, "... n d"]) -> Float[Array, "... M d"]:
+def marker_values(
+    mesh: Mesh, elements: np.ndarray, weights: np.ndarray, u: Float[Array, "... n d"]
+) -> Float[Array, "... M d"]:
     """A nodal field (..., n_nodes, d) at points given by their containing ``elements``
     (M,) and barycentric ``weights`` (M, d+1) (see :func:`locate`): (..., M, d)."""
     nodes = mesh.elements[np.asarray(elements)]  # (M, k)

@@ -47,9 +47,21 @@ from .scenario import Scenario
 from .uncertainty import IdentifiabilityWarning, gauss_newton_covariance
 
 __all__ = [
-    "FourStepData", "FourStepResult", "FourStepSetup", "MarkerGeometry", "four_step", "four_step_estimator",
-    "estimate_analytic", "four_step_warnings", "step1_poisson", "step2_force_set", "step3_sum_c",
-    "step4_deformation_set", "poisson_from_logit", "logit_from_poisson", "least_squares",
+    "FourStepData",
+    "FourStepResult",
+    "FourStepSetup",
+    "MarkerGeometry",
+    "four_step",
+    "four_step_estimator",
+    "estimate_analytic",
+    "four_step_warnings",
+    "step1_poisson",
+    "step2_force_set",
+    "step3_sum_c",
+    "step4_deformation_set",
+    "poisson_from_logit",
+    "logit_from_poisson",
+    "least_squares",
 ]
 
 _GAMMA_LO, _GAMMA_HI = -0.9, 0.499
@@ -360,9 +372,20 @@ def four_step(setup: FourStepSetup, data: FourStepData) -> FourStepResult:
     sum_c, rho, loss3 = step3_sum_c(setup, data, gamma, G, sign, fset)
     eta_d, loss4 = step4_deformation_set(setup, data, G, sign, fset, sum_c)
     return FourStepResult(
-        poisson=gamma, E=fset.E, eta_force=fset.eta, eta_deformation=eta_d, c3=fset.c3, sum_c=sum_c, G=G, rho=rho,
-        losses=jnp.stack([loss1, fset.loss, loss3, loss4]), se_poisson=se_gamma, se_E=fset.se_E,
-        se_eta_force=fset.se_eta, se_c3=fset.se_c3, cond=fset.cond,
+        poisson=gamma,
+        E=fset.E,
+        eta_force=fset.eta,
+        eta_deformation=eta_d,
+        c3=fset.c3,
+        sum_c=sum_c,
+        G=G,
+        rho=rho,
+        losses=jnp.stack([loss1, fset.loss, loss3, loss4]),
+        se_poisson=se_gamma,
+        se_E=fset.se_E,
+        se_eta_force=fset.se_eta,
+        se_c3=fset.se_c3,
+        cond=fset.cond,
     )
 
 
@@ -439,11 +462,11 @@ def four_step_warnings(res: FourStepResult) -> list[str]:
             f"four-step route, step 2: the force set is poorly conditioned (correlation condition number "
             f"{float(res.cond):.3g}): relaxation times much longer than the record are not resolved"
         )
-    for name, v, se in [("poisson", res.poisson, res.se_poisson)] + [
-        (f"E{i + 1}", res.E[i], res.se_E[i]) for i in range(len(res.E))
-    ] + [(f"eta_force{i + 1}", res.eta_force[i], res.se_eta_force[i]) for i in range(len(res.E))]:
+    for name, v, se in (
+        [("poisson", res.poisson, res.se_poisson)]
+        + [(f"E{i + 1}", res.E[i], res.se_E[i]) for i in range(len(res.E))]
+        + [(f"eta_force{i + 1}", res.eta_force[i], res.se_eta_force[i]) for i in range(len(res.E))]
+    ):
         if float(se) > 0.5 * abs(float(v)):
             out.append(f"four-step route: {name} is poorly determined (relative standard error {float(se / v):.2g})")
     return out
-
-

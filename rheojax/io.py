@@ -24,7 +24,19 @@ from .scenario import ScenarioError
 from .schema import ScenarioFile, load_experiment, load_scenario, parse_scenario
 
 __all__ = [
-    "write_experiment", "locate", "write_vtu_series",
-    "ScenarioFile", "load_scenario", "parse_scenario", "write_force_csv", "write_result_npz",
-    "Markers", "Experiment", "load_experiment", "read_force_csv", "read_markers_csv", "DataError", "ScenarioError",
+    "write_experiment",
+    "locate",
+    "write_vtu_series",
+    "ScenarioFile",
+    "load_scenario",
+    "parse_scenario",
+    "write_force_csv",
+    "write_result_npz",
+    "Markers",
+    "Experiment",
+    "load_experiment",
+    "read_force_csv",
+    "read_markers_csv",
+    "DataError",
+    "ScenarioError",
 ]

@@ -171,7 +171,9 @@ class BandedLayout(eqx.Module):
         identity rows). ``free`` is 1.0 on free dofs and 0.0 on constrained ones."""
         return factor_block_tridiagonal(*self.masked_band(values, free))
 
-    def factor_band(self, D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], free: Float[Array, " ndof"]) -> BandedCholesky:
+    def factor_band(
+        self, D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], free: Float[Array, " ndof"]
+    ) -> BandedCholesky:
         """:meth:`factor` for a matrix already in band form (:meth:`band`): inside a
         loop, keep the band of each constant matrix and combine bands, not values."""
         return factor_block_tridiagonal(*self._mask(D, L, free))
@@ -192,7 +194,9 @@ class BandedLayout(eqx.Module):
         f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
         return self.from_blocks(band_solve(D, L, self.to_blocks(rhs * f))) * f
 
-    def solve(self, fac: BandedCholesky, rhs: Float[Array, "ndof ..."], free: Float[Array, " ndof"]) -> Float[Array, "ndof ..."]:
+    def solve(
+        self, fac: BandedCholesky, rhs: Float[Array, "ndof ..."], free: Float[Array, " ndof"]
+    ) -> Float[Array, "ndof ..."]:
         """x_f = A_ff^{-1} rhs_f, x_c = 0 (rhs in dof layout, trailing dims allowed)."""
         f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
         return self.from_blocks(fac.solve(self.to_blocks(rhs * f))) * f

@@ -159,8 +159,7 @@ class Material(eqx.Module):
         for k in d:
             if k not in allowed:
                 raise MaterialError(
-                    f"unknown material key {k!r} (expected poisson, E1..E{n}, c1..c{n}, "
-                    f"alpha1..alpha{n}, {par})"
+                    f"unknown material key {k!r} (expected poisson, E1..E{n}, c1..c{n}, alpha1..alpha{n}, {par})"
                 )
         if n <= 2 and "c3" in d and "c_parallel" in d:
             raise MaterialError("give the parallel dashpot once: c3 or c_parallel")

@@ -57,9 +57,7 @@ def _check(nodes: np.ndarray, elements: np.ndarray) -> None:
         raise MeshError(f"nodes must have shape (n, 2) or (n, 3), got {nodes.shape}")
     d = nodes.shape[1]
     if elements.ndim != 2 or elements.shape[1] != d + 1:
-        raise MeshError(
-            f"elements must have shape (m, {d + 1}) for a {d}D mesh, got {elements.shape}"
-        )
+        raise MeshError(f"elements must have shape (m, {d + 1}) for a {d}D mesh, got {elements.shape}")
     if not np.all(np.isfinite(nodes)):
         bad = int(np.argwhere(~np.isfinite(nodes))[0, 0])
         raise MeshError(f"node {bad} has a non-finite coordinate {nodes[bad].tolist()}")
@@ -67,9 +65,7 @@ def _check(nodes: np.ndarray, elements: np.ndarray) -> None:
         raise MeshError("the mesh has no elements")
     if elements.min() < 0 or elements.max() >= len(nodes):
         bad = int(np.argwhere((elements < 0) | (elements >= len(nodes)))[0, 0])
-        raise MeshError(
-            f"element {bad} refers to node(s) {elements[bad].tolist()} outside 0..{len(nodes) - 1}"
-        )
+        raise MeshError(f"element {bad} refers to node(s) {elements[bad].tolist()} outside 0..{len(nodes) - 1}")
     vol = signed_volumes(nodes, elements)
     x = nodes[elements]
     diam = np.max(np.linalg.norm(x[:, :, None, :] - x[:, None, :, :], axis=-1), axis=(1, 2))
@@ -172,9 +168,7 @@ class Mesh(eqx.Module):
     def boundary_facets(self) -> np.ndarray:
         """Facets (edges in 2D, triangles in 3D) that belong to exactly one element."""
         k = self.elements.shape[1]
-        faces = np.concatenate(
-            [np.delete(self.elements, i, axis=1) for i in range(k)], axis=0
-        )
+        faces = np.concatenate([np.delete(self.elements, i, axis=1) for i in range(k)], axis=0)
         key = np.sort(faces, axis=1)
         _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
         return faces[counts[inv.ravel()] == 1]
@@ -202,9 +196,7 @@ class Mesh(eqx.Module):
         try:
             return self.node_sets[name]
         except KeyError:
-            raise KeyError(
-                f"no node set {name!r}; this mesh has {sorted(self.node_sets)}"
-            ) from None
+            raise KeyError(f"no node set {name!r}; this mesh has {sorted(self.node_sets)}") from None
 
     # -- I/O --------------------------------------------------------------------------
     def write(self, path: str | Path, point_data: Mapping[str, np.ndarray] | None = None) -> None:
@@ -228,9 +220,7 @@ def require_meshio():
     try:
         import meshio
     except ImportError as e:  # pragma: no cover - exercised only without the extra
-        raise ImportError(
-            "reading and writing mesh files needs meshio: pip install 'rheojax-fe[mesh]'"
-        ) from e
+        raise ImportError("reading and writing mesh files needs meshio: pip install 'rheojax-fe[mesh]'") from e
     return meshio
 
 
@@ -279,7 +269,11 @@ def read(path: str | Path, *, orient: bool = False) -> Mesh:
     phys = m.cell_data.get("gmsh:physical")
     if phys is not None:
         for block, tags in zip(m.cells, phys):
-            if block.type in ("vertex", "line", "triangle") and not (tris and block.type == "triangle") and not (tets and block.type == "tetra"):
+            if (
+                block.type in ("vertex", "line", "triangle")
+                and not (tris and block.type == "triangle")
+                and not (tets and block.type == "tetra")
+            ):
                 for tag in np.unique(tags):
                     name = names.get(int(tag), f"physical{int(tag)}")
                     nn = remap[np.unique(block.data[tags == tag])]
@@ -296,7 +290,11 @@ def read(path: str | Path, *, orient: bool = False) -> Mesh:
 def _edge_sets(nodes: np.ndarray, tol: float) -> dict[str, np.ndarray]:
     lo, hi = nodes.min(0), nodes.max(0)
     # 2D: y is up (bottom/top); 3D: z is up, y is depth (front/back)
-    names = [("left", "right"), ("bottom", "top")] if nodes.shape[1] == 2 else [("left", "right"), ("front", "back"), ("bottom", "top")]
+    names = (
+        [("left", "right"), ("bottom", "top")]
+        if nodes.shape[1] == 2
+        else [("left", "right"), ("front", "back"), ("bottom", "top")]
+    )
     out = {}
     for ax in range(nodes.shape[1]):
         out[names[ax][0]] = np.flatnonzero(np.abs(nodes[:, ax] - lo[ax]) <= tol)
@@ -448,8 +446,10 @@ def _segment_distance(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
 
 def _segments_intersect(poly: np.ndarray) -> bool:
     n = len(poly)
+
     def cross(o, a, b):
         return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
     for i in range(n):
         a, b = poly[i], poly[(i + 1) % n]
         for j in range(i + 1, n):

@@ -150,9 +150,21 @@ class AbstractMode(eqx.Module):
     @staticmethod
     def common(ops: Operators, kappa, view: ConstraintView) -> dict:
         return dict(
-            asm=ops.asm, K=ops.K, free=view.free, cdofs=view.cdofs, cactive=view.cactive, owner=view.owner,
-            n_owner=view.n_owner, targets=view.targets, f=ops.f, E=ops.material.E,
-            r=ops.material.rates(kappa), c3=ops.material.c3, psi=ops.psi, su=ops.su, sv=ops.sv,
+            asm=ops.asm,
+            K=ops.K,
+            free=view.free,
+            cdofs=view.cdofs,
+            cactive=view.cactive,
+            owner=view.owner,
+            n_owner=view.n_owner,
+            targets=view.targets,
+            f=ops.f,
+            E=ops.material.E,
+            r=ops.material.rates(kappa),
+            c3=ops.material.c3,
+            psi=ops.psi,
+            su=ops.su,
+            sv=ops.sv,
         )
 
 
@@ -248,8 +260,15 @@ class Dynamic(AbstractMode):
                     cache[key] = mfac
         c_v = ops.material.c3 + self.damping * jnp.sum(ops.material.E)
         return DynamicTerm(
-            mass=mass, consistent=self.consistent, layout=ops.layout, mass_factor=mfac, c_v=c_v,
-            K_ell=prepared.K_ell, K_band=prepared.K_band, M_band=prepared.M_band, **self.common(ops, kappa, view),
+            mass_values=mass,
+            consistent=self.consistent,
+            layout=ops.layout,
+            mass_factor=mfac,
+            c_v=c_v,
+            K_ell=prepared.K_ell,
+            K_band=prepared.K_band,
+            M_band=prepared.M_band,
+            **self.common(ops, kappa, view),
         )
 
     def start_segment(self, term: DynamicTerm, y: State) -> State:

@@ -52,11 +52,15 @@ def write_vtu_series(result, directory, name: str = "rheojax", *, every: int = 1
     entries = []
     for k in range(0, len(ts), every):
         fname = f"{name}_{k:05d}.vtu"
-        m = meshio.Mesh(pad(mesh.nodes), [(cell, mesh.elements)],
-                        point_data={"displacement": pad(u[k]), "multiplier": pad(lam[k])})
+        m = meshio.Mesh(
+            pad(mesh.nodes), [(cell, mesh.elements)], point_data={"displacement": pad(u[k]), "multiplier": pad(lam[k])}
+        )
         m.write(str(directory / fname))
         entries.append(f'    <DataSet timestep="{float(ts[k])!r}" part="0" file="{fname}"/>')
     pvd = directory / f"{name}.pvd"
-    pvd.write_text('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n  <Collection>\n'
-                   + "\n".join(entries) + "\n  </Collection>\n</VTKFile>\n")
+    pvd.write_text(
+        '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n  <Collection>\n'
+        + "\n".join(entries)
+        + "\n  </Collection>\n</VTKFile>\n"
+    )
     return pvd

@@ -50,7 +50,10 @@ def draw_instruments(ax, result, t: float, lim=None):
         if poly is not None:
             ax.add_patch(Polygon(poly, closed=True, fc=f"C{k + 1}", ec="k", alpha=0.35, lw=0.8))
         else:
-            n, c = np.asarray(ins.faces_n[0]), float(ins.faces_c[0]) + float(np.asarray(ins.faces_n[0]) @ ins.offset_np(np.asarray(t)))
+            n, c = (
+                np.asarray(ins.faces_n[0]),
+                float(ins.faces_c[0]) + float(np.asarray(ins.faces_n[0]) @ ins.offset_np(np.asarray(t))),
+            )
             xs = np.asarray(ax.get_xlim() if lim is None else lim[0])
             if abs(n[1]) > 0.5:
                 ax.plot(xs, (c - n[0] * xs) / n[1], color=f"C{k + 1}", lw=2)

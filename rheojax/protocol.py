@@ -68,7 +68,7 @@ class Trajectory(eqx.Module):
     def _piece(self, ref):
         return jnp.searchsorted(jnp.asarray(self.times), ref, side="right")
 
-    def position(self, t, ref=None) -> Float[Array, "..."]:
+    def position(self, t, ref=None) -> Float[Array, ...]:
         """d(t) on the piece containing ``ref`` (default: t); t a time or an array of
         times, shape ``t.shape + values.shape[1:]``."""
         t = jnp.asarray(t)
@@ -77,7 +77,7 @@ class Trajectory(eqx.Module):
         out = av[j] + s[j] * (t - at[j])[..., None]
         return out.reshape(t.shape + self.values.shape[1:])
 
-    def velocity(self, t, ref=None) -> Float[Array, "..."]:
+    def velocity(self, t, ref=None) -> Float[Array, ...]:
         """d'(t), constant on each piece (the piece containing ``ref``, default t)."""
         t = jnp.asarray(t)
         j = self._piece(t if ref is None else ref)

@@ -101,9 +101,20 @@ def build_result(
     else:
         force = jnp.zeros(len(ts))
     return Result(
-        ts=jnp.asarray(ts), u=out.u.reshape(-1, n, d), lam=out.lam.reshape(-1, n, d), reactions=out.reactions,
-        force=force, kappa=jnp.asarray(kappa), num_steps=num_steps, num_rejected=num_rejected, names=names,
-        mesh_ref=scenario.discretisation.mesh_ref, mode=scenario.mode.name, instrument_forces=out.inst_force,
-        switch_time=switch_time, contact_lost=contact_lost, n_events=n_events,
+        ts=jnp.asarray(ts),
+        u=out.u.reshape(-1, n, d),
+        lam=out.lam.reshape(-1, n, d),
+        reactions=out.reactions,
+        force=force,
+        kappa=jnp.asarray(kappa),
+        num_steps=num_steps,
+        num_rejected=num_rejected,
+        names=names,
+        mesh_ref=scenario.discretisation.mesh_ref,
+        mode=scenario.mode.name,
+        instrument_forces=out.inst_force,
+        switch_time=switch_time,
+        contact_lost=contact_lost,
+        n_events=n_events,
         instruments_ref=Ref(instruments) if instruments else None,
     )

@@ -39,8 +39,18 @@ from .mesh import Mesh
 from .modes import AbstractMode, ConstraintView, QuasiStatic
 from .protocol import Protocol, displacement_scale
 
-__all__ = ["Body", "Switch", "Segment", "Discretisation", "Schedule", "SolverOptions", "Scenario",
-           "flat_compression", "ScenarioError", "Ref"]
+__all__ = [
+    "Body",
+    "Switch",
+    "Segment",
+    "Discretisation",
+    "Schedule",
+    "SolverOptions",
+    "Scenario",
+    "flat_compression",
+    "ScenarioError",
+    "Ref",
+]
 
 
 class ScenarioError(ValueError):
@@ -123,9 +133,17 @@ class Segment(eqx.Module):
         member = self.groups >= 0
         rep = np.array([int(np.flatnonzero(self.groups == k)[0]) for k in range(self.n_groups)], dtype=np.int64)
         return ConstraintView(
-            free=jnp.asarray(cs.free), cdofs=cs.cdofs, cactive=jnp.ones(cs.n_c), owner=jnp.asarray(cs.owner),
-            n_owner=len(constraints), targets=StaticTargets(constraints, cs), lift_dofs=cs.cdofs[member],
-            lift_cols=self.groups[member], n_lift=self.n_groups, rep=rep, lift_key=self.lift_key,
+            free=jnp.asarray(cs.free),
+            cdofs=cs.cdofs,
+            cactive=jnp.ones(cs.n_c),
+            owner=jnp.asarray(cs.owner),
+            n_owner=len(constraints),
+            targets=StaticTargets(constraints, cs),
+            lift_dofs=cs.cdofs[member],
+            lift_cols=self.groups[member],
+            n_lift=self.n_groups,
+            rep=rep,
+            lift_key=self.lift_key,
         )
 
 
@@ -262,13 +280,15 @@ class Schedule(eqx.Module):
         if force_on is None:
             force_on = moving[0] if moving else (inames[0] if inames else None)
         elif force_on not in names + inames:
-            raise ScenarioError(f"instrument {force_on!r} is neither a constraint nor an instrument (have {names + inames})")
+            raise ScenarioError(
+                f"instrument {force_on!r} is neither a constraint nor an instrument (have {names + inames})"
+            )
         for ins in instruments:
             if ins.dim != mesh.dim:
                 raise ScenarioError(f"instrument {ins.name!r} is {ins.dim}D but the mesh is {mesh.dim}D")
 
         T = float(end_time)
-        t_switch = _switch_time(switch, constraints, force_on, T, inames)
+        t_switch = _switch_time(switch, constraints, force_on, inames)
         cuts = {0.0, T}
         for c in constraints:
             for t in (c.start, c.end):
@@ -288,7 +308,9 @@ class Schedule(eqx.Module):
                 raise ScenarioError("ts must be a 1D sequence of save times")
             if ts_arr.min() < 0 or ts_arr.max() > T:
                 raise ScenarioError(f"save times must lie in [0, end_time={T}]")
-        kinks_all = np.unique(np.concatenate([c.kinks() for c in constraints] + [i.kinks for i in instruments] + [np.zeros(0)]))
+        kinks_all = np.unique(
+            np.concatenate([c.kinks() for c in constraints] + [i.kinks for i in instruments] + [np.zeros(0)])
+        )
         ts_arr = np.unique(np.r_[ts_arr, cuts, kinks_all[(kinks_all > 0) & (kinks_all < T)]])
 
         segments, csets = [], {}
@@ -299,11 +321,17 @@ class Schedule(eqx.Module):
                 csets[active] = constraint_set(constraints, active, mesh.n_nodes, mesh.dim)
             cs = csets[active]
             kappa = -1.0 if (t_switch is not None and t_switch <= t0) else 1.0
-            kinks = tuple(float(x) for x in kinks_all if t0 < x < t1 and (
-                any(x in constraints[j].kinks() for j in active) or any(x in i.kinks for i in instruments)))
+            kinks = tuple(
+                float(x)
+                for x in kinks_all
+                if t0 < x < t1
+                and (any(x in constraints[j].kinks() for j in active) or any(x in i.kinks for i in instruments))
+            )
             last = k == len(cuts) - 2
-            next_active = None if last else tuple(
-                j for j, c in enumerate(constraints) if c.start <= 0.5 * (t1 + cuts[k + 2]) < c.end
+            next_active = (
+                None
+                if last
+                else tuple(j for j, c in enumerate(constraints) if c.start <= 0.5 * (t1 + cuts[k + 2]) < c.end)
             )
             upper = ts_arr <= t1 if (last or next_active != active) else ts_arr < t1
             seg_ts = ts_arr[(ts_arr >= t0) & upper]
@@ -319,17 +347,32 @@ class Schedule(eqx.Module):
             loss_name = switch.instrument or force_on
             loss = inames.index(loss_name) if switch.criterion == "contact-loss" and loss_name in inames else -1
             contact = contact_setup(
-                mesh, constraints, instruments, np.array([segments[0].t0] + [s.t1 for s in segments]),
-                np.array([s.kappa for s in segments]), contact_nodes=contact_nodes,
-                penetration_tol=penetration_tol, max_events=max_events, loss_instrument=loss,
+                mesh,
+                constraints,
+                instruments,
+                np.array([segments[0].t0] + [s.t1 for s in segments]),
+                np.array([s.kappa for s in segments]),
+                contact_nodes=contact_nodes,
+                penetration_tol=penetration_tol,
+                max_events=max_events,
+                loss_instrument=loss,
                 loss_after=switch.after,
             )
         su = displacement_scale(mesh.size, [c.trajectory for c in constraints])
         return cls(
-            constraints=constraints, instruments=instruments, segments=tuple(segments),
-            ts=np.concatenate([s.ts for s in segments]), end_time=T, switch=switch, force_on=force_on,
-            contact=contact, su=su, protocol_ref=Ref(protocol), contact_nodes=contact_nodes,
-            penetration_tol=penetration_tol, max_events=max_events,
+            constraints=constraints,
+            instruments=instruments,
+            segments=tuple(segments),
+            ts=np.concatenate([s.ts for s in segments]),
+            end_time=T,
+            switch=switch,
+            force_on=force_on,
+            contact=contact,
+            su=su,
+            protocol_ref=Ref(protocol),
+            contact_nodes=contact_nodes,
+            penetration_tol=penetration_tol,
+            max_events=max_events,
         )
 
     @property
@@ -339,8 +382,7 @@ class Schedule(eqx.Module):
     @property
     def switch_time(self) -> float | None:
         """The static switch time (None: never, or at a contact-loss event)."""
-        return _switch_time(self.switch, self.constraints, self.force_on, self.end_time,
-                            [i.name for i in self.instruments])
+        return _switch_time(self.switch, self.constraints, self.force_on, [i.name for i in self.instruments])
 
     @property
     def kinks(self) -> np.ndarray:
@@ -350,9 +392,14 @@ class Schedule(eqx.Module):
     def rebuild(self, mesh: Mesh, **kw) -> Schedule:
         """This schedule with some of its inputs changed."""
         args = dict(
-            switch=self.switch, ts=self.ts, force_on=self.force_on, protocol=self.protocol,
-            instruments=self.instruments, contact_nodes=self.contact_nodes,
-            penetration_tol=self.penetration_tol, max_events=self.max_events,
+            switch=self.switch,
+            ts=self.ts,
+            force_on=self.force_on,
+            protocol=self.protocol,
+            instruments=self.instruments,
+            contact_nodes=self.contact_nodes,
+            penetration_tol=self.penetration_tol,
+            max_events=self.max_events,
         )
         constraints = kw.pop("constraints", self.constraints)
         end_time = kw.pop("end_time", self.end_time)
@@ -386,8 +433,18 @@ class SolverOptions(eqx.Module):
 
 
 _OPTIONS = ("rtol", "atol", "psi", "max_steps")
-_SCHEDULE = ("constraints", "end_time", "switch", "ts", "force_on", "protocol", "instruments", "contact_nodes",
-             "penetration_tol", "max_events")
+_SCHEDULE = (
+    "constraints",
+    "end_time",
+    "switch",
+    "ts",
+    "force_on",
+    "protocol",
+    "instruments",
+    "contact_nodes",
+    "penetration_tol",
+    "max_events",
+)
 _DISCRETISATION = ("mesh", "body")
 
 
@@ -525,7 +582,7 @@ class Scenario(eqx.Module):
         raise KeyError(f"no constraint {name!r}; have {[c.name for c in self.constraints]}")
 
 
-def _switch_time(switch: Switch, constraints, force_on, T, instrument_names=()) -> float | None:
+def _switch_time(switch: Switch, constraints, force_on, instrument_names=()) -> float | None:
     """Static switch time (None: never, or decided by a contact-loss event)."""
     if switch.criterion == "none":
         return None
@@ -544,9 +601,7 @@ def _switch_time(switch: Switch, constraints, force_on, T, instrument_names=()) 
     except StopIteration:
         raise ScenarioError(f"switch.instrument {name!r} is not a constraint") from None
     if not np.isfinite(con.end):
-        raise ScenarioError(
-            f"contact-loss switching on prescribed constraint {name!r} needs a release (its end time)"
-        )
+        raise ScenarioError(f"contact-loss switching on prescribed constraint {name!r} needs a release (its end time)")
     return float(con.end)
 
 
@@ -606,7 +661,9 @@ def flat_compression(
     hold = tuple(a for a in range(d) if a != up) if plate == "stick" else ()
     cons = [
         fixed("bottom", mesh.node_set(bottom), tuple(range(d))),
-        prescribed("plate", mesh.node_set(top), protocol.trajectory, axis=up, hold_axes=hold, end=protocol.release_time),
+        prescribed(
+            "plate", mesh.node_set(top), protocol.trajectory, axis=up, hold_axes=hold, end=protocol.release_time
+        ),
     ]
     if switch is None:
         switch = Switch("time") if np.isfinite(protocol.release_time) else Switch("none")

@@ -141,23 +141,34 @@ _SECTIONS = ("mesh", "material", "body", "protocol", "switch", "solver", "output
 
 
 def _mesh(sec: _Section, base: Path | None) -> meshlib.Mesh:
-    shape = sec.get("shape", str, choices=("rectangle", "disk", "semicircle", "polygon", "file", "box", "cylinder", "hemisphere"))
+    shape = sec.get(
+        "shape", str, choices=("rectangle", "disk", "semicircle", "polygon", "file", "box", "cylinder", "hemisphere")
+    )
     try:
         if shape == "box":
             return meshlib.box(
-                sec.get("width", float, positive=True), sec.get("depth", float, positive=True),
-                sec.get("height", float, positive=True), sec.get("nx", int, positive=True),
-                sec.get("ny", int, positive=True), sec.get("nz", int, positive=True),
+                sec.get("width", float, positive=True),
+                sec.get("depth", float, positive=True),
+                sec.get("height", float, positive=True),
+                sec.get("nx", int, positive=True),
+                sec.get("ny", int, positive=True),
+                sec.get("nz", int, positive=True),
             )
         if shape == "cylinder":
-            return meshlib.cylinder(sec.get("radius", float, positive=True), sec.get("height", float, positive=True),
-                                    sec.get("n_rings", int, 4, positive=True), sec.get("nz", int, 4, positive=True))
+            return meshlib.cylinder(
+                sec.get("radius", float, positive=True),
+                sec.get("height", float, positive=True),
+                sec.get("n_rings", int, 4, positive=True),
+                sec.get("nz", int, 4, positive=True),
+            )
         if shape == "hemisphere":
             return meshlib.hemisphere(sec.get("radius", float, positive=True), sec.get("h", float, None, positive=True))
         if shape == "rectangle":
             return meshlib.rectangle(
-                sec.get("width", float, positive=True), sec.get("height", float, positive=True),
-                sec.get("nx", int, positive=True), sec.get("ny", int, positive=True),
+                sec.get("width", float, positive=True),
+                sec.get("height", float, positive=True),
+                sec.get("nx", int, positive=True),
+                sec.get("ny", int, positive=True),
                 diagonal=sec.get("diagonal", str, "right", choices=("right", "left", "alternate", "crossed")),
             )
         if shape in ("disk", "semicircle"):
@@ -165,7 +176,9 @@ def _mesh(sec: _Section, base: Path | None) -> meshlib.Mesh:
             center = sec.floats("center", np.zeros(2))
             if np.shape(center) != (2,):
                 raise sec._err("center", "must be [x, y]")
-            return gen(sec.get("radius", float, positive=True), sec.get("n_rings", int, 8, positive=True), center=tuple(center))
+            return gen(
+                sec.get("radius", float, positive=True), sec.get("n_rings", int, 8, positive=True), center=tuple(center)
+            )
         if shape == "polygon":
             verts = sec.floats("vertices")
             if verts.ndim != 2 or verts.shape[1] != 2:
@@ -200,15 +213,21 @@ def _protocol(sec: _Section) -> Protocol:
             return Protocol(Trajectory([0.0], [0.0]), float("inf"), T)
         if kind == "push-hold-release":
             return push_hold_release(
-                sec.get("speed", float, positive=True), sec.get("push_time", float, positive=True),
-                sec.get("hold_time", float, 0.0, nonneg=True), sec.get("end_time", float, None),
+                sec.get("speed", float, positive=True),
+                sec.get("push_time", float, positive=True),
+                sec.get("hold_time", float, 0.0, nonneg=True),
+                sec.get("end_time", float, None),
             )
         times = sec.floats("times")
         disp = sec.floats("displacements")
         if times.shape != disp.shape:
             raise sec._err("displacements", f"needs one value per time ({len(times)}), got {len(disp)}")
-        return piecewise_linear(times, disp, sec.get("end_time", float, positive=True),
-                                sec.get("release_time", float, float("inf"), positive=True))
+        return piecewise_linear(
+            times,
+            disp,
+            sec.get("end_time", float, positive=True),
+            sec.get("release_time", float, float("inf"), positive=True),
+        )
     except ValueError as e:
         if isinstance(e, ScenarioError):
             raise
@@ -253,10 +272,15 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
             if name not in mesh.node_sets:
                 raise pr._err(key, f"no node set {name!r} on this mesh (have {sorted(mesh.node_sets)})")
     sw = secs["switch"]
-    crit = sw.get("criterion", str, "time" if np.isfinite(protocol.release_time) else "none",
-                  choices=("time", "contact-loss", "none"))
-    switch = Switch(crit, sw.get("time", float, None), sw.get("instrument", str, None),
-                    sw.get("after", float, 0.0, nonneg=True))
+    crit = sw.get(
+        "criterion",
+        str,
+        "time" if np.isfinite(protocol.release_time) else "none",
+        choices=("time", "contact-loss", "none"),
+    )
+    switch = Switch(
+        crit, sw.get("time", float, None), sw.get("instrument", str, None), sw.get("after", float, 0.0, nonneg=True)
+    )
     so = secs["solver"]
     mode_name = so.get("mode", str, "quasi-static", choices=("quasi-static", "dynamic"))
     opts = dict(
@@ -278,11 +302,21 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
     ts = times if times is not None else n_save
     try:
         if with_instruments:
-            sc = Scenario.build(mesh, fixed_list, protocol.end_time, body=body, switch=switch, ts=ts,
-                                instruments=instruments, protocol=protocol, **opts)
+            sc = Scenario.build(
+                mesh,
+                fixed_list,
+                protocol.end_time,
+                body=body,
+                switch=switch,
+                ts=ts,
+                instruments=instruments,
+                protocol=protocol,
+                **opts,
+            )
         else:
-            sc = flat_compression(mesh, protocol, plate=plate, top=top, bottom=bottom, switch=switch, body=body,
-                                  ts=ts, **opts)
+            sc = flat_compression(
+                mesh, protocol, plate=plate, top=top, bottom=bottom, switch=switch, body=body, ts=ts, **opts
+            )
     except (ScenarioError, ValueError, NotImplementedError) as e:
         raise ScenarioError(f"{where}{e}") from None
     snapshots = list(map(float, snaps)) if snaps is not None else _default_snapshots(protocol)
@@ -355,15 +389,23 @@ def _instruments(items, where, dim=2):
                 if center.shape != (dim,):
                     raise sec._err("center", f"must be [{', '.join(axes)}]")
                 if shape == "square":
-                    inst = square(name, center, sec.get("side", float, positive=True), trajectory=traj, friction=friction)
+                    inst = square(
+                        name, center, sec.get("side", float, positive=True), trajectory=traj, friction=friction
+                    )
                 elif shape == "box":
                     size = sec.floats("size")
                     if size.shape != (3,):
                         raise sec._err("size", "must be [x, y, z] edge lengths")
                     inst = box_instrument(name, center, size, trajectory=traj, friction=friction)
                 else:
-                    inst = rectangle_instrument(name, center, sec.get("width", float, positive=True),
-                                                sec.get("height", float, positive=True), trajectory=traj, friction=friction)
+                    inst = rectangle_instrument(
+                        name,
+                        center,
+                        sec.get("width", float, positive=True),
+                        sec.get("height", float, positive=True),
+                        trajectory=traj,
+                        friction=friction,
+                    )
         except (ValueError, NotImplementedError) as e:
             if isinstance(e, ScenarioError):
                 raise

@@ -54,8 +54,14 @@ def operators(material: Material, scenario: Scenario) -> Operators:
     disc = scenario.discretisation
     gl, gm = material.lame(disc.body.plane)
     return Operators(
-        asm=disc.asm, layout=disc.layout, K=disc.asm.stiffness(gl, gm), f=jnp.asarray(disc.body_force()),
-        material=material, psi=scenario.options.psi, su=scenario.schedule.su, sv=scenario.sv,
+        asm=disc.asm,
+        layout=disc.layout,
+        K=disc.asm.stiffness(gl, gm),
+        f=jnp.asarray(disc.body_force()),
+        material=material,
+        psi=scenario.options.psi,
+        su=scenario.schedule.su,
+        sv=scenario.sv,
         gravity=bool(np.any(disc.gravity != 0)),
     )
 
@@ -87,9 +93,7 @@ def simulate(
     if not isinstance(material, Material):
         raise TypeError(f"material must be a rheojax.Material, got {type(material).__name__}")
     if material.E.ndim != 1:
-        raise ValueError(
-            "simulate takes one parameter set; for a batch use jax.vmap or rheojax.sweep"
-        )
+        raise ValueError("simulate takes one parameter set; for a batch use jax.vmap or rheojax.sweep")
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be a rheojax.Scenario, got {type(scenario).__name__}")
     adjoint = reverse_adjoint(scenario) if adjoint is None else adjoint
@@ -128,8 +132,18 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: bo
             ]
         )
         sol = diffrax.diffeqsolve(
-            term, solver, seg.t0, seg.t1, mode.dt0(seg.t0, seg.t1), y, saveat=saveat, stepsize_controller=ctrl,
-            max_steps=opts.max_steps, adjoint=adjoint, throw=throw, progress_meter=meter,
+            term,
+            solver,
+            seg.t0,
+            seg.t1,
+            mode.dt0(seg.t0, seg.t1),
+            y,
+            saveat=saveat,
+            stepsize_controller=ctrl,
+            max_steps=opts.max_steps,
+            adjoint=adjoint,
+            throw=throw,
+            progress_meter=meter,
         )
         out, y_end = sol.ys
         y = jax.tree_util.tree_map(lambda a: a[-1], y_end)
@@ -139,5 +153,11 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: bo
         steps.append(sol.stats["num_steps"])
         rejected.append(sol.stats["num_rejected_steps"])
     cat = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *outs)
-    return build_result(scenario, jnp.asarray(sched.ts), cat, np.concatenate(kappas), jnp.sum(jnp.stack(steps)),
-                        jnp.sum(jnp.stack(rejected)))
+    return build_result(
+        scenario,
+        jnp.asarray(sched.ts),
+        cat,
+        np.concatenate(kappas),
+        jnp.sum(jnp.stack(steps)),
+        jnp.sum(jnp.stack(rejected)),
+    )

@@ -28,7 +28,6 @@ from typing import Any, ClassVar
 
 import diffrax
 import equinox as eqx
-from diffrax._term import WrapTerm  # diffeqsolve wraps every term to normalise time direction
 import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
@@ -37,22 +36,21 @@ from diffrax import AbstractTerm
 
 __all__ = ["AffineTerm", "LinearESDIRK", "QuinticHermiteInterpolation", "QuantisedStepSize", "reuse_or_compute"]
 
-_g = 0.26
-_A = np.array(
-    [
-        [0, 0, 0, 0, 0, 0, 0],
-        [_g, 0, 0, 0, 0, 0, 0],
-        [0.13, 0.84033320996790809, 0, 0, 0, 0, 0],
-        [0.22371961478320505, 0.47675532319799699, -0.06470895363112615, 0, 0, 0, 0],
-        [0.16648564323248321, 0.10450018841591720, 0.03631482272098715, -0.13090704451073998, 0, 0, 0],
-        [0.13855640231268224, 0, -0.04245337201752043, 0.02446657898003141, 0.61943039072480676, 0, 0],
-        [0.13659751177640291, 0, -0.05496908796538376, -0.04118626728321046, 0.62993304899016403, 0.06962479448202728, 0],
-    ]
-)
-_DIAG = np.array([0, _g, _g, _g, _g, _g, _g])
-_B = np.r_[_A[6, :6], _g]
-_BERR = _B - np.r_[_A[5, :5], _g, 0.0]
-_C = _A.sum(axis=1) + _DIAG
+
+def _kvaerno5_tableau():
+    """Kværnø's 5(4) tableau, from diffrax's public ``Kvaerno5.tableau``: the full
+    7 x 7 A (explicit first stage, γ = 0.26 on the diagonal), the weights, the error
+    weights and the stage times."""
+    tab = diffrax.Kvaerno5.tableau
+    n = len(tab.b_sol)
+    A = np.zeros((n, n))
+    for i, row in enumerate(tab.a_lower):
+        A[i + 1, : len(row)] = row
+    return A, np.asarray(tab.a_diagonal, float), np.asarray(tab.b_sol), np.asarray(tab.b_error), np.r_[0.0, tab.c]
+
+
+_A, _DIAG, _B, _BERR, _C = _kvaerno5_tableau()
+_g = float(_DIAG[1])
 
 
 class AffineTerm(AbstractTerm):
@@ -88,23 +86,14 @@ class AffineTerm(AbstractTerm):
 
 
 def _unwrap(terms) -> AffineTerm:
-    # Forward time only (t0 < t1): the wrapper's direction is then +1.
-    while isinstance(terms, WrapTerm):
+    # diffeqsolve wraps every term to normalise the direction of time (its WrapTerm,
+    # not public API): look through any wrapper by its ``term`` field. Forward time only
+    # (t0 < t1): the wrapper's direction is then +1.
+    while not isinstance(terms, AffineTerm) and isinstance(getattr(terms, "term", None), AbstractTerm):
         terms = terms.term
     if not isinstance(terms, AffineTerm):
         raise TypeError(f"LinearESDIRK needs an AffineTerm, got {type(terms).__name__}")
     return terms
-
-
-def _combine(coeffs, ks, y0=None):
-    out = None
-    for c, k in zip(coeffs, ks):
-        if c == 0:
-            continue
-        out = jtu.tree_map(lambda kk: c * kk, k) if out is None else jtu.tree_map(lambda o, kk: o + c * kk, out, k)
-    if y0 is not None:
-        out = y0 if out is None else jtu.tree_map(lambda a, b: a + b, y0, out)
-    return out
 
 
 class QuinticHermiteInterpolation(diffrax.AbstractLocalInterpolation):
@@ -143,7 +132,12 @@ class QuinticHermiteInterpolation(diffrax.AbstractLocalInterpolation):
         h = t1 - t0
         coeffs = jtu.tree_map(
             lambda a, b, c, d, e, f: jnp.stack([a, h * b, h * h * c, d, h * e, h * h * f]),
-            y0, f0, df0, y1, f1, df1,
+            y0,
+            f0,
+            df0,
+            y1,
+            f1,
+            df1,
         )
         return cls(t0=t0, t1=t1, coeffs=coeffs)
 
@@ -185,8 +179,9 @@ class LinearESDIRK(diffrax.AbstractAdaptiveSolver):
         theta = _g * h
         f_prev, df_prev, theta_prev, prep_prev = solver_state
         # after a jump (or a rejected step: FSAL values are then those of y0 anyway)
-        f0, df0 = reuse_or_compute(jnp.logical_not(made_jump), (f_prev, df_prev), (term, t0, y0, args, ref),
-                                   fn=_f_and_df)
+        f0, df0 = reuse_or_compute(
+            jnp.logical_not(made_jump), (f_prev, df_prev), (term, t0, y0, args, ref), fn=_f_and_df
+        )
         # J is constant over the solve, so what `prepare` makes depends on θ alone: keep
         # the last one while the step size is unchanged (see QuantisedStepSize)
         same = jnp.abs(theta - theta_prev) <= 1e-9 * jnp.abs(theta)
@@ -281,7 +276,7 @@ class QuantisedStepSize(diffrax.AbstractAdaptiveStepSizeController):
     """
 
     controller: diffrax.AbstractAdaptiveStepSizeController
-    ratio: float = 2.0 ** 0.25
+    ratio: float = 2.0**0.25
     hold: int = 1
 
     @property
@@ -317,6 +312,6 @@ class QuantisedStepSize(diffrax.AbstractAdaptiveStepSizeController):
             # hysteresis: an accepted step may grow only by more than ``hold`` rungs;
             # proposals up to ``hold`` rungs above keep h, and the factorisation
             h_prev = self._q(t1 - t0)
-            stay = keep & (h_new > h_prev) & (h_new <= h_prev * self.ratio ** self.hold * (1 + 1e-9))
+            stay = keep & (h_new > h_prev) & (h_new <= h_prev * self.ratio**self.hold * (1 + 1e-9))
             h_new = jnp.where(stay, h_prev, h_new)
         return keep, nt0, nt0 + h_new, jump, state, result

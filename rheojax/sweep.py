@@ -57,7 +57,9 @@ def _pad(xs, n: int):
     return jax.tree_util.tree_map(p, xs)
 
 
-def batch_map(fn: Callable, xs, *, chunk_size: int | None = None, devices: Sequence | None = None, progress: bool = False):
+def batch_map(
+    fn: Callable, xs, *, chunk_size: int | None = None, devices: Sequence | None = None, progress: bool = False
+):
     """``vmap(fn)(xs)`` over the leading axis of the pytree ``xs``, optionally in
     chunks and sharded over devices (see the module docstring). Returns stacked results
     (numpy arrays on the host when chunked)."""
@@ -85,10 +87,10 @@ def batch_map(fn: Callable, xs, *, chunk_size: int | None = None, devices: Seque
         starts = tqdm(starts, desc="sweep", unit="chunk")
     for s in starts:
         n = min(chunk_size, B - s)
-        chunk = jax.tree_util.tree_map(lambda x: x[s : s + n], xs)
+        chunk = jax.tree_util.tree_map(lambda x, s=s, n=n: x[s : s + n], xs)
         chunk = _pad(chunk, chunk_size)  # one compiled shape for every chunk
         out = run(chunk, chunk_size)
-        outs.append(jax.tree_util.tree_map(lambda y: np.asarray(y)[:n], out))
+        outs.append(jax.tree_util.tree_map(lambda y, n=n: np.asarray(y)[:n], out))
     return jax.tree_util.tree_map(lambda *ys: np.concatenate(ys), *outs)
 
 

@@ -11,7 +11,7 @@ import rheojax as rj  # noqa: E402
 
 @pytest.fixture(scope="session")
 def flat_mesh():
-    """The METHOD.md reference mesh: 30 x 15 mm, 12 x 6 cells."""
+    """The reference flat sample of the paper's clay test: 30 x 15 mm, 12 x 6 cells."""
     return rj.mesh.rectangle(0.03, 0.015, 12, 6)
 
 

@@ -25,7 +25,9 @@ def rigid_modes_3d(nodes):
     return np.stack(modes, axis=1)
 
 
-@pytest.mark.parametrize("make", [lambda: rj.mesh.box(0.03, 0.02, 0.015, 3, 2, 2), lambda: rj.mesh.cylinder(0.02, 0.01, 2, 2)])
+@pytest.mark.parametrize(
+    "make", [lambda: rj.mesh.box(0.03, 0.02, 0.015, 3, 2, 2), lambda: rj.mesh.cylinder(0.02, 0.01, 2, 2)]
+)
 def test_rigid_null_space_is_six_dimensional(make):
     mesh = make()
     asm = assemble(mesh)
@@ -99,16 +101,17 @@ def test_uniaxial_box_closed_form(lateral):
     mesh = rj.mesh.box(W, D, H, 3, 2, 2)
     bottom = mesh.node_set("bottom")
     prot = rj.push_hold_release(1e-3, 2.0, 1.0)
-    cons = [rj.fixed("floor", bottom, (2,)),
-            rj.prescribed("plate", mesh.node_set("top"), prot.trajectory, axis=2)]
+    cons = [rj.fixed("floor", bottom, (2,)), rj.prescribed("plate", mesh.node_set("top"), prot.trajectory, axis=2)]
     if lateral == "free":
         corner = bottom[np.argmin(np.sum(mesh.nodes[bottom] ** 2, axis=1))]
         other = bottom[np.argmax(mesh.nodes[bottom, 0] - mesh.nodes[bottom, 1])]
         cons += [rj.fixed("anchor", [corner], (0, 1)), rj.fixed("anchor2", [other], (1,))]
         factor = 1.0
     else:
-        cons += [rj.fixed("x-sides", np.r_[mesh.node_set("left"), mesh.node_set("right")], (0,)),
-                 rj.fixed("y-sides", np.r_[mesh.node_set("front"), mesh.node_set("back")], (1,))]
+        cons += [
+            rj.fixed("x-sides", np.r_[mesh.node_set("left"), mesh.node_set("right")], (0,)),
+            rj.fixed("y-sides", np.r_[mesh.node_set("front"), mesh.node_set("back")], (1,)),
+        ]
         factor = (1 - nu) / ((1 + nu) * (1 - 2 * nu))
     sc = rj.Scenario.build(mesh, cons, 3.0)
     G = float(an.geometry_factor(sc, nu).G)
@@ -188,7 +191,9 @@ def test_3d_fe_route_recovers_parameters():
 
     truth, markers, frames = TRUTH3, MARKERS3, FRAMES3
     sc_sw = rj.flat_compression(MESH3, rj.push_hold_release(1e-3, 5.0, 5.0, 20.0), rtol=1e-10, switch=rj.Switch("time"))
-    exp_sw = synthetic_experiment(truth, sc_sw, markers=markers, frame_times=frames, force_times=np.linspace(0, 20, 201))
+    exp_sw = synthetic_experiment(
+        truth, sc_sw, markers=markers, frame_times=frames, force_times=np.linspace(0, 20, 201)
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", IdentifiabilityWarning)
         fe = fit_fe(exp_sw, rtol=1e-8)
@@ -201,8 +206,10 @@ def test_3d_fe_route_recovers_parameters():
 BOX = rj.mesh.box(0.02, 0.02, 0.01, 3, 3, 2)
 
 
-@pytest.mark.parametrize("friction, plate, shape", [("frictionless", "slip", "box"), ("stick", "stick", "box"),
-                                                    ("frictionless", "slip", "halfspace")])
+@pytest.mark.parametrize(
+    "friction, plate, shape",
+    [("frictionless", "slip", "box"), ("stick", "stick", "box"), ("frictionless", "slip", "halfspace")],
+)
 def test_3d_wide_box_instrument_equals_prescribed_plate(friction, plate, shape):
     """3D contact: a box wider than the sample (or a half-space), touching its top from
     t = 0, pushes and holds; same force and shape as the prescribed plate (≤ 1e-3)."""
@@ -214,7 +221,9 @@ def test_3d_wide_box_instrument_equals_prescribed_plate(friction, plate, shape):
     ref = rj.simulate(mat, rj.flat_compression(BOX, prot, plate=plate, switch=rj.Switch("none"), ts=ts))
     traj = rj.Trajectory([0.0, 2.0], [[0.0, 0.0, 0.0], [0.0, 0.0, -2e-3]])
     if shape == "box":
-        inst = box_instrument("plate", (0.01, 0.01, 0.01 + 0.005), (0.04, 0.04, 0.01), trajectory=traj, friction=friction)
+        inst = box_instrument(
+            "plate", (0.01, 0.01, 0.01 + 0.005), (0.04, 0.04, 0.01), trajectory=traj, friction=friction
+        )
     else:
         inst = halfspace("plate", (0.0, 0.0, 0.01), (0.0, 0.0, -1.0), trajectory=traj, friction=friction)
     sc = rj.Scenario.build(BOX, [rj.fixed("bottom", BOX.node_set("bottom"))], 4.0, instruments=[inst], ts=ts)
@@ -238,8 +247,9 @@ def test_3d_contact_events_and_contact_loss_switch():
     out = {}
     for crit in ("contact-loss", "none"):
         sw = rj.Switch(crit, instrument="top") if crit != "none" else rj.Switch("none")
-        sc = rj.Scenario.build(BOX, [rj.fixed("bottom", BOX.node_set("bottom"))], 8.0, instruments=[top], switch=sw,
-                               ts=81)
+        sc = rj.Scenario.build(
+            BOX, [rj.fixed("bottom", BOX.node_set("bottom"))], 8.0, instruments=[top], switch=sw, ts=81
+        )
         out[crit] = (sc, rj.simulate(mat, sc))
     sc, res = out["contact-loss"]
     F = np.asarray(res.instrument_forces)
@@ -256,8 +266,16 @@ def test_3d_contact_events_and_contact_loss_switch():
     assert np.all(F >= -1e-9)
     # pushed 2 mm into the sample at 2.5 s (the first 0.5 mm closed the gap): the
     # prescribed-plate force of a push starting at 0.5 s
-    ref = rj.simulate(mat, rj.flat_compression(BOX, rj.piecewise_linear([0.0, 0.5, 2.5], [0.0, 0.0, -2e-3], 2.5),
-                                               plate="slip", switch=rj.Switch("none"), ts=np.array([0.0, 1.5, 2.5])))
+    ref = rj.simulate(
+        mat,
+        rj.flat_compression(
+            BOX,
+            rj.piecewise_linear([0.0, 0.5, 2.5], [0.0, 0.0, -2e-3], 2.5),
+            plate="slip",
+            switch=rj.Switch("none"),
+            ts=np.array([0.0, 1.5, 2.5]),
+        ),
+    )
     k = int(np.argmin(np.abs(t - 2.5)))
     assert rel_err(F[k, 0], float(ref.force[-1])) <= 1e-3
     # the two runs are the same run until the switch, and differ after it
@@ -327,7 +345,8 @@ def test_3d_sticking_contact_made_during_the_run_holds_both_tangential_direction
     top_nodes = BOX.node_set("top")
     u = np.asarray(res.u)
     assert np.abs(u[:, top_nodes, :2]).max() < 1e-9  # stuck where they touched
-    plate = rj.prescribed("plate", top_nodes, rj.Trajectory([0.0, 0.5, 2.5], [0.0, 0.0, -2e-3]), axis=2,
-                          hold_axes=(0, 1))
+    plate = rj.prescribed(
+        "plate", top_nodes, rj.Trajectory([0.0, 0.5, 2.5], [0.0, 0.0, -2e-3]), axis=2, hold_axes=(0, 1)
+    )
     ref = rj.simulate(mat, rj.Scenario.build(BOX, [rj.fixed("bottom", BOX.node_set("bottom")), plate], 2.5, ts=ts))
     assert rel_err(np.asarray(res.instrument_forces)[:, 0], ref.force) <= 1e-3

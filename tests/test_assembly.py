@@ -10,8 +10,10 @@ from rheojax.material import lame_factors
 
 def rigid_modes(nodes):
     x = nodes - nodes.mean(0)
-    tx = np.zeros_like(x); tx[:, 0] = 1
-    ty = np.zeros_like(x); ty[:, 1] = 1
+    tx = np.zeros_like(x)
+    tx[:, 0] = 1
+    ty = np.zeros_like(x)
+    ty[:, 1] = 1
     rot = np.c_[-x[:, 1], x[:, 0]]
     return np.stack([tx.ravel(), ty.ravel(), rot.ravel()], axis=1)
 
@@ -94,7 +96,8 @@ def test_global_mass_totals_and_spd():
     mesh = rj.mesh.disk(0.02, 4)
     asm = assemble(mesh, thickness=0.01, density=1200.0)
     total = 1200.0 * 0.01 * mesh.volumes.sum()
-    ones_x = np.zeros(asm.n_dof); ones_x[0::2] = 1
+    ones_x = np.zeros(asm.n_dof)
+    ones_x[0::2] = 1
     assert np.isclose(asm.mass_lumped[0::2].sum(), total)
     Mc = asm.dense(asm.mass_consistent)
     assert np.isclose(ones_x @ Mc @ ones_x, total)
@@ -113,6 +116,7 @@ def test_plane_stress_factor():
 
 def test_matvec_matches_dense():
     import jax.numpy as jnp
+
     mesh = rj.mesh.rectangle(1.0, 0.5, 5, 3)
     asm = assemble(mesh)
     K = asm.stiffness(0.4, 0.35)

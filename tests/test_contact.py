@@ -26,8 +26,12 @@ def _plate_instrument(traj2, friction):
 
 @pytest.mark.parametrize(
     "friction, plate, mode",
-    [("frictionless", "slip", rj.QuasiStatic()), ("stick", "stick", rj.QuasiStatic()),
-     ("frictionless", "slip", rj.Dynamic()), pytest.param("stick", "stick", rj.Dynamic(), marks=pytest.mark.slow)],
+    [
+        ("frictionless", "slip", rj.QuasiStatic()),
+        ("stick", "stick", rj.QuasiStatic()),
+        ("frictionless", "slip", rj.Dynamic()),
+        pytest.param("stick", "stick", rj.Dynamic(), marks=pytest.mark.slow),
+    ],
 )
 def test_wide_instrument_equals_prescribed_plate(friction, plate, mode):
     """A flat sample pushed by a wide instrument through contact: same force and shape
@@ -35,10 +39,19 @@ def test_wide_instrument_equals_prescribed_plate(friction, plate, mode):
     mat = rj.Material.preset("clay")
     prot = rj.push_hold_release(1e-3, 5.0, 5.0, 10.0, release=False)
     ts = np.linspace(0, 10, 21)
-    ref = rj.simulate(mat, rj.flat_compression(MESH, prot, body=BODY, plate=plate, switch=rj.Switch("none"), ts=ts, mode=mode))
+    ref = rj.simulate(
+        mat, rj.flat_compression(MESH, prot, body=BODY, plate=plate, switch=rj.Switch("none"), ts=ts, mode=mode)
+    )
     traj = rj.Trajectory([0.0, 5.0], [[0.0, 0.0], [0.0, -5e-3]])
-    sc = rj.Scenario.build(MESH, [rj.fixed("bottom", MESH.node_set("bottom"))], 10.0, body=BODY, mode=mode,
-                           instruments=[_plate_instrument(traj, friction)], ts=ts)
+    sc = rj.Scenario.build(
+        MESH,
+        [rj.fixed("bottom", MESH.node_set("bottom"))],
+        10.0,
+        body=BODY,
+        mode=mode,
+        instruments=[_plate_instrument(traj, friction)],
+        ts=ts,
+    )
     res = rj.simulate(mat, sc)
     t = np.asarray(res.ts)
     sel = t > (0.1 if isinstance(mode, rj.Dynamic) else -1)
@@ -54,9 +67,15 @@ def semicircle():
     inst = square("square", (0.0, 0.0405 + 0.05), 0.1, trajectory=traj)
     out = {}
     for sw in ("contact-loss", "none"):
-        sc = rj.Scenario.build(m, [rj.fixed("floor", m.node_set("bottom"))], 16.0, body=rj.Body(thickness=0.03, density=1200.0),
-                               instruments=[inst], switch=rj.Switch(sw, instrument="square") if sw != "none" else rj.Switch("none"),
-                               ts=161)
+        sc = rj.Scenario.build(
+            m,
+            [rj.fixed("floor", m.node_set("bottom"))],
+            16.0,
+            body=rj.Body(thickness=0.03, density=1200.0),
+            instruments=[inst],
+            switch=rj.Switch(sw, instrument="square") if sw != "none" else rj.Switch("none"),
+            ts=161,
+        )
         out[sw] = (sc, rj.simulate(rj.Material.preset("sweets"), sc))
     return m, inst, out
 
@@ -93,9 +112,16 @@ def test_contact_loss_event_located():
     mat = rj.Material(0.3, [3e4, 6e4], [3e5, 1.2e5], [1e5, 2e4])
     d = 2e-3
     traj = rj.Trajectory([0.0, 2.0, 6.0], [[0.0, 0.0], [0.0, -d], [0.0, d]])
-    sc = rj.Scenario.build(MESH, [rj.fixed("bottom", MESH.node_set("bottom"))], 6.0, body=BODY,
-                           instruments=[_plate_instrument(traj, "frictionless")], ts=61, rtol=1e-8,
-                           switch=rj.Switch("contact-loss", instrument="plate"))
+    sc = rj.Scenario.build(
+        MESH,
+        [rj.fixed("bottom", MESH.node_set("bottom"))],
+        6.0,
+        body=BODY,
+        instruments=[_plate_instrument(traj, "frictionless")],
+        ts=61,
+        rtol=1e-8,
+        switch=rj.Switch("contact-loss", instrument="plate"),
+    )
     res = rj.simulate(mat, sc)
     t_loss = float(res.contact_lost[0])
     # the same plate as a prescribed (slip) constraint: the analytic force and its root
@@ -115,8 +141,15 @@ def test_gravity_on_a_contact_floor_equals_weight():
     m = rj.mesh.rectangle(0.03, 0.015, 8, 4)
     floor = halfplane("floor", (0.0, 0.0), (0.0, 1.0), friction="stick")
     g = 9.81
-    sc = rj.Scenario.build(m, [], 1.5, body=rj.Body(thickness=0.03, density=1000.0, gravity=g), mode=rj.Dynamic(damping=1e-3),
-                           instruments=[floor], ts=31)
+    sc = rj.Scenario.build(
+        m,
+        [],
+        1.5,
+        body=rj.Body(thickness=0.03, density=1000.0, gravity=g),
+        mode=rj.Dynamic(damping=1e-3),
+        instruments=[floor],
+        ts=31,
+    )
     res = rj.simulate(rj.Material.preset("clay"), sc)
     weight = 1000.0 * 0.03 * 0.03 * 0.015 * g
     assert float(res.instrument_forces[-1, 0]) == pytest.approx(weight, rel=1e-6)
@@ -156,8 +189,13 @@ def test_dropped_disk_between_two_instruments_bounces_lands_and_switches_on_rele
     text = text.replace("n_save = 201", "n_save = 51")  # the example mesh: its run hit the kink
     results = {}
     for crit in ("contact-loss", "none"):
-        t = text if crit != "none" else text.replace('criterion = "contact-loss"', 'criterion = "none"').replace(
-            'instrument = "upper"\nafter = 3.0', "")
+        t = (
+            text
+            if crit != "none"
+            else text.replace('criterion = "contact-loss"', 'criterion = "none"').replace(
+                'instrument = "upper"\nafter = 3.0', ""
+            )
+        )
         (tmp_path / "d.toml").write_text(t)
         sf = load_scenario(tmp_path / "d.toml")
         res = rj.simulate(sf.material, sf.scenario)
@@ -209,10 +247,12 @@ def test_sticking_contact_on_slanted_faces_is_rotation_invariant(phi_deg):
 
     def run(Rm):
         mesh = rj.mesh.Mesh(MESH.nodes @ Rm.T, MESH.elements, MESH.node_sets)
-        inst = polygon_instrument("plate", verts @ Rm.T, trajectory=rj.Trajectory(times, stroke @ Rm.T),
-                                  friction="stick")
-        sc = rj.Scenario.build(mesh, [rj.fixed("bottom", mesh.node_set("bottom"))], 6.0, body=BODY,
-                               instruments=[inst], ts=25, rtol=1e-8)
+        inst = polygon_instrument(
+            "plate", verts @ Rm.T, trajectory=rj.Trajectory(times, stroke @ Rm.T), friction="stick"
+        )
+        sc = rj.Scenario.build(
+            mesh, [rj.fixed("bottom", mesh.node_set("bottom"))], 6.0, body=BODY, instruments=[inst], ts=25, rtol=1e-8
+        )
         return mesh, inst, sc, rj.simulate(mat, sc)
 
     _, _, _, ref = run(np.eye(2))
@@ -273,8 +313,9 @@ y = [0.0, -0.002]
     assert np.allclose(np.linalg.norm(inst.faces_n, axis=1), 1.0)
     g = np.asarray(inst.gap(jnp.array([[0.015, 0.0155], [0.015, 0.0145], [0.015, 0.02]]), 0.0)[0])
     assert abs(g[0]) < 1e-15 and g[1] > 0 > g[2]  # on the tip, below it, inside
-    assert np.allclose(load("[[0.0, 0.03], [0.03, 0.03], [0.015, 0.0155]]").scenario.instruments[0].faces_c.sum(),
-                       inst.faces_c.sum())
+    assert np.allclose(
+        load("[[0.0, 0.03], [0.03, 0.03], [0.015, 0.0155]]").scenario.instruments[0].faces_c.sum(), inst.faces_c.sum()
+    )
     for verts, friction, msg in [
         ("[[0.0, 0.0], [1.0, 0.0]]", "stick", r"instrument\[0\].vertices: must be at least three"),
         ('"abc"', "stick", r"instrument\[0\].vertices"),

@@ -13,8 +13,12 @@ import rheojax as rj
 from rheojax import analytic as an
 from rheojax.compare import compare, format_table, plot_comparison
 from rheojax.estimate import (
-    FEResiduals, IdentifiabilityWarning, material_to_theta, data_warnings, estimate_analytic,
+    FEResiduals,
+    IdentifiabilityWarning,
+    data_warnings,
+    estimate_analytic,
     four_step_estimator,
+    material_to_theta,
 )
 from rheojax.sweep import stack
 from rheojax.synthetic import synthetic_experiment
@@ -123,8 +127,9 @@ def test_fe_gradients_match_finite_differences(mode):
     mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
     prot = rj.push_hold_release(1e-3, 2.0, 3.0, 8.0)
     sc = rj.flat_compression(mesh, prot, body=BODY, switch=rj.Switch("time"), rtol=1e-10)
-    exp = synthetic_experiment(MATERIALS["clay"], sc, frame_times=[0.0, 4.9, 5.5, 6.5, 8.0],
-                               force_times=np.linspace(0, 8, 41))
+    exp = synthetic_experiment(
+        MATERIALS["clay"], sc, frame_times=[0.0, 4.9, 5.5, 6.5, 8.0], force_times=np.linspace(0, 8, 41)
+    )
     theta = material_to_theta(MATERIALS["clay"], False) + 0.05  # away from the optimum
     # the reverse-mode adjoint simulate uses by default (quasi-static: a checkpoint per
     # step, 18 steps here; dynamic: diffrax's recomputing schedule)
@@ -148,8 +153,9 @@ def test_uncertainty_covers_truth_with_one_percent_force_noise():
     estimates, on an experiment whose relaxation times (5 s, 0.5 s) the record resolves."""
     truth = rj.Material(0.33, [4e4, 1e5], [1.6e5, 4.5e4], [4e4, 5e3])
     frames = [0.0, 9.9, 10.2, 10.5, 11.0, 12.0, 14.0, 17.0, 20.0]
-    exp = _experiment(truth, "time", 20.0, frames, np.linspace(0, 20, 401), rtol=1e-8,
-                      force_noise=0.01, marker_noise=2e-6, seed=3)
+    exp = _experiment(
+        truth, "time", 20.0, frames, np.linspace(0, 20, 401), rtol=1e-8, force_noise=0.01, marker_noise=2e-6, seed=3
+    )
     fs, _ = estimate_analytic(exp)
     checks = [("poisson", fs.poisson, fs.se_poisson, truth.poisson)]
     checks += [(f"E{i}", fs.E[i], fs.se_E[i], truth.E[i]) for i in range(2)]
@@ -170,7 +176,9 @@ def test_identifiability_warnings():
     base = _experiment(MATERIALS["sweets"], "time", 20.0, [0.0, 9.9, 20.0], np.linspace(0, 20, 51), rtol=1e-6)
     msgs = data_warnings(base)
     assert any("only one recovered frame" in m and "one combination" in m for m in msgs)
-    track = _experiment(MATERIALS["sweets"], "time", 20.0, [0.0, 9.9, 11.0, 14.0, 20.0], np.linspace(0, 20, 51), rtol=1e-6)
+    track = _experiment(
+        MATERIALS["sweets"], "time", 20.0, [0.0, 9.9, 11.0, 14.0, 20.0], np.linspace(0, 20, 51), rtol=1e-6
+    )
     assert data_warnings(track) == []
     # the FE route's information matrix says which data determine which parameter
     R = FEResiduals(track, rtol=1e-6)

@@ -25,8 +25,9 @@ end_time = 6.0
 
 
 def test_round_trip(tmp_path):
-    from rheojax.io import parse_scenario
     import tomllib
+
+    from rheojax.io import parse_scenario
 
     sc = parse_scenario(tomllib.loads(SCENARIO)).scenario
     exp = synthetic_experiment(rj.Material.preset("clay"), sc, force_times=np.linspace(0, 6, 31), marker_noise=0.0)

@@ -1,18 +1,11 @@
 """Materials: presets, validation messages, flat-dict round trips, traced use."""
 
-import json
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import rheojax as rj
 from rheojax import Material, MaterialError
-
-TABLE = json.loads((Path(__file__).parents[2] / "shared/materials/table1.json").read_text())["materials"] \
-    if (Path(__file__).parents[2] / "shared/materials/table1.json").exists() else None
 
 
 def test_presets_are_table_one():
@@ -24,8 +17,6 @@ def test_presets_are_table_one():
     sw = Material.preset("sweets")
     assert np.allclose(sw.force_set, [2.7672e7 + 2.7657e7, 6.0402e4 + 6.4650e3])
     assert np.allclose(sw.deformation_set, [2.7672e7 - 2.7657e7, 6.0402e4 - 6.4650e3])
-    if TABLE is not None:
-        assert clay.to_dict() == pytest.approx(TABLE["clay"])
 
 
 @pytest.mark.parametrize(

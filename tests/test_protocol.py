@@ -1,6 +1,5 @@
 """Piecewise-linear trajectories and protocols."""
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

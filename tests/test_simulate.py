@@ -11,7 +11,6 @@ from conftest import rel_err
 import rheojax as rj
 from rheojax import analytic as an
 
-
 _CACHE = {}
 
 
@@ -106,8 +105,10 @@ def test_csm_constraint_error_decay(mode, flat_mesh, body):
     (1 + ψt) e^{-ψt} (dynamic, Eq. 3) or e^{-ψt} (first-order CSM, quasi-static)."""
     delta = 1e-4
     traj = rj.Trajectory([0.0, 1.0], [-delta, -delta])
-    cons = [rj.fixed("bottom", flat_mesh.node_set("bottom")),
-            rj.prescribed("plate", flat_mesh.node_set("top"), traj, axis=1, hold_axes=(0,))]
+    cons = [
+        rj.fixed("bottom", flat_mesh.node_set("bottom")),
+        rj.prescribed("plate", flat_mesh.node_set("top"), traj, axis=1, hold_axes=(0,)),
+    ]
     ts = np.linspace(0, 5e-3, 26)
     sc = rj.Scenario.build(flat_mesh, cons, 0.01, body=body, mode=mode, ts=ts, rtol=1e-8)
     res = rj.simulate(rj.Material.preset("clay"), sc)
@@ -145,8 +146,11 @@ def test_uniaxial_compression_closed_form(plane):
     mesh = rj.mesh.rectangle(W, H, 8, 4, diagonal="alternate")
     bottom = mesh.node_set("bottom")
     prot = rj.push_hold_release(1e-3, 2.0, 1.0)
-    cons = [rj.fixed("floor", bottom, (1,)), rj.fixed("anchor", bottom[:1], (0,)),
-            rj.prescribed("plate", mesh.node_set("top"), prot.trajectory, axis=1)]
+    cons = [
+        rj.fixed("floor", bottom, (1,)),
+        rj.fixed("anchor", bottom[:1], (0,)),
+        rj.prescribed("plate", mesh.node_set("top"), prot.trajectory, axis=1),
+    ]
     sc = rj.Scenario.build(mesh, cons, 3.0, body=rj.Body(thickness=h, plane=plane))
     G = float(an.geometry_factor(sc, nu).G)
     expect = W * h / H / ((1 - nu**2) if plane == "strain" else 1.0)

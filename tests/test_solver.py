@@ -51,18 +51,30 @@ def problem():
 def solve(J, b, c, y0, ts, rtol):
     term = DenseAffine(jnp.asarray(J), jnp.asarray(b), jnp.asarray(c))
     sol = diffrax.diffeqsolve(
-        term, LinearESDIRK(), 0.0, float(ts[-1]), 1e-4, jnp.asarray(y0),
+        term,
+        LinearESDIRK(),
+        0.0,
+        float(ts[-1]),
+        1e-4,
+        jnp.asarray(y0),
         saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=rtol), max_steps=100000,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=rtol),
+        max_steps=100000,
     )
     return np.asarray(sol.ys), int(sol.stats["num_steps"])
 
 
 def kvaerno5(J, b, c, y0, ts, rtol):
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(lambda t, y, a: jnp.asarray(J) @ y + b + c * t), diffrax.Kvaerno5(), 0.0, float(ts[-1]),
-        1e-4, jnp.asarray(y0), saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=rtol), max_steps=100000,
+        diffrax.ODETerm(lambda t, y, a: jnp.asarray(J) @ y + b + c * t),
+        diffrax.Kvaerno5(),
+        0.0,
+        float(ts[-1]),
+        1e-4,
+        jnp.asarray(y0),
+        saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=rtol),
+        max_steps=100000,
     )
     return np.asarray(sol.ys), int(sol.stats["num_steps"])
 
@@ -101,8 +113,15 @@ def test_gradient_through_solver_matches_finite_differences(problem):
     def loss(scale):
         term = DenseAffine(jnp.asarray(J) * scale, jnp.asarray(b), jnp.asarray(c))
         sol = diffrax.diffeqsolve(
-            term, LinearESDIRK(), 0.0, 2.0, 1e-4, jnp.asarray(y0), saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
-            stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-10), max_steps=100000,
+            term,
+            LinearESDIRK(),
+            0.0,
+            2.0,
+            1e-4,
+            jnp.asarray(y0),
+            saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
+            stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-10),
+            max_steps=100000,
         )
         return jnp.sum(sol.ys**2)
 
@@ -140,9 +159,12 @@ def test_reuse_or_compute_matches_cond_in_value_and_both_derivative_modes():
         assert np.allclose(jf[0], gr[0], rtol=1e-13) and np.allclose(jf[1], gr[1], rtol=1e-13)
     # prev independent of the differentiated input (its tangent is a symbolic zero)
     const = lambda a, skip: jnp.sum(  # noqa: E731
-        reuse_or_compute(skip, {"m": jnp.eye(3), "s": x}, (a, x), fn=heavy)["s"] ** 2)
+        reuse_or_compute(skip, {"m": jnp.eye(3), "s": x}, (a, x), fn=heavy)["s"] ** 2
+    )
     for skip in (True, False):
-        assert np.isclose(jax.grad(const)(a, jnp.asarray(skip)), 0.0 if skip else 2 * np.cos(a) * np.sin(a) * np.sum(x**2))
+        assert np.isclose(
+            jax.grad(const)(a, jnp.asarray(skip)), 0.0 if skip else 2 * np.cos(a) * np.sin(a) * np.sum(x**2)
+        )
         assert np.isclose(jax.jacfwd(const)(a, jnp.asarray(skip)), jax.grad(const)(a, jnp.asarray(skip)))
     skips = jnp.array([True, False, True])
     av = jnp.array([0.2, 0.7, 1.1])
@@ -166,8 +188,15 @@ def test_both_derivative_modes_through_quantised_steps(problem):
     def loss(scale, adjoint=diffrax.RecursiveCheckpointAdjoint()):
         term = Counting(jnp.asarray(J) * scale, jnp.asarray(b), jnp.asarray(c))
         sol = diffrax.diffeqsolve(
-            term, LinearESDIRK(), 0.0, 2.0, 1e-4, jnp.asarray(y0), saveat=diffrax.SaveAt(t1=True),
-            stepsize_controller=QuantisedStepSize(diffrax.PIDController(rtol=1e-9, atol=1e-9)), max_steps=100000,
+            term,
+            LinearESDIRK(),
+            0.0,
+            2.0,
+            1e-4,
+            jnp.asarray(y0),
+            saveat=diffrax.SaveAt(t1=True),
+            stepsize_controller=QuantisedStepSize(diffrax.PIDController(rtol=1e-9, atol=1e-9)),
+            max_steps=100000,
             adjoint=adjoint,
         )
         return jnp.sum(sol.ys**2), sol.stats["num_accepted_steps"]

@@ -64,7 +64,8 @@ def test_sharding_across_two_host_devices(tmp_path):
         from rheojax import analytic as an
         from rheojax.sweep import batch_map, stack
         mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
-        sc = rj.flat_compression(mesh, rj.push_hold_release(1e-3, 5.0, 5.0, 20.0), body=rj.Body(thickness=0.03), rtol=1e-10)
+        prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
+        sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03), rtol=1e-10)
         geo = an.geometry_factor(sc, 0.3)
         traj = sc.constraint("plate").trajectory
         ts = np.linspace(0, 9.9, 20)
@@ -73,9 +74,10 @@ def test_sharding_across_two_host_devices(tmp_path):
         out = batch_map(f, stack(mats))
         loop = np.stack([f(m) for m in mats])
         sims = batch_map(lambda m: rj.simulate(m, sc).force, stack(mats[:3]))
+        sims_loop = np.stack([rj.simulate(m, sc).force for m in mats[:3]])
         print(json.dumps({"devices": len(jax.devices()), "shards": len(out.sharding.device_set),
                           "err": float(np.abs(np.asarray(out) - loop).max()),
-                          "sim_err": float(np.abs(np.asarray(sims) - np.stack([rj.simulate(m, sc).force for m in mats[:3]])).max())}))
+                          "sim_err": float(np.abs(np.asarray(sims) - sims_loop).max())}))
         """
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")

@@ -23,8 +23,16 @@ import rheojax as rj  # noqa: E402
 from rheojax.io import load_experiment, load_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-EXAMPLES = ["clay_flat", "sweets_flat", "clay_flat_dynamic", "semicircle_square", "semicircle_square_noswitch",
-            "disk_two_instruments", "block_wedge_stick", "box_clay_3d"]
+EXAMPLES = [
+    "clay_flat",
+    "sweets_flat",
+    "clay_flat_dynamic",
+    "semicircle_square",
+    "semicircle_square_noswitch",
+    "disk_two_instruments",
+    "block_wedge_stick",
+    "box_clay_3d",
+]
 FIELDS = ["ts", "u", "lam", "reactions", "force", "kappa", "instrument_forces", "switch_time", "contact_lost"]
 
 
