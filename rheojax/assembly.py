@@ -133,6 +133,7 @@ class Assembly(eqx.Module):
         for j in range(vals_ell.shape[1]):
             term = vals_ell[:, j].reshape((-1,) + trail) * x[self.ell_cols[:, j]]
             y = term if y is None else y + term
+        assert y is not None  # a pattern has at least one entry per row
         return y
 
     def stiffness(self, gl, gm) -> Float[Array, " nnz"]:

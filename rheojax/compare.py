@@ -41,11 +41,9 @@ def evaluate(material: Material, experiment: Experiment) -> dict:
         u = np.asarray(experiment.interpolate(np.asarray(res.u)[ui]))
         out["shape_rms_m"] = float(np.sqrt(np.mean((u - mk.displacements) ** 2)))
         out["marker_disp"] = u
-        t_r = experiment.scenario.protocol.release_time
         last = mk.displacements[-1]
         out["residual_shape_err_m"] = float(np.sqrt(np.mean((u[-1] - last) ** 2)))
         out["frames"] = mk.times
-        del t_r
     return out
 
 

@@ -32,7 +32,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from .constraints import Constraint, target_vector
 from .mesh import Mesh
@@ -170,7 +170,7 @@ def _polygon(name, vertices, trajectory, friction) -> Instrument:
 
 def polygon_instrument(
     name: str,
-    vertices: Sequence[Sequence[float]],
+    vertices: ArrayLike | Sequence[Sequence[float]],
     *,
     trajectory: Trajectory | None = None,
     friction: str = "frictionless",

@@ -36,6 +36,9 @@ resolvent (I - θJ)^{-1} for :class:`rheojax.solvers.LinearESDIRK`.
 
 from __future__ import annotations
 
+import abc
+from collections.abc import Callable
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -46,7 +49,7 @@ from .assembly import Assembly, scatter_dofs
 from .linalg import BandedCholesky, BandedLayout
 from .solvers import AffineTerm
 
-__all__ = ["State", "Outputs", "QuasiStaticTerm", "DynamicTerm", "dynamic_bands"]
+__all__ = ["State", "Outputs", "SegmentTerm", "QuasiStaticTerm", "DynamicTerm", "dynamic_bands"]
 
 
 class State(eqx.Module):
@@ -80,8 +83,9 @@ class Outputs(eqx.Module):
     inst_force: Float[Array, " ni"] | None = None
 
 
-class _Common(eqx.Module):
-    """What both vector fields share for one segment.
+class SegmentTerm(AffineTerm):
+    """The vector field of one segment (constant κ and active set): what both modes'
+    terms share, and what the drivers ask of them.
 
     ``cdofs`` are the (static) dofs that may be constrained during the segment and
     ``cactive`` says which are (1.0) -- all of them for boundary constraints, the
@@ -96,7 +100,7 @@ class _Common(eqx.Module):
     cactive: Float[Array, " nc"]
     owner: Array
     n_owner: int = eqx.field(static=True)
-    targets: eqx.Module
+    targets: Callable
     f: Float[Array, " ndof"]
     E: Float[Array, " N"]
     r: Float[Array, " N"]
@@ -120,8 +124,12 @@ class _Common(eqx.Module):
         out = jax.ops.segment_sum(lam_c * self.cactive, seg, num_segments=self.n_owner * d)
         return out.reshape(self.n_owner, d)
 
+    @abc.abstractmethod
+    def outputs(self, t, y: State, args) -> Outputs:
+        """Displacements and multipliers at (t, y)."""
 
-class QuasiStaticTerm(_Common, AffineTerm):
+
+class QuasiStaticTerm(SegmentTerm):
     """Massless limit; :class:`State` (u, q) in units of ``su``."""
 
     H: Float[Array, "ndof ng"]
@@ -212,7 +220,7 @@ def dynamic_bands(asm: Assembly, layout: BandedLayout, K, mass, consistent: bool
     return layout.band(K), layout.band(mass)
 
 
-class DynamicTerm(_Common, AffineTerm):
+class DynamicTerm(SegmentTerm):
     """Inertial model with CSM; :class:`State` (u, q in ``su``; v in ``sv``)."""
 
     mass_values: Float[Array, " n"]  # lumped (ndof,) or consistent (nnz,) values
@@ -244,6 +252,7 @@ class DynamicTerm(_Common, AffineTerm):
         F = self.f - self._K_mv(z)
         a_c = scatter_dofs(self.n_dof, c, self.cactive * (-2.0 * self.psi * (v[c] - dv) - self.psi**2 * (u[c] - d)))
         if self.consistent:
+            assert self.mass_factor is not None  # made by Dynamic.term with consistent mass
             a = self.layout.solve(self.mass_factor, F - self._mass_mv(a_c), self.free) + a_c
         else:
             a = self.free * F / self.mass_values + a_c
@@ -285,5 +294,5 @@ class DynamicTerm(_Common, AffineTerm):
         return _outputs(self, u, lam_c)
 
 
-def _outputs(term: _Common, u, lam_c) -> Outputs:
+def _outputs(term: SegmentTerm, u, lam_c) -> Outputs:
     return Outputs(u, scatter_dofs(term.n_dof, jnp.asarray(term.cdofs), lam_c), term.reactions_by_constraint(lam_c))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from typing import Any
 
 import diffrax
 import equinox as eqx
@@ -132,10 +133,10 @@ class FEFit(eqx.Module):
     material: Material
     theta: Array
     names: tuple[str, ...] = eqx.field(static=True)
-    se: Array = None
-    cov: Array = None
+    se: Array | None = None
+    cov: Array | None = None
     cond: float = eqx.field(static=True, default=float("nan"))
-    information: np.ndarray = None
+    information: np.ndarray | None = None
     groups: tuple[str, ...] = eqx.field(static=True, default=())
     force_rms: float = eqx.field(static=True, default=float("nan"))
     shape_rms: float = eqx.field(static=True, default=float("nan"))
@@ -144,7 +145,7 @@ class FEFit(eqx.Module):
     warnings: tuple[str, ...] = eqx.field(static=True, default=())
 
     def to_dict(self) -> dict:
-        out = self.material.to_dict()
+        out: dict[str, Any] = dict(self.material.to_dict())
         out["standard_errors"] = {n: float(s) for n, s in zip(self.names, np.asarray(self.se))}
         out["losses"] = {"force_rms_N": self.force_rms, "shape_rms_m": self.shape_rms}
         out["condition_number"] = self.cond
@@ -173,7 +174,7 @@ class FEResiduals:
         sc = experiment.scenario
         frames = experiment.markers.times if experiment.markers is not None else np.zeros(0)
         ts = np.unique(np.r_[experiment.t, frames])
-        kw = dict(ts=ts)
+        kw: dict[str, Any] = dict(ts=ts)
         if mode is not None:
             kw["mode"] = mode
         if rtol is not None:
@@ -230,13 +231,13 @@ def initial_guess(experiment: Experiment, *, n_branches: int = 2, fit_c3: bool =
     deformation set when there is no recovery track."""
     fs, _ = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3, warn=False)
     m0 = fs.material
-    mk = experiment.markers
+    mk = experiment.require_markers()
     sc = experiment.scenario
-    t_r = sc.protocol.release_time
+    t_r = experiment.release_time
     after = np.flatnonzero(mk.times > t_r)
     if len(after) < 1:
         return m0
-    traj = sc.constraint(sc.force_on).trajectory
+    traj = sc.plate_trajectory()
     geom = MarkerGeometry(sc, np.asarray(experiment.marker_elements), np.asarray(experiment.marker_weights))
     Lp = geom.held(fs.poisson)[1]
     u_after = jnp.asarray(mk.displacements[after])

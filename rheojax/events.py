@@ -31,7 +31,7 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from .assembly import scatter_dofs
-from .contact import ContactTargets, PairState, instrument_totals, pair_force, pair_geometry
+from .contact import ContactSetup, ContactTargets, PairState, instrument_totals, pair_force, pair_geometry
 from .dynamics import Outputs, State
 from .modes import ConstraintView, Operators
 from .result import Result, build_result
@@ -95,8 +95,10 @@ class EventLoop(eqx.Module):
     fscale: float = eqx.field(static=True, default=1.0)  # N
 
     @property
-    def setup(self):
-        return self.scenario.schedule.contact
+    def setup(self) -> ContactSetup:
+        st = self.scenario.schedule.contact
+        assert st is not None  # the event loop runs scenarios with instruments only
+        return st
 
     @property
     def n_instruments(self) -> int:
@@ -257,6 +259,7 @@ class EventLoop(eqx.Module):
             event=ev if P else None,
             throw=self.throw,
         )
+        assert sol.ys is not None and sol.ts is not None
         out, y_end = sol.ys
         t_end = sol.ts[1][-1]
         y_end = jax.tree_util.tree_map(lambda a: a[-1], y_end)
@@ -265,7 +268,7 @@ class EventLoop(eqx.Module):
         acc = jax.tree_util.tree_map(
             lambda a, o: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), o, a), c.acc, out
         )
-        fired = sol.event_mask if P else jnp.asarray(False)
+        fired = jnp.asarray(sol.event_mask) if P else jnp.asarray(False)
         new_pairs = jax.lax.cond(fired, lambda: self.flip(pairs, t_end, y_end, term), lambda: pairs)
         # κ: static schedule at boundaries, contact loss at events
         nxt = jnp.clip(jnp.searchsorted(bounds, t_end, side="right") - 1, 0, len(st.seg_kappa) - 1)

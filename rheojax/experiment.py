@@ -18,7 +18,7 @@ from pathlib import Path
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .mesh import Mesh
 from .protocol import Protocol
@@ -196,10 +196,22 @@ class Experiment(eqx.Module):
     note: str = ""
 
     @property
-    def protocol(self) -> Protocol:
+    def protocol(self) -> Protocol | None:
         return self.scenario.protocol
 
-    def interpolate(self, u: Float[Array, "... n d"]) -> Float[Array, "... M d"]:
+    @property
+    def release_time(self) -> float:
+        """When the plate lets go (s; inf: never)."""
+        p = self.scenario.protocol
+        return float(p.release_time) if p is not None else float("inf")
+
+    def require_markers(self) -> Markers:
+        """The marker frames, or a :class:`DataError` saying that they are needed."""
+        if self.markers is None or self.marker_elements is None or self.marker_weights is None:
+            raise DataError("this needs marker frames (a markers file in the experiment's [data])")
+        return self.markers
+
+    def interpolate(self, u: Float[ArrayLike, "... n d"]) -> Float[Array, "... M d"]:
         """Displacement field(s) (..., n_nodes, d) at the markers -> (..., M, d)."""
         if self.marker_elements is None or self.marker_weights is None:
             raise DataError("this experiment has no markers")
@@ -207,7 +219,7 @@ class Experiment(eqx.Module):
 
 
 def marker_values(
-    mesh: Mesh, elements: np.ndarray, weights: np.ndarray, u: Float[Array, "... n d"]
+    mesh: Mesh, elements: np.ndarray, weights: np.ndarray, u: Float[ArrayLike, "... n d"]
 ) -> Float[Array, "... M d"]:
     """A nodal field (..., n_nodes, d) at points given by their containing ``elements``
     (M,) and barycentric ``weights`` (M, d+1) (see :func:`locate`): (..., M, d)."""

@@ -31,6 +31,7 @@ import functools
 import itertools
 import time
 import warnings
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -146,7 +147,7 @@ class FourStepResult(eqx.Module):
         return Material(self.poisson, self.E, self.c, self.alpha, self.c3)
 
     def to_dict(self) -> dict:
-        out = self.material.to_dict()
+        out: dict[str, Any] = dict(self.material.to_dict())
         out["sum_c"] = float(self.sum_c)
         out["losses"] = {f"step{k + 1}": float(v) for k, v in enumerate(np.asarray(self.losses))}
         se = {"poisson": float(self.se_poisson)}
@@ -413,7 +414,7 @@ def four_step_estimator(
     k_held = mk.frame_before(t_r)
     if mk.times[-1] <= t_r:
         raise ValueError("the four-step route needs a recovered frame after the release")
-    traj = sc.constraint(sc.force_on).trajectory
+    traj = sc.plate_trajectory()
     keep = np.asarray(experiment.t) < t_r  # the route uses the push and hold only
     t = np.asarray(experiment.t)[keep]
     data = FourStepData(

@@ -20,13 +20,14 @@ c_i - |α_i| > 0 (both sets positive), c3 >= 0, ν in (-1, 0.5).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from importlib import resources
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 __all__ = ["Material", "MaterialError", "lame_factors", "presets", "PARAM_NAMES"]
 
@@ -51,7 +52,7 @@ def lame_factors(poisson, plane: str = "strain"):
 
 
 def _concrete(x) -> np.ndarray | None:
-    if isinstance(x, jax.core.Tracer):
+    if isinstance(x, jax.core.Tracer):  # pyright: ignore[reportAttributeAccessIssue]
         return None
     try:
         return np.asarray(x)
@@ -78,7 +79,14 @@ class Material(eqx.Module):
     alpha: Float[Array, " N"]
     c3: Float[Array, ""]
 
-    def __init__(self, poisson, E, c, alpha=None, c3=0.0):
+    def __init__(
+        self,
+        poisson: ArrayLike,
+        E: ArrayLike | Sequence[float],
+        c: ArrayLike | Sequence[float],
+        alpha: ArrayLike | Sequence[float] | None = None,
+        c3: ArrayLike = 0.0,
+    ):
         E = jnp.asarray(E, dtype=float)
         c = jnp.asarray(c, dtype=float)
         alpha = jnp.zeros_like(c) if alpha is None else jnp.asarray(alpha, dtype=float)
@@ -92,8 +100,9 @@ class Material(eqx.Module):
                 f"E, c and alpha need the same number of branches, got shapes "
                 f"{self.E.shape}, {self.c.shape}, {self.alpha.shape}"
             )
-        vals = {k: _concrete(getattr(self, k)) for k in ("poisson", "E", "c", "alpha", "c3")}
-        if any(v is None for v in vals.values()):
+        maybe = {k: _concrete(getattr(self, k)) for k in ("poisson", "E", "c", "alpha", "c3")}
+        vals = {k: v for k, v in maybe.items() if v is not None}
+        if len(vals) < len(maybe):
             return  # traced: checked by the caller's transformations, not here
         nu, E, c, a, c3 = (vals[k] for k in ("poisson", "E", "c", "alpha", "c3"))
         for name, v in vals.items():

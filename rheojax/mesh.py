@@ -609,10 +609,10 @@ def hemisphere(radius: float, h: float | None = None) -> Mesh:
         gmsh.option.setNumber("Mesh.CharacteristicLengthMax", h)
         gmsh.model.mesh.generate(3)
         tags, coords, _ = gmsh.model.mesh.getNodes()
-        nodes = coords.reshape(-1, 3)
+        nodes = np.asarray(coords).reshape(-1, 3)
         etypes, _, enodes = gmsh.model.mesh.getElements(3)
         k = list(etypes).index(4)  # 4-node tetrahedra
-        tets = enodes[k].reshape(-1, 4)
+        tets = np.asarray(enodes[k]).reshape(-1, 4)
     finally:
         gmsh.finalize()
     remap = {int(t): i for i, t in enumerate(tags)}

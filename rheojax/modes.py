@@ -27,11 +27,11 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .assembly import Assembly
-from .dynamics import DynamicTerm, QuasiStaticTerm, State, dynamic_bands
+from .dynamics import DynamicTerm, QuasiStaticTerm, SegmentTerm, State, dynamic_bands
 from .lifting import lifting, selection
 from .linalg import BandedLayout
 from .material import Material
-from .solvers import AffineTerm, QuantisedStepSize
+from .solvers import QuantisedStepSize
 
 __all__ = ["AbstractMode", "QuasiStatic", "Dynamic", "Operators", "ConstraintView", "mode_from_name"]
 
@@ -118,13 +118,13 @@ class AbstractMode(eqx.Module):
         return None
 
     @abc.abstractmethod
-    def term(self, ops: Operators, prepared: Any, kappa, view: ConstraintView, cache: dict) -> AffineTerm:
+    def term(self, ops: Operators, prepared: Any, kappa, view: ConstraintView, cache: dict) -> SegmentTerm:
         """The vector field of one segment. ``prepared`` is :meth:`prepare`'s; ``cache``
         memoises, within one trace, what segments with the same ``view.lift_key``
         share (liftings, mass factors)."""
 
     @abc.abstractmethod
-    def start_segment(self, term: AffineTerm, y: State) -> State:
+    def start_segment(self, term: SegmentTerm, y: State) -> State:
         """The state a segment starts from, given where the previous one ended."""
 
     @abc.abstractmethod
@@ -193,6 +193,7 @@ class QuasiStatic(AbstractMode):
 
     def term(self, ops: Operators, prepared: None, kappa, view: ConstraintView, cache: dict) -> QuasiStaticTerm:
         H, g = self.lifting(ops, view, cache)
+        assert view.rep is not None  # the quasi-static mode needs the lifting's representatives
         return QuasiStaticTerm(H=H, g=g, rep=view.rep, **self.common(ops, kappa, view))
 
     def start_segment(self, term: QuasiStaticTerm, y: State) -> State:
@@ -278,7 +279,8 @@ class Dynamic(AbstractMode):
         return jnp.minimum(1e-5, 1e-3 * (t1 - t0)) if after_event else min(1e-5, (t1 - t0) * 1e-3)
 
     def controller(self, rtol: float, atol: float) -> QuantisedStepSize:
-        return QuantisedStepSize(diffrax.PIDController(rtol=rtol, atol=atol))
+        # the wrapped controller supplies rtol, atol, norm (properties; pyright expects fields)
+        return QuantisedStepSize(diffrax.PIDController(rtol=rtol, atol=atol))  # pyright: ignore[reportCallIssue]
 
     def adjoint(self) -> diffrax.RecursiveCheckpointAdjoint:
         # hundreds of steps per segment and a banded factor in the solver state: keep
@@ -286,7 +288,9 @@ class Dynamic(AbstractMode):
         return diffrax.RecursiveCheckpointAdjoint()
 
 
-def mode_from_name(name: str, *, mass: str = "lumped", damping: float = 1e-4) -> AbstractMode:
+def mode_from_name(
+    name: str, *, mass: Literal["lumped", "consistent"] = "lumped", damping: float = 1e-4
+) -> AbstractMode:
     """``"quasi-static"`` or ``"dynamic"`` (scenario files, the CLI) as a mode."""
     if name == QuasiStatic.name:
         return QuasiStatic()

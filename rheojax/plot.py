@@ -38,7 +38,7 @@ def draw_mesh(ax, nodes, elements, u=None, *, color="C0", ref=True, lw=0.5, scal
     ax.set_aspect("equal")
 
 
-def draw_instruments(ax, result, t: float, lim=None):
+def draw_instruments(ax, result, t: float | np.ndarray, lim=None):
     """Outlines of the result's instruments at time t (half-planes as a line)."""
     ref = getattr(result, "instruments_ref", None)
     if ref is None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from .dynamics import Outputs
 from .scenario import Ref, Scenario
@@ -75,7 +75,7 @@ def build_result(
     scenario: Scenario,
     ts: Float[Array, " T"],
     out: Outputs,
-    kappa: Float[Array, " T"],
+    kappa: Float[ArrayLike, " T"],
     num_steps: Int[Array, ""],
     num_rejected: Int[Array, ""],
     *,
@@ -93,6 +93,7 @@ def build_result(
     names = tuple(c.name for c in scenario.constraints) + tuple(inames)
     name = scenario.force_on
     if name in inames:
+        assert out.inst_force is not None  # the event loop records instrument forces
         force = out.inst_force[:, inames.index(name)]
     elif name is not None:
         con = scenario.constraint(name)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -37,7 +38,7 @@ from .contact import ContactSetup, Instrument, contact_setup
 from .linalg import BandedLayout, banded_layout
 from .mesh import Mesh
 from .modes import AbstractMode, ConstraintView, QuasiStatic
-from .protocol import Protocol, displacement_scale
+from .protocol import Protocol, Trajectory, displacement_scale
 
 __all__ = [
     "Body",
@@ -391,7 +392,7 @@ class Schedule(eqx.Module):
 
     def rebuild(self, mesh: Mesh, **kw) -> Schedule:
         """This schedule with some of its inputs changed."""
-        args = dict(
+        args: dict[str, Any] = dict(
             switch=self.switch,
             ts=self.ts,
             force_on=self.force_on,
@@ -482,7 +483,7 @@ class Scenario(eqx.Module):
         atol: float | None = None,
         psi: float = 2000.0,
         max_steps: int = 16384,
-        **schedule,
+        **schedule: Any,
     ) -> Scenario:
         """Assemble and segment a scenario.
 
@@ -492,7 +493,8 @@ class Scenario(eqx.Module):
             end_time: simulation end (s).
             body: thickness, density, gravity, plane strain/stress.
             mode: :class:`rheojax.QuasiStatic` () or :class:`rheojax.Dynamic` (mass, damping).
-            rtol, atol: step-size tolerances (:class:`SolverOptions`; atol defaults to rtol).
+            rtol: relative step-size tolerance (:class:`SolverOptions`).
+            atol: absolute tolerance in units of the state's scale (default: rtol).
             psi: CSM angular frequency ψ (1/s).
             max_steps: per segment.
             **schedule: for :meth:`Schedule.build`: ``switch`` (κ criterion), ``ts``
@@ -574,6 +576,17 @@ class Scenario(eqx.Module):
     def sv(self) -> float:
         """Velocity unit of the state: ψ·su (m/s)."""
         return self.options.psi * self.schedule.su
+
+    def plate_trajectory(self) -> Trajectory:
+        """The trajectory of the prescribed constraint whose force is ``Result.force``
+        (the plate of the analytic model and of the estimation routes)."""
+        names = [c.name for c in self.constraints]
+        if self.force_on is None or self.force_on not in names:
+            raise ScenarioError("this needs a scenario with a moving plate (a prescribed constraint)")
+        traj = self.constraints[names.index(self.force_on)].trajectory
+        if traj is None:
+            raise ScenarioError(f"constraint {self.force_on!r} is fixed, not a moving plate")
+        return traj
 
     def constraint(self, name: str) -> Constraint:
         for c in self.constraints:

@@ -1,42 +1,19 @@
 """The TOML reader: scenario files and experiment files (one reader for both).
 
-Scenario file (SI units; every key is checked, unknown ones are reported with their
-name)::
-
-    [mesh]      shape = "rectangle" | "disk" | "semicircle" | "polygon" | "file" |
-                        "box" | "cylinder" | "hemisphere" (3D, z up)
-                rectangle: width, height, nx, ny, diagonal = "right"|"left"|"alternate"|"crossed"
-                box: width, depth, height, nx, ny, nz; cylinder: radius, height, n_rings, nz;
-                hemisphere: radius, h (needs gmsh)
-                disk / semicircle: radius, n_rings, center = [x, y]
-                polygon: vertices = [[x, y], ...], h
-                file: path (relative to the scenario file), orient = false
-    [material]  preset = "clay" | "sweets" (optional); poisson, E1, E2, c1, c2, c3,
-                alpha1, alpha2 set or override (c3: the parallel dashpot; more branches:
-                E3.., c3.., alpha3.. with the dashpot then named c_parallel)
-    [body]      density, thickness, gravity (m/s², along -y), plane = "strain"|"stress"
-    [protocol]  kind = "push-hold-release": speed, push_time, hold_time, end_time
-                kind = "piecewise-linear": times, displacements (plate y, m), end_time,
-                       release_time (optional)
-                plate = "stick" | "slip"; top = "top", bottom = "bottom" (node sets)
-                kind = "instruments": with [[fixed]] (node_set, components) and
-                [[instrument]] tables: name, shape = "square" (center, side) |
-                "rectangle" (center, width, height) | "polygon" (vertices, convex) |
-                "halfplane" (point, normal) | 3D: "box" (center, size) | "halfspace";
-                friction = "frictionless" (axis-aligned faces) | "stick" (any face);
-                times with x, y (, z) displacements (piecewise linear; none: fixed)
-    [switch]    criterion = "time" | "contact-loss" | "none"; time (default: release);
-                instrument (contact-loss), after (losses before it are ignored)
-    [solver]    mode = "quasi-static" | "dynamic"; rtol, atol, psi, mass =
-                "lumped"|"consistent", damping (β_K, s), max_steps
-    [output]    n_save (number of save times) or times = [...]; snapshots = [t, ...]
+Every section and key a file may hold is declared in :data:`KEYS` with its meaning
+(SI units throughout); the reader reads only declared keys (reading an undeclared one is
+a bug the test suite catches), reports unknown ones by file, section and name, and
+checks every value's type and range. :func:`toml_reference` renders :data:`KEYS` as the
+reference page of the documentation (a test keeps the page and the reader in step).
 """
 
 from __future__ import annotations
 
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,9 +33,151 @@ from .modes import mode_from_name
 from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
 from .scenario import Body, Scenario, ScenarioError, Switch, flat_compression
 
-__all__ = ["ScenarioFile", "read_toml", "parse_scenario", "load_scenario", "load_experiment"]
+__all__ = [
+    "KEYS",
+    "declared_key",
+    "ScenarioFile",
+    "read_toml",
+    "parse_scenario",
+    "load_scenario",
+    "load_experiment",
+    "toml_reference",
+]
 
 _NUM = (int, float)
+
+
+# section -> key -> meaning. "fixed" and "instrument" are arrays of tables
+# ([[fixed]], [[instrument]]); "data" belongs to experiment files only.
+KEYS: dict[str, dict[str, str]] = {
+    "mesh": {
+        "shape": 'the body: "rectangle" | "disk" | "semicircle" | "polygon" | "file" (2D); '
+        '"box" | "cylinder" | "hemisphere" (3D, z up)',
+        "width": "rectangle, box: size along x (m)",
+        "height": "rectangle: size along y; box, cylinder: size along z (m)",
+        "depth": "box: size along y (m)",
+        "nx": "rectangle, box: cells along x",
+        "ny": "rectangle, box: cells along y",
+        "nz": "box, cylinder: cells along z (cylinder default 4)",
+        "diagonal": 'rectangle: how each cell is split, "right" (default) | "left" | "alternate" | "crossed"',
+        "radius": "disk, semicircle, cylinder, hemisphere: radius (m)",
+        "n_rings": "disk, semicircle (default 8), cylinder (default 4): rings of cells",
+        "center": "disk, semicircle: centre [x, y] (m; default [0, 0])",
+        "vertices": "polygon: outline [[x, y], ...] (m)",
+        "h": "polygon: element size (m); hemisphere: element size (m; needs gmsh)",
+        "path": "file: a mesh file that meshio reads (.msh, .vtu, .xdmf), relative to the scenario file",
+        "orient": "file: reorient inverted elements instead of refusing them (default false)",
+    },
+    "material": {
+        "preset": '"clay" | "sweets" (Table I of the paper); the other keys set or override values',
+        "poisson": "Poisson's ratio",
+        "E<i>": "spring modulus of branch i = 1, 2, ... (Pa)",
+        "c<i>": "base viscosity of branch i (Pa s); with two branches c3 is the parallel dashpot",
+        "alpha<i>": "dual-moduli offset of branch i (Pa s): viscosity c_i + kappa alpha_i",
+        "c_parallel": "the parallel dashpot (Pa s) when there are three or more branches",
+    },
+    "body": {
+        "density": "density (kg/m^3; default 1000)",
+        "thickness": "2D: out-of-plane thickness (m; default 1)",
+        "gravity": "gravitational acceleration along -y (2D) or -z (3D) (m/s^2; default 0)",
+        "plane": '2D hypothesis: "strain" (default) | "stress"',
+    },
+    "protocol": {
+        "kind": '"push-hold-release" (default) | "piecewise-linear" (a plate) | "instruments" '
+        "(with [[fixed]] and [[instrument]] tables)",
+        "speed": "push-hold-release: plate speed (m/s, downwards)",
+        "push_time": "push-hold-release: duration of the push (s)",
+        "hold_time": "push-hold-release: duration of the hold (s; default 0)",
+        "end_time": "end of the simulation (s; push-hold-release default: the release)",
+        "times": "piecewise-linear: knot times of the plate trajectory (s)",
+        "displacements": "piecewise-linear: plate displacement at each knot (m, negative = down)",
+        "release_time": "piecewise-linear: when the plate lets go (s; default never)",
+        "plate": 'plate protocols: "stick" (held sideways, default) | "slip" (frictionless)',
+        "top": 'plate protocols: node set pushed by the plate (default "top")',
+        "bottom": 'plate protocols: node set fixed to the ground (default "bottom")',
+    },
+    "fixed": {
+        "node_set": "a node set of the mesh (e.g. bottom, top, left, right)",
+        "components": 'directions held, e.g. ["x", "y"] (default: all)',
+        "name": "label of its reaction (default: the node set's name)",
+    },
+    "instrument": {
+        "name": "label of its force",
+        "shape": '2D: "square" | "rectangle" | "polygon" | "halfplane"; 3D: "box" | "halfspace"',
+        "friction": '"frictionless" (default; axis-aligned faces) | "stick" (any face)',
+        "center": "square, rectangle, box: centre (m)",
+        "side": "square: side length (m)",
+        "width": "rectangle: size along x (m)",
+        "height": "rectangle: size along y (m)",
+        "size": "box: edge lengths [x, y, z] (m)",
+        "vertices": "polygon: convex outline [[x, y], ...] (m, either orientation)",
+        "point": "halfplane, halfspace: a point on the surface (m)",
+        "normal": "halfplane, halfspace: outward normal (out of the instrument)",
+        "times": "knot times of the instrument's translation (s; none: it stays fixed)",
+        "<axis>": "x, y (, z): the translation at each knot (m; default 0)",
+    },
+    "switch": {
+        "criterion": 'when kappa switches from +1 to -1: "time" (default with a release) | "contact-loss" | "none"',
+        "time": "time criterion: the switch time (s; default: the release)",
+        "instrument": "contact-loss criterion: the instrument (or prescribed plate) whose loss of contact switches",
+        "after": "contact-loss criterion: losses before this time do not switch (s; default 0)",
+    },
+    "solver": {
+        "mode": '"quasi-static" (default) | "dynamic"',
+        "rtol": "relative tolerance of the adaptive steps (default 1e-6)",
+        "atol": "absolute tolerance, in units of the state's scale (default: rtol)",
+        "psi": "CSM frequency psi of the constraint stabilisation (1/s; default 2000)",
+        "mass": 'dynamic mode: "lumped" (default) | "consistent"',
+        "damping": "dynamic mode: stiffness-proportional damping beta_K (s; default 1e-4; 0: none)",
+        "max_steps": "step limit of each segment (default 16384)",
+    },
+    "output": {
+        "n_save": "number of evenly spaced save times (default 201)",
+        "times": "explicit save times (s), instead of n_save",
+        "snapshots": "times of the deformed-mesh snapshots (s; default: start, end of push, release, end)",
+        "animation": "file name of a GIF animation to write (2D)",
+    },
+    "data": {
+        "force": "force CSV, relative to the experiment file (columns t, force; compression positive)",
+        "markers": "marker CSV (columns t, id, x, y[, z]; the first frame at t = 0)",
+        "force_columns": 'names of the time and force columns (default ["t", "force"])',
+        "marker_columns": 'names of the time, id and coordinate columns (default ["t", "id", "x", "y"])',
+        "time_unit": '"s" (default) | "ms"',
+        "force_unit": '"N" (default) | "mN" | "kN"',
+        "length_unit": '"m" (default) | "mm" | "um"',
+        "note": 'free text, e.g. "synthetic: ..."',
+    },
+}
+_PATTERNS = {"material": re.compile(r"(E|c|alpha)[1-9][0-9]*"), "instrument": re.compile(r"[xyz]")}
+
+
+def declared_key(kind: str, key: str) -> bool:
+    pat = _PATTERNS.get(kind)
+    return key in KEYS[kind] or (pat is not None and pat.fullmatch(key) is not None)
+
+
+def toml_reference() -> str:
+    """The scenario and experiment file reference (Markdown), from :data:`KEYS`."""
+    titles = {
+        "fixed": "[[fixed]] (protocol kind instruments)",
+        "instrument": "[[instrument]] (protocol kind instruments)",
+        "data": "[data] (experiment files only)",
+    }
+    out = [
+        "# Scenario and experiment files",
+        "",
+        "Scenario files are TOML, in SI units. An experiment file is a scenario file without",
+        "`[material]` (that is what is estimated) and with a `[data]` section. Every key is",
+        "checked: an unknown key, a wrong type or a value out of range is reported with the",
+        "file, the section and the key. This page is generated from the reader's own table of",
+        "keys (`rheojax.schema.KEYS`), and a test keeps the two equal.",
+        "",
+    ]
+    for kind, keys in KEYS.items():
+        out += [f"## {titles.get(kind, f'[{kind}]')}", "", "| key | meaning |", "|---|---|"]
+        out += [f"| `{k}` | {v} |" for k, v in keys.items()]
+        out.append("")
+    return "\n".join(out)
 
 
 @dataclass
@@ -76,15 +195,18 @@ class ScenarioFile:
 class _Section:
     """Typed access to one TOML table, remembering which keys were read."""
 
-    def __init__(self, name: str, table: dict, where: str):
+    def __init__(self, name: str, table: dict, where: str, kind: str | None = None):
         if not isinstance(table, dict):
             raise ScenarioError(f"{where}[{name}] must be a table")
         self.name, self.t, self.where, self.used = name, table, where, set()
+        self.kind = name if kind is None else kind
 
     def _err(self, key, msg):
         return ScenarioError(f"{self.where}{self.name}.{key}: {msg}")
 
-    def get(self, key, kind, default=..., *, choices=None, positive=False, nonneg=False):
+    def get(self, key: str, kind: type, default: Any = ..., *, choices=None, positive=False, nonneg=False) -> Any:
+        if not declared_key(self.kind, key):
+            raise AssertionError(f"the reader reads [{self.kind}] {key}, which rheojax.schema.KEYS does not declare")
         self.used.add(key)
         if key not in self.t:
             if default is ...:
@@ -119,7 +241,7 @@ class _Section:
                 raise self._err(key, f"must be true or false, got {v!r}")
         return v
 
-    def floats(self, key, default=...):
+    def floats(self, key: str, default: Any = ...) -> Any:
         v = self.get(key, list, default)
         if v is default:
             return v
@@ -137,7 +259,7 @@ class _Section:
             raise self._err(extra[0], f"unknown key (allowed here: {', '.join(sorted(self.used))})")
 
 
-_SECTIONS = ("mesh", "material", "body", "protocol", "switch", "solver", "output", "data", "fixed", "instrument")
+_SECTIONS = tuple(KEYS)
 
 
 def _mesh(sec: _Section, base: Path | None) -> meshlib.Mesh:
@@ -330,7 +452,7 @@ def _fixed(items, mesh, where):
         items = [items]
     out = []
     for k, item in enumerate(items):
-        sec = _Section(f"fixed[{k}]", item, where)
+        sec = _Section(f"fixed[{k}]", item, where, "fixed")
         name = sec.get("node_set", str)
         if name not in mesh.node_sets:
             raise sec._err("node_set", f"no node set {name!r} on this mesh (have {sorted(mesh.node_sets)})")
@@ -353,7 +475,7 @@ def _instruments(items, where, dim=2):
     axes = "xyz"[:dim]
     out = []
     for k, item in enumerate(items):
-        sec = _Section(f"instrument[{k}]", item, where)
+        sec = _Section(f"instrument[{k}]", item, where, "instrument")
         name = sec.get("name", str, f"instrument{k}")
         shape = sec.get("shape", str, choices=shapes)
         friction = sec.get("friction", str, "frictionless", choices=("frictionless", "stick"))

@@ -36,7 +36,7 @@ __all__ = ["simulate", "Result", "require_x64", "reverse_adjoint", "operators"]
 
 
 def require_x64() -> None:
-    if not jax.config.jax_enable_x64:
+    if not jax.config.read("jax_enable_x64"):
         raise RuntimeError(
             "rheojax needs 64-bit floats: run jax.config.update('jax_enable_x64', True) "
             "at the start of your program (before creating any arrays)"
@@ -145,6 +145,7 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: bo
             throw=throw,
             progress_meter=meter,
         )
+        assert sol.ys is not None
         out, y_end = sol.ys
         y = jax.tree_util.tree_map(lambda a: a[-1], y_end)
         if len(seg.ts):

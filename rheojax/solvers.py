@@ -297,7 +297,7 @@ class QuantisedStepSize(diffrax.AbstractAdaptiveStepSizeController):
         return jnp.where(dt > 0, self.ratio**k, dt)
 
     def wrap(self, direction):
-        return QuantisedStepSize(self.controller.wrap(direction), self.ratio, self.hold)
+        return QuantisedStepSize(self.controller.wrap(direction), self.ratio, self.hold)  # pyright: ignore[reportCallIssue]
 
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
         t1_, state = self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)

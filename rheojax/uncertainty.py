@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 __all__ = ["IdentifiabilityWarning", "inv_information", "gauss_newton_covariance", "grouped_sandwich"]
 
@@ -21,7 +21,7 @@ class IdentifiabilityWarning(UserWarning):
     """The data do not determine some parameter (combination)."""
 
 
-def inv_information(H: Float[Array, "p p"], xp=jnp) -> Float[Array, "p p"]:
+def inv_information(H: Float[ArrayLike, "p p"], xp=jnp) -> Float[ArrayLike, "p p"]:
     """Inverse of a Fisher information matrix that never hides an undetermined
     direction: eigenvalues are floored at 1e-16 of the largest (a pseudo-inverse would
     give such directions zero variance instead of a huge one)."""

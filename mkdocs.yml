@@ -1,0 +1,40 @@
+site_name: rheojax
+site_description: JAX-differentiable finite elements for rheological objects
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+nav:
+  - Getting started: index.md
+  - The method: method.md
+  - Scenario and experiment files: toml.md
+  - Examples: examples.md
+  - Architecture: architecture.md
+  - API reference: api.md
+  - Contributing: contributing.md
+exclude_docs: |
+  issue-notes.md
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.superfences
+extra_javascript:
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            members_order: source
+            show_signature_annotations: false
+            heading_level: 2

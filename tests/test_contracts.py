@@ -1,0 +1,118 @@
+"""Contract tests for the solver pieces: each term's resolvent is (I - θJ)⁻¹ with J the
+Jacobian of its vector field (from jax.jacfwd), the time schedule cuts where it must,
+and the event bisection finds roots to its tolerance."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+from jax.flatten_util import ravel_pytree
+
+import rheojax as rj
+from rheojax.contact import PairState, halfplane
+from rheojax.events import EventLoop, StepBisection
+from rheojax.simulate import operators
+
+MESH = rj.mesh.rectangle(0.02, 0.01, 4, 2)
+PROT = rj.push_hold_release(1e-3, 2.0, 1.0, 5.0)
+
+
+def _random_state(y0, key):
+    flat, unravel = ravel_pytree(y0)
+    return unravel(jax.random.normal(key, flat.shape))
+
+
+def _check_resolvent(term, y0, t, theta):
+    flat0, unravel = ravel_pytree(y0)
+    f = lambda yf: ravel_pytree(term.rhs(t, unravel(yf), None, ref=t))[0]  # noqa: E731
+    J = jax.jacfwd(f)(flat0)
+    # affine: the Jacobian is the same anywhere
+    J2 = jax.jacfwd(f)(flat0 + 1.0)
+    assert np.allclose(J, J2, rtol=0, atol=1e-12 * np.abs(J).max())
+    x = _random_state(y0, jax.random.PRNGKey(0))
+    got = ravel_pytree(term.resolve(term.prepare(theta, t, None), x, None))[0]
+    want = np.linalg.solve(np.eye(len(flat0)) - theta * np.asarray(J), np.asarray(ravel_pytree(x)[0]))
+    assert np.abs(np.asarray(got) - want).max() <= 1e-9 * np.abs(want).max()
+
+
+@pytest.mark.parametrize(
+    "mode, material, gravity",
+    [
+        (rj.QuasiStatic(), rj.Material.preset("clay"), 0.0),
+        (rj.QuasiStatic(), rj.Material.preset("clay", c3=2e5), 9.81),
+        (rj.Dynamic(), rj.Material.preset("sweets"), 9.81),
+        (rj.Dynamic(mass="consistent", damping=1e-3), rj.Material.preset("clay", c3=1e4), 0.0),
+    ],
+    ids=["qs", "qs-c3-gravity", "dyn-lumped", "dyn-consistent"],
+)
+def test_resolvent_is_the_inverse_of_i_minus_theta_j(mode, material, gravity):
+    sc = rj.flat_compression(MESH, PROT, body=rj.Body(thickness=0.01, gravity=gravity), mode=mode)
+    ops = operators(material, sc)
+    prepared = mode.prepare(ops)
+    n = ops.asm.n_dof
+    for seg in sc.schedule.segments:  # pushed (plate active) and released
+        term = mode.term(ops, prepared, seg.kappa, seg.view(sc.constraints), {})
+        y0 = mode.initial_state(n, material.n_branches)
+        for theta in (1e-4, 0.3):
+            _check_resolvent(term, y0, 0.5 * (seg.t0 + seg.t1), theta)
+
+
+@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
+def test_resolvent_of_a_contact_segment(mode):
+    """A segment with some contacts active (a sticking floor under half the bottom)."""
+    floor = halfplane("floor", (0.0, 0.0), (0.0, 1.0), friction="stick")
+    fixed = [rj.fixed("left", MESH.node_set("left"))]
+    sc = rj.Scenario.build(MESH, fixed, 1.0, mode=mode, instruments=[floor])
+    mat = rj.Material.preset("clay")
+    ops = operators(mat, sc)
+    loop = EventLoop(ops, mode.prepare(ops), sc, mode.adjoint(), True)
+    st = sc.schedule.contact
+    bottom = set(MESH.node_set("bottom").tolist())
+    active = np.array([float(int(n) in bottom and k % 2 == 0) for k, n in enumerate(st.cand_nodes)])
+    pairs = PairState(jnp.asarray(active), jnp.zeros(len(active), int), jnp.zeros((len(active), 2)))
+    term = loop.term(pairs, jnp.asarray(1.0), 0.0)
+    assert 0 < float(jnp.sum(term.cactive)) < len(st.S)
+    _check_resolvent(term, mode.initial_state(ops.asm.n_dof, mat.n_branches), 0.3, 0.05)
+
+
+def test_schedule_cuts_at_release_and_switch_and_keeps_both_limits():
+    prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
+    sc = rj.flat_compression(MESH, prot, switch=rj.Switch("time", time=7.0), ts=21)
+    segs = sc.schedule.segments
+    assert [(s.t0, s.t1) for s in segs] == [(0.0, 7.0), (7.0, 10.0), (10.0, 20.0)]
+    assert [s.kappa for s in segs] == [1.0, -1.0, -1.0]
+    assert segs[0].kinks == (5.0,) and segs[1].kinks == () and segs[2].kinks == ()
+    # the plate is active before the release only
+    plate = [c.name for c in sc.constraints].index("plate")
+    assert [plate in s.cset.active for s in segs] == [True, True, False]
+    # save times: the switch time once (the state is continuous there), the release twice
+    ts = np.concatenate([s.ts for s in segs])
+    assert np.array_equal(ts, sc.ts)
+    assert np.sum(ts == 7.0) == 1 and np.sum(ts == 10.0) == 2
+    assert np.all(np.diff(ts) >= 0) and ts[0] == 0.0 and ts[-1] == 20.0
+    # the default switch is the release
+    sc2 = rj.flat_compression(MESH, prot, switch=rj.Switch("time"))
+    assert [s.kappa for s in sc2.schedule.segments] == [1.0, -1.0]
+    # replace() keeps the mesh work and rebuilds only what changed
+    sc3 = sc.replace(rtol=1e-8)
+    assert sc3.discretisation is sc.discretisation and sc3.schedule is sc.schedule
+    assert sc3.options.rtol == sc3.options.atol == 1e-8
+    sc4 = sc.replace(ts=11)
+    assert sc4.discretisation is sc.discretisation and len(sc4.ts) < len(sc.ts)
+
+
+@pytest.mark.parametrize(
+    "fn, root",
+    [
+        (lambda t, _: jnp.cos(t) - 0.5, np.pi / 3),
+        # a minimum over pairs with a kink between them (what chattering contact gives)
+        (lambda t, _: jnp.minimum(2.0 - t, 3.0 * (1.5 - t)), 1.5),  # kink at 1.25, before the root
+    ],
+    ids=["smooth", "kinked-min"],
+)
+def test_event_bisection_locates_falling_roots(fn, root):
+    solver = StepBisection(rtol=0.0, atol=1e-10, flip=True)
+    sol = optx.root_find(fn, solver, 1.0, options={"lower": 0.0, "upper": 2.0}, throw=True)
+    assert abs(float(sol.value) - root) <= 1e-10
+    assert int(sol.stats["num_steps"]) <= 40  # halves the bracket each step: log2(2 / 1e-10) = 34.2
