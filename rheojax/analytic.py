@@ -38,10 +38,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .lifting import lift_pattern
 from .material import Material, lame_factors
+from .protocol import Trajectory
 from .scenario import Scenario, ScenarioError
 
 __all__ = [
@@ -83,7 +84,7 @@ def _plate(scenario: Scenario):
     return j, con
 
 
-def geometry_factor(scenario: Scenario, poisson, *, residual: bool = True) -> GeometryFactor:
+def geometry_factor(scenario: Scenario, poisson: Float[ArrayLike, ""], *, residual: bool = True) -> GeometryFactor:
     """One static FE solve for the plate pattern p̂ (and one more for the residual
     pattern w with the plate released, unless ``residual=False``)."""
     j, con = _plate(scenario)
@@ -156,7 +157,13 @@ def _piecewise_amplitudes(rates, b, slope, ts):
     return a, integ
 
 
-def branch_amplitudes(material: Material, trajectory, ts, t_end: float, t_switch: float | None = None):
+def branch_amplitudes(
+    material: Material,
+    trajectory: Trajectory,
+    ts: Float[ArrayLike, " T"],
+    t_end: float,
+    t_switch: float | None = None,
+) -> tuple[Float[Array, "T N"], Float[Array, " N"]]:
     """a_i(t) (metres) for the plate trajectory d(t), at times ``ts`` in [0, t_end];
     also returns the integrals A_i = ∫_0^{t_end} a_i dt. Shapes (T, N) and (N,)."""
     b, slope, kappa = _pieces(trajectory, t_end, t_switch)
@@ -164,7 +171,9 @@ def branch_amplitudes(material: Material, trajectory, ts, t_end: float, t_switch
     return _piecewise_amplitudes(rates, b, slope, ts)
 
 
-def rate_response(rates, trajectory, ts, t_end: float):
+def rate_response(
+    rates: Float[ArrayLike, " N"], trajectory: Trajectory, ts: Float[ArrayLike, " T"], t_end: float
+) -> tuple[Float[Array, "T N"], Float[Array, " N"]]:
     """a(t) for constant relaxation rates ``rates`` (R,): the response of a branch of
     rate r to the plate motion, so that the plate force of branches (E_i, η_i) is
     s G Σ_i η_i r_i a(r_i, t) -- linear in the η_i once the rates are fixed."""
@@ -174,8 +183,13 @@ def rate_response(rates, trajectory, ts, t_end: float):
 
 
 def plate_force(
-    material: Material, geometry: GeometryFactor, trajectory, ts, t_release: float, t_switch: float | None = None
-):
+    material: Material,
+    geometry: GeometryFactor,
+    trajectory: Trajectory,
+    ts: Float[ArrayLike, " T"],
+    t_release: float,
+    t_switch: float | None = None,
+) -> Float[Array, " T"]:
     """Analytic plate force (N, compression positive) at ``ts`` < t_release:
     F = s G (Σ_i E_i a_i + c3 d')."""
     a, _ = branch_amplitudes(material, trajectory, ts, t_release, t_switch)
@@ -184,7 +198,9 @@ def plate_force(
     return geometry.sign * geometry.G * (a @ material.E + material.c3 * dv)
 
 
-def residual_scale(material: Material, trajectory, t_release: float, t_switch: float | None = None):
+def residual_scale(
+    material: Material, trajectory: Trajectory, t_release: float, t_switch: float | None = None
+) -> Float[Array, ""]:
     """ρ with u(∞) = ρ w (see module docstring); t_switch None means no switch."""
     if t_switch is not None and t_switch > t_release:
         raise ValueError("the closed-form residual needs the switch at or before the release")
@@ -200,7 +216,9 @@ def residual_scale(material: Material, trajectory, t_release: float, t_switch: f
     return (integral + extra) / (jnp.sum(material.deformation_set) + material.c3)
 
 
-def push_hold_force(material: Material, G, speed: float, push_time: float, ts):
+def push_hold_force(
+    material: Material, G: Float[ArrayLike, ""], speed: float, push_time: float, ts: Float[ArrayLike, " T"]
+) -> Float[Array, " T"]:
     """Eq. 5-6 literally: force (N) for a push at ``speed`` then hold, given the
     geometry factor G (any number of branches, c3 included)."""
     ts = jnp.asarray(ts)
@@ -208,10 +226,16 @@ def push_hold_force(material: Material, G, speed: float, push_time: float, ts):
     r = material.E / eta
     push = jnp.sum(eta * -jnp.expm1(-r * ts[:, None]), axis=1) + material.c3
     hold = jnp.sum(eta * -jnp.expm1(-r * push_time) * jnp.exp(-r * (ts[:, None] - push_time)), axis=1)
-    return speed * G * jnp.where(ts <= push_time, push, hold)
+    return jnp.asarray(speed * G * jnp.where(ts <= push_time, push, hold))
 
 
-def recovery_scale(material: Material, trajectory, t_release: float, ts, t_switch: float | None = None):
+def recovery_scale(
+    material: Material,
+    trajectory: Trajectory,
+    t_release: float,
+    ts: Float[ArrayLike, " T"],
+    t_switch: float | None = None,
+) -> Float[Array, " T"]:
     """β(t) with u(t) = β(t) p̂ for every t (quasi-static, no gravity, plate released
     at ``t_release`` onto a body whose remaining supports have p̂ = 0, e.g. a flat
     sample on its floor).

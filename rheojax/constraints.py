@@ -23,6 +23,7 @@ from collections.abc import Sequence
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from .protocol import Trajectory
 
@@ -94,7 +95,14 @@ class Constraint(eqx.Module):
         return np.zeros(0) if self.trajectory is None else self.trajectory.kinks
 
 
-def fixed(name: str, nodes, components: Sequence[int] = (), *, start=-np.inf, end=np.inf) -> Constraint:
+def fixed(
+    name: str,
+    nodes: Int[ArrayLike, " n"] | Sequence[int],
+    components: Sequence[int] = (),
+    *,
+    start: float = -np.inf,
+    end: float = np.inf,
+) -> Constraint:
     """Nodes held at zero displacement in ``components`` (default: every direction)."""
     return Constraint(
         name, np.asarray(nodes, dtype=np.int64), tuple(int(c) for c in components), None, float(start), float(end)
@@ -103,13 +111,13 @@ def fixed(name: str, nodes, components: Sequence[int] = (), *, start=-np.inf, en
 
 def prescribed(
     name: str,
-    nodes,
+    nodes: Int[ArrayLike, " n"] | Sequence[int],
     trajectory: Trajectory,
     *,
     axis: int = 1,
     hold_axes: Sequence[int] = (),
-    start=-np.inf,
-    end=np.inf,
+    start: float = -np.inf,
+    end: float = np.inf,
 ) -> Constraint:
     """Nodes whose component ``axis`` follows the scalar ``trajectory`` (a plate);
     components in ``hold_axes`` are held at zero while the constraint is active
@@ -186,7 +194,12 @@ def constraint_set(constraints: Sequence[Constraint], active: Sequence[int], n_n
     return ConstraintSet(tuple(int(a) for a in active), cdofs, owner[cdofs], col[cdofs], free)
 
 
-def target_vector(constraints: Sequence[Constraint], indices: Sequence[int], t, ref=None):
+def target_vector(
+    constraints: Sequence[Constraint],
+    indices: Sequence[int],
+    t: Float[ArrayLike, ""],
+    ref: Float[ArrayLike, ""] | None = None,
+) -> tuple[Float[Array, " m"], Float[Array, " m"]]:
     """τ(t) = [0, traj_j(t) for j in indices with a trajectory] and its time derivative:
     the vector that a constrained dof's target column (``ConstraintSet.col``,
     ``ContactSetup.s_col``) indexes (piece of each trajectory chosen at ``ref``)."""
@@ -199,7 +212,12 @@ def target_vector(constraints: Sequence[Constraint], indices: Sequence[int], t, 
     return jnp.concatenate(pos), jnp.concatenate(vel)
 
 
-def targets(constraints: Sequence[Constraint], cset: ConstraintSet, t, ref=None):
+def targets(
+    constraints: Sequence[Constraint],
+    cset: ConstraintSet,
+    t: Float[ArrayLike, ""],
+    ref: Float[ArrayLike, ""] | None = None,
+) -> tuple[Float[Array, " nc"], Float[Array, " nc"]]:
     """(d, d') at the constrained dofs of ``cset`` at time t (piece chosen at ``ref``)."""
     pos, vel = target_vector(constraints, cset.active, t, ref)
     col = jnp.asarray(cset.col)
@@ -212,5 +230,5 @@ class StaticTargets(eqx.Module):
     constraints: tuple[Constraint, ...]
     cset: ConstraintSet
 
-    def __call__(self, t, ref=None):
+    def __call__(self, t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None = None):
         return targets(self.constraints, self.cset, t, ref)

@@ -32,7 +32,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .constraints import Constraint, target_vector
 from .mesh import Mesh
@@ -111,7 +111,7 @@ class Instrument(eqx.Module):
         return np.argmax(np.abs(np.asarray(self.faces_n)), axis=1)
 
     @property
-    def axis_j(self):
+    def axis_j(self) -> Int[Array, " F"]:
         """Constrained component of each face (traceable)."""
         return jnp.argmax(jnp.abs(jnp.asarray(self.faces_n)), axis=1)
 
@@ -119,36 +119,42 @@ class Instrument(eqx.Module):
     def moving(self) -> bool:
         return self.trajectory is not None and bool(np.any(self.trajectory.values != 0))
 
-    def offset(self, t, ref=None):
+    def offset(
+        self, t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None = None
+    ) -> tuple[Float[Array, " dim"], Float[Array, " dim"]]:
         """Translation (dim,) and velocity (dim,) at time t."""
         if self.trajectory is None:
             z = jnp.zeros(self.dim)
             return z, z
         return jnp.ravel(self.trajectory.position(t, ref)), jnp.ravel(self.trajectory.velocity(t, ref))
 
-    def offset_np(self, t) -> np.ndarray:
+    def offset_np(self, t: Float[ArrayLike, ...]) -> Float[np.ndarray, "... dim"]:
         if self.trajectory is None:
             return np.zeros(np.shape(t) + (self.dim,))
         return self.trajectory.position_np(t).reshape(np.shape(t) + (self.dim,))
 
-    def face_distances(self, x, t, ref=None):
+    def face_distances(
+        self, x: Float[Array, "*n dim"], t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None = None
+    ) -> Float[Array, "*n F"]:
         """Signed distance of points x (..., dim) to every face's plane, (..., F)."""
         off, _ = self.offset(t, ref)
         n = jnp.asarray(self.faces_n)
         c = jnp.asarray(self.faces_c) + n @ off
         return jnp.einsum("...d,fd->...f", x, n) - c
 
-    def gap(self, x, t, ref=None):
+    def gap(
+        self, x: Float[Array, "*n dim"], t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None = None
+    ) -> tuple[Float[Array, "*n"], Int[Array, "*n"]]:
         """Signed distance from the instrument (positive outside; for a convex
         polygon: the largest face distance) and the index of that face."""
         d = self.face_distances(x, t, ref)
         return jnp.max(d, axis=-1), jnp.argmax(d, axis=-1)
 
-    def outline(self, t: float) -> np.ndarray | None:
+    def outline(self, t: float | Float[ArrayLike, ""]) -> np.ndarray | None:
         """Polygon vertices at time t (for plots), None for a half-plane (and in 3D)."""
         if self.vertices is None or self.dim != 2:
             return None
-        return np.asarray(self.vertices) + self.offset_np(np.asarray(float(t)))
+        return np.asarray(self.vertices) + self.offset_np(np.asarray(t, dtype=float))
 
 
 def _polygon(name, vertices, trajectory, friction) -> Instrument:
@@ -282,7 +288,7 @@ class ContactSetup(eqx.Module):
         """Node index of every pair."""
         return jnp.repeat(jnp.asarray(self.cand_nodes), n_instruments)
 
-    def static_active(self, t) -> Float[Array, " nS"]:
+    def static_active(self, t: Float[ArrayLike, ""]) -> Float[Array, " nS"]:
         """1.0 where the superset dof's boundary constraint is active at time t."""
         w = jnp.asarray(self.s_window)
         return ((w[:, 0] <= t) & (t < w[:, 1])).astype(float)
@@ -379,7 +385,7 @@ class ContactTargets(eqx.Module):
     pairs: PairState
     static_active: Float[Array, " nS"]
 
-    def pair_dofs(self):
+    def pair_dofs(self) -> tuple[Int[Array, " nS"], Int[Array, " nS"], Bool[Array, " nS"]]:
         """For each superset dof: the instrument whose active pair constrains it
         (-1: none), that pair's index, and whether it is the normal direction."""
         st = self.setup
@@ -415,7 +421,9 @@ class ContactTargets(eqx.Module):
         static = jnp.maximum(jnp.asarray(self.setup.s_owner), 0)
         return jnp.where(self.static_active > 0.5, static, jnp.where(inst >= 0, n_con + inst, 0))
 
-    def __call__(self, t, ref=None):
+    def __call__(
+        self, t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None = None
+    ) -> tuple[Float[Array, " nS"], Float[Array, " nS"]]:
         st = self.setup
         pos, vel = target_vector(self.constraints, range(len(self.constraints)), t, ref)
         d_s, v_s = pos[jnp.asarray(st.s_col)], vel[jnp.asarray(st.s_col)]
@@ -440,7 +448,11 @@ class ContactTargets(eqx.Module):
 
 
 def pair_geometry(
-    setup: ContactSetup, instruments: Sequence[Instrument], nodes: np.ndarray, u: Float[Array, " ndof"], t
+    setup: ContactSetup,
+    instruments: Sequence[Instrument],
+    nodes: Float[np.ndarray, "n dim"],
+    u: Float[Array, " ndof"],
+    t: Float[ArrayLike, ""],
 ) -> tuple[Float[Array, " P"], Int[Array, " P"]]:
     """Gap and contacted face of every pair, for displacement u (n_dof,) of a body
     with reference ``nodes`` (n, dim)."""

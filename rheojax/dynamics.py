@@ -38,12 +38,13 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable
+from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .assembly import Assembly, scatter_dofs
 from .linalg import BandedCholesky, BandedLayout
@@ -56,13 +57,17 @@ class State(eqx.Module):
     """The solver state, in the units of the scenario (u, q in ``su``; v in ``sv``).
 
     Attributes:
-        u: nodal displacements, (ndof,).
         q: spring elongation field of each Maxwell branch, (N, ndof).
+        u: nodal displacements, (ndof,).
         v: nodal velocities (dynamic mode; ``None`` in the quasi-static one).
+
+    (The field order q, u, v is the leaf order the solver's loop carries, as in the dict
+    {"q", "u", "v"} this replaced: with u first, the dynamic contact benchmark measured
+    1.12x the previous code in two rounds, with this order 0.99x -- noisy machine.)
     """
 
-    u: Float[Array, " ndof"]
     q: Float[Array, "N ndof"]
+    u: Float[Array, " ndof"]
     v: Float[Array, " ndof"] | None = None
 
 
@@ -113,10 +118,12 @@ class SegmentTerm(AffineTerm):
     def n_dof(self) -> int:
         return self.asm.n_dof
 
-    def target(self, t, ref):
+    def target(
+        self, t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None
+    ) -> tuple[Float[Array, " nc"], Float[Array, " nc"]]:
         return self.targets(t, ref)
 
-    def reactions_by_constraint(self, lam_c):
+    def reactions_by_constraint(self, lam_c: Float[Array, " nc"]) -> Float[Array, "c d"]:
         """Σ λ per (owner, component): shape (n_owner, dim)."""
         d = self.asm.dim
         comp = jnp.asarray(self.cdofs) % d
@@ -125,7 +132,7 @@ class SegmentTerm(AffineTerm):
         return out.reshape(self.n_owner, d)
 
     @abc.abstractmethod
-    def outputs(self, t, y: State, args) -> Outputs:
+    def outputs(self, t: Float[ArrayLike, ""], y: State, args: Any) -> Outputs:
         """Displacements and multipliers at (t, y)."""
 
 
@@ -140,7 +147,7 @@ class QuasiStaticTerm(SegmentTerm):
         return y.u * self.su, y.q * self.su
 
     def _pack(self, du, dq):
-        return State(du / self.su, dq / self.su)
+        return State(u=du / self.su, q=dq / self.su)
 
     def _lift(self, x_c):
         """H x_c, using that x_c is constant on each lifting group (zero off them)."""
@@ -159,22 +166,24 @@ class QuasiStaticTerm(SegmentTerm):
         R = jnp.tensordot(E * r, q, axes=1)
         return jnp.where(pos, (y - self.g) / c3s, -R / jnp.sum(E))
 
-    def velocity(self, t, y, ref=None):
+    def velocity(
+        self, t: Float[ArrayLike, ""], y: State, ref: Float[ArrayLike, ""] | None = None
+    ) -> Float[Array, " ndof"]:
         u, q = self._split(y)
         c = jnp.asarray(self.cdofs)
         d, dv = self.target(t, ref)
         v_c = dv - self.psi * (u[c] - d)
         return self._velocity(self._a(q), v_c)
 
-    def rhs(self, t, y, args, ref=None):
+    def rhs(self, t: Float[ArrayLike, ""], y: State, args: Any, ref: Float[ArrayLike, ""] | None = None) -> State:
         _, q = self._split(y)
         v = self.velocity(t, y, ref)
         return self._pack(v, v[None] - self.r[:, None] * q)
 
-    def prepare(self, theta, ref, args):
+    def prepare(self, theta: Float[ArrayLike, ""], ref: Float[ArrayLike, ""], args: Any) -> Any:
         return theta
 
-    def resolve(self, theta, x, args):
+    def resolve(self, theta: Any, x: State, args: Any) -> State:
         xu, xq = self._split(x)
         E, r, c3 = self.E, self.r, self.c3
         c = jnp.asarray(self.cdofs)
@@ -189,7 +198,7 @@ class QuasiStaticTerm(SegmentTerm):
         V = self._velocity(a, v_c)
         return self._pack(xu + theta * V, (xq + theta * V[None]) * w[:, None])
 
-    def equilibrate(self, y):
+    def equilibrate(self, y: State) -> State:
         """Elastic jump restoring free-dof equilibrium (springs respond instantly; with
         c3 > 0 the dashpot forbids a jump and the state is returned unchanged)."""
         u, q = self._split(y)
@@ -197,9 +206,9 @@ class QuasiStaticTerm(SegmentTerm):
         ysum = jnp.tensordot(self.E, q, axes=1)
         delta = self.free * (self.g - ysum + self._lift(ysum[c] * self.cactive)) / jnp.sum(self.E)
         delta = jnp.where(self.c3 > 0, 0.0, 1.0) * delta
-        return State((u + delta) / self.su, (q + delta[None]) / self.su)
+        return State(u=(u + delta) / self.su, q=(q + delta[None]) / self.su)
 
-    def outputs(self, t, y, args):
+    def outputs(self, t: Float[ArrayLike, ""], y: State, args: Any) -> Outputs:
         """Displacements and multipliers λ_c = (M_γ z - f)_c (reaction forces on the
         body), computed on the constrained rows only."""
         u, q = self._split(y)
@@ -213,7 +222,9 @@ class QuasiStaticTerm(SegmentTerm):
         return _outputs(self, u, lam_c)
 
 
-def dynamic_bands(asm: Assembly, layout: BandedLayout, K, mass, consistent: bool):
+def dynamic_bands(
+    asm: Assembly, layout: BandedLayout, K: Float[Array, " nnz"], mass: Float[Array, " n"], consistent: bool
+) -> tuple[tuple[Array, Array], tuple[Array, Array]]:
     """K and the mass matrix in band form, for :class:`DynamicTerm` (once per simulation)."""
     if not consistent:
         mass = jnp.zeros(len(asm.rows), jnp.asarray(mass).dtype).at[jnp.asarray(asm.diag_index)].set(mass)
@@ -239,12 +250,14 @@ class DynamicTerm(SegmentTerm):
         return y.u * self.su, y.v * self.sv, y.q * self.su
 
     def _pack(self, du, dv, dq):
-        return State(du / self.su, dq / self.su, dv / self.sv)
+        return State(u=du / self.su, q=dq / self.su, v=dv / self.sv)
 
     def _mass_mv(self, x):
         return self.asm.matvec(self.mass_values, x) if self.consistent else self.mass_values * x
 
-    def acceleration(self, t, y, ref=None):
+    def acceleration(
+        self, t: Float[ArrayLike, ""], y: State, ref: Float[ArrayLike, ""] | None = None
+    ) -> tuple[Float[Array, " ndof"], Float[Array, " ndof"]]:
         u, v, q = self._split(y)
         c = jnp.asarray(self.cdofs)
         d, dv = self.target(t, ref)
@@ -258,7 +271,7 @@ class DynamicTerm(SegmentTerm):
             a = self.free * F / self.mass_values + a_c
         return a, F
 
-    def rhs(self, t, y, args, ref=None):
+    def rhs(self, t: Float[ArrayLike, ""], y: State, args: Any, ref: Float[ArrayLike, ""] | None = None) -> State:
         _, v, q = self._split(y)
         a, _ = self.acceleration(t, y, ref)
         return self._pack(v, a, v[None] - self.r[:, None] * q)
@@ -268,12 +281,12 @@ class DynamicTerm(SegmentTerm):
         s = theta * jnp.sum(self.E * w) + self.c_v
         return w, s
 
-    def prepare(self, theta, ref, args):
+    def prepare(self, theta: Float[ArrayLike, ""], ref: Float[ArrayLike, ""], args: Any) -> Any:
         _, s = self._shift(theta)
         (KD, KL), (MD, ML) = self.K_band, self.M_band
         return theta, self.layout.factor_band(theta * s * KD + MD, theta * s * KL + ML, self.free)
 
-    def resolve(self, prepared, x, args):
+    def resolve(self, prepared: Any, x: State, args: Any) -> State:
         theta, fac = prepared
         xu, xv, xq = self._split(x)
         c = jnp.asarray(self.cdofs)
@@ -287,7 +300,7 @@ class DynamicTerm(SegmentTerm):
         Wv = self.layout.solve(fac, rhs, self.free) + Wc
         return self._pack(xu + theta * Wv, Wv, (xq + theta * Wv[None]) * w[:, None])
 
-    def outputs(self, t, y, args):
+    def outputs(self, t: Float[ArrayLike, ""], y: State, args: Any) -> Outputs:
         u, _, _ = self._split(y)
         a, F = self.acceleration(t, y)
         lam_c = (self._mass_mv(a) - F)[jnp.asarray(self.cdofs)] * self.cactive

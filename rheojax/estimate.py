@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array
+from jaxtyping import Array, Float
 
 from . import analytic
 from .experiment import Experiment, right_limit_index
@@ -38,6 +38,7 @@ from .fourstep import (
 )
 from .material import Material
 from .modes import AbstractMode
+from .result import Result
 from .simulate import simulate
 from .uncertainty import IdentifiabilityWarning, gauss_newton_covariance, grouped_sandwich
 
@@ -85,7 +86,7 @@ def data_warnings(experiment: Experiment, n_branches: int = 2) -> list[str]:
     return out
 
 
-def theta_to_material(theta, N, fit_c3, c3_fixed):
+def theta_to_material(theta: Float[Array, " p"], N: int, fit_c3: bool, c3_fixed: float) -> Material:
     gamma = poisson_from_logit(theta[0])
     E = jnp.exp(theta[1 : 1 + N])
     ef = jnp.exp(theta[1 + N : 1 + 2 * N])
@@ -94,7 +95,7 @@ def theta_to_material(theta, N, fit_c3, c3_fixed):
     return Material(gamma, E, 0.5 * (ef + ed), 0.5 * (ef - ed), c3)
 
 
-def material_to_theta(m: Material, fit_c3: bool):
+def material_to_theta(m: Material, fit_c3: bool) -> Float[Array, " p"]:
     parts = [
         jnp.atleast_1d(logit_from_poisson(m.poisson)),
         jnp.log(m.E),
@@ -106,7 +107,7 @@ def material_to_theta(m: Material, fit_c3: bool):
     return jnp.concatenate(parts)
 
 
-def param_names(N, fit_c3):
+def param_names(N: int, fit_c3: bool) -> list[str]:
     names = ["poisson"] + [f"E{i + 1}" for i in range(N)] + [f"eta_force{i + 1}" for i in range(N)]
     names += [f"eta_deformation{i + 1}" for i in range(N)]
     return names + (["c3"] if fit_c3 else [])
@@ -200,13 +201,13 @@ class FEResiduals:
         self.wf = np.sqrt(force_weight / len(experiment.t))
         self.wm = np.sqrt(marker_weight / max(1, 0 if experiment.markers is None else self.udata.size))
 
-    def material(self, theta) -> Material:
+    def material(self, theta: Float[Array, " p"]) -> Material:
         return theta_to_material(theta, self.N, self.fit_c3, self.c3)
 
-    def simulate(self, theta):
+    def simulate(self, theta: Float[Array, " p"]) -> Result:
         return simulate(self.material(theta), self.scenario, adjoint=self.adjoint)
 
-    def __call__(self, theta, args=None):
+    def __call__(self, theta: Float[Array, " p"], args: Any = None) -> Float[Array, " r"]:
         res = self.simulate(theta)
         rf = (res.force[self.fi] - self.force) / self.fscale * self.wf
         if self.markers is None:

@@ -18,7 +18,7 @@ from pathlib import Path
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from .mesh import Mesh
 from .protocol import Protocol
@@ -86,7 +86,14 @@ def _read_csv(path: Path, columns: Sequence[str]):
     return {c: np.asarray(v) for c, v in out.items()}, np.asarray(lineno)
 
 
-def read_force_csv(path, *, time_column="t", force_column="force", time_unit="s", force_unit="N"):
+def read_force_csv(
+    path: str | Path,
+    *,
+    time_column: str = "t",
+    force_column: str = "force",
+    time_unit: str = "s",
+    force_unit: str = "N",
+) -> tuple[Float[np.ndarray, " n"], Float[np.ndarray, " n"]]:
     """Force-time CSV -> (t in s, force in N, compression positive). Time must increase
     strictly."""
     path = Path(path)
@@ -128,7 +135,14 @@ class Markers(eqx.Module):
         return int(k[-1])
 
 
-def read_markers_csv(path, *, columns=("t", "id", "x", "y"), time_unit="s", length_unit="m", dim=2) -> Markers:
+def read_markers_csv(
+    path: str | Path,
+    *,
+    columns: Sequence[str] = ("t", "id", "x", "y"),
+    time_unit: str = "s",
+    length_unit: str = "m",
+    dim: int = 2,
+) -> Markers:
     """Marker CSV (columns t, id, x, y[, z]) -> :class:`Markers`. Every frame must hold
     the same marker ids as the first, which must be at t = 0; rows sorted by time."""
     path = Path(path)
@@ -227,13 +241,15 @@ def marker_values(
     return jnp.einsum("...mkd,mk->...md", jnp.asarray(u)[..., nodes, :], jnp.asarray(weights))
 
 
-def right_limit_index(ts: np.ndarray, times) -> np.ndarray:
+def right_limit_index(ts: Float[ArrayLike, " T"], times: Float[ArrayLike, " K"]) -> Int[np.ndarray, " K"]:
     """Index into sorted save times ``ts`` of each of ``times``; a time saved twice (a
     release: left and right limit) gives its right limit."""
     return np.searchsorted(np.asarray(ts), times, side="right") - 1
 
 
-def locate(mesh: Mesh, points: np.ndarray, *, what="point"):
+def locate(
+    mesh: Mesh, points: Float[np.ndarray, "p d"], *, what: str = "point"
+) -> tuple[Int[np.ndarray, " p"], Float[np.ndarray, "p k"]]:
     """Containing element and barycentric weights of each point; error if outside."""
     X = mesh.nodes[mesh.elements]  # (m, k, d)
     T = np.transpose(X[:, 1:, :] - X[:, :1, :], (0, 2, 1))  # (m, d, d)
@@ -249,7 +265,7 @@ def locate(mesh: Mesh, points: np.ndarray, *, what="point"):
     return el, bary[np.arange(len(points)), el]
 
 
-def write_force_csv(path: str | Path, ts, force) -> None:
+def write_force_csv(path: str | Path, ts: Float[ArrayLike, " T"], force: Float[ArrayLike, " T"]) -> None:
     """``t,force`` (s, N; compression positive)."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
@@ -258,7 +274,14 @@ def write_force_csv(path: str | Path, ts, force) -> None:
             w.writerow([repr(float(t)), repr(float(f))])
 
 
-def write_experiment(directory, scenario_toml: str, t, force, markers: Markers | None = None, note: str = "") -> Path:
+def write_experiment(
+    directory: str | Path,
+    scenario_toml: str,
+    t: Float[ArrayLike, " n"],
+    force: Float[ArrayLike, " n"],
+    markers: Markers | None = None,
+    note: str = "",
+) -> Path:
     """Write an experiment folder: experiment.toml (``scenario_toml`` plus a [data]
     section), force.csv and markers.csv."""
     directory = Path(directory)

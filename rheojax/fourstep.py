@@ -31,6 +31,7 @@ import functools
 import itertools
 import time
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 import equinox as eqx
@@ -38,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from . import analytic
 from .experiment import Experiment, marker_values
@@ -68,12 +69,12 @@ __all__ = [
 _GAMMA_LO, _GAMMA_HI = -0.9, 0.499
 
 
-def poisson_from_logit(s):
+def poisson_from_logit(s: Float[ArrayLike, ""]) -> Float[Array, ""]:
     """The logistic map from R onto Poisson's ratios in (-0.9, 0.499)."""
     return _GAMMA_LO + (_GAMMA_HI - _GAMMA_LO) * jax.nn.sigmoid(s)
 
 
-def logit_from_poisson(g):
+def logit_from_poisson(g: Float[ArrayLike, "*n"]) -> Float[Array, "*n"]:
     """Inverse of :func:`poisson_from_logit`."""
     x = (g - _GAMMA_LO) / (_GAMMA_HI - _GAMMA_LO)
     return jnp.log(x) - jnp.log1p(-x)
@@ -85,7 +86,9 @@ def _rms(x, w=None):
     return jnp.sqrt(jnp.sum(w * x**2) / jnp.maximum(jnp.sum(w), 1.0))
 
 
-def least_squares(fn, y0, args=None, rtol=1e-10, atol=1e-12, max_steps=256):
+def least_squares(
+    fn: Callable, y0: PyTree, args: Any = None, rtol: float = 1e-10, atol: float = 1e-12, max_steps: int = 256
+) -> PyTree:
     """Levenberg-Marquardt (optimistix) on residuals ``fn(y, args)``; the solution."""
     sol = optx.least_squares(
         fn, optx.LevenbergMarquardt(rtol=rtol, atol=atol), y0, args, max_steps=max_steps, throw=False
@@ -135,11 +138,11 @@ class FourStepResult(eqx.Module):
     cond: Float[Array, ""]
 
     @property
-    def c(self):
+    def c(self) -> Float[Array, " N"]:
         return 0.5 * (self.eta_force + self.eta_deformation)
 
     @property
-    def alpha(self):
+    def alpha(self) -> Float[Array, " N"]:
         return 0.5 * (self.eta_force - self.eta_deformation)
 
     @property
@@ -174,12 +177,12 @@ class MarkerGeometry(eqx.Module):
         d = self.scenario.mesh.dim
         return marker_values(self.scenario.mesh, self.elements, self.weights, field.reshape(-1, d))
 
-    def held(self, gamma):
+    def held(self, gamma: Float[ArrayLike, ""]) -> tuple[Float[Array, ""], Float[Array, "M d"], float]:
         """G, the plate pattern p̂ at the markers, and the push direction s."""
         geo = analytic.geometry_factor(self.scenario, gamma, residual=False)
         return geo.G, self.at_markers(geo.p), geo.sign
 
-    def residual_pattern(self, gamma):
+    def residual_pattern(self, gamma: Float[ArrayLike, ""]) -> Float[Array, "M d"]:
         geo = analytic.geometry_factor(self.scenario, gamma)
         return self.at_markers(geo.w)
 
@@ -208,13 +211,18 @@ class FourStepSetup(eqx.Module):
     n_branches: int = eqx.field(static=True)
     fit_c3: bool = eqx.field(static=True)
 
-    def basis(self, data: FourStepData, G, sign, rates):
+    def basis(
+        self, data: FourStepData, G: Float[ArrayLike, ""], sign: float, rates: Float[ArrayLike, " R"]
+    ) -> tuple[Float[Array, "n R"], Float[Array, " R"]]:
         """Force per unit η of each branch with the given rates, and ∫ E a per unit η."""
+        rates = jnp.asarray(rates)
         a, A = analytic.rate_response(rates, self.trajectory, data.t, self.t_release)
-        return sign * G * rates * a, rates * A
+        return jnp.asarray(sign * G * rates * a), rates * A
 
 
-def step1_poisson(setup: FourStepSetup, data: FourStepData):
+def step1_poisson(
+    setup: FourStepSetup, data: FourStepData
+) -> tuple[Float[Array, ""], Float[Array, ""], float, Float[Array, ""], Float[Array, ""]]:
     """Step 1: γ from the held shape. Returns (γ, G, s, RMS residual (m), SE of γ)."""
     geom = setup.geometry
     uscale = jnp.maximum(jnp.max(jnp.abs(data.u_held)), 1e-30)
@@ -255,7 +263,7 @@ def _from_phys(ph, N):
     return jnp.concatenate([ph[:N] - ph[N : 2 * N], ph[N:]])
 
 
-def step2_force_set(setup: FourStepSetup, data: FourStepData, G, sign) -> ForceSet:
+def step2_force_set(setup: FourStepSetup, data: FourStepData, G: Float[ArrayLike, ""], sign: float) -> ForceSet:
     """Step 2: the force set by variable projection on a rate grid, then LM."""
     N, fit_c3, dv = setup.n_branches, setup.fit_c3, setup.dv
     w = data.weight
@@ -329,7 +337,14 @@ def step2_force_set(setup: FourStepSetup, data: FourStepData, G, sign) -> ForceS
     return ForceSet(r_f, E, eta_f, c3, loss2, E * se_log[:N], eta_f * se_log[N : 2 * N], se_c3, cond2)
 
 
-def step3_sum_c(setup: FourStepSetup, data: FourStepData, gamma, G, sign, fset: ForceSet):
+def step3_sum_c(
+    setup: FourStepSetup,
+    data: FourStepData,
+    gamma: Float[ArrayLike, ""],
+    G: Float[ArrayLike, ""],
+    sign: float,
+    fset: ForceSet,
+) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
     """Step 3: Σc from Eq. 7 and the recovered frame. Returns (Σc, ρ, RMS residual (m))."""
     Lw = setup.geometry.residual_pattern(gamma)
     rho = jnp.sum(Lw * data.u_rec) / jnp.sum(Lw * Lw)
@@ -339,7 +354,14 @@ def step3_sum_c(setup: FourStepSetup, data: FourStepData, gamma, G, sign, fset: 
     return sum_c, rho, loss3
 
 
-def step4_deformation_set(setup: FourStepSetup, data: FourStepData, G, sign, fset: ForceSet, sum_c):
+def step4_deformation_set(
+    setup: FourStepSetup,
+    data: FourStepData,
+    G: Float[ArrayLike, ""],
+    sign: float,
+    fset: ForceSet,
+    sum_c: Float[ArrayLike, ""],
+) -> tuple[Float[Array, " N"], Float[Array, ""]]:
     """Step 4: the deformation set with E_i, c3 and Σc fixed. Returns (η⁻, RMS force
     residual (N))."""
     N, dv = setup.n_branches, setup.dv
@@ -363,7 +385,7 @@ def step4_deformation_set(setup: FourStepSetup, data: FourStepData, G, sign, fse
         phi = jnp.zeros(0)
     eta_d = eta_def(phi)
     loss4 = _rms(res4(phi, None) * fscale / jnp.sqrt(jnp.maximum(w, 1e-300)) * (w > 0), w)
-    return eta_d, loss4
+    return jnp.asarray(eta_d), loss4
 
 
 def four_step(setup: FourStepSetup, data: FourStepData) -> FourStepResult:
@@ -441,7 +463,7 @@ def four_step_estimator(
     return jax.jit(functools.partial(four_step, setup)), data
 
 
-def estimate_analytic(experiment: Experiment, *, warn: bool = True, **kw) -> tuple[FourStepResult, float]:
+def estimate_analytic(experiment: Experiment, *, warn: bool = True, **kw: Any) -> tuple[FourStepResult, float]:
     """Run the four-step route on an experiment; returns (result, wall seconds after
     JIT). Warns (:class:`IdentifiabilityWarning`) when step 2 is ill-conditioned or a
     parameter's relative standard error exceeds 0.5."""

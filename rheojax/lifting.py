@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from .assembly import Assembly
 from .linalg import BandedLayout
@@ -27,7 +27,13 @@ from .linalg import BandedLayout
 __all__ = ["selection", "lifting", "lift_pattern"]
 
 
-def selection(n_dof: int, dofs, columns, n_columns: int, values=1.0) -> Float[Array, "ndof k"]:
+def selection(
+    n_dof: int,
+    dofs: Int[ArrayLike, " m"],
+    columns: Int[ArrayLike, " m"],
+    n_columns: int,
+    values: Float[ArrayLike, " m"] | float = 1.0,
+) -> Float[Array, "ndof k"]:
     """P with ``values`` at (dofs[j], columns[j]) and zeros elsewhere."""
     return jnp.zeros((n_dof, n_columns)).at[jnp.asarray(dofs), jnp.asarray(columns)].set(values)
 

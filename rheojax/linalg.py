@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import solve_triangular
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int
 
 __all__ = ["BandedLayout", "BandedCholesky", "banded_layout"]
 
@@ -95,7 +95,9 @@ def factor_block_tridiagonal(D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b
     return BandedCholesky(Sinv, F)
 
 
-def band_matvec(D, L, x):
+def band_matvec(
+    D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], x: Float[Array, "nb b ..."]
+) -> Float[Array, "nb b ..."]:
     """y = A x for the block-tridiagonal A (blocks D, L) in block layout."""
     y = jnp.einsum("kij,kj...->ki...", D, x)
     if D.shape[0] > 1:
@@ -105,7 +107,9 @@ def band_matvec(D, L, x):
 
 
 @jax.custom_jvp
-def band_solve(D, L, rhs):
+def band_solve(
+    D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], rhs: Float[Array, "nb b ..."]
+) -> Float[Array, "nb b ..."]:
     """A^{-1} rhs for the SPD block-tridiagonal A (blocks D, L), block layout.
 
     Differentiated implicitly -- dx = A^{-1}(d rhs - dA x) -- so that neither forward
@@ -178,7 +182,9 @@ class BandedLayout(eqx.Module):
         loop, keep the band of each constant matrix and combine bands, not values."""
         return factor_block_tridiagonal(*self._mask(D, L, free))
 
-    def masked_band(self, values, free):
+    def masked_band(
+        self, values: Float[Array, " nnz"], free: Float[ArrayLike, " ndof"]
+    ) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
         return self._mask(*self.band(values), free)
 
     def _mask(self, D, L, free):
@@ -187,7 +193,9 @@ class BandedLayout(eqx.Module):
         L = L * fb[1:, :, None] * fb[:-1, None, :]
         return D, L
 
-    def solve_values(self, values, rhs, free):
+    def solve_values(
+        self, values: Float[Array, " nnz"], rhs: Float[Array, "ndof ..."], free: Float[ArrayLike, " ndof"]
+    ) -> Float[Array, "ndof ..."]:
         """x_f = A_ff^{-1} rhs_f for A given by ``values``: factorise and solve in one
         call, differentiated implicitly (:func:`band_solve`)."""
         D, L = self.masked_band(values, free)
@@ -195,7 +203,7 @@ class BandedLayout(eqx.Module):
         return self.from_blocks(band_solve(D, L, self.to_blocks(rhs * f))) * f
 
     def solve(
-        self, fac: BandedCholesky, rhs: Float[Array, "ndof ..."], free: Float[Array, " ndof"]
+        self, fac: BandedCholesky, rhs: Float[Array, "ndof ..."], free: Float[ArrayLike, " ndof"]
     ) -> Float[Array, "ndof ..."]:
         """x_f = A_ff^{-1} rhs_f, x_c = 0 (rhs in dof layout, trailing dims allowed)."""
         f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))

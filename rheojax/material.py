@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from importlib import resources
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -38,7 +39,7 @@ class MaterialError(ValueError):
     """Invalid material parameters."""
 
 
-def lame_factors(poisson, plane: str = "strain"):
+def lame_factors(poisson: Float[ArrayLike, "*batch"], plane: str = "strain") -> tuple[Any, Any]:
     """(γλ, γμ): Lamé factors per unit Young's modulus."""
     nu = poisson
     gm = 1.0 / (2.0 * (1.0 + nu))
@@ -73,11 +74,11 @@ class Material(eqx.Module):
     Batched materials (leading batch axes on every field) work with ``jax.vmap``.
     """
 
-    poisson: Float[Array, ""]
-    E: Float[Array, " N"]
-    c: Float[Array, " N"]
-    alpha: Float[Array, " N"]
-    c3: Float[Array, ""]
+    poisson: Float[Array, "*batch"]
+    E: Float[Array, "*batch N"]
+    c: Float[Array, "*batch N"]
+    alpha: Float[Array, "*batch N"]
+    c3: Float[Array, "*batch"]
 
     def __init__(
         self,
@@ -128,23 +129,23 @@ class Material(eqx.Module):
     def n_branches(self) -> int:
         return int(self.E.shape[-1])
 
-    def viscosity(self, kappa) -> Float[Array, " N"]:
+    def viscosity(self, kappa: Float[ArrayLike, ""]) -> Float[Array, "*batch N"]:
         """Branch viscosities η_i = c_i + κ α_i."""
         return self.c + kappa * self.alpha
 
-    def rates(self, kappa) -> Float[Array, " N"]:
+    def rates(self, kappa: Float[ArrayLike, ""]) -> Float[Array, "*batch N"]:
         """Branch relaxation rates E_i / η_i (1/s)."""
         return self.E / self.viscosity(kappa)
 
     @property
-    def force_set(self) -> Float[Array, " N"]:
+    def force_set(self) -> Float[Array, "*batch N"]:
         return self.c + self.alpha
 
     @property
-    def deformation_set(self) -> Float[Array, " N"]:
+    def deformation_set(self) -> Float[Array, "*batch N"]:
         return self.c - self.alpha
 
-    def lame(self, plane: str = "strain"):
+    def lame(self, plane: str = "strain") -> tuple[Any, Any]:
         return lame_factors(self.poisson, plane)
 
     # -- conversions ----------------------------------------------------------------

@@ -107,6 +107,8 @@ class AbstractMode(eqx.Module):
     :class:`QuasiStatic`, :class:`Dynamic`."""
 
     name: ClassVar[str]
+    # whether every segment needs its constraints to hold the body (a static equilibrium)
+    needs_support: ClassVar[bool]
 
     @abc.abstractmethod
     def initial_state(self, n_dof: int, n_branches: int) -> State:
@@ -173,9 +175,10 @@ class QuasiStatic(AbstractMode):
     is (u, q). A release makes the springs jump to the new equilibrium."""
 
     name: ClassVar[str] = "quasi-static"
+    needs_support: ClassVar[bool] = True
 
     def initial_state(self, n_dof: int, n_branches: int) -> State:
-        return State(jnp.zeros(n_dof), jnp.zeros((n_branches, n_dof)))
+        return State(u=jnp.zeros(n_dof), q=jnp.zeros((n_branches, n_dof)))
 
     def lifting(self, ops: Operators, view: ConstraintView, cache: dict):
         key = ("lifting", view.lift_key)
@@ -226,6 +229,7 @@ class Dynamic(AbstractMode):
     mass: Literal["lumped", "consistent"] = eqx.field(static=True, default="lumped")
     damping: float = eqx.field(static=True, default=1e-4)
     name: ClassVar[str] = "dynamic"
+    needs_support: ClassVar[bool] = False
 
     def __check_init__(self):
         if self.mass not in ("lumped", "consistent"):
@@ -238,7 +242,7 @@ class Dynamic(AbstractMode):
         return self.mass == "consistent"
 
     def initial_state(self, n_dof: int, n_branches: int) -> State:
-        return State(jnp.zeros(n_dof), jnp.zeros((n_branches, n_dof)), jnp.zeros(n_dof))
+        return State(u=jnp.zeros(n_dof), q=jnp.zeros((n_branches, n_dof)), v=jnp.zeros(n_dof))
 
     def mass_values(self, asm: Assembly) -> Float[Array, " n"]:
         return jnp.asarray(asm.mass_consistent if self.consistent else asm.mass_lumped)

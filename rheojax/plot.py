@@ -69,6 +69,20 @@ def deformed_limits(result, pad=0.15):
     return (lo[0] - pad * span[0], hi[0] + pad * span[0]), (lo[1] - pad * span[1], hi[1] + pad * span[1])
 
 
+def draw_snapshot(ax, result, i: int, lim) -> None:
+    """The deformed mesh of a 2D result at save time ``i``, with the instruments, on
+    common axis limits ``lim`` (see :func:`deformed_limits`)."""
+    mesh = result.mesh
+    ts = np.asarray(result.ts)
+    draw_mesh(ax, mesh.nodes, mesh.elements, np.asarray(result.u)[i])
+    ax.set_xlim(*lim[0])
+    ax.set_ylim(*lim[1])
+    draw_instruments(ax, result, ts[i], lim)
+    ax.set_title(f"t = {ts[i]:.3g} s")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
 def plot_result(result, path=None, *, times: Sequence[float] | None = None, title: str | None = None):
     """Force curve (left) and deformed-mesh snapshots at ``times`` (default: start, end
     of push, before release, end)."""
@@ -105,15 +119,7 @@ def plot_result(result, path=None, *, times: Sequence[float] | None = None, titl
     if mesh.dim == 2:
         lim = deformed_limits(result)
         for k, t in enumerate(times[:4]):
-            a = fig.add_subplot(gs[0, 1 + k])
-            i = nearest_index(ts, t)
-            draw_mesh(a, mesh.nodes, mesh.elements, u[i])
-            a.set_xlim(*lim[0])
-            a.set_ylim(*lim[1])
-            draw_instruments(a, result, ts[i], lim)
-            a.set_title(f"t = {ts[i]:.3g} s")
-            a.set_xticks([])
-            a.set_yticks([])
+            draw_snapshot(fig.add_subplot(gs[0, 1 + k]), result, nearest_index(ts, t), lim)
     return save_figure(fig, path)
 
 
@@ -193,18 +199,9 @@ def plot_snapshots(result, times: Sequence[float], path=None):
     if mesh.dim != 2:
         return None
     ts = np.asarray(result.ts)
-    u = np.asarray(result.u)
     n = len(times)
     fig = figure(figsize=(3.2 * n, 3))
     lim = deformed_limits(result)
     for k, t in enumerate(times):
-        ax = fig.add_subplot(1, n, k + 1)
-        i = nearest_index(ts, t)
-        draw_mesh(ax, mesh.nodes, mesh.elements, u[i])
-        ax.set_xlim(*lim[0])
-        ax.set_ylim(*lim[1])
-        draw_instruments(ax, result, ts[i], lim)
-        ax.set_title(f"t = {ts[i]:.3g} s")
-        ax.set_xticks([])
-        ax.set_yticks([])
+        draw_snapshot(fig.add_subplot(1, n, k + 1), result, nearest_index(ts, t), lim)
     return save_figure(fig, path)

@@ -13,12 +13,13 @@ the next piece leaking in.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 __all__ = ["Trajectory", "Protocol", "push_hold_release", "piecewise_linear", "displacement_scale"]
 
@@ -68,7 +69,7 @@ class Trajectory(eqx.Module):
     def _piece(self, ref):
         return jnp.searchsorted(jnp.asarray(self.times), ref, side="right")
 
-    def position(self, t, ref=None) -> Float[Array, ...]:
+    def position(self, t: Float[ArrayLike, ...], ref: Float[ArrayLike, ...] | None = None) -> Float[Array, ...]:
         """d(t) on the piece containing ``ref`` (default: t); t a time or an array of
         times, shape ``t.shape + values.shape[1:]``."""
         t = jnp.asarray(t)
@@ -77,27 +78,27 @@ class Trajectory(eqx.Module):
         out = av[j] + s[j] * (t - at[j])[..., None]
         return out.reshape(t.shape + self.values.shape[1:])
 
-    def velocity(self, t, ref=None) -> Float[Array, ...]:
+    def velocity(self, t: Float[ArrayLike, ...], ref: Float[ArrayLike, ...] | None = None) -> Float[Array, ...]:
         """d'(t), constant on each piece (the piece containing ``ref``, default t)."""
         t = jnp.asarray(t)
         j = self._piece(t if ref is None else ref)
         return jnp.asarray(self._slope)[j].reshape(t.shape + self.values.shape[1:])
 
-    def position_np(self, t) -> np.ndarray:
+    def position_np(self, t: Float[ArrayLike, ...]) -> Float[np.ndarray, ...]:
         """numpy evaluation on an array of times (for plots and checks)."""
         t = np.asarray(t, dtype=float)
         j = np.searchsorted(self.times, t, side="right")
         out = self._anchor_v[j] + self._slope[j] * (t - self._anchor_t[j])[..., None]
         return out.reshape(t.shape + self.values.shape[1:])
 
-    def velocity_np(self, t) -> np.ndarray:
+    def velocity_np(self, t: Float[ArrayLike, ...]) -> Float[np.ndarray, ...]:
         """numpy d'(t) on an array of times (right-continuous at the knots)."""
         t = np.asarray(t, dtype=float)
         j = np.searchsorted(self.times, t, side="right")
         return self._slope[j].reshape(t.shape + self.values.shape[1:])
 
 
-def displacement_scale(size: float, trajectories) -> float:
+def displacement_scale(size: float, trajectories: Sequence[Trajectory | None]) -> float:
     """The largest displacement of any of ``trajectories`` (None entries skipped), but
     at least 1e-3 of the body's ``size``: the unit of the solver state and of the
     contact tolerance."""
@@ -167,6 +168,11 @@ def push_hold_release(
     )
 
 
-def piecewise_linear(times, displacements, end_time: float, release_time: float = float("inf")) -> Protocol:
+def piecewise_linear(
+    times: Float[ArrayLike, " K"] | Sequence[float],
+    displacements: Float[ArrayLike, " K"] | Sequence[float],
+    end_time: float,
+    release_time: float = float("inf"),
+) -> Protocol:
     """Any piecewise-linear plate trajectory (displacement in metres, negative = down)."""
     return Protocol(Trajectory(times, displacements), float(release_time), float(end_time))

@@ -467,7 +467,7 @@ class Scenario(eqx.Module):
                 f"mode must be rheojax.QuasiStatic() or rheojax.Dynamic(...), got {self.mode!r} "
                 "(scenario files and the CLI take the names 'quasi-static' | 'dynamic')"
             )
-        if isinstance(self.mode, QuasiStatic):
+        if self.mode.needs_support:
             _check_quasi_static_support(self.mesh, self.schedule)
 
     @classmethod

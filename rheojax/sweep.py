@@ -21,13 +21,17 @@ finishes, and turns branches into selects; see the benchmarks for what it buys.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jaxtyping import Array, ArrayLike, Float, PyTree
 
+from .analytic import GeometryFactor, plate_force
 from .material import Material
+from .protocol import Trajectory
 from .scenario import Scenario
 from .simulate import simulate
 
@@ -58,8 +62,13 @@ def _pad(xs, n: int):
 
 
 def batch_map(
-    fn: Callable, xs, *, chunk_size: int | None = None, devices: Sequence | None = None, progress: bool = False
-):
+    fn: Callable,
+    xs: PyTree,
+    *,
+    chunk_size: int | None = None,
+    devices: Sequence | None = None,
+    progress: bool = False,
+) -> PyTree:
     """``vmap(fn)(xs)`` over the leading axis of the pytree ``xs``, optionally in
     chunks and sharded over devices (see the module docstring). Returns stacked results
     (numpy arrays on the host when chunked)."""
@@ -94,21 +103,27 @@ def batch_map(
     return jax.tree_util.tree_map(lambda *ys: np.concatenate(ys), *outs)
 
 
-def sweep_simulate(materials: Material, scenario: Scenario, *, outputs: Callable | None = None, **kw):
+def sweep_simulate(materials: Material, scenario: Scenario, *, outputs: Callable | None = None, **kw: Any) -> PyTree:
     """Simulate one scenario for a batch of materials (leading axis). ``outputs``
     selects what to keep from each :class:`Result` (default: the whole result)."""
     outputs = outputs or (lambda r: r)
     return batch_map(lambda m: outputs(simulate(m, scenario)), materials, **kw)
 
 
-def sweep_analytic(materials: Material, geometry, trajectory, ts, t_release: float, t_switch=None, **kw):
+def sweep_analytic(
+    materials: Material,
+    geometry: GeometryFactor,
+    trajectory: Trajectory,
+    ts: Float[ArrayLike, " T"],
+    t_release: float,
+    t_switch: float | None = None,
+    **kw: Any,
+) -> Float[Array, "B T"]:
     """Analytic plate force (Eq. 5-6 generalised) for a batch of materials, (B, T)."""
-    from .analytic import plate_force
-
     return batch_map(lambda m: plate_force(m, geometry, trajectory, ts, t_release, t_switch), materials, **kw)
 
 
-def sweep_four_step(estimator: Callable, data, **kw):
+def sweep_four_step(estimator: Callable, data: PyTree, **kw: Any) -> PyTree:
     """The four-step estimator over a batch of data sets (e.g. noise realisations).
 
     On CPU a Python loop over the jitted estimator is faster (0.43x for vmap at 64

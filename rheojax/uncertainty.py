@@ -9,10 +9,12 @@ determined by the data.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Int
 
 __all__ = ["IdentifiabilityWarning", "inv_information", "gauss_newton_covariance", "grouped_sandwich"]
 
@@ -30,7 +32,9 @@ def inv_information(H: Float[ArrayLike, "p p"], xp=jnp) -> Float[ArrayLike, "p p
     return (V / ev) @ V.T
 
 
-def gauss_newton_covariance(J: Float[Array, "n p"], residual: Float[Array, " n"]):
+def gauss_newton_covariance(
+    J: Float[Array, "n p"], residual: Float[Array, " n"]
+) -> tuple[Float[Array, "p p"], Float[Array, ""]]:
     """σ² (JᵀJ)⁻¹ with σ² = |r|² / (n - p); also the condition number of the
     diagonally normalised JᵀJ (= that of the parameters' correlation matrix)."""
     n, p = J.shape
@@ -42,7 +46,14 @@ def gauss_newton_covariance(J: Float[Array, "n p"], residual: Float[Array, " n"]
     return sigma2 * inv_information(JtJ), cond
 
 
-def grouped_sandwich(J, r, groups: np.ndarray, n_groups: int, theta, to_phys):
+def grouped_sandwich(
+    J: Float[ArrayLike, "n p"],
+    r: Float[ArrayLike, " n"],
+    groups: Int[np.ndarray, " n"],
+    n_groups: int,
+    theta: Float[Array, " p"],
+    to_phys: Callable,
+) -> tuple[Float[np.ndarray, "p p"], Float[np.ndarray, " p"], float, Float[np.ndarray, "p g"]]:
     """Covariance of a least-squares fit whose residuals come in data groups (force,
     markers before and after release) with a noise variance each.
 
@@ -76,4 +87,4 @@ def grouped_sandwich(J, r, groups: np.ndarray, n_groups: int, theta, to_phys):
     info = info / np.maximum(info.sum(axis=1, keepdims=True), 1e-300)
     jac_phys = np.asarray(jax.jacfwd(to_phys)(theta))  # d phys / d theta (diagonal here)
     se = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", jac_phys, cov, jac_phys), 0, None))
-    return cov, se, cond, info
+    return np.asarray(cov), se, cond, info
