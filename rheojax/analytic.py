@@ -34,6 +34,8 @@ released) and the scalar ρ of :func:`residual_scale`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -160,7 +162,7 @@ def _piecewise_amplitudes(rates, b, slope, ts):
 def branch_amplitudes(
     material: Material,
     trajectory: Trajectory,
-    ts: Float[ArrayLike, " T"],
+    ts: Float[ArrayLike, " T"] | Sequence[float],
     t_end: float,
     t_switch: float | None = None,
 ) -> tuple[Float[Array, "T N"], Float[Array, " N"]]:
@@ -172,7 +174,7 @@ def branch_amplitudes(
 
 
 def rate_response(
-    rates: Float[ArrayLike, " N"], trajectory: Trajectory, ts: Float[ArrayLike, " T"], t_end: float
+    rates: Float[ArrayLike, " N"], trajectory: Trajectory, ts: Float[ArrayLike, " T"] | Sequence[float], t_end: float
 ) -> tuple[Float[Array, "T N"], Float[Array, " N"]]:
     """a(t) for constant relaxation rates ``rates`` (R,): the response of a branch of
     rate r to the plate motion, so that the plate force of branches (E_i, η_i) is
@@ -186,7 +188,7 @@ def plate_force(
     material: Material,
     geometry: GeometryFactor,
     trajectory: Trajectory,
-    ts: Float[ArrayLike, " T"],
+    ts: Float[ArrayLike, " T"] | Sequence[float],
     t_release: float,
     t_switch: float | None = None,
 ) -> Float[Array, " T"]:
@@ -217,7 +219,11 @@ def residual_scale(
 
 
 def push_hold_force(
-    material: Material, G: Float[ArrayLike, ""], speed: float, push_time: float, ts: Float[ArrayLike, " T"]
+    material: Material,
+    G: Float[ArrayLike, ""],
+    speed: float,
+    push_time: float,
+    ts: Float[ArrayLike, " T"] | Sequence[float],
 ) -> Float[Array, " T"]:
     """Eq. 5-6 literally: force (N) for a push at ``speed`` then hold, given the
     geometry factor G (any number of branches, c3 included)."""
@@ -233,7 +239,7 @@ def recovery_scale(
     material: Material,
     trajectory: Trajectory,
     t_release: float,
-    ts: Float[ArrayLike, " T"],
+    ts: Float[ArrayLike, " T"] | Sequence[float],
     t_switch: float | None = None,
 ) -> Float[Array, " T"]:
     """β(t) with u(t) = β(t) p̂ for every t (quasi-static, no gravity, plate released

@@ -97,7 +97,7 @@ class Constraint(eqx.Module):
 
 def fixed(
     name: str,
-    nodes: Int[ArrayLike, " n"] | Sequence[int],
+    nodes: Int[ArrayLike, " n"] | Sequence[int | np.integer],
     components: Sequence[int] = (),
     *,
     start: float = -np.inf,
@@ -111,7 +111,7 @@ def fixed(
 
 def prescribed(
     name: str,
-    nodes: Int[ArrayLike, " n"] | Sequence[int],
+    nodes: Int[ArrayLike, " n"] | Sequence[int | np.integer],
     trajectory: Trajectory,
     *,
     axis: int = 1,

@@ -192,7 +192,7 @@ def polygon_instrument(
 
 def rectangle_instrument(
     name: str,
-    center: Sequence[float],
+    center: ArrayLike | Sequence[float],
     width: float,
     height: float,
     *,
@@ -209,15 +209,15 @@ def rectangle_instrument(
     )
 
 
-def square(name: str, center: Sequence[float], side: float, **kw) -> Instrument:
+def square(name: str, center: ArrayLike | Sequence[float], side: float, **kw) -> Instrument:
     """An axis-aligned square of the given side centred at ``center``."""
     return rectangle_instrument(name, center, side, side, **kw)
 
 
 def box_instrument(
     name: str,
-    center: Sequence[float],
-    size: Sequence[float],
+    center: ArrayLike | Sequence[float],
+    size: ArrayLike | Sequence[float],
     *,
     trajectory: Trajectory | None = None,
     friction: str = "frictionless",
@@ -235,8 +235,8 @@ def box_instrument(
 
 def halfplane(
     name: str,
-    point: Sequence[float],
-    normal: Sequence[float],
+    point: ArrayLike | Sequence[float],
+    normal: ArrayLike | Sequence[float],
     *,
     trajectory: Trajectory | None = None,
     friction: str = "frictionless",

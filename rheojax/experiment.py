@@ -241,7 +241,9 @@ def marker_values(
     return jnp.einsum("...mkd,mk->...md", jnp.asarray(u)[..., nodes, :], jnp.asarray(weights))
 
 
-def right_limit_index(ts: Float[ArrayLike, " T"], times: Float[ArrayLike, " K"]) -> Int[np.ndarray, " K"]:
+def right_limit_index(
+    ts: Float[ArrayLike, " T"] | Sequence[float], times: Float[ArrayLike, " K"]
+) -> Int[np.ndarray, " K"]:
     """Index into sorted save times ``ts`` of each of ``times``; a time saved twice (a
     release: left and right limit) gives its right limit."""
     return np.searchsorted(np.asarray(ts), times, side="right") - 1
@@ -265,7 +267,9 @@ def locate(
     return el, bary[np.arange(len(points)), el]
 
 
-def write_force_csv(path: str | Path, ts: Float[ArrayLike, " T"], force: Float[ArrayLike, " T"]) -> None:
+def write_force_csv(
+    path: str | Path, ts: Float[ArrayLike, " T"] | Sequence[float], force: Float[ArrayLike, " T"]
+) -> None:
     """``t,force`` (s, N; compression positive)."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import equinox as eqx
 import numpy as np
-from jaxtyping import Float, Int
+from jaxtyping import ArrayLike, Float, Int
 
 __all__ = [
     "Mesh",
@@ -102,8 +102,8 @@ class Mesh(eqx.Module):
 
     def __init__(
         self,
-        nodes: np.ndarray,
-        elements: np.ndarray,
+        nodes: ArrayLike | Sequence[Sequence[float]],
+        elements: ArrayLike | Sequence[Sequence[int]],
         node_sets: Mapping[str, Sequence[int] | np.ndarray] | None = None,
     ):
         nodes = np.asarray(nodes, dtype=np.float64)

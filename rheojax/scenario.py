@@ -31,6 +31,7 @@ from typing import Any
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 from .assembly import Assembly, assemble
 from .constraints import Constraint, ConstraintSet, StaticTargets, constraint_set, fixed, prescribed
@@ -256,7 +257,7 @@ class Schedule(eqx.Module):
         end_time: float,
         *,
         switch: Switch = Switch("none"),
-        ts: Sequence[float] | int = 201,
+        ts: Float[ArrayLike, " T"] | Sequence[float] | int = 201,
         force_on: str | None = None,
         protocol: Protocol | None = None,
         instruments: Sequence[Instrument] = (),
@@ -648,7 +649,7 @@ def _removes_rigid_modes(mesh: Mesh, cs: ConstraintSet) -> bool:
         m[:, i], m[:, j] = -x[:, j], x[:, i]
         modes.append(m.ravel())
     R = np.stack(modes, axis=1)[cs.cdofs]
-    return R.size > 0 and np.linalg.matrix_rank(R, tol=1e-10 * np.abs(R).max()) == R.shape[1]
+    return bool(R.size > 0 and np.linalg.matrix_rank(R, tol=1e-10 * np.abs(R).max()) == R.shape[1])
 
 
 def flat_compression(

@@ -114,7 +114,7 @@ def sweep_analytic(
     materials: Material,
     geometry: GeometryFactor,
     trajectory: Trajectory,
-    ts: Float[ArrayLike, " T"],
+    ts: Float[ArrayLike, " T"] | Sequence[float],
     t_release: float,
     t_switch: float | None = None,
     **kw: Any,

@@ -9,6 +9,7 @@ from collections.abc import Sequence
 
 import jax
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 from .experiment import Experiment, Markers, locate, marker_values, right_limit_index
 from .material import Material
@@ -51,9 +52,9 @@ def synthetic_experiment(
     material: Material,
     scenario: Scenario,
     *,
-    markers: np.ndarray | None = None,
-    frame_times: Sequence[float] | None = None,
-    force_times: Sequence[float] | None = None,
+    markers: Float[ArrayLike, "M d"] | Sequence[Sequence[float]] | None = None,
+    frame_times: Float[ArrayLike, " K"] | Sequence[float] | None = None,
+    force_times: Float[ArrayLike, " n"] | Sequence[float] | None = None,
     force_noise: float = 0.0,
     marker_noise: float = 0.0,
     seed: int = 0,
