@@ -202,7 +202,7 @@ def rectangle_instrument(
     """An axis-aligned rectangle centred at ``center``."""
     if not (width > 0 and height > 0):
         raise ValueError(f"instrument {name!r}: width and height must be > 0")
-    cx, cy = center
+    cx, cy = (float(v) for v in np.asarray(center, dtype=float))
     w, h = width / 2, height / 2
     return _polygon(
         name, [(cx - w, cy - h), (cx + w, cy - h), (cx + w, cy + h), (cx - w, cy + h)], trajectory, friction
