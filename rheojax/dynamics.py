@@ -40,6 +40,7 @@ import abc
 from collections.abc import Callable
 from typing import Any
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -48,7 +49,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .assembly import Assembly, scatter_dofs
 from .linalg import BandedCholesky, BandedLayout
-from .solvers import AffineTerm
+from .solvers import AffineTerm, LinearESDIRK
 
 __all__ = ["State", "Outputs", "SegmentTerm", "QuasiStaticTerm", "DynamicTerm", "dynamic_bands"]
 
@@ -80,12 +81,16 @@ class Outputs(eqx.Module):
             constrained dofs.
         reactions: total reaction per constraint (and instrument) and component (N).
         inst_force: compressive contact force of each instrument (N), or None.
+        jmin, strain: smallest element J = det F and largest principal strain
+            (:func:`rheojax.hyperelastic.peak_strain`), added by the drivers.
     """
 
     u: Float[Array, " ndof"]
     lam: Float[Array, " ndof"]
     reactions: Float[Array, "c d"]
     inst_force: Float[Array, " ni"] | None = None
+    jmin: Float[Array, ""] | None = None
+    strain: Float[Array, ""] | None = None
 
 
 class SegmentTerm(AffineTerm):
@@ -132,8 +137,16 @@ class SegmentTerm(AffineTerm):
         return out.reshape(self.n_owner, d)
 
     @abc.abstractmethod
-    def outputs(self, t: Float[ArrayLike, ""], y: State, args: Any) -> Outputs:
+    def outputs(self, t: Float[ArrayLike, ""], y: Any, args: Any) -> Outputs:
         """Displacements and multipliers at (t, y)."""
+
+    def displacement(self, t: Float[ArrayLike, ""], y: Any) -> Float[Array, " ndof"]:
+        """The nodal displacements (m) at (t, y)."""
+        return y.u * self.su
+
+    def solver(self) -> diffrax.AbstractAdaptiveSolver:
+        """The diffrax solver for this term."""
+        return LinearESDIRK()
 
 
 class QuasiStaticTerm(SegmentTerm):
@@ -198,9 +211,10 @@ class QuasiStaticTerm(SegmentTerm):
         V = self._velocity(a, v_c)
         return self._pack(xu + theta * V, (xq + theta * V[None]) * w[:, None])
 
-    def equilibrate(self, y: State) -> State:
+    def equilibrate(self, y: State, t0: Float[ArrayLike, ""] | None = None) -> State:
         """Elastic jump restoring free-dof equilibrium (springs respond instantly; with
-        c3 > 0 the dashpot forbids a jump and the state is returned unchanged)."""
+        c3 > 0 the dashpot forbids a jump and the state is returned unchanged). The
+        jump does not depend on the time ``t0``."""
         u, q = self._split(y)
         c = jnp.asarray(self.cdofs)
         ysum = jnp.tensordot(self.E, q, axes=1)

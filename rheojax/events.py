@@ -36,7 +36,6 @@ from .dynamics import Outputs, State
 from .modes import ConstraintView, Operators
 from .result import Result, build_result
 from .scenario import Scenario
-from .solvers import LinearESDIRK
 
 __all__ = ["StepBisection", "EventCarry", "EventLoop", "simulate_events"]
 
@@ -142,7 +141,9 @@ class EventLoop(eqx.Module):
     def outputs(self, term, pairs: PairState, t, y: State) -> Outputs:
         out = term.outputs(t, y, None)
         fp = pair_force(self.setup, self.scenario.instruments, pairs, out.lam, self.ops.asm.dim)
-        return Outputs(out.u, out.lam, out.reactions, instrument_totals(self.setup, fp, self.n_instruments))
+        return self.ops.diagnose(
+            Outputs(out.u, out.lam, out.reactions, instrument_totals(self.setup, fp, self.n_instruments))
+        )
 
     def geometry(self, u, t):
         return pair_geometry(self.setup, self.scenario.instruments, self.scenario.mesh.nodes, u, t)
@@ -151,8 +152,8 @@ class EventLoop(eqx.Module):
         """Per pair: scaled gap + ε_g (inactive) or compressive force + ε_λ (active);
         the segment ends where the smallest reaches zero."""
         su = self.ops.su
-        gap, _ = self.geometry(y.u * su, t)
         out = term.outputs(t, y, None)
+        gap, _ = self.geometry(out.u, t)
         fp = pair_force(self.setup, self.scenario.instruments, pairs, out.lam, self.ops.asm.dim)
         return jnp.where(pairs.active > 0.5, (fp + self.eps_f) / self.fscale, (gap + self.setup.eps_g) / su)
 
@@ -162,7 +163,7 @@ class EventLoop(eqx.Module):
         d = self.ops.asm.dim
         ni = self.n_instruments
         hit = self.event_values(term, pairs, t, y) <= 1e-7
-        u = y.u * self.ops.su
+        u = term.displacement(t, y)
         _, face = self.geometry(u, t)
         activate = hit & (pairs.active < 0.5)
         release = hit & (pairs.active > 0.5)
@@ -196,7 +197,7 @@ class EventLoop(eqx.Module):
         mode = self.scenario.mode
         n = self.ops.asm.n_dof
         ni = self.n_instruments
-        y0 = mode.initial_state(n, self.ops.material.n_branches)
+        y0 = mode.initial_state(self.ops)
         gap0, face0 = self.geometry(jnp.zeros(n), 0.0)
         pairs0 = PairState((gap0 <= st.eps_g).astype(float), face0, jnp.zeros((self.n_pairs, self.ops.asm.dim)))
         kappa0 = jnp.asarray(float(st.seg_kappa[0]))
@@ -231,7 +232,7 @@ class EventLoop(eqx.Module):
         t0 = self.start_time(c.t)
         pairs, kappa = c.pairs, c.kappa
         term = self.term(pairs, kappa, t0)
-        y = mode.start_segment(term, c.y)
+        y = mode.start_segment(term, c.y, t0)
         j = jnp.clip(jnp.searchsorted(bounds, t0, side="right"), 1, len(st.bounds) - 1)
         t1 = bounds[j]
         P = self.n_pairs
@@ -247,7 +248,7 @@ class EventLoop(eqx.Module):
         )
         sol = diffrax.diffeqsolve(
             term,
-            LinearESDIRK(),
+            term.solver(),
             t0,
             t1,
             mode.dt0(t0, t1, after_event=True),

@@ -160,12 +160,20 @@ class BandedLayout(eqx.Module):
 
     def band(self, values: Float[Array, " nnz"]) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
         """Diagonal and sub-diagonal blocks of the matrix with ``values`` on the pattern."""
+        return self.band_scatter(values, self.scatter)
+
+    def band_scatter(
+        self, values: Float[Array, " e"], index: Int[ArrayLike, " e"]
+    ) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
+        """:meth:`band` of a matrix given as entries ``values`` summed into the band
+        slots ``index`` (``scatter`` composed with a map to the pattern; e.g. element
+        matrices assembled straight into the band)."""
         nb, b = self.nb, self.b
         size = (2 * nb - 1) * b * b
         # a scatter-add: its transpose (reverse mode) is a cheap gather; the other way
         # round costs reverse mode a scatter per factorisation (measured: +35 % on the
         # FE gradient). Inside loops, keep bands of constant matrices (factor_band).
-        flat = jax.ops.segment_sum(jnp.asarray(values), self.scatter, num_segments=size + 1)[:size]
+        flat = jax.ops.segment_sum(jnp.asarray(values), jnp.asarray(index), num_segments=size + 1)[:size]
         D = flat[: nb * b * b].reshape(nb, b, b)
         L = flat[nb * b * b :].reshape(nb - 1, b, b)
         return D, L

@@ -26,8 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from . import hyperelastic as hy
 from .assembly import Assembly
-from .dynamics import DynamicTerm, QuasiStaticTerm, SegmentTerm, State, dynamic_bands
+from .dynamics import DynamicTerm, Outputs, QuasiStaticTerm, SegmentTerm, State, dynamic_bands
+from .finite import FiniteDynamicTerm, FiniteQuasiStaticTerm, FiniteState
+from .kinematics import AbstractKinematics, Finite, Small
 from .lifting import lifting, selection
 from .linalg import BandedLayout
 from .material import Material
@@ -48,6 +51,9 @@ class Operators(eqx.Module):
         material: the parameters.
         psi: CSM frequency (1/s); su, sv: units of displacement and velocity states.
         gravity: whether ``f`` is nonzero (static).
+        el: element data for the finite-strain laws and the strain diagnostics.
+        gl, gm: Lamé factors per unit modulus.
+        kinematics: small or finite strain.
     """
 
     asm: Assembly
@@ -59,6 +65,28 @@ class Operators(eqx.Module):
     su: float
     sv: float
     gravity: bool = eqx.field(static=True)
+    el: hy.Elements | None = None
+    gl: Float[Array, ""] | float = 0.0
+    gm: Float[Array, ""] | float = 0.0
+    kinematics: AbstractKinematics = eqx.field(static=True, default=Small())
+
+    @property
+    def finite(self) -> bool:
+        return isinstance(self.kinematics, Finite)
+
+    def diagnose(self, out: Outputs) -> Outputs:
+        """``out`` with the smallest element J and the peak principal strain of its u."""
+        if self.el is None:
+            return out
+        jmin = jnp.min(hy.jacobians(self.el, out.u))
+        strain = hy.peak_strain(self.el, out.u, self.finite)
+        return eqx.tree_at(lambda o: (o.jmin, o.strain), out, (jmin, strain), is_leaf=lambda x: x is None)
+
+    def finite_fields(self) -> dict:
+        assert self.el is not None and isinstance(self.kinematics, Finite)
+        return dict(
+            el=self.el, layout=self.layout, gl=jnp.asarray(self.gl), gm=jnp.asarray(self.gm), kin=self.kinematics
+        )
 
 
 class ConstraintView(eqx.Module):
@@ -111,7 +139,7 @@ class AbstractMode(eqx.Module):
     needs_support: ClassVar[bool]
 
     @abc.abstractmethod
-    def initial_state(self, n_dof: int, n_branches: int) -> State:
+    def initial_state(self, ops: Operators) -> State | FiniteState:
         """The body at rest and undeformed."""
 
     def prepare(self, ops: Operators) -> Any:
@@ -126,8 +154,9 @@ class AbstractMode(eqx.Module):
         share (liftings, mass factors)."""
 
     @abc.abstractmethod
-    def start_segment(self, term: SegmentTerm, y: State) -> State:
-        """The state a segment starts from, given where the previous one ended."""
+    def start_segment(self, term: SegmentTerm, y: Any, t0) -> Any:
+        """The state a segment starting at ``t0`` starts from, given where the previous
+        one ended."""
 
     @abc.abstractmethod
     def dt0(self, t0, t1, *, after_event: bool = False):
@@ -177,8 +206,12 @@ class QuasiStatic(AbstractMode):
     name: ClassVar[str] = "quasi-static"
     needs_support: ClassVar[bool] = True
 
-    def initial_state(self, n_dof: int, n_branches: int) -> State:
-        return State(u=jnp.zeros(n_dof), q=jnp.zeros((n_branches, n_dof)))
+    def initial_state(self, ops: Operators) -> State | FiniteState:
+        n, nb = ops.asm.n_dof, ops.material.n_branches
+        if ops.finite:
+            assert ops.el is not None
+            return FiniteState(xi=jnp.zeros((nb, ops.el.n_elements, hy.n_components(ops.el.dim))), u=jnp.zeros(n))
+        return State(u=jnp.zeros(n), q=jnp.zeros((nb, n)))
 
     def lifting(self, ops: Operators, view: ConstraintView, cache: dict):
         key = ("lifting", view.lift_key)
@@ -194,13 +227,17 @@ class QuasiStatic(AbstractMode):
             cache[key] = out
         return out
 
-    def term(self, ops: Operators, prepared: None, kappa, view: ConstraintView, cache: dict) -> QuasiStaticTerm:
+    def term(
+        self, ops: Operators, prepared: None, kappa, view: ConstraintView, cache: dict
+    ) -> QuasiStaticTerm | FiniteQuasiStaticTerm:
+        if ops.finite:
+            return FiniteQuasiStaticTerm(**ops.finite_fields(), **self.common(ops, kappa, view))
         H, g = self.lifting(ops, view, cache)
         assert view.rep is not None  # the quasi-static mode needs the lifting's representatives
         return QuasiStaticTerm(H=H, g=g, rep=view.rep, **self.common(ops, kappa, view))
 
-    def start_segment(self, term: QuasiStaticTerm, y: State) -> State:
-        return term.equilibrate(y)
+    def start_segment(self, term: QuasiStaticTerm | FiniteQuasiStaticTerm, y: Any, t0) -> Any:
+        return term.equilibrate(y, t0)
 
     def dt0(self, t0, t1, *, after_event: bool = False):
         # a segment that starts at a contact event starts at a kink of the solution
@@ -241,8 +278,13 @@ class Dynamic(AbstractMode):
     def consistent(self) -> bool:
         return self.mass == "consistent"
 
-    def initial_state(self, n_dof: int, n_branches: int) -> State:
-        return State(u=jnp.zeros(n_dof), q=jnp.zeros((n_branches, n_dof)), v=jnp.zeros(n_dof))
+    def initial_state(self, ops: Operators) -> State | FiniteState:
+        n, nb = ops.asm.n_dof, ops.material.n_branches
+        if ops.finite:
+            assert ops.el is not None
+            xi = jnp.zeros((nb, ops.el.n_elements, hy.n_components(ops.el.dim)))
+            return FiniteState(xi=xi, u=jnp.zeros(n), v=jnp.zeros(n))
+        return State(u=jnp.zeros(n), q=jnp.zeros((nb, n)), v=jnp.zeros(n))
 
     def mass_values(self, asm: Assembly) -> Float[Array, " n"]:
         return jnp.asarray(asm.mass_consistent if self.consistent else asm.mass_lumped)
@@ -253,7 +295,9 @@ class Dynamic(AbstractMode):
         K_band, M_band = dynamic_bands(ops.asm, ops.layout, ops.K, mass, self.consistent)
         return DynamicBands(ops.asm.ell(ops.K), K_band, M_band)
 
-    def term(self, ops: Operators, prepared: DynamicBands, kappa, view: ConstraintView, cache: dict) -> DynamicTerm:
+    def term(
+        self, ops: Operators, prepared: DynamicBands, kappa, view: ConstraintView, cache: dict
+    ) -> DynamicTerm | FiniteDynamicTerm:
         mass = self.mass_values(ops.asm)
         mfac = None
         if self.consistent:
@@ -264,6 +308,16 @@ class Dynamic(AbstractMode):
                 if view.lift_key is not None:
                     cache[key] = mfac
         c_v = ops.material.c3 + self.damping * jnp.sum(ops.material.E)
+        if ops.finite:
+            return FiniteDynamicTerm(
+                mass_values=mass,
+                consistent=self.consistent,
+                mass_factor=mfac,
+                M_band=prepared.M_band,
+                c_v=c_v,
+                **ops.finite_fields(),
+                **self.common(ops, kappa, view),
+            )
         return DynamicTerm(
             mass_values=mass,
             consistent=self.consistent,
@@ -276,7 +330,7 @@ class Dynamic(AbstractMode):
             **self.common(ops, kappa, view),
         )
 
-    def start_segment(self, term: DynamicTerm, y: State) -> State:
+    def start_segment(self, term: DynamicTerm | FiniteDynamicTerm, y: Any, t0) -> Any:
         return y
 
     def dt0(self, t0, t1, *, after_event: bool = False):

@@ -30,6 +30,11 @@ class Result(eqx.Module):
             last lost contact (NaN: never); n_events: contact events.
         names: constraint names, then instrument names (the columns of ``reactions``).
         mode: the mode's name (``"quasi-static"`` or ``"dynamic"``).
+        min_jacobian: smallest element J = det F at each save time (T,): how much
+            an element was squashed (1: not at all).
+        peak_strain: largest principal strain magnitude at each save time (T,):
+            Hencky strain for finite kinematics, the linearised strain for small.
+        kinematics: ``"small"`` or ``"finite"``.
     """
 
     ts: Float[Array, " T"]
@@ -48,6 +53,9 @@ class Result(eqx.Module):
     contact_lost: Float[Array, " ni"] | None = None
     n_events: Int[Array, ""] | None = None
     instruments_ref: Ref | None = eqx.field(static=True, default=None)
+    min_jacobian: Float[Array, " T"] | None = None
+    peak_strain: Float[Array, " T"] | None = None
+    kinematics: str = eqx.field(static=True, default="small")
 
     @property
     def mesh(self):
@@ -118,4 +126,7 @@ def build_result(
         contact_lost=contact_lost,
         n_events=n_events,
         instruments_ref=Ref(instruments) if instruments else None,
+        min_jacobian=out.jmin,
+        peak_strain=out.strain,
+        kinematics=scenario.body.kinematics.name,
     )

@@ -36,6 +36,8 @@ from jaxtyping import ArrayLike, Float
 from .assembly import Assembly, assemble
 from .constraints import Constraint, ConstraintSet, StaticTargets, constraint_set, fixed, prescribed
 from .contact import ContactSetup, Instrument, contact_setup
+from .hyperelastic import Elements, elements
+from .kinematics import AbstractKinematics, Finite, Small, kinematics_from_name
 from .linalg import BandedLayout, banded_layout
 from .mesh import Mesh
 from .modes import AbstractMode, ConstraintView, QuasiStatic
@@ -62,14 +64,26 @@ class ScenarioError(ValueError):
 @dataclass(frozen=True)
 class Body:
     """Thickness (m, 2D), density (kg/m³), gravity (m/s², acting along -y; or a vector),
-    and the 2D hypothesis (``"strain"`` or ``"stress"``)."""
+    the 2D hypothesis (``"strain"`` or ``"stress"``) and the kinematics
+    (:class:`rheojax.kinematics.Small`, the default, or :class:`rheojax.kinematics.Finite`;
+    the strings ``"small"`` and ``"finite"`` are accepted)."""
 
     thickness: float = 1.0
     density: float = 1000.0
     gravity: float | tuple[float, ...] = 0.0
     plane: str = "strain"
+    kinematics: AbstractKinematics = Small()
 
     def __post_init__(self):
+        try:
+            object.__setattr__(self, "kinematics", kinematics_from_name(self.kinematics))
+        except ValueError as e:
+            raise ScenarioError(f"body.{e}") from None
+        if isinstance(self.kinematics, Finite) and self.plane == "stress":
+            raise ScenarioError(
+                "finite kinematics is plane strain (F33 = 1) or 3D; plane stress at finite strain "
+                "needs an out-of-plane stretch per element and is not offered"
+            )
         if not self.thickness > 0:
             raise ScenarioError(f"body.thickness must be > 0, got {self.thickness}")
         if not self.density > 0:
@@ -192,18 +206,22 @@ class Discretisation(eqx.Module):
     Attributes:
         asm: Jλ, Jμ and mass matrices on one sparse pattern (:mod:`rheojax.assembly`).
         layout: block-banded layout of that pattern (:mod:`rheojax.linalg`).
-        body: thickness, density, gravity, plane hypothesis.
+        body: thickness, density, gravity, plane hypothesis, kinematics.
+        elements: per-element data of the finite-strain laws and the strain
+            diagnostics (:mod:`rheojax.hyperelastic`).
     """
 
     mesh_ref: Ref = eqx.field(static=True)
     asm: Assembly
     layout: BandedLayout
     body: Body = eqx.field(static=True)
+    elements: Elements | None = None
 
     @classmethod
     def build(cls, mesh: Mesh, body: Body = Body()) -> Discretisation:
         asm = assemble(mesh, body.thickness, body.density)
-        return cls(Ref(mesh), asm, banded_layout(asm.rows, asm.cols, asm.n_dof, mesh.dim), body)
+        layout = banded_layout(asm.rows, asm.cols, asm.n_dof, mesh.dim)
+        return cls(Ref(mesh), asm, layout, body, elements(mesh, body.thickness, asm, layout))
 
     @property
     def mesh(self) -> Mesh:

@@ -27,10 +27,11 @@ import numpy as np
 
 from .events import simulate_events
 from .material import Material
-from .modes import Operators
+from .finite import check_finite_material
+from .kinematics import Finite
+from .modes import Operators, QuasiStatic
 from .result import Result, build_result
 from .scenario import Ref, Scenario
-from .solvers import LinearESDIRK
 
 __all__ = ["simulate", "Result", "require_x64", "reverse_adjoint", "operators"]
 
@@ -63,6 +64,10 @@ def operators(material: Material, scenario: Scenario) -> Operators:
         su=scenario.schedule.su,
         sv=scenario.sv,
         gravity=bool(np.any(disc.gravity != 0)),
+        el=disc.elements,
+        gl=gl,
+        gm=gm,
+        kinematics=disc.body.kinematics,
     )
 
 
@@ -96,6 +101,8 @@ def simulate(
         raise ValueError("simulate takes one parameter set; for a batch use jax.vmap or rheojax.sweep")
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be a rheojax.Scenario, got {type(scenario).__name__}")
+    if isinstance(scenario.body.kinematics, Finite) and isinstance(scenario.mode, QuasiStatic):
+        check_finite_material(material.c3)
     adjoint = reverse_adjoint(scenario) if adjoint is None else adjoint
     return _simulate(material, Ref(scenario), adjoint, bool(progress), bool(throw))
 
@@ -114,26 +121,27 @@ def _simulate(material: Material, scenario_ref: Ref, adjoint, progress: bool, th
 def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: bool, throw: bool) -> Result:
     """One ``diffeqsolve`` per segment of the schedule (constraint sets known in advance)."""
     mode, opts, sched = scenario.mode, scenario.options, scenario.schedule
-    y = mode.initial_state(ops.asm.n_dof, ops.material.n_branches)
+    y = mode.initial_state(ops)
     prepared = mode.prepare(ops)
     cache: dict = {}
     outs, kappas, steps, rejected = [], [], [], []
-    solver = LinearESDIRK()
     meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
     for seg in sched.segments:
         term = mode.term(ops, prepared, seg.kappa, seg.view(sched.constraints), cache)
-        y = mode.start_segment(term, y)
+        y = mode.start_segment(term, y, seg.t0)
         ctrl = mode.step_controller(opts.rtol, opts.atol, np.asarray(seg.kinks))
         save_ts = seg.ts if len(seg.ts) else np.array([seg.t1])
         saveat = diffrax.SaveAt(
             subs=[
-                diffrax.SubSaveAt(ts=jnp.asarray(save_ts), fn=lambda t, yy, args, term=term: term.outputs(t, yy, args)),
+                diffrax.SubSaveAt(
+                    ts=jnp.asarray(save_ts), fn=lambda t, yy, args, term=term: ops.diagnose(term.outputs(t, yy, args))
+                ),
                 diffrax.SubSaveAt(t1=True),
             ]
         )
         sol = diffrax.diffeqsolve(
             term,
-            solver,
+            term.solver(),
             seg.t0,
             seg.t1,
             mode.dt0(seg.t0, seg.t1),

@@ -34,7 +34,15 @@ import jax.tree_util as jtu
 import numpy as np
 from diffrax import AbstractTerm
 
-__all__ = ["AffineTerm", "LinearESDIRK", "QuinticHermiteInterpolation", "QuantisedStepSize", "reuse_or_compute"]
+__all__ = [
+    "AffineTerm",
+    "LinearESDIRK",
+    "NewtonESDIRK",
+    "GuardedTsit5",
+    "QuinticHermiteInterpolation",
+    "QuantisedStepSize",
+    "reuse_or_compute",
+]
 
 
 def _kvaerno5_tableau():
@@ -315,3 +323,87 @@ class QuantisedStepSize(diffrax.AbstractAdaptiveStepSizeController):
             stay = keep & (h_new > h_prev) & (h_new <= h_prev * self.ratio**self.hold * (1 + 1e-9))
             h_new = jnp.where(stay, h_prev, h_new)
         return keep, nt0, nt0 + h_new, jump, state, result
+
+
+def _reject_nonfinite(y0, y1, y_error):
+    """A step whose candidate or error is not finite (a vector field that reported a
+    failed inner solve) gets an infinite error: the controller rejects it and shrinks
+    the step (a NaN error would poison the step-size update instead)."""
+    leaves = jtu.tree_leaves((y1, y_error))
+    bad = jnp.logical_not(jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])))
+    y1 = jtu.tree_map(lambda a, b: jnp.where(bad, a, b), y0, y1)
+    y_error = jtu.tree_map(lambda e: jnp.where(bad, jnp.inf, e), y_error)
+    return y1, y_error
+
+
+class GuardedTsit5(diffrax.Tsit5):
+    """diffrax's Tsit5, with non-finite steps rejected (:func:`_reject_nonfinite`)."""
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        y1, y_error, dense_info, solver_state, result = super().step(terms, t0, t1, y0, args, solver_state, made_jump)
+        y1, y_error = _reject_nonfinite(y0, y1, y_error)
+        return y1, y_error, dense_info, solver_state, result
+
+
+class NewtonESDIRK(LinearESDIRK):
+    """Kværnø 5(4) ESDIRK for nonlinear terms: every implicit stage is solved by
+    ``iterations`` modified-Newton iterations with the term's approximate resolvent,
+    prepared once per step at the step's start (``term.prepare(θ, ref, args, y0)``).
+    The last correction enters the error estimate, so a stage that has not converged
+    makes the step be rejected; non-finite steps are rejected too."""
+
+    iterations: int = eqx.field(static=True, default=2)
+
+    def init(self, terms, t0, t1, y0, args):
+        term = _unwrap(terms)
+        f0, df0 = _f_and_df(term, t0, y0, args, t0)
+        return f0, df0
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        term = _unwrap(terms)
+        h = t1 - t0
+        ref = t0 + 0.5 * h
+        theta = _g * h
+        f_prev, df_prev = solver_state
+        f0, df0 = reuse_or_compute(
+            jnp.logical_not(made_jump), (f_prev, df_prev), (term, t0, y0, args, ref), fn=_f_and_df
+        )
+        prepared = term.prepare(theta, ref, args, y0)
+        k0 = jtu.tree_map(lambda f: h * f, f0)
+        buf = jtu.tree_map(lambda k: jnp.zeros((7,) + k.shape, k.dtype).at[0].set(k), k0)
+        conv0 = jtu.tree_map(jnp.zeros_like, y0)
+
+        def rms(x):
+            return jnp.max(jnp.stack([jnp.sqrt(jnp.mean(a * a)) for a in jtu.tree_leaves(x)]))
+
+        def stage(carry, i):
+            buf, conv = carry
+            a = jnp.asarray(_A)[i]
+            Ri = jtu.tree_map(lambda y, kb: y + jnp.tensordot(a, kb, axes=1), y0, buf)
+            ti = t0 + jnp.asarray(_C)[i] * h
+            w = term.resolve(prepared, term.rhs(ti, Ri, args, ref=ref), args)
+            prev, dw = w, w
+            for _ in range(self.iterations - 1):
+                Yi = jtu.tree_map(lambda r, ww: r + theta * ww, Ri, w)
+                g = jtu.tree_map(lambda f, ww: f - ww, term.rhs(ti, Yi, args, ref=ref), w)
+                prev, dw = dw, term.resolve(prepared, g, args)
+                w = jtu.tree_map(lambda ww, d: ww + d, w, dw)
+            # what the stage still lacks: about ρ/(1 - ρ) times the last correction, ρ the
+            # contraction of the iteration (Hairer & Wanner's estimate; ρ = 1: unknown)
+            if self.iterations > 1:
+                rho = rms(dw) / jnp.maximum(rms(prev), 1e-300)
+                lack = jnp.where(rho < 0.9, rho / (1.0 - jnp.minimum(rho, 0.9)), jnp.inf)
+            else:
+                lack = jnp.asarray(0.0)
+            conv = jtu.tree_map(lambda c, d: c + lack * jnp.abs(theta * d), conv, dw)
+            buf = jtu.tree_map(lambda kb, ww: kb.at[i].set(h * ww), buf, w)
+            return (buf, conv), None
+
+        (buf, conv), _ = jax.lax.scan(stage, (buf, conv0), jnp.arange(1, 7))
+        y1 = jtu.tree_map(lambda y, kb: y + jnp.tensordot(jnp.asarray(_B), kb, axes=1), y0, buf)
+        y_error = jtu.tree_map(lambda kb, c: jnp.abs(jnp.tensordot(jnp.asarray(_BERR), kb, axes=1)) + c, buf, conv)
+        f1 = jtu.tree_map(lambda kb, f: jnp.where(h > 0, kb[6] / jnp.where(h > 0, h, 1.0), f), buf, f0)
+        df1 = _df(term, t1, y1, f1, args, ref)
+        y1, y_error = _reject_nonfinite(y0, y1, y_error)
+        dense_info = dict(y0=y0, y1=y1, f0=f0, df0=df0, f1=f1, df1=df1)
+        return y1, y_error, dense_info, (f1, df1), diffrax.RESULTS.successful

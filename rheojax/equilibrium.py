@@ -1,0 +1,199 @@
+r"""Nonlinear static equilibrium of the free dofs: Newton on the banded tangent, with a
+line search that keeps every element uninverted, differentiated implicitly.
+
+For given internal variables ξ, spring moduli (μ_i, λ_i), body force f and prescribed
+values d on the constrained dofs, the free dofs solve
+
+.. math:: R_f(u) = \big(∂_u W(u, ξ) - f\big)_f = 0, \qquad u_c = d .
+
+Newton: K_ff δ = -R_f with K the tangent (:func:`rheojax.hyperelastic.tangent_band`,
+factorised by :mod:`rheojax.linalg`); the factorisation is kept while the corrections
+contract fast (ratio < 1/4) and refreshed otherwise. The step is halved until every
+element keeps J > 0 and the residual decreases. The solve stops when a correction
+is below ``tol`` (m) and reports whether it converged.
+
+Derivatives (forward and reverse mode) follow the implicit function theorem:
+δu_f = -K_ff⁻¹ (∂R_f/∂p · δp), δu_c = δd, one extra factorisation and one solve per
+tangent, never an unrolled Newton loop (:func:`solve_equilibrium` is a
+``custom_jvp``; its tangent is linear, so reverse mode transposes it).
+
+No library offers this on CPU inside jit/vmap: ``optimistix.Newton`` solves its linear
+systems through lineax, which would materialise the dense Jacobian; here the tangent
+stays banded.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.tree_util as jtu
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from . import hyperelastic as hy
+from .linalg import BandedCholesky, BandedLayout
+
+__all__ = ["EquilibriumProblem", "EquilibriumParams", "solve_equilibrium", "equilibrium_tangent"]
+
+
+def _place(n: int, idx, vals):
+    # a scatter-add (the dofs are distinct): unlike a scatter-set it transposes, for
+    # reverse mode through the implicit tangent
+    return jnp.zeros((n,), vals.dtype).at[jnp.asarray(idx)].add(vals)
+
+
+class EquilibriumParams(eqx.Module):
+    """What the equilibrium depends on (the differentiable inputs).
+
+    Attributes:
+        xi: viscous internal variables, (N, m, c).
+        mu, lam: branch Lamé moduli (Pa), (N,).
+        f: body force (N), (ndof,).
+        d: prescribed values at the constrained dofs (m), (nc,).
+    """
+
+    xi: Float[Array, "N m c"]
+    mu: Float[Array, " N"]
+    lam: Float[Array, " N"]
+    f: Float[Array, " ndof"]
+    d: Float[Array, " nc"]
+
+
+class EquilibriumProblem(eqx.Module):
+    """The mesh, layout and constraint set of an equilibrium solve (not differentiated).
+
+    Attributes:
+        el, layout: element data and band layout.
+        free: 1.0 on free dofs, (ndof,).
+        cdofs: dofs whose values ``EquilibriumParams.d`` holds (those with free = 0 are
+            prescribed, the others are ignored).
+        tol: convergence threshold on the Newton correction (m).
+        max_iter: most Newton iterations.
+    """
+
+    el: hy.Elements
+    layout: BandedLayout
+    free: Float[Array, " ndof"]
+    cdofs: np.ndarray
+    tol: float = eqx.field(static=True)
+    max_iter: int = eqx.field(static=True)
+
+    def impose(self, u: Float[Array, " ndof"], d: Float[Array, " nc"]) -> Float[Array, " ndof"]:
+        """u with its constrained dofs set to d."""
+        fixed = 1.0 - self.free
+        return self.free * u + fixed * _place(self.el.n_dof, self.cdofs, d)
+
+    def residual(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> Float[Array, " ndof"]:
+        """R_f (zero on constrained dofs)."""
+        return self.free * (hy.internal_force(self.el, u, p.xi, p.mu, p.lam) - p.f)
+
+    def factor(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> BandedCholesky:
+        D, L = hy.tangent_band(self.el, self.layout, u, p.xi, p.mu, p.lam)
+        return self.layout.factor_band(D, L, self.free)
+
+    def newton(
+        self, p: EquilibriumParams, guess: Float[Array, " ndof"]
+    ) -> tuple[Float[Array, " ndof"], BandedCholesky, Bool[Array, ""], Int[Array, ""]]:
+        """(u, last factorisation, converged, iterations) from ``guess``."""
+        u0 = guess
+        R0 = self.residual(u0, p)
+        fac0 = jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(lambda: self.factor(u0, p)))
+        big = jnp.asarray(jnp.inf)
+
+        def cond(c):
+            _, _, _, it, done, _, _ = c
+            return (~done) & (it < self.max_iter)
+
+        def body(c):
+            u, R, fac, it, _, prev, _ = c
+            fresh = jax.lax.cond(
+                (it == 0) | (prev > 0.25),
+                lambda: self.factor(u, p),
+                lambda: fac,
+            )
+            # constrained dofs move to their targets within the step (the linearised
+            # predictor δ_f = -K_ff⁻¹(R_f + K_fc δ_c)): a target far from the guess
+            # never inverts elements by being imposed at once
+            dc = self.impose(u, p.d) - u
+            _, Kdc = jax.jvp(lambda x: self.residual(x, p), (u,), (dc,))
+            delta = dc - self.layout.solve(fresh, R + Kdc, self.free)
+            nd = jnp.max(jnp.abs(delta))
+            r0 = jnp.linalg.norm(R)
+
+            moving = jnp.max(jnp.abs(dc)) > self.tol
+
+            def trial(alpha):
+                ut = u + alpha * delta
+                Rt = self.residual(ut, p)
+                # while the targets are not reached the residual is no merit: any step
+                # that keeps the elements uninverted is taken
+                good = (jnp.min(hy.jacobians(self.el, ut)) > 0) & (
+                    (jnp.linalg.norm(Rt) <= (1.0 - 1e-4 * alpha) * r0) | (alpha * nd <= 10.0 * self.tol) | moving
+                )
+                return ut, Rt, good
+
+            def ls_cond(s):
+                alpha, _, _, good = s
+                return (~good) & (alpha > 1e-4)
+
+            def ls_body(s):
+                alpha = 0.5 * s[0]
+                ut, Rt, good = trial(alpha)
+                return alpha, ut, Rt, good
+
+            ut, Rt, good = trial(jnp.asarray(1.0))
+            alpha, ut, Rt, good = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(1.0), ut, Rt, good))
+            step = alpha * nd
+            done = good & (step <= self.tol) & ~moving
+            # the contraction measured on the full Newton step decides the next refresh
+            ratio = jnp.where(jnp.isfinite(c[6]), nd / jnp.where(c[6] > 0, c[6], 1.0), 1.0)
+            ratio = jnp.where(alpha < 1.0, 1.0, ratio)
+            un = jnp.where(good, ut, u)
+            Rn = jnp.where(good, Rt, R)
+            return un, Rn, fresh, it + 1, done | ~good, jnp.where(good, ratio, 1.0), jnp.where(good, nd, big)
+
+        init = (u0, R0, fac0, jnp.asarray(0), jnp.asarray(False), jnp.asarray(1.0), big)
+        u, R, fac, it, done, _, last = jax.lax.while_loop(cond, body, init)
+        ok = done & (last <= self.tol) & (jnp.min(hy.jacobians(self.el, u)) > 0)
+        return u, fac, ok, it
+
+
+def equilibrium_tangent(
+    problem: EquilibriumProblem,
+    u: Float[Array, " ndof"],
+    p: EquilibriumParams,
+    dp: EquilibriumParams,
+    fac: BandedCholesky | None = None,
+) -> Float[Array, " ndof"]:
+    """δu = ∂u*/∂p · δp at the equilibrium u (implicit function theorem); ``fac`` is a
+    factorisation of the tangent at u (computed when not given)."""
+    uf = u * problem.free
+
+    def res(q: EquilibriumParams):
+        return problem.residual(problem.impose(uf, q.d), q)
+
+    _, dR = jax.jvp(res, (p,), (dp,))
+    fac = problem.factor(u, p) if fac is None else fac
+    du_f = -problem.layout.solve(fac, dR, problem.free)
+    return du_f + (1.0 - problem.free) * _place(problem.el.n_dof, problem.cdofs, dp.d)
+
+
+@eqx.filter_custom_jvp
+def solve_equilibrium(p: EquilibriumParams, guess: Float[Array, " ndof"], *, problem: EquilibriumProblem):
+    """(u*, factorisation, converged, iterations): the equilibrium nearest ``guess``
+    (see the module docstring). Differentiable in ``p``; ``guess`` only starts Newton."""
+    return problem.newton(p, guess)
+
+
+@solve_equilibrium.def_jvp
+def _solve_equilibrium_jvp(primals, tangents, *, problem: EquilibriumProblem):
+    p, guess = primals
+    dp, _ = tangents
+    u, fac, ok, it = problem.newton(p, guess)
+    nofac = jtu.tree_map(lambda _: None, fac)
+    if dp is None:
+        return (u, fac, ok, it), (None, nofac, None, None)
+    dp = jtu.tree_map(lambda t, x: jnp.zeros_like(x) if t is None else t, dp, p, is_leaf=lambda x: x is None)
+    du = equilibrium_tangent(problem, u, p, dp)
+    return (u, fac, ok, it), (du, nofac, None, None)

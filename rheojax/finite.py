@@ -1,0 +1,248 @@
+r"""The vector fields at finite strain (:class:`rheojax.kinematics.Finite`), both modes.
+
+State (:class:`FiniteState`): the branches' viscous internal variables ξ (per branch
+and element, :mod:`rheojax.hyperelastic`), the displacements u (in the scenario's
+unit ``su``) and, in the dynamic mode, the velocities v (in ``sv``).
+
+Quasi-static (:class:`FiniteQuasiStaticTerm`): at every evaluation the free dofs are
+put in nonlinear equilibrium with the constrained values d(t) and the current ξ
+(:func:`rheojax.equilibrium.solve_equilibrium`, Newton from the state's u). Then
+ξ' is the flow rule at that equilibrium and u' = ∂u*/∂ξ · ξ' + ∂u*/∂d · d', the
+implicit-function derivative, so that the state's u tracks the equilibrium and each
+Newton solve starts next to it (one or two iterations). The state's u is only that
+starting point: the results are the equilibrium u*, and their derivatives come from
+the implicit function theorem. The remaining ODE in ξ is not stiff (its rates are the
+branches' E_i/η_i), so an explicit adaptive Runge-Kutta method integrates it. A
+Newton solve that fails (no convergence, inverted elements) makes the vector field
+non-finite, and the step is rejected and retried with a smaller one. A release is a
+nonlinear elastic re-equilibration with the new free set (:meth:`equilibrate`).
+c3 > 0 is not offered in this mode (it would make u a stiff state of its own).
+
+Dynamic (:class:`FiniteDynamicTerm`): M v' = f - ∂W/∂u - C(u) v + λ with the
+neo-Hookean springs, the finite-strain dashpot c_v = c3 + β_K ΣE_i, CSM rows as in
+the small-strain model, and ξ' the flow rule. The implicit stages are solved by
+modified Newton (:class:`rheojax.solvers.NewtonESDIRK`) with one banded factorisation
+of M + θC + θ² Σ_i w_i K_i per step (K_i branch i's tangent at the step start,
+w_i = 1/(1 + θ r_i) from eliminating ξ), reused across the stages.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from . import hyperelastic as hy
+from .assembly import scatter_dofs
+from .dynamics import Outputs, SegmentTerm
+from .equilibrium import EquilibriumParams, EquilibriumProblem, equilibrium_tangent, solve_equilibrium
+from .kinematics import Finite
+from .linalg import BandedCholesky, BandedLayout, band_matvec
+from .solvers import GuardedTsit5, NewtonESDIRK
+
+__all__ = ["FiniteState", "FiniteQuasiStaticTerm", "FiniteDynamicTerm"]
+
+
+class FiniteState(eqx.Module):
+    """The finite-strain solver state.
+
+    Attributes:
+        xi: viscous internal variable ξ = (I - C_v⁻¹)/2 of each branch and element
+            (dimensionless; the viscous strain at small strain), (N, m, c).
+        u: nodal displacements in units of ``su``, (ndof,).
+        v: nodal velocities in units of ``sv`` (dynamic mode; ``None`` otherwise).
+    """
+
+    xi: Float[Array, "N m c"]
+    u: Float[Array, " ndof"]
+    v: Float[Array, " ndof"] | None = None
+
+
+class _FiniteTerm(SegmentTerm):
+    el: hy.Elements
+    layout: BandedLayout
+    gl: Float[Array, ""]
+    gm: Float[Array, ""]
+    kin: Finite = eqx.field(static=True)
+
+    @property
+    def mu(self):
+        return self.E * self.gm
+
+    @property
+    def lam(self):
+        return self.E * self.gl
+
+    def internal(self, u, xi):
+        return hy.internal_force(self.el, u, xi, self.mu, self.lam)
+
+    def flow(self, u, xi):
+        return hy.flow(self.el, u, xi, self.r, self.gl, self.gm)
+
+    def reactions(self, u, lam_c) -> Outputs:
+        lam = scatter_dofs(self.n_dof, jnp.asarray(self.cdofs), lam_c)
+        return Outputs(u, lam, self.reactions_by_constraint(lam_c))
+
+
+class FiniteQuasiStaticTerm(_FiniteTerm):
+    """Massless limit at finite strain (see the module docstring)."""
+
+    def problem(self) -> EquilibriumProblem:
+        return EquilibriumProblem(
+            self.el, self.layout, self.free, self.cdofs, self.kin.newton_tol * self.su, self.kin.max_newton
+        )
+
+    def params(self, xi, d) -> EquilibriumParams:
+        return EquilibriumParams(xi, self.mu, self.lam, self.f, d)
+
+    def solve(self, t, y: FiniteState, ref=None):
+        """(u*, factorisation, converged, targets' velocities) at (t, y)."""
+        d, dv = self.target(t, ref)
+        p = self.params(y.xi, d)
+        u, fac, ok, _ = solve_equilibrium(p, y.u * self.su, problem=self.problem())
+        return u, fac, ok, p, dv
+
+    def displacement(self, t: Float[ArrayLike, ""], y: FiniteState) -> Float[Array, " ndof"]:
+        return self.solve(t, y)[0]
+
+    def rhs(self, t, y: FiniteState, args: Any, ref=None) -> FiniteState:
+        u, fac, ok, p, dv = self.solve(t, y, ref)
+        dxi = self.flow(u, y.xi)
+        zero = jnp.zeros_like
+        dp = EquilibriumParams(dxi, zero(p.mu), zero(p.lam), zero(p.f), dv)
+        # u' only steers the next Newton start: no derivative is taken through it
+        du = jax.lax.stop_gradient(
+            equilibrium_tangent(self.problem(), u, jax.lax.stop_gradient(p), jax.lax.stop_gradient(dp), fac)
+        )
+        bad = jnp.where(ok, 0.0, jnp.nan)
+        return FiniteState(xi=dxi + bad, u=du / self.su + bad)
+
+    def prepare(self, theta, ref, args):
+        raise NotImplementedError("the quasi-static finite-strain term is integrated explicitly")
+
+    def resolve(self, prepared, x, args):
+        raise NotImplementedError("the quasi-static finite-strain term is integrated explicitly")
+
+    def solver(self) -> diffrax.AbstractAdaptiveSolver:
+        return GuardedTsit5()
+
+    def equilibrate(self, y: FiniteState, t0: Float[ArrayLike, ""]) -> FiniteState:
+        """The nonlinear elastic re-equilibration at a segment start (a release): the
+        springs respond at once with the new free set, ξ is unchanged."""
+        u, _, ok, _, _ = self.solve(t0, y)
+        u = jax.lax.stop_gradient(u)  # a Newton start only: no derivative through it
+        return FiniteState(xi=y.xi, u=jnp.where(ok, u / self.su, y.u), v=y.v)
+
+    def outputs(self, t, y: FiniteState, args: Any) -> Outputs:
+        u, _, ok, p, _ = self.solve(t, y)
+        lam_c = (self.internal(u, y.xi) - self.f)[jnp.asarray(self.cdofs)] * self.cactive
+        out = self.reactions(u, lam_c)
+        bad = jnp.where(ok, 0.0, jnp.nan)
+        return Outputs(out.u + bad, out.lam + bad, out.reactions + bad)
+
+
+class _Prepared(eqx.Module):
+    theta: Float[Array, ""]
+    fac: BandedCholesky
+    K: tuple
+    C: tuple
+    u0: Float[Array, " ndof"]
+    xi0: Float[Array, "N m c"]
+
+
+class FiniteDynamicTerm(_FiniteTerm):
+    """Inertial model at finite strain with CSM (see the module docstring)."""
+
+    mass_values: Float[Array, " n"]
+    consistent: bool = eqx.field(static=True)
+    mass_factor: BandedCholesky | None
+    M_band: tuple
+    c_v: Float[Array, ""]
+
+    def _mass_mv(self, x):
+        return self.asm.matvec(self.mass_values, x) if self.consistent else self.mass_values * x
+
+    def _split(self, y):
+        return y.u * self.su, y.v * self.sv, y.xi
+
+    def displacement(self, t: Float[ArrayLike, ""], y: FiniteState) -> Float[Array, " ndof"]:
+        return y.u * self.su
+
+    def acceleration(self, t, y: FiniteState, ref=None):
+        u, v, xi = self._split(y)
+        c = jnp.asarray(self.cdofs)
+        d, dv = self.target(t, ref)
+        F = self.f - self.internal(u, xi) - hy.dashpot_force(self.el, u, v, self.c_v, self.gl, self.gm)
+        a_c = scatter_dofs(self.n_dof, c, self.cactive * (-2.0 * self.psi * (v[c] - dv) - self.psi**2 * (u[c] - d)))
+        if self.consistent:
+            assert self.mass_factor is not None
+            a = self.layout.solve(self.mass_factor, F - self._mass_mv(a_c), self.free) + a_c
+        else:
+            a = self.free * F / self.mass_values + a_c
+        return a, F
+
+    def rhs(self, t, y: FiniteState, args: Any, ref=None) -> FiniteState:
+        u, v, xi = self._split(y)
+        a, _ = self.acceleration(t, y, ref)
+        return FiniteState(xi=self.flow(u, xi), u=v / self.su, v=a / self.sv)
+
+    def solver(self) -> diffrax.AbstractAdaptiveSolver:
+        return NewtonESDIRK(iterations=self.kin.stage_iterations)
+
+    def prepare(self, theta, ref, args, y0: FiniteState | None = None) -> _Prepared:
+        assert y0 is not None  # NewtonESDIRK passes the step's start
+        u0, _, xi0 = self._split(y0)
+        w = 1.0 / (1.0 + theta * self.r)
+        K = hy.tangent_band(self.el, self.layout, u0, xi0, self.mu, self.lam, w)
+        C = hy.dashpot_band(self.el, self.layout, u0, self.c_v, self.gl, self.gm)
+        (KD, KL), (CD, CL), (MD, ML) = K, C, self.M_band
+        fac = self.layout.factor_band(MD + theta * CD + theta**2 * KD, ML + theta * CL + theta**2 * KL, self.free)
+        return _Prepared(jnp.asarray(theta), fac, K, C, u0, xi0)
+
+    def resolve(self, prepared: _Prepared, x: FiniteState, args: Any) -> FiniteState:
+        """An approximate (I - θJ)⁻¹ x: J with the tangents at the step start, ξ
+        eliminated with its own relaxation (exact at small strain)."""
+        th = prepared.theta
+        xu, xv, xxi = self._split(x)
+        c = jnp.asarray(self.cdofs)
+        psi = self.psi
+        w = 1.0 / (1.0 + th * self.r)
+        wvc = self.cactive * (xv[c] - th * psi**2 * xu[c]) / (1.0 + th * psi) ** 2
+        Wc = scatter_dofs(self.n_dof, c, wvc)
+        lay = self.layout
+
+        def band(B, z):
+            return lay.from_blocks(band_matvec(*B, lay.to_blocks(z)))
+
+        _, dR = jax.jvp(lambda xi: self.internal(prepared.u0, xi), (prepared.xi0,), (w[:, None, None] * xxi,))
+        rhs = self._mass_mv(xv - Wc) - th * band(prepared.K, xu + th * Wc) - th * band(prepared.C, Wc) - th * dR
+        Wv = lay.solve(prepared.fac, rhs, self.free) + Wc
+        du = xu + th * Wv
+        H = hy.deformation_gradients(self.el, du) - jnp.eye(3)
+        eps = hy.to_components(0.5 * (H + jnp.swapaxes(H, -1, -2)), self.el.dim)
+        dxi = w[:, None, None] * (xxi + th * self.r[:, None, None] * eps[None])
+        return FiniteState(xi=dxi, u=du / self.su, v=Wv / self.sv)
+
+    def outputs(self, t, y: FiniteState, args: Any) -> Outputs:
+        u, _, _ = self._split(y)
+        a, F = self.acceleration(t, y)
+        lam_c = (self._mass_mv(a) - F)[jnp.asarray(self.cdofs)] * self.cactive
+        return self.reactions(u, lam_c)
+
+
+def check_finite_material(c3) -> None:
+    """The quasi-static finite-strain mode takes c3 = 0 (concrete values only)."""
+    try:
+        val = np.asarray(c3)
+    except Exception:  # noqa: BLE001 - traced
+        return
+    if np.any(val > 0):
+        raise ValueError(
+            "finite kinematics in the quasi-static mode needs c3 = 0 (a parallel dashpot makes the "
+            "displacement a stiff state of its own); use the dynamic mode for c3 > 0"
+        )

@@ -1,0 +1,363 @@
+r"""Finite-strain element laws on P1 simplices: neo-Hookean springs, viscous flow of
+the Maxwell branches, the Newtonian dashpot, and their assembly.
+
+Kinematics (total Lagrangian, one quadrature point per element): F = I + ∂u/∂X,
+embedded in 3 x 3 (plane strain: F₃₃ = 1). Branch i has a viscous internal variable
+C_v,i⁻¹ (the inverse viscous right Cauchy-Green tensor, I at rest), its elastic left
+Cauchy-Green tensor is b_e = F C_v⁻¹ Fᵀ and its spring is compressible neo-Hookean,
+
+.. math:: Ψ_i = \frac{μ_i}{2}(\operatorname{tr} b_e - 3 - 2\ln J_e) + \frac{λ_i}{2}(\ln J_e)^2,
+          \qquad J_e = \det F \sqrt{\det C_v^{-1}},
+
+with μ_i = E_i γμ, λ_i = E_i γλ (the small-strain model's Lamé factors). Its Kirchhoff
+stress is τ_i = μ_i (b_e - I) + λ_i ln J_e I = E_i τ̂_i. The flow rule is the
+small-strain dashpot law pushed forward (Reese & Govindjee 1998 with an isotropic
+viscosity tensor η_i D(ν), D the unit-modulus elasticity tensor):
+
+.. math:: -\tfrac12 \mathcal{L}_v b_e\, b_e^{-1} = r_i\, D^{-1} : \hat τ_i,
+          \qquad r_i = E_i / η_i(κ),
+
+i.e. d/dt C_v⁻¹ = -2 r_i F⁻¹ (D⁻¹:τ̂_i) b_e F⁻ᵀ. The state stores ξ_i = (I - C_v,i⁻¹)/2,
+which is the viscous strain ε_v of the paper's model at small strain. The parallel
+dashpot is τ₃ = c3 D : d, d = sym(Ḟ F⁻¹). Everything is objective (spatial tensors
+transform with the rotation, C_v⁻¹ is a reference tensor), dissipates
+E_i r_i τ̂_i : D⁻¹ : τ̂_i ≥ 0 per branch and c3 d : D : d ≥ 0 for the dashpot, and
+linearises to the paper's model (``docs/finite.md`` has the derivation and tests).
+
+Forces are gradients of the energies (``jax.grad``), tangents their element Hessians
+(``jax.hessian`` vmapped over elements) scattered straight into the band layout of
+:mod:`rheojax.linalg`, so the pattern and the factorisation are those of the linear
+model. Where J ≤ 0 the logarithms use a placeholder (1) so that no NaN reaches a
+value or a gradient; :func:`jacobians` tells the callers, who reject such states.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from .assembly import Assembly, element_gradients
+from .linalg import BandedLayout
+from .mesh import Mesh
+
+__all__ = [
+    "Elements",
+    "elements",
+    "n_components",
+    "to_matrix",
+    "to_components",
+    "deformation_gradients",
+    "jacobians",
+    "peak_strain",
+    "energy",
+    "internal_force",
+    "tangent_band",
+    "flow",
+    "dissipation_rate",
+    "dashpot_force",
+    "dashpot_band",
+]
+
+_SYM = {2: ((0, 0), (1, 1), (2, 2), (0, 1)), 3: ((0, 0), (1, 1), (2, 2), (1, 2), (0, 2), (0, 1))}
+
+
+def n_components(dim: int) -> int:
+    """Stored components of a symmetric internal variable: 4 in 2D (xx, yy, zz, xy;
+    plane strain keeps the out-of-plane viscous flow), 6 in 3D."""
+    return len(_SYM[dim])
+
+
+def to_matrix(x: Float[Array, "... c"], dim: int) -> Float[Array, "... 3 3"]:
+    """Symmetric 3 x 3 tensors from their stored components."""
+    A = jnp.zeros(x.shape[:-1] + (3, 3), x.dtype)
+    for k, (i, j) in enumerate(_SYM[dim]):
+        A = A.at[..., i, j].set(x[..., k])
+        if i != j:
+            A = A.at[..., j, i].set(x[..., k])
+    return A
+
+
+def to_components(A: Float[Array, "... 3 3"], dim: int) -> Float[Array, "... c"]:
+    """Stored components of symmetric 3 x 3 tensors (symmetrised)."""
+    return jnp.stack([0.5 * (A[..., i, j] + A[..., j, i]) for i, j in _SYM[dim]], axis=-1)
+
+
+class Elements(eqx.Module):
+    """What the element laws need from a mesh (numpy, computed once).
+
+    Attributes:
+        G: reference gradients of the shape functions, (m, k, d).
+        w: element measure times thickness (m² or m³ per unit depth), (m,).
+        conn: element connectivity, (m, k).
+        band_index: for each entry of each element matrix, its slot in the flat band
+            storage of the layout (:meth:`rheojax.linalg.BandedLayout.band_scatter`).
+        dim, n_dof: sizes (static).
+    """
+
+    G: Float[np.ndarray, "m k d"]
+    w: Float[np.ndarray, " m"]
+    conn: Int[np.ndarray, "m k"]
+    band_index: Int[np.ndarray, " e"]
+    dim: int = eqx.field(static=True)
+    n_dof: int = eqx.field(static=True)
+
+    @property
+    def n_elements(self) -> int:
+        return int(self.w.shape[0])
+
+
+def elements(mesh: Mesh, thickness: float, asm: Assembly, layout: BandedLayout) -> Elements:
+    """:class:`Elements` of ``mesh`` on the assembly's pattern and band layout."""
+    G, vol = element_gradients(mesh.nodes, mesh.elements)
+    d = mesh.dim
+    w = (thickness if d == 2 else 1.0) * vol
+    edofs = (mesh.elements[:, :, None] * d + np.arange(d)[None, None, :]).reshape(len(mesh.elements), -1)
+    r = np.broadcast_to(edofs[:, :, None], edofs.shape + (edofs.shape[1],)).ravel()
+    c = np.broadcast_to(edofs[:, None, :], edofs.shape + (edofs.shape[1],)).ravel()
+    ukey = asm.rows.astype(np.int64) * asm.n_dof + asm.cols
+    p = np.searchsorted(ukey, r.astype(np.int64) * asm.n_dof + c)
+    return Elements(G=G, w=w, conn=np.asarray(mesh.elements), band_index=layout.scatter[p], dim=d, n_dof=asm.n_dof)
+
+
+# -- kinematics ------------------------------------------------------------------------
+
+
+def _embed(H: Float[Array, "... d d"]) -> Float[Array, "... 3 3"]:
+    d = H.shape[-1]
+    if d == 3:
+        return H
+    return jnp.zeros(H.shape[:-2] + (3, 3), H.dtype).at[..., :d, :d].set(H)
+
+
+def _gradient(G, Ue):
+    """∂u/∂X of each element from its nodal values Ue (..., k, d), embedded in 3 x 3."""
+    return _embed(jnp.einsum("...ai,...aj->...ij", Ue, G))
+
+
+def _nodal(el: Elements, u: Float[Array, " ndof"]) -> Float[Array, "m k d"]:
+    return u.reshape(-1, el.dim)[jnp.asarray(el.conn)]
+
+
+def deformation_gradients(el: Elements, u: Float[Array, " ndof"]) -> Float[Array, "m 3 3"]:
+    """F = I + ∂u/∂X per element (3 x 3; plane strain F₃₃ = 1)."""
+    return jnp.eye(3) + _gradient(jnp.asarray(el.G), _nodal(el, u))
+
+
+def _det3(A):
+    return (
+        A[..., 0, 0] * (A[..., 1, 1] * A[..., 2, 2] - A[..., 1, 2] * A[..., 2, 1])
+        - A[..., 0, 1] * (A[..., 1, 0] * A[..., 2, 2] - A[..., 1, 2] * A[..., 2, 0])
+        + A[..., 0, 2] * (A[..., 1, 0] * A[..., 2, 1] - A[..., 1, 1] * A[..., 2, 0])
+    )
+
+
+def _inv3(A, det):
+    cof = jnp.stack(
+        [
+            jnp.stack([A[..., 1, 1] * A[..., 2, 2] - A[..., 1, 2] * A[..., 2, 1],
+                       A[..., 0, 2] * A[..., 2, 1] - A[..., 0, 1] * A[..., 2, 2],
+                       A[..., 0, 1] * A[..., 1, 2] - A[..., 0, 2] * A[..., 1, 1]], axis=-1),
+            jnp.stack([A[..., 1, 2] * A[..., 2, 0] - A[..., 1, 0] * A[..., 2, 2],
+                       A[..., 0, 0] * A[..., 2, 2] - A[..., 0, 2] * A[..., 2, 0],
+                       A[..., 0, 2] * A[..., 1, 0] - A[..., 0, 0] * A[..., 1, 2]], axis=-1),
+            jnp.stack([A[..., 1, 0] * A[..., 2, 1] - A[..., 1, 1] * A[..., 2, 0],
+                       A[..., 0, 1] * A[..., 2, 0] - A[..., 0, 0] * A[..., 2, 1],
+                       A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]], axis=-1),
+        ],
+        axis=-2,
+    )  # fmt: skip
+    return cof / det[..., None, None]
+
+
+def _safe(J):
+    """J where J > 0, else 1: keeps logarithms and inverses finite (and their
+    gradients: the double-where pattern); callers reject states with J <= 0."""
+    return jnp.where(J > 0, J, 1.0)
+
+
+def jacobians(el: Elements, u: Float[Array, " ndof"]) -> Float[Array, " m"]:
+    """J = det F per element (area or volume ratio)."""
+    return _det3(deformation_gradients(el, u))
+
+
+def peak_strain(el: Elements, u: Float[Array, " ndof"], finite: bool) -> Float[Array, ""]:
+    """Largest principal strain magnitude over the elements: Hencky (ln of the
+    principal stretches) for finite kinematics, the linearised strain for small."""
+    H = _gradient(jnp.asarray(el.G), _nodal(el, u))
+    if finite:
+        F = jnp.eye(3) + H
+        lam2 = jnp.linalg.eigvalsh(jnp.swapaxes(F, -1, -2) @ F)
+        e = 0.5 * jnp.log(jnp.where(lam2 > 0, lam2, 1.0))
+    else:
+        e = jnp.linalg.eigvalsh(0.5 * (H + jnp.swapaxes(H, -1, -2)))
+    return jnp.max(jnp.abs(e))
+
+
+# -- springs -----------------------------------------------------------------------------
+
+
+def _ln_je(F, Cvi):
+    return jnp.log(_safe(_det3(F))) + 0.5 * jnp.log(_safe(_det3(Cvi)))
+
+
+def _neo_hookean(F, Cvi, mu, lam):
+    """Ψ per unit reference volume; F, Cvi (..., 3, 3)."""
+    C = jnp.swapaxes(F, -1, -2) @ F
+    I1e = jnp.sum(Cvi * C, axis=(-2, -1))  # tr(C_v^-1 C) = tr b_e (both symmetric)
+    lnJ = _ln_je(F, Cvi)
+    return 0.5 * mu * (I1e - 3.0 - 2.0 * lnJ) + 0.5 * lam * lnJ**2
+
+
+def _branch_tensors(xi: Float[Array, "N m c"], dim: int) -> Float[Array, "N m 3 3"]:
+    return jnp.eye(3) - 2.0 * to_matrix(xi, dim)
+
+
+def energy(
+    el: Elements,
+    u: Float[Array, " ndof"],
+    xi: Float[Array, "N m c"],
+    mu: Float[Array, " N"],
+    lam: Float[Array, " N"],
+) -> Float[Array, ""]:
+    """Stored energy Σ_e w_e Σ_i Ψ_i (J per unit depth in 2D)."""
+    F = deformation_gradients(el, u)
+    Cvi = _branch_tensors(xi, el.dim)
+    psi = _neo_hookean(F[None], Cvi, mu[:, None], lam[:, None])
+    return jnp.sum(jnp.asarray(el.w) * jnp.sum(psi, axis=0))
+
+
+def internal_force(
+    el: Elements,
+    u: Float[Array, " ndof"],
+    xi: Float[Array, "N m c"],
+    mu: Float[Array, " N"],
+    lam: Float[Array, " N"],
+) -> Float[Array, " ndof"]:
+    """∂(stored energy)/∂u: the springs' nodal forces on the body's dofs (N)."""
+    return jax.grad(energy, argnums=1)(el, u, xi, mu, lam)
+
+
+def _element_energy(Ue, G, w, Cvi, mu, lam, weights):
+    F = jnp.eye(3) + _gradient(G, Ue.reshape(G.shape[0], -1))
+    return w * jnp.sum(weights * _neo_hookean(F[None], Cvi, mu, lam))
+
+
+def _band(layout: BandedLayout, el: Elements, Ke):
+    return layout.band_scatter(Ke.ravel(), el.band_index)
+
+
+def tangent_band(
+    el: Elements,
+    layout: BandedLayout,
+    u: Float[Array, " ndof"],
+    xi: Float[Array, "N m c"],
+    mu: Float[Array, " N"],
+    lam: Float[Array, " N"],
+    weights: Float[ArrayLike, " N"] | None = None,
+) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
+    """The tangent stiffness Σ_i weights_i ∂²Ψ_i/∂u² (element Hessians by autodiff)
+    in band form (:meth:`rheojax.linalg.BandedLayout.band`)."""
+    wts = jnp.ones_like(mu) if weights is None else jnp.asarray(weights)
+    Ue = _nodal(el, u).reshape(el.n_elements, -1)
+    Cvi = jnp.swapaxes(_branch_tensors(xi, el.dim), 0, 1)  # (m, N, 3, 3)
+    hess = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, 0, None, None, None))
+    Ke = hess(Ue, jnp.asarray(el.G), jnp.asarray(el.w), Cvi, mu, lam, wts)
+    return _band(layout, el, Ke)
+
+
+# -- viscous flow ----------------------------------------------------------------------
+
+
+def _flow_tensors(F, Cvi, gl, gm):
+    """b_e, τ̂ = τ/E and A = D⁻¹:τ̂ of one branch (..., 3, 3)."""
+    b = F @ Cvi @ jnp.swapaxes(F, -1, -2)
+    eye = jnp.eye(3)
+    tau = gm * (b - eye) + gl * _ln_je(F, Cvi)[..., None, None] * eye
+    tr = jnp.trace(tau, axis1=-2, axis2=-1)[..., None, None]
+    A = (tau - gl / (3.0 * gl + 2.0 * gm) * tr * eye) / (2.0 * gm)
+    return b, tau, A
+
+
+def flow(
+    el: Elements,
+    u: Float[Array, " ndof"],
+    xi: Float[Array, "N m c"],
+    rates: Float[Array, " N"],
+    gl: Float[ArrayLike, ""],
+    gm: Float[ArrayLike, ""],
+) -> Float[Array, "N m c"]:
+    """dξ/dt of every branch: ξ̇ = r F⁻¹ (D⁻¹:τ̂) b_e F⁻ᵀ (ξ = (I - C_v⁻¹)/2)."""
+    F = deformation_gradients(el, u)
+    Finv = _inv3(F, _safe(_det3(F)))
+    b, _, A = _flow_tensors(F[None], _branch_tensors(xi, el.dim), gl, gm)
+    rate = rates[:, None, None, None] * (Finv[None] @ (A @ b) @ jnp.swapaxes(Finv, -1, -2)[None])
+    return to_components(rate, el.dim)
+
+
+def dissipation_rate(
+    el: Elements,
+    u: Float[Array, " ndof"],
+    xi: Float[Array, "N m c"],
+    E: Float[Array, " N"],
+    rates: Float[Array, " N"],
+    gl: Float[ArrayLike, ""],
+    gm: Float[ArrayLike, ""],
+) -> Float[Array, ""]:
+    """Power dissipated by the branch dashpots, Σ_e w_e Σ_i E_i r_i τ̂_i : D⁻¹ : τ̂_i (W)."""
+    F = deformation_gradients(el, u)
+    _, tau, A = _flow_tensors(F[None], _branch_tensors(xi, el.dim), gl, gm)
+    per = (E * rates)[:, None] * jnp.sum(tau * A, axis=(-2, -1))
+    return jnp.sum(jnp.asarray(el.w) * jnp.sum(per, axis=0))
+
+
+# -- the Newtonian dashpot ---------------------------------------------------------------
+
+
+def _dashpot_potential(F, Fdot, c, gl, gm):
+    """½ c d : D : d per unit reference volume, d = sym(Ḟ F⁻¹)."""
+    L = Fdot @ _inv3(F, _safe(_det3(F)))
+    d = 0.5 * (L + jnp.swapaxes(L, -1, -2))
+    tr = jnp.trace(d, axis1=-2, axis2=-1)
+    return 0.5 * c * (gl * tr**2 + 2.0 * gm * jnp.sum(d * d, axis=(-2, -1)))
+
+
+def _dissipation_potential(el: Elements, u, v, c, gl, gm):
+    F = deformation_gradients(el, u)
+    Fdot = _gradient(jnp.asarray(el.G), _nodal(el, v))
+    return jnp.sum(jnp.asarray(el.w) * _dashpot_potential(F, Fdot, c, gl, gm))
+
+
+def dashpot_force(
+    el: Elements,
+    u: Float[Array, " ndof"],
+    v: Float[Array, " ndof"],
+    c: Float[ArrayLike, ""],
+    gl: Float[ArrayLike, ""],
+    gm: Float[ArrayLike, ""],
+) -> Float[Array, " ndof"]:
+    """Nodal force of a Newtonian dashpot of viscosity c (τ = c D:d); linear in v."""
+    return jax.grad(_dissipation_potential, argnums=2)(el, u, v, c, gl, gm)
+
+
+def _element_dashpot(Ve, G, w, F, c, gl, gm):
+    Fdot = _gradient(G, Ve.reshape(G.shape[0], -1))
+    return w * _dashpot_potential(F, Fdot, c, gl, gm)
+
+
+def dashpot_band(
+    el: Elements,
+    layout: BandedLayout,
+    u: Float[Array, " ndof"],
+    c: Float[ArrayLike, ""],
+    gl: Float[ArrayLike, ""],
+    gm: Float[ArrayLike, ""],
+) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
+    """∂(dashpot force)/∂v at displacement u, in band form."""
+    F = deformation_gradients(el, u)
+    V0 = jnp.zeros((el.n_elements, el.G.shape[1] * el.dim))
+    hess = jax.vmap(jax.hessian(_element_dashpot), in_axes=(0, 0, 0, 0, None, None, None))
+    Ke = hess(V0, jnp.asarray(el.G), jnp.asarray(el.w), F, c, gl, gm)
+    return _band(layout, el, Ke)
