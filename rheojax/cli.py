@@ -56,6 +56,9 @@ def cmd_simulate(args) -> int:
         "rejected_steps": int(res.num_rejected),
         "wall_time_s_including_compile": round(wall, 3),
         "peak_force_N": float(np.max(res.force)),
+        "kinematics": res.kinematics,
+        "peak_strain": float(np.max(res.peak_strain)),
+        "smallest_J": float(np.min(res.min_jacobian)),
         "material": mat.to_dict(),
     }
     if res.instrument_forces is not None:

@@ -74,8 +74,8 @@ class EquilibriumProblem(eqx.Module):
 
     el: hy.Elements
     layout: BandedLayout
-    free: Float[Array, " ndof"]
-    cdofs: np.ndarray
+    free: Float[Array | np.ndarray, " ndof"]
+    cdofs: Int[Array | np.ndarray, " nc"]
     tol: float = eqx.field(static=True)
     max_iter: int = eqx.field(static=True)
 

@@ -33,6 +33,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .assembly import scatter_dofs
 from .contact import ContactSetup, ContactTargets, PairState, instrument_totals, pair_force, pair_geometry
 from .dynamics import Outputs, State
+from .finite import FiniteState
 from .modes import ConstraintView, Operators
 from .result import Result, build_result
 from .scenario import Scenario
@@ -68,7 +69,7 @@ class EventCarry(eqx.Module):
     """
 
     t: Float[Array, ""]
-    y: State
+    y: State | FiniteState
     pairs: PairState
     kappa: Float[Array, ""]
     done: Bool[Array, ""]
@@ -138,7 +139,7 @@ class EventLoop(eqx.Module):
         return self.scenario.mode.term(self.ops, self.prepared, kappa, self.view(pairs, t_start), {})
 
     # -- what is saved, and what ends a segment -------------------------------------
-    def outputs(self, term, pairs: PairState, t, y: State) -> Outputs:
+    def outputs(self, term, pairs: PairState, t, y: State | FiniteState) -> Outputs:
         out = term.outputs(t, y, None)
         fp = pair_force(self.setup, self.scenario.instruments, pairs, out.lam, self.ops.asm.dim)
         return self.ops.diagnose(
@@ -148,7 +149,7 @@ class EventLoop(eqx.Module):
     def geometry(self, u, t):
         return pair_geometry(self.setup, self.scenario.instruments, self.scenario.mesh.nodes, u, t)
 
-    def event_values(self, term, pairs: PairState, t, y: State) -> Float[Array, " P"]:
+    def event_values(self, term, pairs: PairState, t, y: State | FiniteState) -> Float[Array, " P"]:
         """Per pair: scaled gap + ε_g (inactive) or compressive force + ε_λ (active);
         the segment ends where the smallest reaches zero."""
         su = self.ops.su
@@ -157,7 +158,7 @@ class EventLoop(eqx.Module):
         fp = pair_force(self.setup, self.scenario.instruments, pairs, out.lam, self.ops.asm.dim)
         return jnp.where(pairs.active > 0.5, (fp + self.eps_f) / self.fscale, (gap + self.setup.eps_g) / su)
 
-    def flip(self, pairs: PairState, t, y: State, term) -> PairState:
+    def flip(self, pairs: PairState, t, y: State | FiniteState, term) -> PairState:
         """Activate the pairs that reached a face, release those that pull."""
         st = self.setup
         d = self.ops.asm.dim

@@ -94,13 +94,15 @@ class Elements(eqx.Module):
         conn: element connectivity, (m, k).
         band_index: for each entry of each element matrix, its slot in the flat band
             storage of the layout (:meth:`rheojax.linalg.BandedLayout.band_scatter`).
+
+    (numpy when built; jax arrays where a solver carries them through its loop.)
         dim, n_dof: sizes (static).
     """
 
-    G: Float[np.ndarray, "m k d"]
-    w: Float[np.ndarray, " m"]
-    conn: Int[np.ndarray, "m k"]
-    band_index: Int[np.ndarray, " e"]
+    G: Float[np.ndarray | Array, "m k d"]
+    w: Float[np.ndarray | Array, " m"]
+    conn: Int[np.ndarray | Array, "m k"]
+    band_index: Int[np.ndarray | Array, " e"]
     dim: int = eqx.field(static=True)
     n_dof: int = eqx.field(static=True)
 

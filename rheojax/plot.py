@@ -109,7 +109,18 @@ def plot_result(result, path=None, *, times: Sequence[float] | None = None, titl
     ax.grid(alpha=0.3)
     for t in times:
         ax.axvline(t, color="0.6", lw=0.6, ls=":")
-    ax.set_title(title or f"{result.mode} simulation")
+    ax.set_title(title or f"{result.mode} simulation, {getattr(result, 'kinematics', 'small')} strain")
+    if result.peak_strain is not None:
+        ax.text(
+            0.98,
+            0.97,
+            f"peak strain {float(np.max(result.peak_strain)):.3g}\nsmallest J {float(np.min(result.min_jacobian)):.3g}",
+            transform=ax.transAxes,
+            ha="right",
+            va="top",
+            fontsize=8,
+            bbox=dict(boxstyle="round", fc="white", ec="0.7", alpha=0.9),
+        )
     if mesh.dim == 3:
         for k, t in enumerate(times[:4]):
             a = fig.add_subplot(gs[0, 1 + k], projection="3d")

@@ -72,7 +72,7 @@ class Body:
     density: float = 1000.0
     gravity: float | tuple[float, ...] = 0.0
     plane: str = "strain"
-    kinematics: AbstractKinematics = Small()
+    kinematics: AbstractKinematics | str = Small()
 
     def __post_init__(self):
         try:

@@ -81,6 +81,7 @@ KEYS: dict[str, dict[str, str]] = {
         "thickness": "2D: out-of-plane thickness (m; default 1)",
         "gravity": "gravitational acceleration along -y (2D) or -z (3D) (m/s^2; default 0)",
         "plane": '2D hypothesis: "strain" (default) | "stress"',
+        "kinematics": '"small" (default: the paper\'s linearised model) | "finite" (neo-Hookean finite strain)',
     },
     "protocol": {
         "kind": '"push-hold-release" (default) | "piecewise-linear" (a plate) | "instruments" '
@@ -374,6 +375,7 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
         density=b.get("density", float, 1000.0, positive=True),
         gravity=b.get("gravity", float, 0.0),
         plane=b.get("plane", str, "strain", choices=("strain", "stress")),
+        kinematics=b.get("kinematics", str, "small", choices=("small", "finite")),
     )
     pr = secs["protocol"]
     protocol = _protocol(pr)

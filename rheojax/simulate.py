@@ -19,6 +19,7 @@ hold to 1e-6; float32 cannot carry that.
 from __future__ import annotations
 
 import functools
+import warnings
 
 import diffrax
 import jax
@@ -26,14 +27,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .events import simulate_events
-from .material import Material
 from .finite import check_finite_material
 from .kinematics import Finite
+from .material import Material
 from .modes import Operators, QuasiStatic
 from .result import Result, build_result
 from .scenario import Ref, Scenario
 
-__all__ = ["simulate", "Result", "require_x64", "reverse_adjoint", "operators"]
+__all__ = ["simulate", "Result", "require_x64", "reverse_adjoint", "operators", "LargeStrainWarning"]
 
 
 def require_x64() -> None:
@@ -104,7 +105,32 @@ def simulate(
     if isinstance(scenario.body.kinematics, Finite) and isinstance(scenario.mode, QuasiStatic):
         check_finite_material(material.c3)
     adjoint = reverse_adjoint(scenario) if adjoint is None else adjoint
-    return _simulate(material, Ref(scenario), adjoint, bool(progress), bool(throw))
+    res = _simulate(material, Ref(scenario), adjoint, bool(progress), bool(throw))
+    _warn_large_strain(res)
+    return res
+
+
+SMALL_STRAIN_LIMIT = 0.1
+
+
+def _warn_large_strain(res: Result) -> None:
+    """Small kinematics: warn when the run's own strain exceeds ``SMALL_STRAIN_LIMIT``
+    (only where the result is concrete, i.e. not under jit/grad/vmap)."""
+    if res.kinematics != "small" or res.peak_strain is None or isinstance(res.peak_strain, jax.core.Tracer):  # pyright: ignore[reportAttributeAccessIssue]
+        return
+    peak = float(np.nanmax(np.asarray(res.peak_strain)))
+    if peak > SMALL_STRAIN_LIMIT:
+        warnings.warn(
+            f"this small-strain run reached a principal strain of {peak:.2f} (smallest element J "
+            f"{float(np.nanmin(np.asarray(res.min_jacobian))):.2f}): beyond ~{SMALL_STRAIN_LIMIT:.0%} the "
+            'linearised model is not trustworthy; consider Body(kinematics="finite")',
+            LargeStrainWarning,
+            stacklevel=3,
+        )
+
+
+class LargeStrainWarning(UserWarning):
+    """A small-strain simulation went beyond small strain."""
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))

@@ -353,21 +353,23 @@ class NewtonESDIRK(LinearESDIRK):
     makes the step be rejected; non-finite steps are rejected too."""
 
     iterations: int = eqx.field(static=True, default=2)
+    # Dense output: cubic Hermite on the first and last stage derivatives (as diffrax's
+    # Kvaerno5). The quintic one needs y'' = J f, and J times the stage iterates'
+    # residual, amplified by the stiff modes, spoilt it (interpolated velocities 0.17 m/s
+    # off on the flat clay benchmark at rtol 1e-6; exact f(t1, y1) was worse still).
+    interpolation_cls: ClassVar[Callable[..., diffrax.AbstractLocalInterpolation]] = (
+        diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+    )
 
     def init(self, terms, t0, t1, y0, args):
-        term = _unwrap(terms)
-        f0, df0 = _f_and_df(term, t0, y0, args, t0)
-        return f0, df0
+        return _unwrap(terms).rhs(t0, y0, args, ref=t0)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         term = _unwrap(terms)
         h = t1 - t0
         ref = t0 + 0.5 * h
         theta = _g * h
-        f_prev, df_prev = solver_state
-        f0, df0 = reuse_or_compute(
-            jnp.logical_not(made_jump), (f_prev, df_prev), (term, t0, y0, args, ref), fn=_f_and_df
-        )
+        f0 = reuse_or_compute(jnp.logical_not(made_jump), solver_state, (term, t0, y0, args, ref), fn=_f)
         prepared = term.prepare(theta, ref, args, y0)
         k0 = jtu.tree_map(lambda f: h * f, f0)
         buf = jtu.tree_map(lambda k: jnp.zeros((7,) + k.shape, k.dtype).at[0].set(k), k0)
@@ -393,6 +395,8 @@ class NewtonESDIRK(LinearESDIRK):
             if self.iterations > 1:
                 rho = rms(dw) / jnp.maximum(rms(prev), 1e-300)
                 lack = jnp.where(rho < 0.9, rho / (1.0 - jnp.minimum(rho, 0.9)), jnp.inf)
+                # converged to round-off: the ratio of two noise-level corrections means nothing
+                lack = jnp.where(rms(dw) <= 1e-13 * rms(w), 0.0, lack)
             else:
                 lack = jnp.asarray(0.0)
             conv = jtu.tree_map(lambda c, d: c + lack * jnp.abs(theta * d), conv, dw)
@@ -403,7 +407,10 @@ class NewtonESDIRK(LinearESDIRK):
         y1 = jtu.tree_map(lambda y, kb: y + jnp.tensordot(jnp.asarray(_B), kb, axes=1), y0, buf)
         y_error = jtu.tree_map(lambda kb, c: jnp.abs(jnp.tensordot(jnp.asarray(_BERR), kb, axes=1)) + c, buf, conv)
         f1 = jtu.tree_map(lambda kb, f: jnp.where(h > 0, kb[6] / jnp.where(h > 0, h, 1.0), f), buf, f0)
-        df1 = _df(term, t1, y1, f1, args, ref)
         y1, y_error = _reject_nonfinite(y0, y1, y_error)
-        dense_info = dict(y0=y0, y1=y1, f0=f0, df0=df0, f1=f1, df1=df1)
-        return y1, y_error, dense_info, (f1, df1), diffrax.RESULTS.successful
+        dense_info = dict(y0=y0, y1=y1, k=buf)
+        return y1, y_error, dense_info, f1, diffrax.RESULTS.successful
+
+
+def _f(term, t, y, args, ref):
+    return term.rhs(t, y, args, ref=ref)

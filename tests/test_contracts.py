@@ -50,12 +50,44 @@ def test_resolvent_is_the_inverse_of_i_minus_theta_j(mode, material, gravity):
     sc = rj.flat_compression(MESH, PROT, body=rj.Body(thickness=0.01, gravity=gravity), mode=mode)
     ops = operators(material, sc)
     prepared = mode.prepare(ops)
-    n = ops.asm.n_dof
     for seg in sc.schedule.segments:  # pushed (plate active) and released
         term = mode.term(ops, prepared, seg.kappa, seg.view(sc.constraints), {})
-        y0 = mode.initial_state(n, material.n_branches)
+        y0 = mode.initial_state(ops)
         for theta in (1e-4, 0.3):
             _check_resolvent(term, y0, 0.5 * (seg.t0 + seg.t1), theta)
+
+
+def test_finite_strain_resolvent_exact_at_rest_and_contracting_when_deformed():
+    """The dynamic finite-strain term's approximate resolvent (tangents at the step
+    start, ξ eliminated with its own relaxation): (I - θJ)⁻¹ to round-off in the
+    undeformed state, and a modified-Newton contraction ρ(I - R(I - θJ)) < 0.05 at
+    random states with ~10 % strains and viscous strains."""
+    mode = rj.Dynamic()
+    mat = rj.Material.preset("clay")
+    sc = rj.flat_compression(MESH, PROT, body=rj.Body(thickness=0.01, kinematics="finite"), mode=mode)
+    ops = operators(mat, sc)
+    seg = sc.schedule.segments[0]
+    term = mode.term(ops, mode.prepare(ops), seg.kappa, seg.view(sc.constraints), {})
+    y0 = mode.initial_state(ops)
+    flat0, unravel = ravel_pytree(y0)
+    rng = np.random.default_rng(1)
+    for scale in (0.0, 0.3):
+        r = unravel(jnp.asarray(rng.normal(size=flat0.shape)))
+        y = type(y0)(xi=0.1 * scale * r.xi, u=scale * r.u, v=1e-3 * scale * r.v)
+        flat, _ = ravel_pytree(y)
+        J = np.asarray(jax.jacfwd(lambda yf: ravel_pytree(term.rhs(0.5, unravel(yf), None, ref=0.5))[0])(flat))
+        for theta in (1e-4, 0.3):
+            P = term.prepare(theta, 0.5, None, y)
+            R = np.asarray(
+                jax.vmap(lambda xf: ravel_pytree(term.resolve(P, unravel(xf), None))[0], in_axes=1, out_axes=1)(
+                    jnp.eye(len(flat))
+                )
+            )
+            A = np.eye(len(flat)) - theta * J
+            if scale == 0.0:
+                assert np.abs(R @ A - np.eye(len(flat))).max() <= 1e-9
+            else:
+                assert np.abs(np.linalg.eigvals(np.eye(len(flat)) - R @ A)).max() < 0.05
 
 
 @pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
@@ -73,7 +105,7 @@ def test_resolvent_of_a_contact_segment(mode):
     pairs = PairState(jnp.asarray(active), jnp.zeros(len(active), int), jnp.zeros((len(active), 2)))
     term = loop.term(pairs, jnp.asarray(1.0), 0.0)
     assert 0 < float(jnp.sum(term.cactive)) < len(st.S)
-    _check_resolvent(term, mode.initial_state(ops.asm.n_dof, mat.n_branches), 0.3, 0.05)
+    _check_resolvent(term, mode.initial_state(ops), 0.3, 0.05)
 
 
 def test_schedule_cuts_at_release_and_switch_and_keeps_both_limits():

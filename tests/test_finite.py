@@ -1,0 +1,250 @@
+"""Finite kinematics: objectivity, the neo-Hookean closed form, the small-strain limit,
+dissipation, dynamic vs quasi-static, gradients and vmap."""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import rel_err
+from scipy.optimize import brentq
+
+import rheojax as rj
+from rheojax import hyperelastic as hy
+from rheojax.kinematics import Finite, Small
+from rheojax.scenario import Discretisation
+
+FROZEN = dict(E=[3e4, 7e4], c=[1e15, 1e15])  # viscous branches frozen: elastic limit
+
+
+def _elements(mesh):
+    disc = Discretisation.build(mesh, rj.Body())
+    return disc.asm, disc.layout, disc.elements
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_rigid_rotation_is_stress_free(dim):
+    """u = (R - I)X on every node, 90°: the finite-strain nodal forces (the reactions of
+    a body held on every dof) vanish; the small-strain ones do not."""
+    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3) if dim == 2 else rj.mesh.box(0.02, 0.02, 0.01, 2, 2, 2)
+    asm, _, el = _elements(mesh)
+    gl, gm = rj.lame_factors(0.3)
+    E = jnp.array([3e4, 7e4])
+    R = np.eye(dim)
+    R[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+    u = jnp.asarray(((R - np.eye(dim)) @ mesh.nodes.T).T.ravel())
+    xi = jnp.zeros((2, el.n_elements, hy.n_components(dim)))
+    finite = np.abs(hy.internal_force(el, u, xi, E * gm, E * gl)).max()
+    small = np.abs(asm.dense(asm.stiffness(gl, gm)) @ np.asarray(u) * float(E.sum())).max()
+    assert small > 1.0  # N: a rotation strains a small-strain body
+    assert finite <= 1e-9 * small
+
+
+def _random_states(dim, m=200, seed=0):
+    rng = np.random.default_rng(seed)
+    H = rng.normal(scale=0.4, size=(m, 3, 3))
+    if dim == 2:
+        H[:, 2, :] = 0.0
+        H[:, :, 2] = 0.0
+    F = np.eye(3) + H
+    F[np.linalg.det(F) < 0.2] = np.eye(3)
+    A = rng.normal(scale=0.3, size=(m, 3, 3))
+    if dim == 2:
+        A[:, 2, :2] = A[:, :2, 2] = 0.0
+    Cvi = np.eye(3) + 0.5 * (A + np.swapaxes(A, 1, 2))
+    Cvi[np.linalg.eigvalsh(Cvi)[:, 0] < 0.2] = np.eye(3)
+    return jnp.asarray(F), jnp.asarray(Cvi)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_flow_is_objective_and_dissipative(dim):
+    """For random large deformations and viscous states: the branch dissipation
+    τ : D⁻¹ : τ is ≥ 0; superposing a rotation Q (F -> QF) leaves the flow of the
+    reference variable C_v⁻¹ and the energy unchanged."""
+    F, Cvi = _random_states(dim)
+    gl, gm = rj.lame_factors(0.3)
+    _, tau, A = hy._flow_tensors(F, Cvi, gl, gm)  # noqa: SLF001 - the local law itself
+    assert float(jnp.min(jnp.sum(tau * A, axis=(-2, -1)))) >= 0.0
+    th = 0.7
+    Q = jnp.eye(3).at[:2, :2].set(jnp.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]))
+    if dim == 3:
+        Q = Q @ jnp.array([[1.0, 0, 0], [0, np.cos(0.4), -np.sin(0.4)], [0, np.sin(0.4), np.cos(0.4)]])
+
+    def cdot(F):
+        b, _, A = hy._flow_tensors(F, Cvi, gl, gm)  # noqa: SLF001
+        Finv = jnp.linalg.inv(F)
+        return Finv @ (A @ b) @ jnp.swapaxes(Finv, -1, -2)
+
+    assert rel_err(cdot(Q @ F), cdot(F)) <= 1e-12
+    psi = hy._neo_hookean(F, Cvi, 1.0, 2.0)  # noqa: SLF001
+    assert rel_err(hy._neo_hookean(Q @ F, Cvi, 1.0, 2.0), psi) <= 1e-12  # noqa: SLF001
+
+
+def _homogeneous(dim, strain=0.45, n=(4, 2)):
+    """Symmetry planes on x = 0 (and y = 0 in 3D), the bottom on rollers, a frictionless
+    plate pushing the top down by ``strain`` of the height in 1 s."""
+    if dim == 2:
+        mesh = rj.mesh.rectangle(0.02, 0.01, *n)
+    else:
+        mesh = rj.mesh.box(0.01, 0.01, 0.01, 2, 2, 2)
+    up = dim - 1
+    X = mesh.nodes
+    height = X[:, up].max()
+    cons = [rj.fixed(f"sym{a}", np.flatnonzero(np.abs(X[:, a]) < 1e-12), (a,)) for a in range(dim)]
+    top = np.flatnonzero(np.abs(X[:, up] - height) < 1e-12)
+    traj = rj.Trajectory([0.0, 1.0], [0.0, -strain * height])
+    cons.append(rj.prescribed("plate", top, traj, axis=up))
+    sc = rj.Scenario.build(
+        mesh, cons, 1.0, body=rj.Body(kinematics=Finite()), force_on="plate", ts=np.linspace(0, 1, 6)
+    )
+    return mesh, sc, height
+
+
+def _neo_hookean_force(dim, stretch, E, nu, area):
+    """Plate force of a homogeneous neo-Hookean block, F = diag(a, (a,) b, 1): the
+    lateral stretch a from P_11 = 0 (free lateral faces)."""
+    gl, gm = rj.lame_factors(nu)
+    mu, lam = E * gm, E * gl
+    k = dim - 1  # number of free lateral directions
+    b = stretch
+    a = brentq(lambda a: mu * (a - 1 / a) + lam * np.log(a**k * b) / a, 0.3, 5.0)
+    return -(mu * (b - 1 / b) + lam * np.log(a**k * b) / b) * area, a
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_homogeneous_compression_equals_neo_hookean_closed_form(dim):
+    """45 % compression, branches frozen: the plate force at every save time equals the
+    closed form, the lateral stretch too, and J is the same in every element."""
+    mesh, sc, height = _homogeneous(dim)
+    mat = rj.Material(0.3, **FROZEN)
+    res = rj.simulate(mat, sc)
+    area = 0.02 if dim == 2 else 1e-4
+    for k, t in enumerate(np.asarray(res.ts)):
+        b = 1.0 - 0.45 * t
+        F_ref, a = _neo_hookean_force(dim, b, 1e5, 0.3, area)
+        assert float(res.force[k]) == pytest.approx(F_ref, rel=1e-8, abs=1e-9)
+        width = mesh.nodes[:, 0].max()
+        assert float(res.u[k, :, 0].max()) == pytest.approx((a - 1) * width, rel=1e-8, abs=1e-15)
+        assert float(res.min_jacobian[k]) == pytest.approx(a ** (dim - 1) * b, rel=1e-9)
+    # 45 % is far from linear: the small-strain model is 2x off by then
+    lin = rj.simulate(mat, sc.replace(body=rj.Body(kinematics=Small())))
+    assert float(res.force[-1]) > 1.4 * float(lin.force[-1])
+
+
+def test_finite_plane_stress_is_refused():
+    with pytest.raises(rj.ScenarioError, match="plane stress"):
+        rj.Body(plane="stress", kinematics="finite")
+    with pytest.raises(rj.ScenarioError, match="kinematics"):
+        rj.Body(kinematics="large")
+
+
+@pytest.fixture(scope="module")
+def flat():
+    return rj.mesh.rectangle(0.03, 0.015, 12, 6)
+
+
+def _flat(mesh, push, mode, kin, **kw):
+    prot = rj.push_hold_release(1e-3, push, 5.0, 20.0)
+    return rj.flat_compression(
+        mesh, prot, body=rj.Body(thickness=0.03, kinematics=kin), mode=mode, ts=np.linspace(0, 20, 41), **kw
+    )
+
+
+@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
+def test_small_strain_limit_with_the_switch(flat, mode):
+    """Pushed by 1e-4 of the height (switching at the release): finite equals small to
+    ≤ 1e-4 of the peak force over push, hold, release and recovery, and to ≤ 1e-4 of the
+    push in the displacements; the difference is of the order of the strain (the
+    geometric nonlinearity), which the second, 4x larger push shows."""
+    mat = rj.Material.preset("clay")
+    diffs = []
+    for push in (1.5e-3, 6e-3):  # 1.5 µm and 6 µm on 15 mm
+        small = rj.simulate(mat, _flat(flat, push, mode, "small"))
+        fin = rj.simulate(mat, _flat(flat, push, mode, "finite"))
+        sel = np.asarray(small.ts) > (0.05 if isinstance(mode, rj.Dynamic) else -1.0)
+        df = rel_err(fin.force[sel], small.force[sel])
+        du = rel_err(fin.u, small.u, ref=push * 1e-3)
+        diffs.append(df)
+        if push == 1.5e-3:
+            assert df <= 1e-4 and du <= 1e-4
+        assert np.all(np.asarray(fin.kappa)[np.asarray(fin.ts) > 10.0 + push] == -1.0)
+    assert 2.0 < diffs[1] / diffs[0] < 8.0
+
+
+def test_small_strain_limit_with_contact(flat):
+    """The same limit with the plate as a contact instrument (frictionless)."""
+    mat = rj.Material.preset("clay")
+    out = {}
+    for kin in ("small", "finite"):
+        traj = rj.Trajectory([0.0, 1.5, 10.0], [[0.0, 0.0], [0.0, -1.5e-6], [0.0, -1.5e-6]])
+        inst = rj.contact.rectangle_instrument(
+            "plate", (0.015, 0.015 + 0.005), 0.06, 0.01, trajectory=traj, friction="frictionless"
+        )
+        sc = rj.Scenario.build(
+            flat,
+            [rj.fixed("bottom", flat.node_set("bottom"))],
+            10.0,
+            body=rj.Body(thickness=0.03, kinematics=kin),
+            instruments=[inst],
+            ts=np.linspace(0, 10, 21),
+        )
+        out[kin] = rj.simulate(mat, sc)
+    assert rel_err(out["finite"].force, out["small"].force) <= 1e-4
+    assert rel_err(out["finite"].u, out["small"].u, ref=1.5e-6) <= 1e-4
+
+
+def test_dynamic_equals_quasi_static_at_large_strain(flat):
+    """40 % compression of flat clay: the dynamic finite-strain model (waves damped)
+    gives the quasi-static force over push and hold and the same recovered shape."""
+    mat = rj.Material.preset("clay")
+    qs = rj.simulate(mat, _flat(flat, 6.0, rj.QuasiStatic(), "finite"))
+    dyn = rj.simulate(mat, _flat(flat, 6.0, rj.Dynamic(), "finite"))
+    sel = (np.asarray(qs.ts) > 0.1) & (np.asarray(qs.ts) < 11.0)
+    assert rel_err(dyn.force[sel], qs.force[sel]) <= 1e-3
+    assert rel_err(dyn.u[-1], qs.u[-1], ref=6e-3) <= 1e-3
+    assert float(qs.peak_strain.max()) > 0.4 and float(qs.min_jacobian.min()) < 0.6
+    # the neo-Hookean body is stiffer in compression than the linear one
+    small = rj.simulate(mat, _flat(flat, 6.0, rj.QuasiStatic(), "small"))
+    assert float(qs.force.max()) > 1.3 * float(small.force.max())
+
+
+@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
+def test_gradients_match_finite_differences(mode):
+    """d(Σ force²)/d(E1, c2) through a 30 % finite-strain simulation: reverse mode and
+    forward mode against central differences."""
+    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
+    sc = _flat(mesh, 4.5, mode, "finite").replace(ts=np.linspace(0, 20, 11))
+    base = rj.Material.preset("clay")
+
+    def loss(theta):
+        mat = rj.Material(base.poisson, jnp.stack([theta[0], base.E[1]]), jnp.stack([base.c[0], theta[1]]), base.alpha)
+        return jnp.sum(rj.simulate(mat, sc).force ** 2)
+
+    th = jnp.array([float(base.E[0]), float(base.c[1])])
+    g = jax.grad(loss)(th)
+    gf = jax.jacfwd(
+        lambda t: jnp.sum(
+            rj.simulate(
+                rj.Material(base.poisson, jnp.stack([t[0], base.E[1]]), jnp.stack([base.c[0], t[1]]), base.alpha),
+                sc,
+                adjoint=diffrax.ForwardMode(),
+            ).force
+            ** 2
+        )
+    )(th)
+    for i in range(2):
+        h = 1e-4 * float(th[i])
+        e = jnp.zeros(2).at[i].set(h)
+        fd = (loss(th + e) - loss(th - e)) / (2 * h)
+        assert float(g[i]) == pytest.approx(float(fd), rel=1e-4)
+        assert float(gf[i]) == pytest.approx(float(fd), rel=1e-4)
+
+
+def test_vmap_equals_a_loop():
+    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
+    sc = _flat(mesh, 4.5, rj.QuasiStatic(), "finite").replace(ts=np.linspace(0, 20, 11))
+    mats = [rj.Material.preset("clay"), rj.Material.preset("clay", E1=5e4, c2=8e5)]
+    batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *mats)
+    forces = jax.vmap(lambda m: rj.simulate(m, sc).force)(batch)
+    for k, m in enumerate(mats):
+        assert rel_err(forces[k], rj.simulate(m, sc).force) <= 1e-10
