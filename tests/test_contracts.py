@@ -79,7 +79,7 @@ def test_finite_strain_resolvent_exact_at_rest_and_contracting_when_deformed():
         for theta in (1e-4, 0.3):
             P = term.prepare(theta, 0.5, None, y)
             R = np.asarray(
-                jax.vmap(lambda xf: ravel_pytree(term.resolve(P, unravel(xf), None))[0], in_axes=1, out_axes=1)(
+                jax.vmap(lambda xf, P=P: ravel_pytree(term.resolve(P, unravel(xf), None))[0], in_axes=1, out_axes=1)(
                     jnp.eye(len(flat))
                 )
             )

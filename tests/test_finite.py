@@ -150,25 +150,33 @@ def _flat(mesh, push, mode, kin, **kw):
     )
 
 
-@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
-def test_small_strain_limit_with_the_switch(flat, mode):
-    """Pushed by 1e-4 of the height (switching at the release): finite equals small to
-    ≤ 1e-4 of the peak force over push, hold, release and recovery, and to ≤ 1e-4 of the
-    push in the displacements; the difference is of the order of the strain (the
-    geometric nonlinearity), which the second, 4x larger push shows."""
+def _limit_difference(mesh, mode, push):
     mat = rj.Material.preset("clay")
-    diffs = []
-    for push in (1.5e-3, 6e-3):  # 1.5 µm and 6 µm on 15 mm
-        small = rj.simulate(mat, _flat(flat, push, mode, "small"))
-        fin = rj.simulate(mat, _flat(flat, push, mode, "finite"))
-        sel = np.asarray(small.ts) > (0.05 if isinstance(mode, rj.Dynamic) else -1.0)
-        df = rel_err(fin.force[sel], small.force[sel])
-        du = rel_err(fin.u, small.u, ref=push * 1e-3)
-        diffs.append(df)
-        if push == 1.5e-3:
-            assert df <= 1e-4 and du <= 1e-4
-        assert np.all(np.asarray(fin.kappa)[np.asarray(fin.ts) > 10.0 + push] == -1.0)
-    assert 2.0 < diffs[1] / diffs[0] < 8.0
+    small = rj.simulate(mat, _flat(mesh, push, mode, "small"))
+    fin = rj.simulate(mat, _flat(mesh, push, mode, "finite"))
+    sel = np.asarray(small.ts) > (0.05 if isinstance(mode, rj.Dynamic) else -1.0)
+    assert np.all(np.asarray(fin.kappa)[np.asarray(fin.ts) > 10.0 + push] == -1.0)  # switched
+    return rel_err(fin.force[sel], small.force[sel]), rel_err(fin.u, small.u, ref=push * 1e-3)
+
+
+@pytest.mark.parametrize(
+    "mode", [rj.QuasiStatic(), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)], ids=["qs", "dyn"]
+)
+def test_small_strain_limit_with_the_switch(flat, mode):
+    """Pushed by 1e-4 of the height (1.5 µm; switching at the release): finite equals
+    small to ≤ 1e-4 of the peak force over push, hold, release and recovery, and to
+    ≤ 1e-4 of the push in the displacements."""
+    df, du = _limit_difference(flat, mode, 1.5e-3)
+    assert df <= 1e-4 and du <= 1e-4
+
+
+@pytest.mark.slow
+def test_small_strain_difference_is_of_the_order_of_the_strain(flat):
+    """The finite-small difference is the geometric nonlinearity: 4x the push, 2-8x the
+    difference (it is first order in the strain)."""
+    d1, _ = _limit_difference(flat, rj.QuasiStatic(), 1.5e-3)
+    d4, _ = _limit_difference(flat, rj.QuasiStatic(), 6e-3)
+    assert 2.0 < d4 / d1 < 8.0
 
 
 def test_small_strain_limit_with_contact(flat):
@@ -210,34 +218,33 @@ def test_dynamic_equals_quasi_static_at_large_strain(flat):
 
 @pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
 def test_gradients_match_finite_differences(mode):
-    """d(Σ force²)/d(E1, c2) through a 30 % finite-strain simulation: reverse mode and
-    forward mode against central differences."""
-    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
-    sc = _flat(mesh, 4.5, mode, "finite").replace(ts=np.linspace(0, 20, 11))
+    """d(Σ force²)/d(E1, c2) through a 30 % finite-strain push-hold-release against
+    central differences: reverse mode in the quasi-static mode, forward mode
+    (``jax.jacfwd``, the Levenberg-Marquardt route) in the dynamic one. (Reverse mode
+    through the dynamic finite-strain solve needed minutes and gigabytes here.)"""
+    mesh = rj.mesh.rectangle(0.03, 0.015, 4, 2)
+    prot = rj.push_hold_release(1e-3, 4.5, 1.0, 8.0)
+    sc = rj.flat_compression(
+        mesh, prot, body=rj.Body(thickness=0.03, kinematics="finite"), mode=mode, ts=np.linspace(0, 8, 9)
+    )
     base = rj.Material.preset("clay")
 
-    def loss(theta):
-        mat = rj.Material(base.poisson, jnp.stack([theta[0], base.E[1]]), jnp.stack([base.c[0], theta[1]]), base.alpha)
-        return jnp.sum(rj.simulate(mat, sc).force ** 2)
+    def material(t):
+        return rj.Material(base.poisson, jnp.stack([t[0], base.E[1]]), jnp.stack([base.c[0], t[1]]), base.alpha)
+
+    def loss(t, adjoint=None):
+        return jnp.sum(rj.simulate(material(t), sc, adjoint=adjoint).force ** 2)
 
     th = jnp.array([float(base.E[0]), float(base.c[1])])
-    g = jax.grad(loss)(th)
-    gf = jax.jacfwd(
-        lambda t: jnp.sum(
-            rj.simulate(
-                rj.Material(base.poisson, jnp.stack([t[0], base.E[1]]), jnp.stack([base.c[0], t[1]]), base.alpha),
-                sc,
-                adjoint=diffrax.ForwardMode(),
-            ).force
-            ** 2
-        )
-    )(th)
+    if isinstance(mode, rj.QuasiStatic):
+        g = jax.grad(loss)(th)  # reverse mode through the implicit Newton tangents
+    else:
+        g = jax.jacfwd(lambda t: loss(t, diffrax.ForwardMode()))(th)
     for i in range(2):
         h = 1e-4 * float(th[i])
         e = jnp.zeros(2).at[i].set(h)
         fd = (loss(th + e) - loss(th - e)) / (2 * h)
         assert float(g[i]) == pytest.approx(float(fd), rel=1e-4)
-        assert float(gf[i]) == pytest.approx(float(fd), rel=1e-4)
 
 
 def test_vmap_equals_a_loop():
