@@ -8,6 +8,7 @@ theme:
 nav:
   - Getting started: index.md
   - The method: method.md
+  - Finite strain: finite.md
   - Scenario and experiment files: toml.md
   - Examples: examples.md
   - Architecture: architecture.md

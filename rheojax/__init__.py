@@ -9,13 +9,14 @@ Needs 64-bit floats: ``jax.config.update("jax_enable_x64", True)`` before use.
 
 from . import mesh
 from .constraints import Constraint, fixed, prescribed
+from .kinematics import Finite, Small
 from .material import Material, MaterialError, lame_factors
 from .mesh import Mesh, MeshError
 from .modes import AbstractMode, Dynamic, QuasiStatic
 from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
 from .result import Result
 from .scenario import Body, Scenario, ScenarioError, Switch, flat_compression
-from .simulate import simulate
+from .simulate import FiniteStrainError, LargeStrainWarning, simulate
 
 __version__ = "0.1.0"
 
@@ -26,6 +27,8 @@ __all__ = [
     "AbstractMode",
     "QuasiStatic",
     "Dynamic",
+    "Small",
+    "Finite",
     "Material",
     "MaterialError",
     "lame_factors",
@@ -43,4 +46,6 @@ __all__ = [
     "flat_compression",
     "Result",
     "simulate",
+    "FiniteStrainError",
+    "LargeStrainWarning",
 ]

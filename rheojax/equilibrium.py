@@ -74,7 +74,7 @@ class EquilibriumProblem(eqx.Module):
 
     el: hy.Elements
     layout: BandedLayout
-    free: Float[Array | np.ndarray, " ndof"]
+    free: Float[Array, " ndof"]
     cdofs: Int[Array | np.ndarray, " nc"]
     tol: float = eqx.field(static=True)
     max_iter: int = eqx.field(static=True)

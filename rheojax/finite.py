@@ -94,7 +94,7 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
 
     def problem(self) -> EquilibriumProblem:
         return EquilibriumProblem(
-            self.el, self.layout, self.free, self.cdofs, self.kin.newton_tol * self.su, self.kin.max_newton
+            self.el, self.layout, jnp.asarray(self.free), self.cdofs, self.kin.newton_tol * self.su, self.kin.max_newton
         )
 
     def params(self, xi, d) -> EquilibriumParams:
@@ -217,7 +217,7 @@ class FiniteDynamicTerm(_FiniteTerm):
         lay = self.layout
 
         def band(B, z):
-            return lay.from_blocks(band_matvec(*B, lay.to_blocks(z)))
+            return lay.from_blocks(band_matvec(B[0], B[1], lay.to_blocks(z)))
 
         _, dR = jax.jvp(lambda xi: self.internal(prepared.u0, xi), (prepared.xi0,), (w[:, None, None] * xxi,))
         rhs = self._mass_mv(xv - Wc) - th * band(prepared.K, xu + th * Wc) - th * band(prepared.C, Wc) - th * dR

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .dynamics import Outputs
+from .kinematics import kinematics_from_name
 from .scenario import Ref, Scenario
 
 __all__ = ["Result", "build_result"]
@@ -128,5 +129,5 @@ def build_result(
         instruments_ref=Ref(instruments) if instruments else None,
         min_jacobian=out.jmin,
         peak_strain=out.strain,
-        kinematics=scenario.body.kinematics.name,
+        kinematics=kinematics_from_name(scenario.body.kinematics).name,
     )

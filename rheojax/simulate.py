@@ -28,13 +28,21 @@ import numpy as np
 
 from .events import simulate_events
 from .finite import check_finite_material
-from .kinematics import Finite
+from .kinematics import Finite, kinematics_from_name
 from .material import Material
 from .modes import Operators, QuasiStatic
 from .result import Result, build_result
 from .scenario import Ref, Scenario
 
-__all__ = ["simulate", "Result", "require_x64", "reverse_adjoint", "operators", "LargeStrainWarning"]
+__all__ = [
+    "simulate",
+    "Result",
+    "require_x64",
+    "reverse_adjoint",
+    "operators",
+    "LargeStrainWarning",
+    "FiniteStrainError",
+]
 
 
 def require_x64() -> None:
@@ -68,7 +76,7 @@ def operators(material: Material, scenario: Scenario) -> Operators:
         el=disc.elements,
         gl=gl,
         gm=gm,
-        kinematics=disc.body.kinematics,
+        kinematics=kinematics_from_name(disc.body.kinematics),
     )
 
 
@@ -105,9 +113,44 @@ def simulate(
     if isinstance(scenario.body.kinematics, Finite) and isinstance(scenario.mode, QuasiStatic):
         check_finite_material(material.c3)
     adjoint = reverse_adjoint(scenario) if adjoint is None else adjoint
-    res = _simulate(material, Ref(scenario), adjoint, bool(progress), bool(throw))
+    try:
+        res = _simulate(material, Ref(scenario), adjoint, bool(progress), bool(throw))
+    except Exception as e:  # noqa: BLE001 - diffrax's step-limit error surfaces as a runtime error
+        if not (isinstance(scenario.body.kinematics, Finite) and "max" in str(e).lower()):
+            raise
+        raise FiniteStrainError(_diagnose_failure(material, scenario, adjoint)) from e
     _warn_large_strain(res)
     return res
+
+
+class FiniteStrainError(RuntimeError):
+    """A finite-strain simulation could not continue: elements would invert or the
+    equilibrium (Newton) did not converge, however small the steps."""
+
+
+def _diagnose_failure(material: Material, scenario: Scenario, adjoint) -> str:
+    """Where a failed finite-strain run stopped: the last save time it reached, and the
+    element with the smallest J there."""
+    from .hyperelastic import jacobians
+
+    res = _simulate(material, Ref(scenario), adjoint, False, False)
+    u = np.asarray(res.u)
+    ts = np.asarray(res.ts)
+    ok = np.flatnonzero(np.all(np.isfinite(u.reshape(len(ts), -1)), axis=1) & np.isfinite(ts))
+    k = int(ok[-1]) if len(ok) else 0
+    el = scenario.discretisation.elements
+    assert el is not None
+    J = np.asarray(jacobians(el, jnp.asarray(u[k].ravel())))
+    e = int(np.argmin(J))
+    nodes = scenario.mesh.elements[e].tolist()
+    return (
+        f"the finite-strain solve stopped after t = {ts[k]:.6g} s (the last save time it reached): "
+        f"steps were rejected until max_steps ({scenario.options.max_steps}) because the equilibrium "
+        f"or an implicit stage could not be solved without inverting an element. At t = {ts[k]:.6g} s "
+        f"element {e} (nodes {nodes}) has the smallest J = det F = {J[e]:.3g}. Causes: a prescribed "
+        "motion that squashes the body through itself, an instrument that pushes past the floor, or a "
+        "mesh too coarse for the strain there (refine it)."
+    )
 
 
 SMALL_STRAIN_LIMIT = 0.1

@@ -370,7 +370,7 @@ class NewtonESDIRK(LinearESDIRK):
         ref = t0 + 0.5 * h
         theta = _g * h
         f0 = reuse_or_compute(jnp.logical_not(made_jump), solver_state, (term, t0, y0, args, ref), fn=_f)
-        prepared = term.prepare(theta, ref, args, y0)
+        prepared = term.prepare(theta, ref, args, y0)  # pyright: ignore[reportCallIssue] - nonlinear terms take y0
         k0 = jtu.tree_map(lambda f: h * f, f0)
         buf = jtu.tree_map(lambda k: jnp.zeros((7,) + k.shape, k.dtype).at[0].set(k), k0)
         conv0 = jtu.tree_map(jnp.zeros_like, y0)

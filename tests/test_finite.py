@@ -255,3 +255,21 @@ def test_vmap_equals_a_loop():
     forces = jax.vmap(lambda m: rj.simulate(m, sc).force)(batch)
     for k, m in enumerate(mats):
         assert rel_err(forces[k], rj.simulate(m, sc).force) <= 1e-10
+
+
+def test_inverting_push_fails_with_a_message_naming_time_and_element():
+    """A plate driven 12 mm into a 10 mm body: the solver rejects the steps that would
+    invert elements; when it cannot go on, the error names the time, the element and J
+    (no NaN result)."""
+    mesh = rj.mesh.rectangle(0.02, 0.01, 4, 2)
+    prot = rj.push_hold_release(1e-3, 12.0, 1.0, 14.0)
+    sc = rj.flat_compression(mesh, prot, body=rj.Body(kinematics="finite"), max_steps=64)
+    with pytest.raises(rj.FiniteStrainError, match=r"t = 9\.\d+ s .*element \d+ .*J = det F = 0\.0"):
+        rj.simulate(rj.Material.preset("clay"), sc)
+
+
+def test_small_strain_run_beyond_ten_percent_warns(flat):
+    prot = rj.push_hold_release(1e-3, 3.0, 1.0, 5.0)  # 20 % of the height
+    sc = rj.flat_compression(flat, prot, ts=11)
+    with pytest.warns(rj.LargeStrainWarning, match="principal strain of 0\\.[2-9]"):
+        rj.simulate(rj.Material.preset("clay"), sc)
