@@ -248,8 +248,9 @@ def test_gradients_match_finite_differences(mode):
 
 
 def test_vmap_equals_a_loop():
-    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
-    sc = _flat(mesh, 4.5, rj.QuasiStatic(), "finite").replace(ts=np.linspace(0, 20, 11))
+    mesh = rj.mesh.rectangle(0.03, 0.015, 4, 2)
+    prot = rj.push_hold_release(1e-3, 4.5, 1.0, 8.0)
+    sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03, kinematics="finite"), ts=np.linspace(0, 8, 9))
     mats = [rj.Material.preset("clay"), rj.Material.preset("clay", E1=5e4, c2=8e5)]
     batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *mats)
     forces = jax.vmap(lambda m: rj.simulate(m, sc).force)(batch)
