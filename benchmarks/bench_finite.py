@@ -70,6 +70,7 @@ def main() -> None:
     ap.add_argument("--nx", type=int, default=44)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-semicircle", action="store_true")
+    ap.add_argument("--skip-gradient", action="store_true")
     a = ap.parse_args()
     import jax
 
@@ -88,6 +89,7 @@ def main() -> None:
             r = compile_and_time(lambda m, sc=sc: rj.simulate(m, sc), mat, a.repeats)
             res = r["out"]
             steps = int(res.num_steps)
+            print(json.dumps({"case": [mode, kin], "median_s": r["median_s"]}), file=sys.stderr, flush=True)
             row[kin] = {
                 "median_s": r["median_s"],
                 "all_s": r["all_s"],
@@ -104,7 +106,11 @@ def main() -> None:
                 row[kin]["newton"] = _newton_counts(mat, sc)
         row["finite_over_small"] = round(row["finite"]["median_s"] / row["small"]["median_s"], 2)
         out[mode] = row
+        print(json.dumps({"partial": mode, **row}), file=sys.stderr, flush=True)
     # FE-route gradient (quasi-static, finite) vs its forward run
+    if a.skip_gradient:
+        print(json.dumps(out))
+        return
     sc = _scenario(a.nx, "quasi-static", "finite")
     target = jax.block_until_ready(rj.simulate(mat, sc).force) * 1.05
     theta0 = material_to_theta(mat, False)
