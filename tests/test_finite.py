@@ -159,9 +159,8 @@ def _limit_difference(mesh, mode, push):
     return rel_err(fin.force[sel], small.force[sel]), rel_err(fin.u, small.u, ref=push * 1e-3)
 
 
-@pytest.mark.parametrize(
-    "mode", [rj.QuasiStatic(), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)], ids=["qs", "dyn"]
-)
+@pytest.mark.slow  # the fast tier checks the limit with a contact plate
+@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
 def test_small_strain_limit_with_the_switch(flat, mode):
     """Pushed by 1e-4 of the height (1.5 µm; switching at the release): finite equals
     small to ≤ 1e-4 of the peak force over push, hold, release and recovery, and to
