@@ -136,6 +136,10 @@ class SegmentTerm(AffineTerm):
         out = jax.ops.segment_sum(lam_c * self.cactive, seg, num_segments=self.n_owner * d)
         return out.reshape(self.n_owner, d)
 
+    def packed_outputs(self, u: Float[Array, " ndof"], lam_c: Float[Array, " nc"]) -> Outputs:
+        """Outputs from the displacements and the multipliers at ``cdofs``."""
+        return Outputs(u, scatter_dofs(self.n_dof, jnp.asarray(self.cdofs), lam_c), self.reactions_by_constraint(lam_c))
+
     @abc.abstractmethod
     def outputs(self, t: Float[ArrayLike, ""], y: Any, args: Any) -> Outputs:
         """Displacements and multipliers at (t, y)."""
@@ -233,7 +237,7 @@ class QuasiStaticTerm(SegmentTerm):
         local = np.searchsorted(c, self.asm.rows[rows])
         Kz = jax.ops.segment_sum(self.K[np.flatnonzero(rows)] * z[self.asm.cols[rows]], local, num_segments=len(c))
         lam_c = (Kz - self.f[jnp.asarray(c)]) * self.cactive
-        return _outputs(self, u, lam_c)
+        return self.packed_outputs(u, lam_c)
 
 
 def dynamic_bands(
@@ -318,8 +322,4 @@ class DynamicTerm(SegmentTerm):
         u, _, _ = self._split(y)
         a, F = self.acceleration(t, y)
         lam_c = (self._mass_mv(a) - F)[jnp.asarray(self.cdofs)] * self.cactive
-        return _outputs(self, u, lam_c)
-
-
-def _outputs(term: SegmentTerm, u, lam_c) -> Outputs:
-    return Outputs(u, scatter_dofs(term.n_dof, jnp.asarray(term.cdofs), lam_c), term.reactions_by_constraint(lam_c))
+        return self.packed_outputs(u, lam_c)

@@ -84,10 +84,6 @@ class _FiniteTerm(SegmentTerm):
     def flow(self, u, xi):
         return hy.flow(self.el, u, xi, self.r, self.gl, self.gm)
 
-    def reactions(self, u, lam_c) -> Outputs:
-        lam = scatter_dofs(self.n_dof, jnp.asarray(self.cdofs), lam_c)
-        return Outputs(u, lam, self.reactions_by_constraint(lam_c))
-
 
 class FiniteQuasiStaticTerm(_FiniteTerm):
     """Massless limit at finite strain (see the module docstring)."""
@@ -141,7 +137,7 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     def outputs(self, t, y: FiniteState, args: Any) -> Outputs:
         u, _, ok, p, _ = self.solve(t, y)
         lam_c = (self.internal(u, y.xi) - self.f)[jnp.asarray(self.cdofs)] * self.cactive
-        out = self.reactions(u, lam_c)
+        out = self.packed_outputs(u, lam_c)
         bad = jnp.where(ok, 0.0, jnp.nan)
         return Outputs(out.u + bad, out.lam + bad, out.reactions + bad)
 
@@ -232,7 +228,7 @@ class FiniteDynamicTerm(_FiniteTerm):
         u, _, _ = self._split(y)
         a, F = self.acceleration(t, y)
         lam_c = (self._mass_mv(a) - F)[jnp.asarray(self.cdofs)] * self.cactive
-        return self.reactions(u, lam_c)
+        return self.packed_outputs(u, lam_c)
 
 
 def check_finite_material(c3) -> None:
