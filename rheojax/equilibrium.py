@@ -8,9 +8,12 @@ values d on the constrained dofs, the free dofs solve
 
 Newton: K_ff δ = -R_f with K the tangent (:func:`rheojax.hyperelastic.tangent_band`,
 factorised by :mod:`rheojax.linalg`); the factorisation is kept while the corrections
-contract fast (ratio < 1/4) and refreshed otherwise. The step is halved until every
-element keeps J > 0 and the residual decreases. The solve stops when a correction
-is below ``tol`` (m) and reports whether it converged.
+contract fast (ratio < 1/4) and refreshed otherwise. Where the tangent is not positive
+definite (a compressed body just released, compressive prestress) it is shifted,
+K_ff + σ s I with the smallest σ that factorises (Levenberg–Marquardt), so that δ is a
+descent direction of the potential Π = W - f·u. The step is halved until every element
+keeps J > 0 and the residual (or, for a shifted step, Π) decreases. The solve stops when
+an unshifted correction is below ``tol`` (m) and reports whether it converged.
 
 Derivatives (forward and reverse mode) follow the implicit function theorem:
 δu_f = -K_ff⁻¹ (∂R_f/∂p · δp), δu_c = δd, one extra factorisation and one solve per
@@ -92,6 +95,46 @@ class EquilibriumProblem(eqx.Module):
         D, L = hy.tangent_band(self.el, self.layout, u, p.xi, p.mu, p.lam)
         return self.layout.factor_band(D, L, self.free)
 
+    def potential(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> Float[Array, ""]:
+        """Π(u) = W(u, ξ) - f·u, whose gradient on the free dofs is the residual."""
+        return hy.energy(self.el, u, p.xi, p.mu, p.lam) - jnp.dot(p.f, u)
+
+    def shifted_factor(
+        self, u: Float[Array, " ndof"], p: EquilibriumParams, sigma0: Float[Array, ""]
+    ) -> tuple[BandedCholesky, Float[Array, ""]]:
+        """Factorisation of K_ff + σ s I with the smallest σ ∈ {0} ∪ {σ₀·10^k} that is
+        positive definite (s: the mean diagonal of K_ff), and σ.
+
+        A compressed body just released from an instrument (compressive prestress) or
+        one near a buckling load has an indefinite tangent: plain Newton would take a
+        non-descent direction, and the Cholesky factorisation fails. The shifted
+        system gives a descent direction of the potential (Levenberg–Marquardt); σ
+        falls back to 0 as Newton nears a stable equilibrium, where the convergence is
+        quadratic again."""
+        D, L = hy.tangent_band(self.el, self.layout, u, p.xi, p.mu, p.lam)
+        fb = self.layout.to_blocks(self.free)
+        diag = jnp.diagonal(D, axis1=-2, axis2=-1)
+        scale = jnp.sum(jnp.abs(diag) * fb) / jnp.maximum(jnp.sum(fb), 1.0)
+        eye = jnp.eye(self.layout.b, dtype=D.dtype)
+
+        def attempt(sigma):
+            fac = self.layout.factor_band(D + (sigma * scale) * eye, L, self.free)
+            return fac, jnp.all(jnp.isfinite(fac.Sinv))
+
+        def cond(c):
+            _, _, ok, k = c
+            return (~ok) & (k < 14)
+
+        def body(c):
+            sigma, _, _, k = c
+            sigma = jnp.where(sigma > 0, 10.0 * sigma, 1e-6)
+            fac, ok = attempt(sigma)
+            return sigma, fac, ok, k + 1
+
+        fac, ok = attempt(sigma0)
+        sigma, fac, ok, _ = jax.lax.while_loop(cond, body, (sigma0, fac, ok, jnp.asarray(0)))
+        return fac, jnp.where(ok, sigma, jnp.inf)
+
     def newton(
         self, p: EquilibriumParams, guess: Float[Array, " ndof"]
     ) -> tuple[Float[Array, " ndof"], BandedCholesky, Bool[Array, ""], Int[Array, ""]]:
@@ -102,15 +145,16 @@ class EquilibriumProblem(eqx.Module):
         big = jnp.asarray(jnp.inf)
 
         def cond(c):
-            _, _, _, it, done, _, _ = c
+            _, _, _, it, done, _, _, _ = c
             return (~done) & (it < self.max_iter)
 
         def body(c):
-            u, R, fac, it, _, prev, _ = c
-            fresh = jax.lax.cond(
-                (it == 0) | (prev > 0.25),
-                lambda: self.factor(u, p),
-                lambda: fac,
+            u, R, fac, it, _, prev, _, sigma = c
+            # a shifted factorisation is always refreshed, starting from a smaller shift
+            fresh, sigma = jax.lax.cond(
+                (it == 0) | (prev > 0.25) | (sigma > 0),
+                lambda: self.shifted_factor(u, p, jnp.where(sigma > 1e-5, 0.01 * sigma, 0.0)),
+                lambda: (fac, sigma),
             )
             # constrained dofs move to their targets within the step (the linearised
             # predictor δ_f = -K_ff⁻¹(R_f + K_fc δ_c)): a target far from the guess
@@ -123,13 +167,22 @@ class EquilibriumProblem(eqx.Module):
 
             moving = jnp.max(jnp.abs(dc)) > self.tol
 
+            pi0 = self.potential(u, p)
+            slope = jnp.dot(R, delta)  # < 0: δ is a descent direction of Π
+
             def trial(alpha):
                 ut = u + alpha * delta
                 Rt = self.residual(ut, p)
-                # while the targets are not reached the residual is no merit: any step
-                # that keeps the elements uninverted is taken
+                # merit: the residual, or the potential (Armijo) — a shifted step far
+                # from equilibrium lowers the energy before the residual. While the
+                # targets are not reached neither is a merit: any step that keeps the
+                # elements uninverted is taken
+                descent = self.potential(ut, p) <= pi0 + 1e-4 * alpha * slope
                 good = (jnp.min(hy.jacobians(self.el, ut)) > 0) & (
-                    (jnp.linalg.norm(Rt) <= (1.0 - 1e-4 * alpha) * r0) | (alpha * nd <= 10.0 * self.tol) | moving
+                    (jnp.linalg.norm(Rt) <= (1.0 - 1e-4 * alpha) * r0)
+                    | ((sigma > 0) & descent)
+                    | (alpha * nd <= 10.0 * self.tol)
+                    | moving
                 )
                 return ut, Rt, good
 
@@ -145,16 +198,25 @@ class EquilibriumProblem(eqx.Module):
             ut, Rt, good = trial(jnp.asarray(1.0))
             alpha, ut, Rt, good = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(1.0), ut, Rt, good))
             step = alpha * nd
-            done = good & (step <= self.tol) & ~moving
+            done = good & (step <= self.tol) & ~moving & (sigma == 0)
             # the contraction measured on the full Newton step decides the next refresh
             ratio = jnp.where(jnp.isfinite(c[6]), nd / jnp.where(c[6] > 0, c[6], 1.0), 1.0)
             ratio = jnp.where(alpha < 1.0, 1.0, ratio)
             un = jnp.where(good, ut, u)
             Rn = jnp.where(good, Rt, R)
-            return un, Rn, fresh, it + 1, done | ~good, jnp.where(good, ratio, 1.0), jnp.where(good, nd, big)
+            return (
+                un,
+                Rn,
+                fresh,
+                it + 1,
+                done | ~good,
+                jnp.where(good, ratio, 1.0),
+                jnp.where(good, nd, big),
+                sigma,
+            )
 
-        init = (u0, R0, fac0, jnp.asarray(0), jnp.asarray(False), jnp.asarray(1.0), big)
-        u, R, fac, it, done, _, last = jax.lax.while_loop(cond, body, init)
+        init = (u0, R0, fac0, jnp.asarray(0), jnp.asarray(False), jnp.asarray(1.0), big, jnp.asarray(0.0))
+        u, R, fac, it, done, _, last, _ = jax.lax.while_loop(cond, body, init)
         ok = done & (last <= self.tol) & (jnp.min(hy.jacobians(self.el, u)) > 0)
         return u, fac, ok, it
 
