@@ -90,7 +90,8 @@ def geometry_factor(scenario: Scenario, poisson: Float[ArrayLike, ""], *, residu
     """One static FE solve for the plate pattern p̂ (and one more for the residual
     pattern w with the plate released, unless ``residual=False``)."""
     j, con = _plate(scenario)
-    asm, lay = scenario.discretisation.asm, scenario.discretisation.layout
+    disc = scenario.discretisation.resolve(poisson)
+    asm, lay = disc.asm, disc.layout
     d = asm.dim
     axis = con.components[0]
     gl, gm = lame_factors(poisson, scenario.body.plane)

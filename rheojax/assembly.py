@@ -152,8 +152,11 @@ def scatter_dofs(n: int, idx, vals: Float[Array, "k ..."]) -> Float[Array, "n ..
     return jnp.zeros((n,) + vals.shape[1:], vals.dtype).at[idx].set(vals)
 
 
-def assemble(mesh: Mesh, thickness: float = 1.0, density: float = 1.0) -> Assembly:
-    """Assemble Jλ, Jμ and both mass matrices of ``mesh`` (vectorised, numpy)."""
+def assemble(mesh: Mesh, thickness: float = 1.0, density: float = 1.0, nodal_volume: bool = False) -> Assembly:
+    """Assemble Jλ, Jμ and both mass matrices of ``mesh`` (vectorised, numpy).
+
+    ``nodal_volume``: Jλ and Jμ of the averaged nodal volume (:mod:`rheojax.volumetric`,
+    B̄ = B with θ replaced by its nodal average), on the wider two-ring pattern."""
     if mesh.dim == 2 and not thickness > 0:
         raise ValueError(f"thickness must be > 0, got {thickness}")
     if not density > 0:
@@ -164,13 +167,24 @@ def assemble(mesh: Mesh, thickness: float = 1.0, density: float = 1.0) -> Assemb
     edofs = (mesh.elements[:, :, None] * d + np.arange(d)[None, None, :]).reshape(len(mesh.elements), -1)
     r = np.broadcast_to(edofs[:, :, None], Jl.shape).ravel()
     c = np.broadcast_to(edofs[:, None, :], Jl.shape).ravel()
-    key = r.astype(np.int64) * n_dof + c
+    if nodal_volume:
+        Jl_g, Jm_g = _nodal_volume_matrices(mesh, thickness, edofs, n_dof)
+        extra = _two_ring_pattern(mesh, edofs, n_dof)
+        r2, c2 = extra.row.astype(np.int64), extra.col.astype(np.int64)
+    else:
+        r2 = c2 = np.zeros(0, dtype=np.int64)
+    key = np.r_[r.astype(np.int64) * n_dof + c, r2 * n_dof + c2]
     ukey, inv = np.unique(key, return_inverse=True)
     rows, cols = ukey // n_dof, ukey % n_dof
     nnz = len(ukey)
+    inv_el = inv.ravel()[: r.size]
 
     def scatter(v):
-        return np.bincount(inv.ravel(), weights=v.ravel(), minlength=nnz)
+        return np.bincount(inv_el, weights=v.ravel(), minlength=nnz)
+
+    def on_pattern(A):
+        A = A.tocoo()
+        return np.bincount(np.searchsorted(ukey, A.row.astype(np.int64) * n_dof + A.col), weights=A.data, minlength=nnz)
 
     lumped = np.bincount(edofs.ravel(), weights=Ml.ravel(), minlength=n_dof)
     diag_index = np.searchsorted(ukey, np.arange(n_dof) * n_dof + np.arange(n_dof))
@@ -183,8 +197,8 @@ def assemble(mesh: Mesh, thickness: float = 1.0, density: float = 1.0) -> Assemb
     return Assembly(
         rows=rows,
         cols=cols,
-        Jl=scatter(Jl),
-        Jm=scatter(Jm),
+        Jl=on_pattern(Jl_g) if nodal_volume else scatter(Jl),
+        Jm=on_pattern(Jm_g) if nodal_volume else scatter(Jm),
         mass_consistent=scatter(Mc),
         mass_lumped=lumped,
         diag_index=diag_index,
@@ -193,3 +207,41 @@ def assemble(mesh: Mesh, thickness: float = 1.0, density: float = 1.0) -> Assemb
         n_dof=n_dof,
         dim=d,
     )
+
+
+def _two_ring_pattern(mesh: Mesh, edofs: np.ndarray, n_dof: int):
+    """The structural pattern of the averaged-nodal-volume matrices: dofs i, j couple
+    when both lie on elements that share a node with one element. (Computed on ones:
+    at small strain some of these entries cancel exactly on regular meshes, at finite
+    strain they do not.)"""
+    import scipy.sparse as sp
+
+    m, k = mesh.elements.shape
+    inc = sp.csr_matrix((np.ones(m * k), (np.repeat(np.arange(m), k), mesh.elements.ravel())), shape=(m, mesh.n_nodes))
+    near = (inc @ inc.T).astype(bool).astype(float)  # elements sharing a node
+    rows = np.repeat(np.arange(m), edofs.shape[1])
+    dofs = sp.csr_matrix((np.ones(edofs.size), (rows, edofs.ravel())), shape=(m, n_dof))
+    patch = (near @ dofs).astype(bool).astype(float)  # the dofs each element's J̄ depends on
+    return (patch.T @ patch).tocoo()
+
+
+def _nodal_volume_matrices(mesh: Mesh, thickness: float, edofs: np.ndarray, n_dof: int):
+    """Global Jλ = Σ_e w_e b̄_e b̄_eᵀ and Jμ = Σ_e w_e B̄_eᵀ D_μ B̄_e (scipy sparse)."""
+    import scipy.sparse as sp
+
+    from .volumetric import averaged_strain_matrices, averaging_matrix
+
+    G, vol = element_gradients(mesh.nodes, mesh.elements)
+    d = mesh.dim
+    w = (thickness if d == 2 else 1.0) * vol
+    B = strain_matrices(G)
+    nv = B.shape[1]
+    P = averaging_matrix(mesh.elements, w, mesh.n_nodes)
+    Bbar = averaged_strain_matrices(B, edofs, P, n_dof, d)
+    mvec = np.r_[np.ones(d), np.zeros(nv - d)]
+    Dmu = np.r_[2.0 * np.ones(d), np.ones(nv - d)]
+    m = len(w)
+    div = sp.kron(sp.identity(m), sp.csr_matrix(mvec[None, :]), format="csr") @ Bbar  # θ̄_e rows
+    Jl = (div.T @ sp.diags(w) @ div).tocsr()
+    Jm = (Bbar.T @ sp.diags(np.repeat(w, nv) * np.tile(Dmu, m)) @ Bbar).tocsr()
+    return Jl, Jm

@@ -171,8 +171,11 @@ class FEResiduals:
         marker_weight: float = 1.0,
         rtol: float | None = None,
         adjoint: diffrax.AbstractAdjoint | None = None,
+        poisson: float | None = None,
     ):
         sc = experiment.scenario
+        if poisson is not None:  # "auto" volumetric: decided once, from the initial ν
+            sc = sc.pin_volumetric(poisson)
         frames = experiment.markers.times if experiment.markers is not None else np.zeros(0)
         ts = np.unique(np.r_[experiment.t, frames])
         kw: dict[str, Any] = dict(ts=ts)
@@ -301,6 +304,7 @@ def fit_fe(
         force_weight=force_weight,
         marker_weight=marker_weight,
         rtol=rtol,
+        poisson=float(init.poisson),
     )
     theta0 = material_to_theta(init, fit_c3)
     solver = optx.LevenbergMarquardt(rtol=1e-7, atol=1e-9, verbose=bool(verbose))

@@ -219,7 +219,9 @@ class FiniteDynamicTerm(_FiniteTerm):
         rhs = self._mass_mv(xv - Wc) - th * band(prepared.K, xu + th * Wc) - th * band(prepared.C, Wc) - th * dR
         Wv = lay.solve(prepared.fac, rhs, self.free) + Wc
         du = xu + th * Wv
-        H = hy.deformation_gradients(self.el, du) - jnp.eye(3)
+        # the linearised strain of du (ε̄ with the averaged nodal volume)
+        zero = jnp.zeros_like(du)
+        _, H = jax.jvp(lambda x: hy.modified_gradients(self.el, x), (zero,), (du,))
         eps = hy.to_components(0.5 * (H + jnp.swapaxes(H, -1, -2)), self.el.dim)
         dxi = w[:, None, None] * (xxi + th * self.r[:, None, None] * eps[None])
         return FiniteState(xi=dxi, u=du / self.su, v=Wv / self.sv)

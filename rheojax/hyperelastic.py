@@ -94,9 +94,16 @@ class Elements(eqx.Module):
         conn: element connectivity, (m, k).
         band_index: for each entry of each element matrix, its slot in the flat band
             storage of the layout (:meth:`rheojax.linalg.BandedLayout.band_scatter`).
+        node_volume: Σ w_e over the elements around each node, (n,) (averaged nodal
+            volume only, else None; :mod:`rheojax.volumetric`).
+        seeds: with the averaged nodal volume, a colouring of the tangent's columns
+            (no two columns of one colour share a row): one 0/1 seed vector per
+            colour, (n_colours, ndof); ``entry_colour``, ``entry_row`` and
+            ``entry_slot`` give, for each entry of the pattern, its colour, row and
+            band slot. The tangent is then n_colours Hessian-vector products.
 
     (numpy when built; jax arrays where a solver carries them through its loop.)
-        dim, n_dof: sizes (static).
+        dim, n_dof: sizes (static); averaged: whether F̄ replaces F (static).
     """
 
     G: Float[np.ndarray | Array, "m k d"]
@@ -105,14 +112,22 @@ class Elements(eqx.Module):
     band_index: Int[np.ndarray | Array, " e"]
     dim: int = eqx.field(static=True)
     n_dof: int = eqx.field(static=True)
+    node_volume: Float[np.ndarray | Array, " n"] | None = None
+    seeds: Float[np.ndarray | Array, "nc ndof"] | None = None
+    entry_colour: Int[np.ndarray | Array, " nnz"] | None = None
+    entry_row: Int[np.ndarray | Array, " nnz"] | None = None
+    entry_slot: Int[np.ndarray | Array, " nnz"] | None = None
+    averaged: bool = eqx.field(static=True, default=False)
 
     @property
     def n_elements(self) -> int:
         return int(self.w.shape[0])
 
 
-def elements(mesh: Mesh, thickness: float, asm: Assembly, layout: BandedLayout) -> Elements:
-    """:class:`Elements` of ``mesh`` on the assembly's pattern and band layout."""
+def elements(mesh: Mesh, thickness: float, asm: Assembly, layout: BandedLayout, averaged: bool = False) -> Elements:
+    """:class:`Elements` of ``mesh`` on the assembly's pattern and band layout
+    (``averaged``: F̄ of the averaged nodal volume; the pattern must be its two-ring one,
+    :func:`rheojax.assembly.assemble` with ``nodal_volume=True``)."""
     G, vol = element_gradients(mesh.nodes, mesh.elements)
     d = mesh.dim
     w = (thickness if d == 2 else 1.0) * vol
@@ -121,7 +136,45 @@ def elements(mesh: Mesh, thickness: float, asm: Assembly, layout: BandedLayout) 
     c = np.broadcast_to(edofs[:, None, :], edofs.shape + (edofs.shape[1],)).ravel()
     ukey = asm.rows.astype(np.int64) * asm.n_dof + asm.cols
     p = np.searchsorted(ukey, r.astype(np.int64) * asm.n_dof + c)
-    return Elements(G=G, w=w, conn=np.asarray(mesh.elements), band_index=layout.scatter[p], dim=d, n_dof=asm.n_dof)
+    conn, band_index = np.asarray(mesh.elements), layout.scatter[p]
+    if not averaged:
+        return Elements(G=G, w=w, conn=conn, band_index=band_index, dim=d, n_dof=asm.n_dof)
+    node_volume = np.bincount(mesh.elements.ravel(), weights=np.repeat(w, d + 1), minlength=mesh.n_nodes)
+    colour = _distance2_colouring(asm.rows // d, asm.cols // d, mesh.n_nodes)
+    nc = int(colour.max()) + 1
+    dof_colour = (colour[:, None] * d + np.arange(d)[None, :]).ravel()  # colour of each dof (column)
+    seeds = np.zeros((nc * d, asm.n_dof))
+    seeds[dof_colour, np.arange(asm.n_dof)] = 1.0
+    return Elements(
+        G=G,
+        w=w,
+        conn=conn,
+        band_index=band_index,
+        dim=d,
+        n_dof=asm.n_dof,
+        node_volume=node_volume,
+        seeds=seeds,
+        entry_colour=dof_colour[asm.cols],
+        entry_row=np.asarray(asm.rows),
+        entry_slot=np.asarray(layout.scatter),
+        averaged=True,
+    )
+
+
+def _distance2_colouring(rows: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray:
+    """Greedy colouring of the nodes such that two nodes that share a row of the
+    (node-level) pattern differ in colour (Curtis, Powell & Reid's column grouping)."""
+    import scipy.sparse as sp
+
+    A = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    A2 = sp.csr_matrix(A @ A)  # columns j, k conflict iff some row holds both
+    colour = np.full(n, -1, dtype=np.int64)
+    for j in range(n):
+        nb = colour[A2.indices[A2.indptr[j] : A2.indptr[j + 1]]]
+        used = np.zeros(len(nb) + 2, dtype=bool)
+        used[nb[(nb >= 0) & (nb < len(used))]] = True
+        colour[j] = int(np.argmin(used))
+    return colour
 
 
 # -- kinematics ------------------------------------------------------------------------
@@ -180,6 +233,28 @@ def _safe(J):
     return jnp.where(J > 0, J, 1.0)
 
 
+def _averaged(el: Elements, F: Float[Array, "m 3 3"]) -> Float[Array, "m 3 3"]:
+    """F̄ = (J̄/J)^{1/d} F with J̄ the averaged nodal volume (:mod:`rheojax.volumetric`);
+    F itself for the element formulation."""
+    if not el.averaged:
+        return F
+    assert el.node_volume is not None
+    J = _safe(_det3(F))
+    conn = jnp.asarray(el.conn)
+    k = conn.shape[1]
+    Jn = jax.ops.segment_sum(jnp.repeat(jnp.asarray(el.w) * J, k), conn.ravel(), num_segments=el.n_dof // el.dim)
+    Jbar = jnp.mean((Jn / jnp.asarray(el.node_volume))[conn], axis=1)
+    scale = (Jbar / J) ** (1.0 / el.dim)
+    d = el.dim
+    return F.at[:, :d, :d].multiply(scale[:, None, None])
+
+
+def modified_gradients(el: Elements, u: Float[Array, " ndof"]) -> Float[Array, "m 3 3"]:
+    """The deformation gradient every element law sees: F, or F̄ with the averaged
+    nodal volume."""
+    return _averaged(el, deformation_gradients(el, u))
+
+
 def jacobians(el: Elements, u: Float[Array, " ndof"]) -> Float[Array, " m"]:
     """J = det F per element (area or volume ratio)."""
     return _det3(deformation_gradients(el, u))
@@ -225,10 +300,14 @@ def energy(
     lam: Float[Array, " N"],
 ) -> Float[Array, ""]:
     """Stored energy Σ_e w_e Σ_i Ψ_i (J per unit depth in 2D)."""
-    F = deformation_gradients(el, u)
+    return _weighted_energy(el, u, xi, mu, lam, jnp.ones_like(mu))
+
+
+def _weighted_energy(el: Elements, u, xi, mu, lam, weights):
+    F = modified_gradients(el, u)
     Cvi = _branch_tensors(xi, el.dim)
     psi = _neo_hookean(F[None], Cvi, mu[:, None], lam[:, None])
-    return jnp.sum(jnp.asarray(el.w) * jnp.sum(psi, axis=0))
+    return jnp.sum(jnp.asarray(el.w) * jnp.sum(weights[:, None] * psi, axis=0))
 
 
 def internal_force(
@@ -260,9 +339,21 @@ def tangent_band(
     lam: Float[Array, " N"],
     weights: Float[ArrayLike, " N"] | None = None,
 ) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
-    """The tangent stiffness Σ_i weights_i ∂²Ψ_i/∂u² (element Hessians by autodiff)
+    """The tangent stiffness Σ_i weights_i ∂²Ψ_i/∂u² (element Hessians by autodiff;
+    with the averaged nodal volume, Hessian-vector products on the column colouring)
     in band form (:meth:`rheojax.linalg.BandedLayout.band`)."""
     wts = jnp.ones_like(mu) if weights is None else jnp.asarray(weights)
+    if el.averaged:
+        assert el.seeds is not None and el.entry_colour is not None and el.entry_row is not None
+        assert el.entry_slot is not None
+        grad = jax.grad(_weighted_energy, argnums=1)
+
+        def hvp(seed):
+            return jax.jvp(lambda x: grad(el, x, xi, mu, lam, wts), (u,), (seed,))[1]
+
+        HV = jax.vmap(hvp)(jnp.asarray(el.seeds))  # (n_colours, ndof)
+        vals = HV[jnp.asarray(el.entry_colour), jnp.asarray(el.entry_row)]
+        return layout.band_scatter(vals, el.entry_slot)
     Ue = _nodal(el, u).reshape(el.n_elements, -1)
     Cvi = jnp.swapaxes(_branch_tensors(xi, el.dim), 0, 1)  # (m, N, 3, 3)
     hess = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, 0, None, None, None))
@@ -291,8 +382,9 @@ def flow(
     gl: Float[ArrayLike, ""],
     gm: Float[ArrayLike, ""],
 ) -> Float[Array, "N m c"]:
-    """dξ/dt of every branch: ξ̇ = r F⁻¹ (D⁻¹:τ̂) b_e F⁻ᵀ (ξ = (I - C_v⁻¹)/2)."""
-    F = deformation_gradients(el, u)
+    """dξ/dt of every branch: ξ̇ = r F⁻¹ (D⁻¹:τ̂) b_e F⁻ᵀ (ξ = (I - C_v⁻¹)/2; F̄ for F
+    with the averaged nodal volume)."""
+    F = modified_gradients(el, u)
     Finv = _inv3(F, _safe(_det3(F)))
     b, _, A = _flow_tensors(F[None], _branch_tensors(xi, el.dim), gl, gm)
     rate = rates[:, None, None, None] * (Finv[None] @ (A @ b) @ jnp.swapaxes(Finv, -1, -2)[None])
@@ -309,7 +401,7 @@ def dissipation_rate(
     gm: Float[ArrayLike, ""],
 ) -> Float[Array, ""]:
     """Power dissipated by the branch dashpots, Σ_e w_e Σ_i E_i r_i τ̂_i : D⁻¹ : τ̂_i (W)."""
-    F = deformation_gradients(el, u)
+    F = modified_gradients(el, u)
     _, tau, A = _flow_tensors(F[None], _branch_tensors(xi, el.dim), gl, gm)
     per = (E * rates)[:, None] * jnp.sum(tau * A, axis=(-2, -1))
     return jnp.sum(jnp.asarray(el.w) * jnp.sum(per, axis=0))

@@ -42,6 +42,7 @@ from .linalg import BandedLayout, banded_layout
 from .mesh import Mesh
 from .modes import AbstractMode, ConstraintView, QuasiStatic
 from .protocol import Protocol, Trajectory, displacement_scale
+from .volumetric import AbstractVolumetric, AutoVolumetric, ElementVolume, NodalVolume, volumetric_from_name
 
 __all__ = [
     "Body",
@@ -64,19 +65,23 @@ class ScenarioError(ValueError):
 @dataclass(frozen=True)
 class Body:
     """Thickness (m, 2D), density (kg/m³), gravity (m/s², acting along -y; or a vector),
-    the 2D hypothesis (``"strain"`` or ``"stress"``) and the kinematics
+    the 2D hypothesis (``"strain"`` or ``"stress"``), the kinematics
     (:class:`rheojax.kinematics.Small`, the default, or :class:`rheojax.kinematics.Finite`;
-    the strings ``"small"`` and ``"finite"`` are accepted)."""
+    the strings ``"small"`` and ``"finite"`` are accepted) and the volumetric formulation
+    (:mod:`rheojax.volumetric`: ``"element"``, ``"nodal"`` — locking-free — or
+    ``"auto"``, the default: nodal for ν ≥ 0.45)."""
 
     thickness: float = 1.0
     density: float = 1000.0
     gravity: float | tuple[float, ...] = 0.0
     plane: str = "strain"
     kinematics: AbstractKinematics | str = Small()
+    volumetric: AbstractVolumetric | str = AutoVolumetric()
 
     def __post_init__(self):
         try:
             object.__setattr__(self, "kinematics", kinematics_from_name(self.kinematics))
+            object.__setattr__(self, "volumetric", volumetric_from_name(self.volumetric))
         except ValueError as e:
             raise ScenarioError(f"body.{e}") from None
         if isinstance(self.kinematics, Finite) and self.plane == "stress":
@@ -209,6 +214,10 @@ class Discretisation(eqx.Module):
         body: thickness, density, gravity, plane hypothesis, kinematics.
         elements: per-element data of the finite-strain laws and the strain
             diagnostics (:mod:`rheojax.hyperelastic`).
+        nodal: with ``body.volumetric`` "auto", the same discretisation with the
+            averaged nodal volume (chosen by :meth:`resolve` from ν), else None.
+        averaged: whether asm, layout and elements are those of the averaged nodal
+            volume (static).
     """
 
     mesh_ref: Ref = eqx.field(static=True)
@@ -216,12 +225,38 @@ class Discretisation(eqx.Module):
     layout: BandedLayout
     body: Body = eqx.field(static=True)
     elements: Elements | None = None
+    nodal: Discretisation | None = None
+    averaged: bool = eqx.field(static=True, default=False)
 
     @classmethod
     def build(cls, mesh: Mesh, body: Body = Body()) -> Discretisation:
-        asm = assemble(mesh, body.thickness, body.density)
+        vol = body.volumetric
+        averaged = isinstance(vol, NodalVolume)
+        asm = assemble(mesh, body.thickness, body.density, nodal_volume=averaged)
         layout = banded_layout(asm.rows, asm.cols, asm.n_dof, mesh.dim)
-        return cls(Ref(mesh), asm, layout, body, elements(mesh, body.thickness, asm, layout))
+        finite = isinstance(body.kinematics, Finite)
+        el = elements(mesh, body.thickness, asm, layout, averaged=averaged and finite)
+        nodal = None
+        if isinstance(vol, AutoVolumetric):  # both variants: ν picks one at simulate time
+            nodal = cls.build(mesh, dataclasses.replace(body, volumetric=NodalVolume()))
+        return cls(Ref(mesh), asm, layout, body, el, nodal, averaged)
+
+    def resolve(self, poisson: Float[ArrayLike, "*batch"]) -> Discretisation:
+        """The discretisation a material with Poisson's ratio ``poisson`` runs on: this
+        one, or with ``"auto"`` the averaged nodal volume where ν ≥ the threshold
+        (:class:`rheojax.volumetric.AutoVolumetric`; a traced ν takes this one)."""
+        vol = self.body.volumetric
+        if self.nodal is not None and isinstance(vol, AutoVolumetric):
+            return self.select(isinstance(vol.resolve(poisson), NodalVolume))
+        return self
+
+    def select(self, averaged: bool) -> Discretisation:
+        """This discretisation (``averaged`` as its own) or its averaged alternative."""
+        if averaged == self.averaged:
+            return self
+        if averaged and self.nodal is not None:
+            return self.nodal
+        raise ValueError(f"this discretisation has no {'averaged' if averaged else 'element'} variant")
 
     @property
     def mesh(self) -> Mesh:
@@ -549,6 +584,18 @@ class Scenario(eqx.Module):
             disc = Discretisation.build(kw.pop("mesh", self.mesh), kw.pop("body", self.body))
         schedule = self.schedule.rebuild(disc.mesh, **kw) if (kw or disc is not self.discretisation) else self.schedule
         return Scenario(disc, schedule, mode, options)
+
+    def pin_volumetric(self, poisson: float) -> Scenario:
+        """With ``volumetric="auto"``: this scenario with the formulation that Poisson's
+        ratio ``poisson`` selects written into its body (for work where ν will be
+        traced, e.g. a fit of ν: "auto" cannot read a traced ν). Otherwise itself."""
+        vol = self.body.volumetric
+        if not isinstance(vol, AutoVolumetric):
+            return self
+        disc = self.discretisation.resolve(poisson)
+        body = dataclasses.replace(self.body, volumetric=disc.body.volumetric if disc.averaged else ElementVolume())
+        new = Discretisation(disc.mesh_ref, disc.asm, disc.layout, body, disc.elements, None, disc.averaged)
+        return Scenario(new, self.schedule, self.mode, self.options)
 
     # -- shortcuts ------------------------------------------------------------------
     @property

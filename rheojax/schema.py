@@ -82,6 +82,8 @@ KEYS: dict[str, dict[str, str]] = {
         "gravity": "gravitational acceleration along -y (2D) or -z (3D) (m/s^2; default 0)",
         "plane": '2D hypothesis: "strain" (default) | "stress"',
         "kinematics": '"small" (default: the paper\'s linearised model) | "finite" (neo-Hookean finite strain)',
+        "volumetric": '"auto" (default: "nodal" where Poisson >= 0.45) | "element" (plain P1) | "nodal" '
+        "(averaged nodal volume, locking-free for nearly incompressible materials)",
     },
     "protocol": {
         "kind": '"push-hold-release" (default) | "piecewise-linear" (a plate) | "instruments" '
@@ -376,6 +378,7 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
         gravity=b.get("gravity", float, 0.0),
         plane=b.get("plane", str, "strain", choices=("strain", "stress")),
         kinematics=b.get("kinematics", str, "small", choices=("small", "finite")),
+        volumetric=b.get("volumetric", str, "auto", choices=("auto", "element", "nodal")),
     )
     pr = secs["protocol"]
     protocol = _protocol(pr)

@@ -59,9 +59,13 @@ def reverse_adjoint(scenario: Scenario) -> diffrax.AbstractAdjoint:
     return scenario.mode.adjoint()
 
 
-def operators(material: Material, scenario: Scenario) -> Operators:
-    """What a simulation computes once from the material (stiffness, body force, scales)."""
+def operators(material: Material, scenario: Scenario, averaged: bool | None = None) -> Operators:
+    """What a simulation computes once from the material (stiffness, body force, scales).
+
+    ``averaged``: run on the averaged-nodal-volume discretisation (a scenario whose
+    body says ``volumetric="auto"`` holds both); None: as ``material.poisson`` says."""
     disc = scenario.discretisation
+    disc = disc.resolve(material.poisson) if averaged is None else disc.select(averaged)
     gl, gm = material.lame(disc.body.plane)
     return Operators(
         asm=disc.asm,
@@ -114,7 +118,7 @@ def simulate(
         check_finite_material(material.c3)
     adjoint = reverse_adjoint(scenario) if adjoint is None else adjoint
     try:
-        res = _simulate(material, Ref(scenario), adjoint, bool(progress), bool(throw))
+        res = _simulate(material, Ref(scenario), adjoint, bool(progress), bool(throw), _averaged(material, scenario))
     except Exception as e:  # noqa: BLE001 - diffrax's step-limit error surfaces as a runtime error
         if not (isinstance(scenario.body.kinematics, Finite) and "max" in str(e).lower()):
             raise
@@ -133,12 +137,12 @@ def _diagnose_failure(material: Material, scenario: Scenario, adjoint) -> str:
     element with the smallest J there."""
     from .hyperelastic import jacobians
 
-    res = _simulate(material, Ref(scenario), adjoint, False, False)
+    res = _simulate(material, Ref(scenario), adjoint, False, False, _averaged(material, scenario))
     u = np.asarray(res.u)
     ts = np.asarray(res.ts)
     ok = np.flatnonzero(np.all(np.isfinite(u.reshape(len(ts), -1)), axis=1) & np.isfinite(ts))
     k = int(ok[-1]) if len(ok) else 0
-    el = scenario.discretisation.elements
+    el = scenario.discretisation.resolve(material.poisson).elements
     assert el is not None
     J = np.asarray(jacobians(el, jnp.asarray(u[k].ravel())))
     e = int(np.argmin(J))
@@ -176,12 +180,17 @@ class LargeStrainWarning(UserWarning):
     """A small-strain simulation went beyond small strain."""
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
-def _simulate(material: Material, scenario_ref: Ref, adjoint, progress: bool, throw: bool) -> Result:
+def _averaged(material: Material, scenario: Scenario) -> bool:
+    # decided here, before the inner jit traces the material (a concrete ν can be read)
+    return scenario.discretisation.resolve(material.poisson).averaged
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
+def _simulate(material: Material, scenario_ref: Ref, adjoint, progress: bool, throw: bool, averaged: bool) -> Result:
     # The scenario is static (hashed by identity): its index arrays stay numpy and its
     # matrices become compile-time constants; only the material is traced.
     scenario: Scenario = scenario_ref.obj
-    ops = operators(material, scenario)
+    ops = operators(material, scenario, averaged)
     if scenario.instruments:
         return simulate_events(ops, scenario, adjoint, throw)
     return _simulate_segments(ops, scenario, adjoint, progress, throw)
