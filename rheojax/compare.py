@@ -21,7 +21,7 @@ from .material import PARAM_NAMES, Material
 from .modes import AbstractMode
 from .simulate import simulate
 
-__all__ = ["compare", "evaluate", "format_table", "plot_comparison"]
+__all__ = ["compare", "evaluate", "format_table", "plot_comparison", "strain_statement"]
 
 
 def evaluate(material: Material, experiment: Experiment) -> dict:
@@ -35,7 +35,13 @@ def evaluate(material: Material, experiment: Experiment) -> dict:
     ts = np.asarray(res.ts)
     fi = right_limit_index(ts, experiment.t)
     F = np.asarray(res.force)[fi]
-    out = {"force_rms_N": float(np.sqrt(np.mean((F - experiment.force) ** 2))), "t": experiment.t, "force": F}
+    out = {
+        "force_rms_N": float(np.sqrt(np.mean((F - experiment.force) ** 2))),
+        "t": experiment.t,
+        "force": F,
+        "peak_strain": float(np.nanmax(np.asarray(res.peak_strain))),
+        "smallest_J": float(np.nanmin(np.asarray(res.min_jacobian))),
+    }
     if mk is not None:
         ui = right_limit_index(ts, mk.times)
         u = np.asarray(experiment.interpolate(np.asarray(res.u)[ui]))
@@ -85,6 +91,9 @@ def compare(
         r["force_rms_N"] = ev["force_rms_N"]
         r["shape_rms_m"] = ev.get("shape_rms_m", float("nan"))
     out = {"routes": routes, "note": experiment.note}
+    out["kinematics"] = experiment.scenario.body.kinematics.name
+    out["peak_strain"] = routes["fe"]["eval"]["peak_strain"]
+    out["strain_statement"] = strain_statement(out["peak_strain"], out["kinematics"])
     if truth is not None:
         td = truth.to_dict()
         out["truth"] = td
@@ -92,6 +101,22 @@ def compare(
             got = r["material"].to_dict()
             r["rel_err"] = {k: (got[k] - td[k]) / abs(td[k]) if td[k] != 0 else got[k] - td[k] for k in td}
     return out
+
+
+def strain_statement(peak: float, kinematics: str) -> str:
+    """What the comparison can claim at the experiment's peak strain: the analytic
+    route (the paper's Eq. 5-7 force model and residual identity) is a small-strain
+    model, whatever the kinematics of the FE route."""
+    s = (
+        f"peak principal strain of the experiment (FE route's simulation, {kinematics} kinematics): "
+        f"{peak:.1%}. The analytic route (push/hold exponentials and the residual-deformation identity, "
+        "Eq. 5-7) is a small-strain model"
+    )
+    if peak > 0.1:
+        s += "; beyond ~10 % strain its parameters carry the bias of linearisation"
+        if kinematics == "small":
+            s += ', and so does this FE route: fit with [body] kinematics = "finite"'
+    return s + "."
 
 
 def format_table(result: dict) -> str:
@@ -133,6 +158,8 @@ def format_table(result: dict) -> str:
     )
     losses = ra["params"]["losses"]
     lines.append("four-step losses: " + ", ".join(f"{k} {v:.3g}" for k, v in losses.items()))
+    if "strain_statement" in result:
+        lines.append(result["strain_statement"])
     return "\n".join(lines)
 
 

@@ -306,3 +306,64 @@ def test_release_of_a_prestressed_body_with_an_indefinite_tangent():
     assert bool(ok)
     assert float(jnp.max(jnp.abs(u))) <= 1e-10
     assert int(it) < 60
+
+
+def test_dynamic_energy_balance_and_dissipation():
+    """Dynamic finite strain, 20 % push and hold with active branches, a parallel dashpot
+    and the stiffness-proportional damping: the work of the constraint forces equals
+    stored + kinetic energy + the energy dissipated by the branches and the dashpots,
+    at every one of 30,001 save times; both dissipation rates are >= 0 throughout.
+    (The balance is an identity of the ODE; what remains is the trapezoidal quadrature
+    of the powers, O(h²): measured 3.1e-4, 3.5e-5, 3.5e-6 of the work with 3,001,
+    10,001, 30,001 points.)"""
+    from scipy.integrate import cumulative_trapezoid
+
+    from rheojax.simulate import operators
+
+    mat = rj.Material.preset("clay", c3=2e3)
+    sc = rj.flat_compression(
+        rj.mesh.rectangle(0.02, 0.01, 6, 3),
+        rj.push_hold_release(1e-3, 2.0, 1.0, 4.0),
+        body=rj.Body(thickness=0.03, kinematics="finite"),
+        mode=rj.modes.Dynamic(mass="lumped"),
+        rtol=1e-9,
+    )
+    ops = operators(mat, sc)
+    mode, sched = sc.mode, sc.schedule
+    seg = sched.segments[0]  # push and hold, up to the release
+    term = mode.term(ops, mode.prepare(ops), seg.kappa, seg.view(sched.constraints), {})
+    y0 = mode.start_segment(term, mode.initial_state(ops), seg.t0)
+    ts = np.linspace(seg.t0, seg.t1, 30001)
+
+    def powers(t, y, args):
+        u, v, xi = y.u * term.su, y.v * term.sv, y.xi
+        el = term.el
+        return jnp.stack(
+            [
+                hy.energy(el, u, xi, term.mu, term.lam),
+                0.5 * jnp.sum(jnp.asarray(ops.asm.mass_lumped) * v * v),
+                jnp.dot(term.outputs(t, y, args).lam.ravel(), v),
+                jnp.dot(v, hy.dashpot_force(el, u, v, term.c_v, term.gl, term.gm)),
+                hy.dissipation_rate(el, u, xi, term.E, term.r, term.gl, term.gm),
+            ]
+        )
+
+    sol = diffrax.diffeqsolve(
+        term,
+        term.solver(),
+        seg.t0,
+        seg.t1,
+        mode.dt0(seg.t0, seg.t1),
+        y0,
+        saveat=diffrax.SaveAt(ts=jnp.asarray(ts), fn=powers),
+        stepsize_controller=mode.step_controller(1e-9, 1e-9, np.asarray(seg.kinks)),
+        max_steps=100_000,
+    )
+    W, K, P, Dd, Db = np.asarray(sol.ys).T
+    work = cumulative_trapezoid(P, ts, initial=0.0)
+    dissipated = cumulative_trapezoid(Dd + Db, ts, initial=0.0)
+    balance = work - (W + K - W[0] - K[0]) - dissipated
+    assert work[-1] > 0.01  # J: the plate did work
+    assert dissipated[-1] > 0.2 * work[-1]  # and a good part of it was dissipated
+    assert np.abs(balance).max() <= 2e-5 * work[-1]
+    assert Dd.min() >= 0.0 and Db.min() >= 0.0
