@@ -17,6 +17,7 @@ from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
 from .result import Result
 from .scenario import Body, Scenario, ScenarioError, Switch, flat_compression
 from .simulate import FiniteStrainError, LargeStrainWarning, simulate
+from .volumetric import AutoVolumetric, ElementVolume, NodalVolume
 
 __version__ = "0.1.0"
 
@@ -29,6 +30,9 @@ __all__ = [
     "Dynamic",
     "Small",
     "Finite",
+    "ElementVolume",
+    "NodalVolume",
+    "AutoVolumetric",
     "Material",
     "MaterialError",
     "lame_factors",

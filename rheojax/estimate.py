@@ -37,7 +37,8 @@ from .fourstep import (
     poisson_from_logit,
 )
 from .material import Material
-from .modes import AbstractMode
+from .kinematics import Finite
+from .modes import AbstractMode, QuasiStatic
 from .result import Result
 from .simulate import simulate
 from .uncertainty import IdentifiabilityWarning, gauss_newton_covariance, grouped_sandwich
@@ -154,6 +155,11 @@ class FEFit(eqx.Module):
         return out
 
 
+FAILED_RESIDUAL = 1e3
+"""Residual given to every datum where the simulation of a trial parameter set fails
+(the normalised residuals of a fair fit are O(0.01-1))."""
+
+
 class FEResiduals:
     """Residuals of the FE simulation against an experiment (force curve and every
     marker frame after t = 0), normalised per data group so that each group has
@@ -183,6 +189,10 @@ class FEResiduals:
             kw["mode"] = mode
         if rtol is not None:
             kw["rtol"] = rtol
+        if isinstance(sc.body.kinematics, Finite) and isinstance(kw.get("mode", sc.mode), QuasiStatic):
+            # a trial that inverts elements is rejected step after step: let it fail
+            # after 2,048 steps, not 16,384 (a good run takes tens)
+            kw["max_steps"] = min(sc.options.max_steps, 2048)
         self.scenario = sc.replace(**kw)
         all_ts = np.asarray(self.scenario.ts)
         self.fi = right_limit_index(all_ts, experiment.t)
@@ -207,17 +217,24 @@ class FEResiduals:
     def material(self, theta: Float[Array, " p"]) -> Material:
         return theta_to_material(theta, self.N, self.fit_c3, self.c3)
 
-    def simulate(self, theta: Float[Array, " p"]) -> Result:
-        return simulate(self.material(theta), self.scenario, adjoint=self.adjoint)
+    def simulate(self, theta: Float[Array, " p"], throw: bool = True) -> Result:
+        return simulate(self.material(theta), self.scenario, adjoint=self.adjoint, throw=throw)
 
     def __call__(self, theta: Float[Array, " p"], args: Any = None) -> Float[Array, " r"]:
-        res = self.simulate(theta)
+        # A trial parameter set the simulation cannot run (e.g. one that would invert
+        # elements at finite strain) must not end the fit: its residuals are made
+        # large, so the optimiser rejects the step and shrinks its trust region.
+        res = self.simulate(theta, throw=False)
         rf = (res.force[self.fi] - self.force) / self.fscale * self.wf
         if self.markers is None:
-            return rf
-        um = self.experiment.interpolate(res.u[self.ui])  # (K, M, d)
-        ru = (um - self.udata) / self.uscale * self.wm
-        return jnp.concatenate([rf, ru.ravel()])
+            r = rf
+        else:
+            um = self.experiment.interpolate(res.u[self.ui])  # (K, M, d)
+            ru = (um - self.udata) / self.uscale * self.wm
+            r = jnp.concatenate([rf, ru.ravel()])
+        failed = (res.num_steps >= self.scenario.options.max_steps) | ~jnp.all(jnp.isfinite(r))
+        safe = jnp.where(failed, 0.0, r)  # double where: no NaN in the derivative
+        return jnp.where(failed, FAILED_RESIDUAL, safe)
 
     def group_index(self) -> np.ndarray:
         g = [np.zeros(len(self.fi), dtype=int)]

@@ -367,3 +367,31 @@ def test_dynamic_energy_balance_and_dissipation():
     assert dissipated[-1] > 0.2 * work[-1]  # and a good part of it was dissipated
     assert np.abs(balance).max() <= 2e-5 * work[-1]
     assert Dd.min() >= 0.0 and Db.min() >= 0.0
+
+
+@pytest.mark.slow
+def test_semicircle_plate_force_converges_under_mesh_refinement():
+    """The paper's semicircle (radius 40 mm) pushed 15 mm (37 % of the radius) by a
+    frictionless square, finite kinematics: the force converges as the mesh is refined
+    (4, 8, 16 rings): the differences shrink (measured 0.164 N, then 0.099 N: about
+    O(h^0.7), what node-on-face contact on a curved surface allows) and the 8-ring force
+    is within 2 % of the 16-ring one."""
+    peaks = []
+    for rings in (4, 8, 16):
+        mesh = rj.mesh.semicircle(0.04, rings)
+        traj = rj.Trajectory([0.0, 4.0], [[0.0, 0.0], [0.0, -0.0155]])
+        square = rj.contact.square("square", (0.0, 0.0905), 0.1, trajectory=traj, friction="frictionless")
+        sc = rj.Scenario.build(
+            mesh,
+            [rj.fixed("bottom", mesh.node_set("bottom"), (0, 1))],
+            4.0,
+            instruments=[square],
+            body=rj.Body(thickness=0.03, kinematics="finite"),
+            ts=np.linspace(0.0, 4.0, 9),
+        )
+        res = rj.simulate(rj.Material.preset("sweets"), sc)
+        assert float(jnp.min(res.min_jacobian)) < 0.8  # large strain indeed
+        peaks.append(float(res.force[-1]))
+    d1, d2 = abs(peaks[1] - peaks[0]), abs(peaks[2] - peaks[1])
+    assert d2 < 0.75 * d1
+    assert abs(peaks[1] / peaks[2] - 1) <= 0.02
