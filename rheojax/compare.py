@@ -17,6 +17,7 @@ import numpy as np
 
 from .estimate import estimate_analytic, fit_fe, initial_guess
 from .experiment import Experiment, right_limit_index
+from .kinematics import kinematics_from_name
 from .material import PARAM_NAMES, Material
 from .modes import AbstractMode
 from .simulate import simulate
@@ -91,7 +92,7 @@ def compare(
         r["force_rms_N"] = ev["force_rms_N"]
         r["shape_rms_m"] = ev.get("shape_rms_m", float("nan"))
     out = {"routes": routes, "note": experiment.note}
-    out["kinematics"] = experiment.scenario.body.kinematics.name
+    out["kinematics"] = kinematics_from_name(experiment.scenario.body.kinematics).name
     out["peak_strain"] = routes["fe"]["eval"]["peak_strain"]
     out["strain_statement"] = strain_statement(out["peak_strain"], out["kinematics"])
     if truth is not None:

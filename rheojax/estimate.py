@@ -36,8 +36,8 @@ from .fourstep import (
     logit_from_poisson,
     poisson_from_logit,
 )
-from .material import Material
 from .kinematics import Finite
+from .material import Material
 from .modes import AbstractMode, QuasiStatic
 from .result import Result
 from .simulate import simulate
@@ -326,6 +326,20 @@ def fit_fe(
     theta0 = material_to_theta(init, fit_c3)
     solver = optx.LevenbergMarquardt(rtol=1e-7, atol=1e-9, verbose=bool(verbose))
     fn = eqx.filter_jit(lambda th, args: resid(th, args))
+    if np.all(np.asarray(fn(theta0, None)) == FAILED_RESIDUAL):
+        # The simulation cannot run from the start (e.g. a deformation set so fast
+        # that the finite-strain quasi-static integrator hits its step limit): start
+        # the deformation set at the force set (no dual-moduli difference), which is
+        # as slow as the loading the data show.
+        N = n_branches
+        theta0 = theta0.at[1 + 2 * N : 1 + 3 * N].set(theta0[1 + N : 1 + 2 * N])
+        msg = "FE route: the simulation fails from the initial parameters; the deformation set starts at the force set"
+        warns.append(msg)
+        if np.all(np.asarray(fn(theta0, None)) == FAILED_RESIDUAL):
+            raise RuntimeError(
+                "FE route: the simulation fails from the initial parameters (step limit reached or non-finite "
+                f"results: {theta_to_material(theta0, N, fit_c3, float(init.c3)).to_dict()}); pass `init`"
+            )
     sol = optx.least_squares(fn, solver, theta0, max_steps=max_steps, throw=False)
     theta = sol.value
     r = np.asarray(fn(theta, None))

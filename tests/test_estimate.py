@@ -195,3 +195,48 @@ def test_identifiability_warnings():
         if n.startswith("eta_deformation"):
             assert info[k, after] > 0.99  # only the recovery sees the deformation set
     assert info[names.index("eta_force2"), R.groups.index("force")] > 0.5
+
+
+def test_strain_statement_names_the_small_strain_limit_of_the_analytic_route():
+    from rheojax.compare import strain_statement
+
+    small = strain_statement(0.05, "finite")
+    large = strain_statement(0.4, "finite")
+    assert "5.0%" in small and "small-strain model" in small and "bias" not in small
+    assert "40.0%" in large and "bias" in large and 'kinematics = "finite"' not in large
+    assert 'kinematics = "finite"' in strain_statement(0.4, "small")  # the FE route is biased too
+
+
+@pytest.mark.slow
+def test_finite_strain_fit_recovers_parameters_where_the_analytic_route_is_biased():
+    """The shipped synthetic experiment at 40 % compression (finite kinematics, force noise
+    0.2 % of the peak, markers 5 µm): the FE route with finite kinematics recovers γ, E_i
+    and the fast branch's viscosities to a few percent and fits the data to the noise;
+    the four-step route (a small-strain model) is far off (measured: E1 +191 %, force
+    RMS 22.9 N against 0.15 N). The slow branch (η₁, relaxation time ~300 s against a
+    120 s record) is only loosely determined, and its standard error says so."""
+    import json
+    from pathlib import Path
+
+    from rheojax.io import load_experiment
+
+    root = Path(__file__).resolve().parents[1] / "examples" / "experiment_clay_finite"
+    exp = load_experiment(root / "experiment.toml")
+    truth = rj.Material.from_dict(json.loads((root / "truth.json").read_text()))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = compare(exp, truth=truth)
+    fe, fs = res["routes"]["fe"], res["routes"]["analytic"]
+    m, t = fe["material"], truth
+    assert abs(float(m.poisson) / float(t.poisson) - 1) <= 0.01
+    assert rel_err(np.asarray(m.E), np.asarray(t.E)) <= 0.05
+    assert abs(float(m.force_set[1]) / float(t.force_set[1]) - 1) <= 0.05
+    assert abs(float(m.deformation_set[1]) / float(t.deformation_set[1]) - 1) <= 0.05
+    se = fe["params"]["standard_errors"]
+    assert se["eta_force1"] > 0.2 * float(m.force_set[0])  # flagged as loosely determined
+    noise = 0.002 * float(np.max(np.abs(exp.force)))
+    assert fe["force_rms_N"] <= 1.5 * noise
+    assert fs["force_rms_N"] > 20 * fe["force_rms_N"]
+    assert abs(fs["rel_err"]["E1"]) > 0.5
+    assert res["kinematics"] == "finite" and res["peak_strain"] > 0.3
+    assert "small-strain model" in res["strain_statement"]
