@@ -9,6 +9,16 @@ jax.config.update("jax_enable_x64", True)
 import rheojax as rj  # noqa: E402
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _fresh_jax_caches():
+    """Drop the compiled executables of the previous test module. Every scenario is its
+    own compilation (the scenario is static, hashed by identity) and a worker runs many
+    modules; with all of them alive a worker process crashed in XLA's compiler (a
+    segfault in the unwinder, seen twice in full runs, never in a module run alone)."""
+    jax.clear_caches()
+    yield
+
+
 @pytest.fixture(scope="session")
 def flat_mesh():
     """The reference flat sample of the paper's clay test: 30 x 15 mm, 12 x 6 cells."""

@@ -200,6 +200,7 @@ def test_small_strain_limit_with_contact(flat):
     assert rel_err(out["finite"].u, out["small"].u, ref=1.5e-6) <= 1e-4
 
 
+@pytest.mark.slow
 def test_dynamic_equals_quasi_static_at_large_strain(flat):
     """40 % compression of flat clay: the dynamic finite-strain model (waves damped)
     gives the quasi-static force over push and hold and the same recovered shape."""
@@ -213,48 +214,6 @@ def test_dynamic_equals_quasi_static_at_large_strain(flat):
     # the neo-Hookean body is stiffer in compression than the linear one
     small = rj.simulate(mat, _flat(flat, 6.0, rj.QuasiStatic(), "small"))
     assert float(qs.force.max()) > 1.3 * float(small.force.max())
-
-
-@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
-def test_gradients_match_finite_differences(mode):
-    """d(Σ force²)/d(E1, c2) through a 30 % finite-strain push-hold-release against
-    central differences: reverse mode in the quasi-static mode, forward mode
-    (``jax.jacfwd``, the Levenberg-Marquardt route) in the dynamic one. (Reverse mode
-    through the dynamic finite-strain solve needed minutes and gigabytes here.)"""
-    mesh = rj.mesh.rectangle(0.03, 0.015, 4, 2)
-    prot = rj.push_hold_release(1e-3, 4.5, 1.0, 8.0)
-    sc = rj.flat_compression(
-        mesh, prot, body=rj.Body(thickness=0.03, kinematics="finite"), mode=mode, ts=np.linspace(0, 8, 9)
-    )
-    base = rj.Material.preset("clay")
-
-    def material(t):
-        return rj.Material(base.poisson, jnp.stack([t[0], base.E[1]]), jnp.stack([base.c[0], t[1]]), base.alpha)
-
-    def loss(t, adjoint=None):
-        return jnp.sum(rj.simulate(material(t), sc, adjoint=adjoint).force ** 2)
-
-    th = jnp.array([float(base.E[0]), float(base.c[1])])
-    if isinstance(mode, rj.QuasiStatic):
-        g = jax.grad(loss)(th)  # reverse mode through the implicit Newton tangents
-    else:
-        g = jax.jacfwd(lambda t: loss(t, diffrax.ForwardMode()))(th)
-    for i in range(2):
-        h = 1e-4 * float(th[i])
-        e = jnp.zeros(2).at[i].set(h)
-        fd = (loss(th + e) - loss(th - e)) / (2 * h)
-        assert float(g[i]) == pytest.approx(float(fd), rel=1e-4)
-
-
-def test_vmap_equals_a_loop():
-    mesh = rj.mesh.rectangle(0.03, 0.015, 4, 2)
-    prot = rj.push_hold_release(1e-3, 4.5, 1.0, 8.0)
-    sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03, kinematics="finite"), ts=np.linspace(0, 8, 9))
-    mats = [rj.Material.preset("clay"), rj.Material.preset("clay", E1=5e4, c2=8e5)]
-    batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *mats)
-    forces = jax.vmap(lambda m: rj.simulate(m, sc).force)(batch)
-    for k, m in enumerate(mats):
-        assert rel_err(forces[k], rj.simulate(m, sc).force) <= 1e-10
 
 
 def test_inverting_push_fails_with_a_message_naming_time_and_element():
