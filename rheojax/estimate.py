@@ -308,6 +308,7 @@ def fit_fe(
     """
     t0 = time.perf_counter()
     warns = []
+    experiment.require_force("fe", len(param_names(n_branches, fit_c3)))
     if init is None:
         init = initial_guess(experiment, n_branches=n_branches, fit_c3=fit_c3)
     if init.n_branches != n_branches:

@@ -35,6 +35,7 @@ from .contact import ContactSetup, ContactTargets, PairState, instrument_totals,
 from .dynamics import Outputs, State
 from .finite import FiniteState
 from .modes import ConstraintView, Operators
+from .monitor import RunMonitor
 from .result import Result, build_result
 from .scenario import Scenario
 
@@ -91,6 +92,7 @@ class EventLoop(eqx.Module):
     scenario: Scenario  # holds numpy and constant arrays: never traced
     adjoint: diffrax.AbstractAdjoint = eqx.field(static=True)
     throw: bool = eqx.field(static=True)
+    monitor: RunMonitor | None = eqx.field(static=True, default=None)
     eps_f: float = eqx.field(static=True, default=1e-9)  # N: a contact releases below -eps_f
     fscale: float = eqx.field(static=True, default=1.0)  # N
 
@@ -145,6 +147,10 @@ class EventLoop(eqx.Module):
         return self.ops.diagnose(
             Outputs(out.u, out.lam, out.reactions, instrument_totals(self.setup, fp, self.n_instruments))
         )
+
+    def saved(self, term, pairs: PairState, t, y: State | FiniteState) -> Outputs:
+        out = self.outputs(term, pairs, t, y)
+        return out if self.monitor is None else self.monitor.saving(t, out)
 
     def geometry(self, u, t):
         return pair_geometry(self.setup, self.scenario.instruments, self.scenario.mesh.nodes, u, t)
@@ -243,7 +249,7 @@ class EventLoop(eqx.Module):
         save_ts = jnp.clip(ts_all, t0, t1)
         saveat = diffrax.SaveAt(
             subs=[
-                diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.outputs(term, pairs, t, y)),
+                diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.saved(term, pairs, t, y)),
                 diffrax.SubSaveAt(t1=True),
             ]
         )
@@ -260,6 +266,7 @@ class EventLoop(eqx.Module):
             adjoint=self.adjoint,
             event=ev if P else None,
             throw=self.throw,
+            progress_meter=diffrax.NoProgressMeter() if self.monitor is None else self.monitor.meter(t0, t1),
         )
         assert sol.ys is not None and sol.ts is not None
         out, y_end = sol.ys
@@ -307,9 +314,15 @@ class EventLoop(eqx.Module):
         return final
 
 
-def simulate_events(ops: Operators, scenario: Scenario, adjoint: diffrax.AbstractAdjoint, throw: bool) -> Result:
+def simulate_events(
+    ops: Operators,
+    scenario: Scenario,
+    adjoint: diffrax.AbstractAdjoint,
+    throw: bool,
+    monitor: RunMonitor | None = None,
+) -> Result:
     """The scan over contact segments (see the module docstring)."""
-    loop = EventLoop(ops, scenario.mode.prepare(ops), scenario, adjoint, bool(throw))
+    loop = EventLoop(ops, scenario.mode.prepare(ops), scenario, adjoint, bool(throw), monitor)
     fin = loop.run()
     ts = loop.save_times
     kappa = jnp.where(jnp.isnan(fin.t_switch) | (ts < fin.t_switch), 1.0, -1.0)

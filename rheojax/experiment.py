@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from .files import read_text
 from .mesh import Mesh
 from .protocol import Protocol
 from .scenario import Scenario
@@ -52,10 +53,7 @@ LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6}
 
 def _read_csv(path: Path, columns: Sequence[str]):
     """Rows of the named columns, as floats; errors name the file and the line."""
-    if not path.exists():
-        raise DataError(f"{path}: file not found")
-    with open(path, newline="") as fh:
-        lines = [ln for ln in fh.read().splitlines()]
+    lines = read_text(path, "data", DataError).splitlines()
     body = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
     if not body:
         raise DataError(f"{path}: empty file")
@@ -94,12 +92,22 @@ def read_force_csv(
     time_unit: str = "s",
     force_unit: str = "N",
 ) -> tuple[Float[np.ndarray, " n"], Float[np.ndarray, " n"]]:
-    """Force-time CSV -> (t in s, force in N, compression positive). Time must increase
-    strictly."""
+    """Force-time CSV -> (t in s, force in N, compression positive). Time must increase;
+    a time repeated on two consecutive rows is a jump (a release: the left and the right
+    limit, as :func:`write_force_csv` writes a simulation's) and keeps the right limit,
+    the row after the jump, which is what a simulation is compared with."""
     path = Path(path)
     rows, lines = _read_csv(path, [time_column, force_column])
     t = rows[time_column] * TIME_UNITS[time_unit]
     f = rows[force_column] * FORCE_UNITS[force_unit]
+    dt = np.diff(t)
+    triple = np.flatnonzero((dt[:-1] == 0) & (dt[1:] == 0))
+    if triple.size:
+        k = int(triple[0])
+        raise DataError(f"{path} line {lines[k + 2]}: time {rows[time_column][k]} appears on three rows")
+    keep = np.r_[dt != 0, True]  # of a repeated time, the last row
+    t, f, lines = t[keep], f[keep], [ln for ln, k in zip(lines, keep) if k]
+    rows = {time_column: rows[time_column][keep]}
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         k = int(bad[0])
@@ -199,6 +207,7 @@ class Experiment(eqx.Module):
         marker_elements, marker_weights: containing element and barycentric weights of
             each marker's initial position, (M,) and (M, d+1).
         note: free text from the file ([data] note), e.g. "synthetic: ...".
+        source: where the force data came from (named in errors about them).
     """
 
     scenario: Scenario
@@ -208,6 +217,39 @@ class Experiment(eqx.Module):
     marker_elements: np.ndarray | None
     marker_weights: np.ndarray | None
     note: str = ""
+    source: str = "the force data"
+
+    def require_force(self, route: str, n_params: int) -> None:
+        """A :class:`DataError` saying what is missing when the force record cannot
+        determine ``n_params`` parameters by ``route`` (``"analytic"``: the push and the
+        hold; ``"fe"``: the whole record), or when its sign is not compression positive."""
+        t, f = np.asarray(self.t), np.asarray(self.force)
+        t_r = self.release_time
+        p = self.protocol
+        t_p = float(p.push_time) if p is not None and p.push_time is not None else t_r
+        use = t < t_r if route == "analytic" else np.ones(len(t), bool)
+        span = f"before the release at t = {t_r:g} s" if route == "analytic" and np.isfinite(t_r) else "in all"
+        n = int(np.sum(use))
+        if n <= n_params:
+            raise DataError(
+                f"{self.source}: {n} force sample(s) {span}, but the {route} route fits {n_params} parameters "
+                f"from them: record more samples (at least {n_params + 1}, spread over the push and the hold)"
+            )
+        if route == "analytic":
+            n_push = int(np.sum((t > 0) & (t <= t_p)))
+            n_hold = int(np.sum((t > t_p) & (t < t_r)))
+            if n_push < 2 or (t_r > t_p and n_hold < 2):
+                raise DataError(
+                    f"{self.source}: the analytic route needs force samples during the push (0, {t_p:g}] s and the "
+                    f"hold ({t_p:g}, {t_r:g}) s; have {n_push} and {n_hold}"
+                )
+        pushing = f[(t > 0) & (t < t_r)] if np.isfinite(t_r) else f[t > 0]
+        if len(pushing) and np.median(pushing) < 0:
+            raise DataError(
+                f"{self.source}: the force is negative while the plate pushes (median {np.median(pushing):.3g} N): "
+                "rheojax takes compression as positive; if the data are tension-positive, say so with "
+                '[data] force_positive = "tension"'
+            )
 
     @property
     def protocol(self) -> Protocol | None:

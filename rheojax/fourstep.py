@@ -42,7 +42,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from . import analytic
-from .experiment import Experiment, marker_values
+from .experiment import DataError, Experiment, marker_values
 from .material import Material
 from .protocol import Trajectory
 from .scenario import Scenario
@@ -428,14 +428,22 @@ def four_step_estimator(
     sc = experiment.scenario
     prot = sc.protocol
     if prot is None or not np.isfinite(prot.release_time):
-        raise ValueError("the four-step route needs a push-hold-release protocol (a release)")
+        raise DataError("the four-step route needs a push-hold-release protocol (a release)")
     if experiment.markers is None or experiment.marker_elements is None or experiment.marker_weights is None:
-        raise ValueError("the four-step route needs marker frames (held and recovered shapes)")
+        raise DataError("the four-step route needs marker frames (held and recovered shapes): add [data] markers")
+    experiment.require_force("analytic", 2 * int(n_branches) + bool(fit_c3))
     mk = experiment.markers
     t_r = float(prot.release_time)
+    if not np.any(mk.times < t_r):
+        raise DataError(
+            f"the four-step route needs a marker frame before the release at t = {t_r:g} s (the held shape)"
+        )
     k_held = mk.frame_before(t_r)
     if mk.times[-1] <= t_r:
-        raise ValueError("the four-step route needs a recovered frame after the release")
+        raise DataError(
+            f"the four-step route needs a marker frame after the release at t = {t_r:g} s (the recovered "
+            f"shape); the last frame is at t = {mk.times[-1]:g} s"
+        )
     traj = sc.plate_trajectory()
     keep = np.asarray(experiment.t) < t_r  # the route uses the push and hold only
     t = np.asarray(experiment.t)[keep]

@@ -96,11 +96,27 @@ class Material(eqx.Module):
         self.c3 = jnp.asarray(c3, dtype=float)
 
     def __check_init__(self):
-        if self.E.shape[-1:] != self.c.shape[-1:] or self.E.shape[-1:] != self.alpha.shape[-1:]:
+        if self.E.ndim == 0:
+            raise MaterialError(
+                f"E must hold one modulus per Maxwell branch, shape (N,), got the scalar {self.E}; "
+                "for one branch write E=[...], c=[...]"
+            )
+        if self.E.shape[-1] == 0:
+            raise MaterialError("a material needs at least one Maxwell branch (E, c of length >= 1), got none")
+        if self.E.shape != self.c.shape or self.E.shape != self.alpha.shape:
             raise MaterialError(
                 f"E, c and alpha need the same number of branches, got shapes "
                 f"{self.E.shape}, {self.c.shape}, {self.alpha.shape}"
             )
+        batch = self.E.shape[:-1]
+        want = f"shape {batch} or a scalar" if batch else "a scalar"
+        for name in ("poisson", "c3"):
+            shape = getattr(self, name).shape
+            if shape not in (batch, ()):
+                raise MaterialError(
+                    f"{name} has shape {shape}, but E has shape {self.E.shape}: {self.E.shape[-1]} branch(es) "
+                    f"and batch shape {batch}; {name} is one value per parameter set ({want})"
+                )
         maybe = {k: _concrete(getattr(self, k)) for k in ("poisson", "E", "c", "alpha", "c3")}
         vals = {k: v for k, v in maybe.items() if v is not None}
         if len(vals) < len(maybe):

@@ -205,9 +205,9 @@ def plot_force(curves: dict, path=None, *, title=None, ylabel="force (N)"):
 
 def plot_snapshots(result, times: Sequence[float], path=None):
     """Deformed mesh (and instrument outlines) at the save times nearest ``times``,
-    side by side on common axes (2D results; ``None`` for 3D)."""
+    side by side on common axes (2D results; ``None`` for 3D or no times)."""
     mesh = result.mesh
-    if mesh.dim != 2:
+    if mesh.dim != 2 or not len(times):
         return None
     ts = np.asarray(result.ts)
     n = len(times)

@@ -42,6 +42,7 @@ from .linalg import BandedLayout, banded_layout
 from .mesh import Mesh
 from .modes import AbstractMode, ConstraintView, QuasiStatic
 from .protocol import Protocol, Trajectory, displacement_scale
+from .resources import check_mesh
 from .volumetric import AbstractVolumetric, AutoVolumetric, ElementVolume, NodalVolume, volumetric_from_name
 
 __all__ = [
@@ -126,8 +127,8 @@ class Switch:
     def __post_init__(self):
         if self.criterion not in ("time", "none", "contact-loss"):
             raise ScenarioError(f"switch.criterion must be time | contact-loss | none, got {self.criterion!r}")
-        if self.time is not None and not np.isfinite(self.time):
-            raise ScenarioError(f"switch.time must be finite, got {self.time}")
+        if self.time is not None and not (np.isfinite(self.time) and self.time >= 0):
+            raise ScenarioError(f"switch.time must be a finite time >= 0 s, got {self.time}")
         if not (np.isfinite(self.after) and self.after >= 0):
             raise ScenarioError(f"switch.after must be a finite time >= 0, got {self.after}")
         if self.after > 0 and self.criterion != "contact-loss":
@@ -205,6 +206,19 @@ class Ref:
         return isinstance(other, Ref) and other.obj is self.obj
 
 
+class _Deferred:
+    """A value built the first time it is asked for."""
+
+    def __init__(self, build):
+        self._build = build
+        self._value = None
+
+    def get(self):
+        if self._value is None:
+            self._value = self._build()
+        return self._value
+
+
 class Discretisation(eqx.Module):
     """The mesh work of a scenario: assembly and band layout of the body's mesh.
 
@@ -215,7 +229,8 @@ class Discretisation(eqx.Module):
         elements: per-element data of the finite-strain laws and the strain
             diagnostics (:mod:`rheojax.hyperelastic`).
         nodal: with ``body.volumetric`` "auto", the same discretisation with the
-            averaged nodal volume (chosen by :meth:`resolve` from ν), else None.
+            averaged nodal volume (chosen by :meth:`resolve` from ν; built the first
+            time a material asks for it), else None.
         averaged: whether asm, layout and elements are those of the averaged nodal
             volume (static).
     """
@@ -225,20 +240,26 @@ class Discretisation(eqx.Module):
     layout: BandedLayout
     body: Body = eqx.field(static=True)
     elements: Elements | None = None
-    nodal: Discretisation | None = None
+    nodal_ref: Ref | None = eqx.field(static=True, default=None)  # Ref(_Deferred) of the variant
     averaged: bool = eqx.field(static=True, default=False)
+
+    @property
+    def nodal(self) -> Discretisation | None:
+        return None if self.nodal_ref is None else self.nodal_ref.obj.get()
 
     @classmethod
     def build(cls, mesh: Mesh, body: Body = Body()) -> Discretisation:
         vol = body.volumetric
         averaged = isinstance(vol, NodalVolume)
+        check_mesh(mesh.n_nodes, mesh.dim)
         asm = assemble(mesh, body.thickness, body.density, nodal_volume=averaged)
         layout = banded_layout(asm.rows, asm.cols, asm.n_dof, mesh.dim)
         finite = isinstance(body.kinematics, Finite)
         el = elements(mesh, body.thickness, asm, layout, averaged=averaged and finite)
         nodal = None
         if isinstance(vol, AutoVolumetric):  # both variants: ν picks one at simulate time
-            nodal = cls.build(mesh, dataclasses.replace(body, volumetric=NodalVolume()))
+            alt = dataclasses.replace(body, volumetric=NodalVolume())
+            nodal = Ref(_Deferred(lambda: cls.build(mesh, alt)))
         return cls(Ref(mesh), asm, layout, body, el, nodal, averaged)
 
     def resolve(self, poisson: Float[ArrayLike, "*batch"]) -> Discretisation:
@@ -344,6 +365,8 @@ class Schedule(eqx.Module):
 
         T = float(end_time)
         t_switch = _switch_time(switch, constraints, force_on, inames)
+        if t_switch is not None and not 0.0 <= t_switch <= T:
+            raise ScenarioError(f"switch.time = {t_switch:g} s lies outside the run [0, end_time = {T:g} s]")
         cuts = {0.0, T}
         for c in constraints:
             for t in (c.start, c.end):
@@ -523,6 +546,7 @@ class Scenario(eqx.Module):
             )
         if self.mode.needs_support:
             _check_quasi_static_support(self.mesh, self.schedule)
+        _check_psi(self.options.psi, self.schedule)
 
     @classmethod
     def build(
@@ -678,10 +702,33 @@ def _switch_time(switch: Switch, constraints, force_on, instrument_names=()) -> 
     try:
         con = next(c for c in constraints if c.name == name)
     except StopIteration:
-        raise ScenarioError(f"switch.instrument {name!r} is not a constraint") from None
+        have = [c.name for c in constraints] + list(instrument_names)
+        raise ScenarioError(
+            f"switch.instrument {name!r} is neither a constraint nor an instrument (have {have})"
+        ) from None
     if not np.isfinite(con.end):
         raise ScenarioError(f"contact-loss switching on prescribed constraint {name!r} needs a release (its end time)")
     return float(con.end)
+
+
+PSI_TIMES = 100.0  # ψ · (shortest phase) at least: a lag of the constraints of <= 1 %
+
+
+def _check_psi(psi: float, schedule: Schedule) -> None:
+    """The constraints follow their targets with a lag of ~1/ψ (CSM): it must be far
+    shorter than the protocol's shortest phase (between two kinks, releases or the
+    start and end), or the prescribed motion is not what the body gets."""
+    marks = np.unique(np.r_[0.0, schedule.end_time, schedule.kinks, [seg.t1 for seg in schedule.segments]])
+    moving = any(c.moving for c in schedule.constraints) or bool(schedule.instruments)
+    if len(marks) < 2 or not moving:
+        return
+    tau = float(np.min(np.diff(marks)))
+    if psi * tau < PSI_TIMES:
+        raise ScenarioError(
+            f"psi = {psi:g} /s is too small for this protocol: the constraints lag their targets by "
+            f"~1/psi = {1 / psi:.3g} s, against its shortest phase of {tau:.3g} s, so the prescribed motion "
+            f"would not be followed. Use psi >= {PSI_TIMES / tau:.3g} /s (default 2000)"
+        )
 
 
 def _check_quasi_static_support(mesh: Mesh, schedule: Schedule) -> None:

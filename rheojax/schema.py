@@ -28,6 +28,7 @@ from .experiment import (
     read_force_csv,
     read_markers_csv,
 )
+from .files import read_text
 from .material import Material, MaterialError
 from .modes import mode_from_name
 from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
@@ -149,6 +150,7 @@ KEYS: dict[str, dict[str, str]] = {
         "force_unit": '"N" (default) | "mN" | "kN"',
         "length_unit": '"m" (default) | "mm" | "um"',
         "note": 'free text, e.g. "synthetic: ..."',
+        "force_positive": '"compression" (default) | "tension": the sign convention of the force column',
     },
 }
 _PATTERNS = {"material": re.compile(r"(E|c|alpha)[1-9][0-9]*"), "instrument": re.compile(r"[xyz]")}
@@ -447,6 +449,9 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
     except (ScenarioError, ValueError, NotImplementedError) as e:
         raise ScenarioError(f"{where}{e}") from None
     snapshots = list(map(float, snaps)) if snaps is not None else _default_snapshots(protocol)
+    outside = [t for t in snapshots if not 0.0 <= t <= protocol.end_time]
+    if outside:
+        raise ScenarioError(f"{where}[output] snapshots {outside} lie outside the run [0, {protocol.end_time:g}] s")
     return ScenarioFile(sc, material, snapshots, None, doc, animation)
 
 
@@ -554,10 +559,9 @@ def _default_snapshots(p: Protocol) -> list[float]:
 
 def read_toml(path: Path, what: str) -> dict:
     """The parsed TOML document of a scenario or experiment file."""
-    if not path.exists():
-        raise FileNotFoundError(f"{what} file {path} does not exist")
+    text = read_text(path, what, ScenarioError)
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{path}: not valid TOML: {e}") from None
 
@@ -600,16 +604,30 @@ def load_experiment(path) -> Experiment:
     fu = sec.get("force_unit", str, "N", choices=tuple(FORCE_UNITS))
     lu = sec.get("length_unit", str, "m", choices=tuple(LENGTH_UNITS))
     note = sec.get("note", str, "")
+    sign = sec.get("force_positive", str, "compression", choices=("compression", "tension"))
     fpath = path.parent / sec.get("force", str)
     mfile = sec.get("markers", str, None)
     sec.finish()
     t, f = read_force_csv(fpath, time_column=fcols[0], force_column=fcols[1], time_unit=tu, force_unit=fu)
+    if sign == "tension":
+        f = -f
+    end = sf.scenario.end_time
+    if t[-1] > end * (1 + 1e-12):
+        raise DataError(
+            f"{fpath}: the force data run to t = {t[-1]:g} s, past the protocol's end_time = {end:g} s "
+            f"({path} [protocol]); raise end_time or trim the data"
+        )
     markers = el = w = None
     if mfile is not None:
         mpath = path.parent / mfile
         markers = read_markers_csv(mpath, columns=mcols, time_unit=tu, length_unit=lu, dim=sf.scenario.mesh.dim)
+        if markers.times[-1] > end * (1 + 1e-12):
+            raise DataError(
+                f"{mpath}: the marker frames run to t = {markers.times[-1]:g} s, past the protocol's "
+                f"end_time = {end:g} s ({path} [protocol]); raise end_time or trim the data"
+            )
         try:
             el, w = locate(sf.scenario.mesh, markers.positions[0], what="marker")
         except DataError as e:
             raise DataError(f"{mpath}: {e} (marker ids {markers.ids.tolist()})") from None
-    return Experiment(sf.scenario, t, f, markers, el, w, note)
+    return Experiment(sf.scenario, t, f, markers, el, w, note, str(fpath))

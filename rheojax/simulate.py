@@ -31,8 +31,11 @@ from .finite import check_finite_material
 from .kinematics import Finite, kinematics_from_name
 from .material import Material
 from .modes import Operators, QuasiStatic
+from .monitor import RunMonitor
+from .resources import check_memory
 from .result import Result, build_result
 from .scenario import Ref, Scenario
+from .volumetric import LOCKING_POISSON
 
 __all__ = [
     "simulate",
@@ -42,6 +45,11 @@ __all__ = [
     "operators",
     "LargeStrainWarning",
     "FiniteStrainError",
+    "SimulationError",
+    "StepLimitError",
+    "ConstraintWarning",
+    "LockingWarning",
+    "constraint_residual",
 ]
 
 
@@ -89,7 +97,7 @@ def simulate(
     scenario: Scenario,
     *,
     adjoint: diffrax.AbstractAdjoint | None = None,
-    progress: bool = False,
+    progress: bool | RunMonitor = False,
     throw: bool = True,
 ) -> Result:
     """Simulate ``scenario`` with ``material``.
@@ -100,7 +108,8 @@ def simulate(
         adjoint: diffrax adjoint (default :func:`reverse_adjoint`: ``RecursiveCheckpointAdjoint``,
             the exact gradient of the discrete solve; ``diffrax.ForwardMode()`` for
             ``jax.jacfwd``).
-        progress: show a tqdm progress bar per segment (not under vmap).
+        progress: show a tqdm progress bar per segment (not under vmap); or a
+            :class:`rheojax.monitor.RunMonitor` (status line, outputs so far, stop on request).
         throw: raise if a solve fails (e.g. max_steps reached); else NaN-free
             partial results with ``num_steps`` at the limit.
 
@@ -117,19 +126,131 @@ def simulate(
     if isinstance(scenario.body.kinematics, Finite) and isinstance(scenario.mode, QuasiStatic):
         check_finite_material(material.c3)
     adjoint = reverse_adjoint(scenario) if adjoint is None else adjoint
+    disc = scenario.discretisation.select(_averaged(material, scenario))
+    check_memory(
+        disc.asm.n_dof,
+        disc.layout.nb,
+        disc.layout.b,
+        len(scenario.ts),
+        finite=isinstance(scenario.body.kinematics, Finite),
+    )
     try:
-        res = _simulate(material, Ref(scenario), adjoint, bool(progress), bool(throw), _averaged(material, scenario))
+        meter = progress if isinstance(progress, RunMonitor) else bool(progress)
+        res = _simulate(material, Ref(scenario), adjoint, meter, bool(throw), _averaged(material, scenario))
     except Exception as e:  # noqa: BLE001 - diffrax's step-limit error surfaces as a runtime error
-        if not (isinstance(scenario.body.kinematics, Finite) and "max" in str(e).lower()):
+        if "maximum number of solver steps" not in str(e) or isinstance(material.E, jax.core.Tracer):  # pyright: ignore[reportAttributeAccessIssue]
             raise
-        raise FiniteStrainError(_diagnose_failure(material, scenario, adjoint)) from e
+        if isinstance(scenario.body.kinematics, Finite):
+            raise FiniteStrainError(_diagnose_failure(material, scenario, adjoint)) from None
+        raise StepLimitError(_diagnose_step_limit(material, scenario, adjoint)) from None
     _warn_large_strain(res)
+    _warn_constraint_residual(res, scenario)
+    _warn_locking(material, scenario)
     return res
 
 
-class FiniteStrainError(RuntimeError):
+class ConstraintWarning(UserWarning):
+    """The solution does not follow the prescribed displacements to the tolerance."""
+
+
+class LockingWarning(UserWarning):
+    """Nearly incompressible material on plain linear elements (volumetric locking)."""
+
+
+CONSTRAINT_TOL = 1e-3  # of the largest prescribed displacement
+
+
+def constraint_residual(result: Result, scenario: Scenario) -> float:
+    """Largest |u - target| over the prescribed and fixed dofs while their constraints
+    are active, at the save times, relative to the largest prescribed displacement."""
+    u, ts = np.asarray(result.u), np.asarray(result.ts)
+    worst = 0.0
+    for c in scenario.constraints:
+        on = (ts > c.start) & (ts < c.end)
+        if not np.any(on):
+            continue
+        comps = list(c.components)
+        got = u[on][:, np.asarray(c.nodes)][:, :, comps]
+        target = 0.0 if c.trajectory is None else c.trajectory.position_np(ts[on]).reshape(-1, 1, len(comps))
+        worst = max(worst, float(np.max(np.abs(got - target))))
+    return worst / scenario.schedule.su
+
+
+def _concrete_result(res: Result) -> bool:
+    return not isinstance(res.u, jax.core.Tracer)  # pyright: ignore[reportAttributeAccessIssue]
+
+
+def _warn_constraint_residual(res: Result, scenario: Scenario) -> None:
+    if not _concrete_result(res) or not np.all(np.isfinite(np.asarray(res.u))):
+        return
+    r = constraint_residual(res, scenario)
+    if r > CONSTRAINT_TOL:
+        warnings.warn(
+            f"the solution misses the prescribed displacements by up to {r:.2%} of the largest one "
+            f"(tolerance {CONSTRAINT_TOL:.1%}): the constraint stabilisation (psi = {scenario.options.psi:g} /s) "
+            "is too slow for this protocol, or the solver tolerance too loose; raise psi or tighten rtol",
+            ConstraintWarning,
+            stacklevel=3,
+        )
+
+
+def _warn_locking(material: Material, scenario: Scenario) -> None:
+    nu = material.poisson
+    if isinstance(nu, jax.core.Tracer) or _averaged(material, scenario):  # pyright: ignore[reportAttributeAccessIssue]
+        return
+    if float(np.max(np.asarray(nu))) >= LOCKING_POISSON:
+        warnings.warn(
+            f"Poisson's ratio {float(np.max(np.asarray(nu))):.5g} on plain linear elements: nearly incompressible "
+            "material locks them (forces too high by up to orders of magnitude, worse as nu -> 0.5). Use "
+            'Body(volumetric="nodal") or "auto" (the default; [body] volumetric in files), the averaged '
+            "nodal volume, which does not lock",
+            LockingWarning,
+            stacklevel=3,
+        )
+
+
+class SimulationError(RuntimeError):
+    """A simulation could not reach its end time."""
+
+
+class FiniteStrainError(SimulationError):
     """A finite-strain simulation could not continue: elements would invert or the
     equilibrium (Newton) did not converge, however small the steps."""
+
+
+class StepLimitError(SimulationError):
+    """A solve used up ``max_steps`` before the end of its segment."""
+
+
+def _last_reached(material: Material, scenario: Scenario, adjoint) -> tuple[int, Result]:
+    """The run again without throwing: (index of the last save time it reached, that
+    result)."""
+    res = _simulate(material, Ref(scenario), adjoint, False, False, _averaged(material, scenario))
+    u = np.asarray(res.u)
+    ts = np.asarray(res.ts)
+    ok = np.all(np.isfinite(u.reshape(len(ts), -1)), axis=1) & np.isfinite(ts)
+    # a solve that stops early leaves its remaining save times non-finite (the later
+    # segments then start from wherever it stopped): the first gap is where it ended
+    bad = np.flatnonzero(~ok)
+    return (max(int(bad[0]) - 1, 0) if len(bad) else len(ts) - 1), res
+
+
+def _diagnose_step_limit(material: Material, scenario: Scenario, adjoint) -> str:
+    """Which solve ran out of steps, and from when the results are missing."""
+    k_last, res = _last_reached(material, scenario, adjoint)
+    t_last = float(np.asarray(res.ts)[k_last])
+    segs = scenario.schedule.segments
+    k = next((i for i, sg in enumerate(segs) if sg.t0 <= t_last < sg.t1), len(segs) - 1)
+    where = (
+        f"segment {k + 1} of {len(segs)} (t = {segs[k].t0:g} to {segs[k].t1:g} s)"
+        if not scenario.instruments
+        else "a contact segment"
+    )
+    return (
+        f"the solver ran out of steps: max_steps = {scenario.options.max_steps} (per solve) was used up in "
+        f"{where}; the last save time reached is t = {t_last:.6g} s of {scenario.end_time:g} s. Raise "
+        "[solver] max_steps (Scenario(max_steps=...)), or loosen rtol"
+    )
 
 
 def _diagnose_failure(material: Material, scenario: Scenario, adjoint) -> str:
@@ -137,11 +258,8 @@ def _diagnose_failure(material: Material, scenario: Scenario, adjoint) -> str:
     element with the smallest J there."""
     from .hyperelastic import jacobians
 
-    res = _simulate(material, Ref(scenario), adjoint, False, False, _averaged(material, scenario))
-    u = np.asarray(res.u)
-    ts = np.asarray(res.ts)
-    ok = np.flatnonzero(np.all(np.isfinite(u.reshape(len(ts), -1)), axis=1) & np.isfinite(ts))
-    k = int(ok[-1]) if len(ok) else 0
+    k, res = _last_reached(material, scenario, adjoint)
+    u, ts = np.asarray(res.u), np.asarray(res.ts)
     el = scenario.discretisation.resolve(material.poisson).elements
     assert el is not None
     J = np.asarray(jacobians(el, jnp.asarray(u[k].ravel())))
@@ -186,25 +304,34 @@ def _averaged(material: Material, scenario: Scenario) -> bool:
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
-def _simulate(material: Material, scenario_ref: Ref, adjoint, progress: bool, throw: bool, averaged: bool) -> Result:
+def _simulate(
+    material: Material, scenario_ref: Ref, adjoint, progress: bool | RunMonitor, throw: bool, averaged: bool
+) -> Result:
     # The scenario is static (hashed by identity): its index arrays stay numpy and its
     # matrices become compile-time constants; only the material is traced.
     scenario: Scenario = scenario_ref.obj
     ops = operators(material, scenario, averaged)
     if scenario.instruments:
-        return simulate_events(ops, scenario, adjoint, throw)
+        return simulate_events(ops, scenario, adjoint, throw, progress if isinstance(progress, RunMonitor) else None)
     return _simulate_segments(ops, scenario, adjoint, progress, throw)
 
 
-def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: bool, throw: bool) -> Result:
+def _saved(monitor: RunMonitor | None, t, ops: Operators, term, y):
+    out = ops.diagnose(term.outputs(t, y, None))
+    return out if monitor is None else monitor.saving(t, out)
+
+
+def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: bool | RunMonitor, throw: bool) -> Result:
     """One ``diffeqsolve`` per segment of the schedule (constraint sets known in advance)."""
     mode, opts, sched = scenario.mode, scenario.options, scenario.schedule
     y = mode.initial_state(ops)
     prepared = mode.prepare(ops)
     cache: dict = {}
     outs, kappas, steps, rejected = [], [], [], []
-    meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
+    monitor = progress if isinstance(progress, RunMonitor) else None
+    tqdm = diffrax.TqdmProgressMeter() if progress is True else diffrax.NoProgressMeter()
     for seg in sched.segments:
+        meter = monitor.meter(seg.t0, seg.t1) if monitor is not None else tqdm
         term = mode.term(ops, prepared, seg.kappa, seg.view(sched.constraints), cache)
         y = mode.start_segment(term, y, seg.t0)
         ctrl = mode.step_controller(opts.rtol, opts.atol, np.asarray(seg.kinks))
@@ -212,7 +339,7 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: bo
         saveat = diffrax.SaveAt(
             subs=[
                 diffrax.SubSaveAt(
-                    ts=jnp.asarray(save_ts), fn=lambda t, yy, args, term=term: ops.diagnose(term.outputs(t, yy, args))
+                    ts=jnp.asarray(save_ts), fn=lambda t, yy, args, term=term: _saved(monitor, t, ops, term, yy)
                 ),
                 diffrax.SubSaveAt(t1=True),
             ]

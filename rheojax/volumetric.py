@@ -70,6 +70,9 @@ class NodalVolume(AbstractVolumetric):
     name: ClassVar[str] = "nodal"
 
 
+LOCKING_POISSON = 0.45  # from here plain P1 elements lock noticeably (see AutoVolumetric)
+
+
 class AutoVolumetric(AbstractVolumetric):
     """:class:`NodalVolume` where ν ≥ ``threshold``, else :class:`ElementVolume`.
 
@@ -80,7 +83,7 @@ class AutoVolumetric(AbstractVolumetric):
             0.6 % and 0.3 %).
     """
 
-    threshold: float = eqx.field(static=True, default=0.45)
+    threshold: float = eqx.field(static=True, default=LOCKING_POISSON)
     name: ClassVar[str] = "auto"
 
     def resolve(self, poisson) -> AbstractVolumetric:
