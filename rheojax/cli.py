@@ -54,6 +54,29 @@ def _monitored(args) -> bool:
     return bool(args.progress or sys.stderr.isatty())
 
 
+def _heartbeat(fn, what: str, quiet: bool, first: float = 3.0, every: float = 10.0):
+    """``fn()``, saying on stderr that ``what`` is still going on if it takes more
+    than ``first`` seconds (mesh building and assembly of large meshes take minutes)."""
+    import threading
+
+    done = threading.Event()
+    t0 = time.perf_counter()
+
+    def beat():
+        wait = first
+        while not done.wait(wait):
+            print(f"{what}: {time.perf_counter() - t0:.0f} s ...", file=sys.stderr, flush=True)
+            wait = every
+
+    th = threading.Thread(target=beat, daemon=True)
+    if not quiet:
+        th.start()
+    try:
+        return fn()
+    finally:
+        done.set()
+
+
 class Interrupted(Exception):
     """The user stopped the run (Ctrl-C)."""
 
@@ -137,7 +160,9 @@ def cmd_simulate(args) -> int:
     from .runfolder import RunFolder
     from .simulate import simulate
 
-    sf = load_scenario(args.scenario)
+    sf = _heartbeat(
+        lambda: load_scenario(args.scenario), f"building the mesh and matrices of {args.scenario}", args.quiet
+    )
     sc = sf.scenario
     if args.mode:
         sc = sc.replace(mode=mode_from_name(args.mode))
@@ -330,7 +355,7 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
     from .modes import mode_from_name
     from .runfolder import RunFolder
 
-    exp = load_experiment(args.experiment)
+    exp = _heartbeat(lambda: load_experiment(args.experiment), f"reading {args.experiment}", args.quiet)
     mode = mode_from_name(args.mode) if args.mode else None
     truth = _read_truth(args.truth) if args.truth else None
     n_fe = len(param_names(args.branches, args.fit_c3))
@@ -483,6 +508,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    # diffrax checks its inputs with equinox runtime errors, which are host callbacks, and
+    # JAX does not cache computations holding callbacks: errors become NaNs instead
+    # (equinox reads this on import), and rheojax checks the results on the host.
+    os.environ.setdefault("EQX_ON_ERROR", "nan")
     try:
         args = build_parser().parse_args(argv)
         return _main(args)
@@ -492,6 +521,8 @@ def main(argv=None) -> int:
 
 
 def _main(args) -> int:
+    import warnings
+
     from .io import DataError
     from .material import MaterialError
     from .mesh import MeshError
@@ -499,8 +530,6 @@ def _main(args) -> int:
     from .runfolder import OutputFolderError
     from .scenario import ScenarioError
     from .simulate import SimulationError
-
-    import warnings
 
     warnings.formatwarning = lambda message, category, *a, **k: f"warning: {message}\n"
     _enable_x64()
@@ -515,5 +544,15 @@ def _main(args) -> int:
         return 1
 
 
+def entry() -> None:
+    """The ``rheojax`` command: :func:`main`, then exit; a Ctrl-C while the process
+    shuts down (JAX's exit handlers) is ignored, the work being done."""
+    import signal
+
+    code = main()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -61,6 +61,30 @@ def _concrete(x) -> np.ndarray | None:
         return None
 
 
+def _check_shapes(poisson, E, c, alpha, c3) -> None:
+    """Shapes of the parameters (before any field is set, so the error is this one)."""
+    if E.ndim == 0:
+        raise MaterialError(
+            f"E must hold one modulus per Maxwell branch, shape (N,), got the scalar {E}; "
+            "for one branch write E=[...], c=[...]"
+        )
+    if E.shape[-1] == 0:
+        raise MaterialError("a material needs at least one Maxwell branch (E, c of length >= 1), got none")
+    if E.shape != c.shape or E.shape != alpha.shape:
+        raise MaterialError(
+            f"E, c and alpha need the same number of branches, got shapes {E.shape}, {c.shape}, {alpha.shape}"
+        )
+    batch = E.shape[:-1]
+    want = f"shape {batch} or a scalar" if batch else "a scalar"
+    for name in ("poisson", "c3"):
+        shape = {"poisson": poisson, "c3": c3}[name].shape
+        if shape not in (batch, ()):
+            raise MaterialError(
+                f"{name} has shape {shape}, but E has shape {E.shape}: {E.shape[-1]} branch(es) "
+                f"and batch shape {batch}; {name} is one value per parameter set ({want})"
+            )
+
+
 class Material(eqx.Module):
     """Parallel model: Maxwell branches (E_i, c_i ± α_i) plus a dashpot c3.
 
@@ -91,32 +115,13 @@ class Material(eqx.Module):
         E = jnp.asarray(E, dtype=float)
         c = jnp.asarray(c, dtype=float)
         alpha = jnp.zeros_like(c) if alpha is None else jnp.asarray(alpha, dtype=float)
-        self.poisson = jnp.asarray(poisson, dtype=float)
+        poisson, c3 = jnp.asarray(poisson, dtype=float), jnp.asarray(c3, dtype=float)
+        _check_shapes(poisson, E, c, alpha, c3)
+        self.poisson = poisson
         self.E, self.c, self.alpha = E, c, alpha
-        self.c3 = jnp.asarray(c3, dtype=float)
+        self.c3 = c3
 
     def __check_init__(self):
-        if self.E.ndim == 0:
-            raise MaterialError(
-                f"E must hold one modulus per Maxwell branch, shape (N,), got the scalar {self.E}; "
-                "for one branch write E=[...], c=[...]"
-            )
-        if self.E.shape[-1] == 0:
-            raise MaterialError("a material needs at least one Maxwell branch (E, c of length >= 1), got none")
-        if self.E.shape != self.c.shape or self.E.shape != self.alpha.shape:
-            raise MaterialError(
-                f"E, c and alpha need the same number of branches, got shapes "
-                f"{self.E.shape}, {self.c.shape}, {self.alpha.shape}"
-            )
-        batch = self.E.shape[:-1]
-        want = f"shape {batch} or a scalar" if batch else "a scalar"
-        for name in ("poisson", "c3"):
-            shape = getattr(self, name).shape
-            if shape not in (batch, ()):
-                raise MaterialError(
-                    f"{name} has shape {shape}, but E has shape {self.E.shape}: {self.E.shape[-1]} branch(es) "
-                    f"and batch shape {batch}; {name} is one value per parameter set ({want})"
-                )
         maybe = {k: _concrete(getattr(self, k)) for k in ("poisson", "E", "c", "alpha", "c3")}
         vals = {k: v for k, v in maybe.items() if v is not None}
         if len(vals) < len(maybe):

@@ -25,6 +25,8 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import ArrayLike, Float, Int
 
+from .resources import check_mesh
+
 __all__ = [
     "Mesh",
     "MeshError",
@@ -326,6 +328,7 @@ def rectangle(
     if diagonal not in ("right", "left", "alternate", "crossed"):
         raise MeshError(f"diagonal must be right | left | alternate | crossed, got {diagonal!r}")
     nx, ny = int(nx), int(ny)
+    check_mesh((nx + 1) * (ny + 1) + (nx * ny if diagonal == "crossed" else 0), 2)  # before building it
     xs = origin[0] + np.linspace(0.0, width, nx + 1)
     ys = origin[1] + np.linspace(0.0, height, ny + 1)
     X, Y = np.meshgrid(xs, ys)  # (ny+1, nx+1), node id = j*(nx+1) + i
@@ -544,6 +547,7 @@ def box(width: float, depth: float, height: float, nx: int, ny: int, nz: int, *,
         if int(v) != v or v < 1:
             raise MeshError(f"box needs integer {name} >= 1, got {v}")
     nx, ny, nz = int(nx), int(ny), int(nz)
+    check_mesh((nx + 1) * (ny + 1) * (nz + 1), 3)  # before building it
     xs = origin[0] + np.linspace(0, width, nx + 1)
     ys = origin[1] + np.linspace(0, depth, ny + 1)
     zs = origin[2] + np.linspace(0, height, nz + 1)

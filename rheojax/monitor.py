@@ -16,6 +16,7 @@ runs on a terminal and leaves scripted runs (no terminal) cacheable.
 
 from __future__ import annotations
 
+import io
 import sys
 import threading
 import time
@@ -44,7 +45,9 @@ class RunMonitor:
         record: keep the outputs at every save time (for a partial result).
     """
 
-    def __init__(self, end_time: float, stream: TextIO | None = sys.stderr, refresh: float = 0.25, record=True):
+    def __init__(
+        self, end_time: float, stream: TextIO | io.TextIOBase | None = sys.stderr, refresh: float = 0.25, record=True
+    ):
         self.end_time = float(end_time)
         self.stream = stream
         self.refresh = float(refresh)

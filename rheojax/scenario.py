@@ -586,6 +586,7 @@ class Scenario(eqx.Module):
         if unknown:
             raise TypeError(f"Scenario.build got unexpected keyword(s) {sorted(unknown)}")
         options = SolverOptions(float(rtol), float(rtol if atol is None else atol), float(psi), int(max_steps))
+        check_mesh(mesh.n_nodes, mesh.dim)  # before the schedule's and the assembly's work
         sched = Schedule.build(mesh, constraints, end_time, **schedule)
         return cls(Discretisation.build(mesh, body), sched, mode, options)
 

@@ -134,15 +134,18 @@ def simulate(
         len(scenario.ts),
         finite=isinstance(scenario.body.kinematics, Finite),
     )
-    try:
-        meter = progress if isinstance(progress, RunMonitor) else bool(progress)
-        res = _simulate(material, Ref(scenario), adjoint, meter, bool(throw), _averaged(material, scenario))
-    except Exception as e:  # noqa: BLE001 - diffrax's step-limit error surfaces as a runtime error
-        if "maximum number of solver steps" not in str(e) or isinstance(material.E, jax.core.Tracer):  # pyright: ignore[reportAttributeAccessIssue]
-            raise
+    meter = progress if isinstance(progress, RunMonitor) else bool(progress)
+    # A concrete call runs without diffrax's in-graph error (an equinox host callback,
+    # which also keeps the computation out of JAX's persistent cache) and checks the
+    # result here instead; under jit/grad/vmap the in-graph error stays.
+    concrete = not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(material))  # pyright: ignore[reportAttributeAccessIssue]
+    res = _simulate(
+        material, Ref(scenario), adjoint, meter, bool(throw) and not concrete, _averaged(material, scenario)
+    )
+    if throw and concrete and not np.all(np.isfinite(np.asarray(res.u))):
         if isinstance(scenario.body.kinematics, Finite):
-            raise FiniteStrainError(_diagnose_failure(material, scenario, adjoint)) from None
-        raise StepLimitError(_diagnose_step_limit(material, scenario, adjoint)) from None
+            raise FiniteStrainError(_diagnose_failure(res, material, scenario))
+        raise StepLimitError(_diagnose_step_limit(res, scenario))
     _warn_large_strain(res)
     _warn_constraint_residual(res, scenario)
     _warn_locking(material, scenario)
@@ -222,23 +225,20 @@ class StepLimitError(SimulationError):
     """A solve used up ``max_steps`` before the end of its segment."""
 
 
-def _last_reached(material: Material, scenario: Scenario, adjoint) -> tuple[int, Result]:
-    """The run again without throwing: (index of the last save time it reached, that
-    result)."""
-    res = _simulate(material, Ref(scenario), adjoint, False, False, _averaged(material, scenario))
+def _last_reached(res: Result) -> int:
+    """The index of the last save time a run that failed (without throwing) reached."""
     u = np.asarray(res.u)
     ts = np.asarray(res.ts)
     ok = np.all(np.isfinite(u.reshape(len(ts), -1)), axis=1) & np.isfinite(ts)
     # a solve that stops early leaves its remaining save times non-finite (the later
     # segments then start from wherever it stopped): the first gap is where it ended
     bad = np.flatnonzero(~ok)
-    return (max(int(bad[0]) - 1, 0) if len(bad) else len(ts) - 1), res
+    return max(int(bad[0]) - 1, 0) if len(bad) else len(ts) - 1
 
 
-def _diagnose_step_limit(material: Material, scenario: Scenario, adjoint) -> str:
+def _diagnose_step_limit(res: Result, scenario: Scenario) -> str:
     """Which solve ran out of steps, and from when the results are missing."""
-    k_last, res = _last_reached(material, scenario, adjoint)
-    t_last = float(np.asarray(res.ts)[k_last])
+    t_last = float(np.asarray(res.ts)[_last_reached(res)])
     segs = scenario.schedule.segments
     k = next((i for i, sg in enumerate(segs) if sg.t0 <= t_last < sg.t1), len(segs) - 1)
     where = (
@@ -253,12 +253,12 @@ def _diagnose_step_limit(material: Material, scenario: Scenario, adjoint) -> str
     )
 
 
-def _diagnose_failure(material: Material, scenario: Scenario, adjoint) -> str:
+def _diagnose_failure(res: Result, material: Material, scenario: Scenario) -> str:
     """Where a failed finite-strain run stopped: the last save time it reached, and the
     element with the smallest J there."""
     from .hyperelastic import jacobians
 
-    k, res = _last_reached(material, scenario, adjoint)
+    k = _last_reached(res)
     u, ts = np.asarray(res.u), np.asarray(res.ts)
     el = scenario.discretisation.resolve(material.poisson).elements
     assert el is not None

@@ -1,0 +1,483 @@
+"""Bad and edge-case inputs: each gives a clear one-line error, a warning, or a partial
+result marked as such -- never wrong numbers with exit 0, never a traceback.
+
+The table (item numbers of the issue that collected them):
+
+==  ==============================================  =====================================
+ #  input                                           outcome
+==  ==============================================  =====================================
+ 1  psi far too small for the protocol              error (exit 2) naming psi and the lag
+ 1  psi small enough to miss the targets            ConstraintWarning with the miss
+ 2  nu = 0.49999 on plain P1 elements               LockingWarning; the default does not lock
+ 3  [switch] time < 0 or > end_time                 error naming the time and the run
+ 4  --out reused by another run                     the previous run's files removed
+ 4  --out not empty, not written by rheojax         error (exit 2) unless --overwrite
+ 5  tension-positive force data                     error naming the sign convention
+ 5  a fit no better than a constant                 error (exit 3) with the reason
+ 6  binary scenario file, a directory               error (exit 2) naming the file
+ 7  --out a file, not creatable, not writable       error (exit 2) before any work
+ 8  [solver] max_steps too small                    error (exit 1) naming segment and time
+ 9  one force row, data ending before the release   error naming what is missing
+ 9  --truth with bad JSON                           error naming file and line
+10  Material shapes (nu per branch, no branch, ..)  MaterialError at construction
+11  Ctrl-C while building                           "interrupted", exit 130
+11  Ctrl-C during a solve                           stops within a step; partial results
+12  a mesh or run too large for memory              ResourceError with the estimate
+13  --version, instrument typo, data past the end,  the version; names listed; the file
+    simulate's CSV into fit, snapshots = []         named; accepted; no blank figure
+13  the live status line                            simulated time and steps, no ETA
+14  a second CLI run of the same scenario           read from the compilation cache
+==  ==============================================  =====================================
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import rheojax as rj
+from rheojax import monitor as monitor_mod
+from rheojax import resources
+from rheojax.cli import fit_problems, main
+from rheojax.io import load_experiment, read_force_csv
+from rheojax.simulate import ConstraintWarning, LockingWarning, constraint_residual
+
+ROOT = Path(__file__).parents[1]
+EX = ROOT / "examples"
+FLAT = (EX / "clay_flat.toml").read_text()
+FLAT_DYN = (EX / "clay_flat_dynamic.toml").read_text()
+
+
+def run(args, capsys):
+    rc = main([str(a) for a in args])
+    err = capsys.readouterr().err
+    return rc, err
+
+
+def one_line_error(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err, err
+    return lines[0]
+
+
+def scenario_file(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+# -- 1. psi -------------------------------------------------------------------------
+def test_psi_far_too_small_is_an_error(tmp_path, capsys):
+    f = scenario_file(tmp_path, FLAT_DYN.replace("psi = 2000.0", "psi = 0.1"))
+    rc, err = run(["simulate", f, "--out", tmp_path / "o"], capsys)
+    assert rc == 2
+    line = one_line_error(err)
+    assert "psi = 0.1 /s is too small" in line and "~1/psi = 10 s" in line and "shortest phase of 5 s" in line
+
+
+def test_psi_that_misses_the_targets_warns(flat_mesh, body):
+    prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
+    sc = rj.flat_compression(flat_mesh, prot, body=body, mode=rj.Dynamic(), psi=20.0)
+    with pytest.warns(ConstraintWarning, match=r"misses the prescribed displacements by up to"):
+        res = rj.simulate(rj.Material.preset("clay"), sc)
+    assert constraint_residual(res, sc) > 1e-3
+    sc_ok = sc.replace(psi=2000.0)
+    assert constraint_residual(rj.simulate(rj.Material.preset("clay"), sc_ok), sc_ok) < 1e-9
+
+
+# -- 2. locking ---------------------------------------------------------------------
+def test_nearly_incompressible_on_plain_elements_warns_and_auto_does_not_lock(flat_mesh):
+    prot = rj.push_hold_release(1e-4, 3.0, 1.0, 5.0)
+    m = rj.Material.preset("clay")
+    m = rj.Material(0.49999, m.E, m.c, m.alpha, m.c3)
+    fine = rj.mesh.rectangle(0.03, 0.015, 24, 12)
+    peaks = {}
+    for vol in ("element", "auto"):
+        for name, mesh in (("coarse", flat_mesh), ("fine", fine)):
+            sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03, volumetric=vol))
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                peaks[vol, name] = float(np.max(rj.simulate(m, sc).force))
+            locking = [w for w in caught if issubclass(w.category, LockingWarning)]
+            assert len(locking) == (vol == "element")
+            if locking:
+                assert 'volumetric="nodal"' in str(locking[0].message)
+    # locked: four times stiffer on the coarse mesh than on the fine one (and 300 times the
+    # averaged result); averaged nodal volume: the two meshes agree to the corner singularity
+    assert peaks["element", "coarse"] > 3 * peaks["element", "fine"] > 60 * peaks["auto", "fine"]
+    assert abs(peaks["auto", "coarse"] / peaks["auto", "fine"] - 1) < 0.15
+
+
+# -- 3. switch time -----------------------------------------------------------------
+@pytest.mark.parametrize(
+    "time, msg",
+    [("-5.0", r"switch.time must be a finite time >= 0 s, got -5.0"), ("25.0", r"switch.time = 25 s lies outside")],
+)
+def test_switch_time_outside_the_run_is_an_error(tmp_path, capsys, time, msg):
+    f = scenario_file(tmp_path, FLAT.replace("time = 10.0", f"time = {time}"))
+    rc, err = run(["simulate", f, "--out", tmp_path / "o"], capsys)
+    assert rc == 2
+    assert re.search(msg, one_line_error(err))
+
+
+# -- 4. reused output folders -------------------------------------------------------
+def test_a_reused_output_folder_holds_only_the_new_run(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert run(["simulate", EX / "clay_flat.toml", "--out", out, "--quiet"], capsys)[0] == 0
+    assert (out / "snapshots.png").exists()
+    (out / "mine.txt").write_text("a user's own file")
+    rc, err = run(["simulate", EX / "clay_flat.toml", "--out", out, "--no-plots"], capsys)
+    assert rc == 0 and "removed 5 file(s) of the previous run" in err
+    assert not (out / "snapshots.png").exists() and (out / "mine.txt").exists()
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["finished"] and sorted(man["files"]) == ["force.csv", "result.npz", "summary.json"]
+
+
+def test_a_foreign_non_empty_folder_is_refused_unless_overwrite(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "data.csv").write_text("1,2\n")
+    rc, err = run(["simulate", EX / "clay_flat.toml", "--out", out, "--quiet"], capsys)
+    assert rc == 2 and "is not empty and holds no manifest.json" in one_line_error(err)
+    assert not (out / "force.csv").exists()
+    rc, _ = run(["simulate", EX / "clay_flat.toml", "--out", out, "--quiet", "--overwrite", "--no-plots"], capsys)
+    assert rc == 0 and (out / "force.csv").exists() and (out / "data.csv").exists()
+
+
+# -- 5. force sign and fit plausibility ---------------------------------------------
+def experiment_copy(tmp_path, force_rows=None, keep=None, extra_data=""):
+    src = EX / "experiment_clay"
+    d = tmp_path / "exp"
+    d.mkdir()
+    toml = (src / "experiment.toml").read_text()
+    if extra_data:
+        toml = toml.replace("[data]\n", "[data]\n" + extra_data + "\n")
+    (d / "experiment.toml").write_text(toml)
+    lines = (src / "force.csv").read_text().splitlines()
+    rows = lines[1:]
+    if keep is not None:
+        rows = [r for r in rows if keep(float(r.split(",")[0]))]
+    if force_rows is not None:
+        rows = force_rows(rows)
+    (d / "force.csv").write_text("\n".join([lines[0], *rows]) + "\n")
+    mk = (src / "markers.csv").read_text().splitlines()
+    mrows = [r for r in mk[1:] if keep is None or keep(float(r.split(",")[0]))]
+    (d / "markers.csv").write_text("\n".join([mk[0], *mrows]) + "\n")
+    return d / "experiment.toml"
+
+
+def negate(rows):
+    return [f"{r.split(',')[0]},{-float(r.split(',')[1])!r}" for r in rows]
+
+
+def test_tension_positive_force_data_are_refused_with_the_convention(tmp_path, capsys):
+    exp = experiment_copy(tmp_path, force_rows=negate)
+    rc, err = run(["fit", exp, "--route", "analytic", "--out", tmp_path / "o"], capsys)
+    assert rc == 2
+    line = one_line_error(err)
+    assert "force is negative while the plate pushes" in line and 'force_positive = "tension"' in line
+
+
+def test_tension_positive_data_declared_as_such_read_as_compression(tmp_path):
+    exp = experiment_copy(tmp_path, force_rows=negate, extra_data='force_positive = "tension"')
+    got = load_experiment(exp)
+    ref = load_experiment(EX / "experiment_clay" / "experiment.toml")
+    assert np.array_equal(got.force, ref.force)
+
+
+def test_a_fit_no_better_than_a_constant_is_reported(tmp_path):
+    exp = load_experiment(EX / "experiment_clay" / "experiment.toml")
+    spread = float(np.std(exp.force))
+    good = {"route": "fe", "force_rms_N": 0.01 * spread, "E1": 1e5, "E2": 2e4}
+    assert fit_problems(good, exp) == []
+    flat = {"route": "fe", "force_rms_N": spread, "E1": 1e5, "E2": 2e4}
+    assert "no better than a constant" in fit_problems(flat, exp)[0]
+    tiny = {"route": "analytic", "force_rms_N": 0.01 * spread, "E1": 0.002, "E2": 2e-5}
+    assert "not physical" in fit_problems(tiny, exp)[0]
+
+
+# -- 6, 7. files and folders --------------------------------------------------------
+def test_binary_scenario_file_and_directory_are_named(tmp_path, capsys):
+    b = tmp_path / "b.toml"
+    b.write_bytes(b"\x00\x01\xff binary")
+    rc, err = run(["simulate", b, "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and f"scenario file {b} is a binary file" in one_line_error(err)
+    latin = tmp_path / "l.toml"
+    latin.write_bytes(FLAT.encode() + "# caf\xe9\n".encode("latin-1"))
+    rc, err = run(["simulate", latin, "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and "not UTF-8 text" in one_line_error(err)
+    rc, err = run(["simulate", tmp_path, "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and "is a directory, not a file" in one_line_error(err)
+
+
+def test_output_folder_problems_are_found_before_the_run(tmp_path, capsys, monkeypatch):
+    f = tmp_path / "afile"
+    f.write_text("")
+    rc, err = run(["simulate", EX / "clay_flat.toml", "--out", f], capsys)
+    assert rc == 2 and "is a file, not a folder" in one_line_error(err)
+    rc, err = run(["simulate", EX / "clay_flat.toml", "--out", f / "sub"], capsys)
+    assert rc == 2 and f"--out {f / 'sub'} cannot be created" in one_line_error(err)
+    # unwritable (permissions do not bind root, so the write itself is made to fail)
+    real = Path.write_text
+
+    def deny(self, *a, **k):
+        if ".rheojax-write-test" in self.name:
+            raise PermissionError(13, "Permission denied")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(Path, "write_text", deny)
+    started = []
+    monkeypatch.setattr(sys.modules["rheojax.simulate"], "simulate", lambda *a, **k: started.append(1))
+    rc, err = run(["simulate", EX / "clay_flat.toml", "--out", tmp_path / "ro"], capsys)
+    assert rc == 2 and "is not writable: Permission denied" in one_line_error(err) and not started
+
+
+# -- 8. max_steps -------------------------------------------------------------------
+def test_too_few_steps_name_the_segment_and_time(tmp_path, capsys):
+    f = scenario_file(tmp_path, FLAT_DYN.replace("psi = 2000.0", "psi = 2000.0\nmax_steps = 20"))
+    rc, err = run(["simulate", f, "--out", tmp_path / "o"], capsys)
+    assert rc == 1
+    line = one_line_error(err)
+    assert "max_steps = 20 (per solve) was used up in segment 1 of 2 (t = 0 to 10 s)" in line
+    assert "last save time reached is t =" in line
+    assert "Raise [solver] max_steps" in line
+
+
+# -- 9. data sufficiency ------------------------------------------------------------
+@pytest.mark.parametrize("route", ["analytic", "fe"])
+def test_one_force_row_is_refused_up_front(tmp_path, capsys, route):
+    exp = experiment_copy(tmp_path, force_rows=lambda rows: rows[:1])
+    t0 = time.perf_counter()
+    rc, err = run(["fit", exp, "--route", route, "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and time.perf_counter() - t0 < 5
+    line = one_line_error(err)
+    assert "1 force sample(s)" in line and "record more samples" in line
+
+
+def test_data_that_stop_before_the_release_say_what_is_missing(tmp_path, capsys):
+    exp = experiment_copy(tmp_path, keep=lambda t: t < 8.0)
+    rc, err = run(["fit", exp, "--route", "analytic", "--out", tmp_path / "o"], capsys)
+    assert rc == 2
+    assert "needs a marker frame after the release at t = 10 s" in one_line_error(err)
+
+
+def test_bad_truth_json_names_the_file_and_line(tmp_path, capsys):
+    t = tmp_path / "truth.json"
+    t.write_text('{"poisson": 0.3,\n oops}')
+    rc, err = run(["fit", EX / "experiment_clay" / "experiment.toml", "--truth", t, "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and f"--truth {t} line 2: not valid JSON" in one_line_error(err)
+
+
+# -- 10. material shapes ------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        (dict(poisson=np.array([0.3, 0.3]), E=[1e5], c=[1e5]), r"poisson has shape \(2,\), but E has shape \(1,\)"),
+        (dict(poisson=0.3, E=[], c=[]), r"at least one Maxwell branch"),
+        (dict(poisson=0.3, E=1e5, c=1e5), r"one modulus per Maxwell branch, shape \(N,\), got the scalar"),
+        (dict(poisson=0.3, E=[1e5, 2e5], c=[1e5]), r"same number of branches"),
+        (dict(poisson=0.3, E=[1e5], c=[1e5], c3=np.array([1.0, 2.0])), r"c3 has shape \(2,\)"),
+    ],
+)
+def test_material_shapes_are_checked_at_construction(kw, msg):
+    with pytest.raises(rj.MaterialError, match=msg):
+        rj.Material(**kw)
+
+
+# -- 11. interrupts -----------------------------------------------------------------
+def test_ctrl_c_while_building_is_one_line(tmp_path, capsys, monkeypatch):
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("rheojax.io.load_scenario", interrupt)
+    rc = main(["simulate", str(EX / "clay_flat.toml"), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 130 and err.strip() == "interrupted"
+
+
+def test_a_stop_request_ends_a_solve_within_a_step_with_what_was_saved(flat_mesh, body):
+    prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
+    sc = rj.flat_compression(flat_mesh, prot, body=body, mode=rj.Dynamic(), rtol=1e-9)
+    full = rj.simulate(rj.Material.preset("clay"), sc)
+    mon = monitor_mod.RunMonitor(sc.end_time, stream=None)
+    mon.on_step = _stop_after(mon, 200)  # the 200th step asks to stop
+    with pytest.raises(Exception, match="StopRequested"):
+        rj.simulate(rj.Material.preset("clay"), sc, progress=mon)
+    assert mon.steps == 201  # the step after the request raised
+    ts, out = mon.saved()
+    assert 0 < len(ts) < len(np.unique(np.asarray(full.ts)))
+    k = np.searchsorted(np.asarray(full.ts), ts[-1])
+    assert np.allclose(out.u[-1], np.asarray(full.u)[k].ravel(), rtol=0, atol=1e-12)
+
+
+def _stop_after(mon, n):
+    step = monitor_mod.RunMonitor.on_step
+
+    def on_step(t):
+        if mon.steps == n:
+            mon.request_stop()
+        step(mon, t)
+
+    return on_step
+
+
+def test_ctrl_c_during_a_cli_solve_writes_partial_results(tmp_path):
+    # 600 pushes and releases of 1 mm, one a second: ~40,000 steps, tens of seconds
+    times = ", ".join(str(float(k)) for k in range(601))
+    disp = ", ".join("0.0" if k % 2 == 0 else "-1e-3" for k in range(601))
+    head, tail = FLAT_DYN.split("[protocol]")
+    tail = tail[tail.index("[switch]") :].replace('criterion = "time"\ntime = 10.0', 'criterion = "none"')
+    prot = f'[protocol]\nkind = "piecewise-linear"\ntimes = [{times}]\ndisplacements = [{disp}]\nend_time = 600.0\n\n'
+    f = scenario_file(tmp_path, head + prot + tail.replace("psi = 2000.0", "psi = 2000.0\nmax_steps = 1000000"))
+    out = tmp_path / "o"
+    env = {**os.environ, "RHEOJAX_CACHE_DIR": str(tmp_path / "cache")}
+    p = subprocess.Popen(
+        [sys.executable, "-m", "rheojax.cli", "simulate", str(f), "--out", str(out), "--progress", "--no-plots"],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        env=env,
+    )
+    assert p.stderr is not None
+    lines = []
+    for line in p.stderr:  # the first status line comes with the first step
+        lines.append(line)
+        if " steps · " in line:
+            break
+    time.sleep(1.0)
+    t_int = time.perf_counter()
+    p.send_signal(signal.SIGINT)
+    rest = p.stderr.read()
+    rc = p.wait(timeout=60)
+    stopped_in = time.perf_counter() - t_int
+    assert rc == 130, "".join(lines) + rest
+    assert stopped_in < 5.0
+    assert "interrupted at t =" in rest and "Traceback" not in rest
+    summary = json.loads((out / "summary.json").read_text())
+    man = json.loads((out / "manifest.json").read_text())
+    assert summary["partial"] and man["partial"] and not man["finished"]
+    t = np.loadtxt(out / "force.csv", delimiter=",", skiprows=1)[:, 0]
+    assert t[-1] == pytest.approx(summary["stopped_at_s"]) and 0 < t[-1] < 600.0
+
+
+# -- 12. memory ---------------------------------------------------------------------
+def test_a_mesh_too_large_is_refused_before_assembly(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(resources, "available_memory", lambda: 8 * 10**9)
+    f = scenario_file(tmp_path, FLAT.replace("nx = 12", "nx = 1400").replace("ny = 6", "ny = 700"))
+    t0 = time.perf_counter()
+    rc, err = run(["simulate", f, "--out", tmp_path / "o"], capsys)
+    assert rc == 1 and time.perf_counter() - t0 < 10
+    line = one_line_error(err)
+    assert "a mesh of 982,101 nodes needs at least" in line and "8 GB available" in line
+
+
+def test_a_run_too_large_is_refused_with_the_estimate(flat_mesh, body, protocol, monkeypatch):
+    sc = rj.flat_compression(flat_mesh, protocol, body=body, ts=20001)
+    est = resources.estimate_bytes(sc.discretisation.asm.n_dof, 1, 1, 20001)
+    assert est["saves"] == 2 * 20001 * sc.discretisation.asm.n_dof * 8 * 2
+    monkeypatch.setattr(resources, "available_memory", lambda: est["saves"] // 2)
+    with pytest.raises(resources.ResourceError, match=r"saved outputs .* \(20,00\d save times\)"):
+        rj.simulate(rj.Material.preset("clay"), sc)
+
+
+# -- 13. messages -------------------------------------------------------------------
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.startswith("rheojax ")
+
+
+def test_an_instrument_typo_lists_the_instruments(tmp_path, capsys):
+    text = (EX / "disk_two_instruments.toml").read_text()
+    assert 'instrument = "upper"' in text
+    f = scenario_file(tmp_path, text.replace('instrument = "upper"', 'instrument = "uper"'))
+    rc, err = run(["simulate", f, "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and "'uper'" in (line := one_line_error(err)) and "have [" in line and "'upper'" in line
+
+
+def test_force_data_past_the_end_time_name_the_file(tmp_path, capsys):
+    exp = experiment_copy(tmp_path, force_rows=lambda rows: [*rows, "400.0,0.0"])
+    rc, err = run(["fit", exp, "--route", "analytic", "--out", tmp_path / "o"], capsys)
+    assert rc == 2
+    line = one_line_error(err)
+    assert "force.csv: the force data run to t = 400 s, past the protocol's end_time = 300 s" in line
+
+
+def test_the_csv_simulate_writes_can_be_read_back_as_data(tmp_path, capsys):
+    assert run(["simulate", EX / "clay_flat.toml", "--out", tmp_path / "o", "--quiet", "--no-plots"], capsys)[0] == 0
+    csv = tmp_path / "o" / "force.csv"
+    t_all = np.loadtxt(csv, delimiter=",", skiprows=1)
+    assert np.sum(np.diff(t_all[:, 0]) == 0) == 1  # the release: left and right limit
+    t, f = read_force_csv(csv)
+    k = int(np.flatnonzero(np.diff(t_all[:, 0]) == 0)[0])
+    assert len(t) == len(t_all) - 1 and np.all(np.diff(t) > 0)
+    assert f[k] == t_all[k + 1, 1]  # the right limit is kept
+
+
+def test_no_snapshots_writes_no_blank_figure(tmp_path, capsys):
+    f = scenario_file(tmp_path, FLAT + "\n[output]\nsnapshots = []\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        warnings.filterwarnings("ignore", category=rj.LargeStrainWarning)
+        rc, _ = run(["simulate", f, "--out", tmp_path / "o", "--quiet"], capsys)
+    assert rc == 0 and not (tmp_path / "o" / "snapshots.png").exists()
+    assert (tmp_path / "o" / "simulation.png").exists()
+    g = scenario_file(tmp_path, FLAT + "\n[output]\nsnapshots = [30.0]\n", "g.toml")
+    rc, err = run(["simulate", g, "--out", tmp_path / "o2"], capsys)
+    assert rc == 2 and "snapshots [30.0] lie outside the run [0, 20] s" in one_line_error(err)
+
+
+def test_the_status_line_shows_simulated_time_and_steps_not_an_eta():
+    import io
+
+    buf = io.StringIO()
+    mon = monitor_mod.RunMonitor(20.0, stream=buf)
+    mon.on_step(2.5)
+    line = buf.getvalue().strip()
+    assert line.startswith("t = 2.5 s of 20 s · 1 steps · ") and line.endswith(" s")
+    assert "<" not in line and "%" not in line
+
+
+def test_the_cli_says_it_is_compiling(tmp_path, capsys):
+    rc, err = run(["simulate", EX / "clay_flat.toml", "--out", tmp_path / "o", "--no-plots"], capsys)
+    assert rc == 0 and "91 nodes, quasi-static: compiling the simulation" in err
+
+
+# -- 14. compilation cache ------------------------------------------------------------
+def test_a_second_cli_run_reads_the_compilation_cache(tmp_path):
+    env = {**os.environ, "RHEOJAX_CACHE_DIR": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-m", "rheojax.cli", "simulate", str(EX / "clay_flat.toml"), "--quiet", "--no-plots"]
+    walls = []
+    for k in range(2):
+        t0 = time.perf_counter()
+        subprocess.run([*cmd, "--out", str(tmp_path / f"o{k}")], env=env, check=True, capture_output=True)
+        walls.append(time.perf_counter() - t0)
+        if k == 0:
+            entries = {p.name for p in (tmp_path / "cache").iterdir()}
+            assert any(n.startswith("jit__simulate") for n in entries), entries
+    # the simulation's compilation (~4 s here) is read back, not redone
+    assert walls[1] < walls[0] - 1.5, walls
+    r = subprocess.run(
+        [*cmd, "--out", str(tmp_path / "o3"), "--no-cache"], env={**env, "RHEOJAX_CACHE_DIR": str(tmp_path / "c2")}
+    )
+    assert r.returncode == 0 and not (tmp_path / "c2").exists()
+
+
+def test_many_monitored_runs_leave_no_threads(flat_mesh, body, protocol):
+    before = threading.active_count()
+    sc = rj.flat_compression(flat_mesh, protocol, body=body)
+    for _ in range(2):
+        rj.simulate(rj.Material.preset("clay"), sc, progress=monitor_mod.RunMonitor(sc.end_time, stream=None))
+    assert threading.active_count() == before
