@@ -200,9 +200,9 @@ class ScenarioFile:
 class _Section:
     """Typed access to one TOML table, remembering which keys were read."""
 
-    def __init__(self, name: str, table: dict, where: str, kind: str | None = None):
+    def __init__(self, name: str, table: object, where: str, kind: str | None = None):
         if not isinstance(table, dict):
-            raise ScenarioError(f"{where}[{name}] must be a table")
+            raise ScenarioError(f"{where}[{name}] must be a table (a section of keys), got {table!r}")
         self.name, self.t, self.where, self.used = name, table, where, set()
         self.kind = name if kind is None else kind
 
@@ -325,6 +325,8 @@ def _material(sec: _Section) -> Material:
     for k in list(sec.t):
         if k == "preset":
             continue
+        if not declared_key("material", k):
+            raise sec._err(k, "unknown key (allowed here: preset, poisson, E1, E2, ..., c1, ..., alpha1, ..., c3)")
         vals[k] = sec.get(k, float)
     try:
         return Material.preset(preset, **vals) if preset else Material.from_dict(vals)
@@ -455,11 +457,19 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
     return ScenarioFile(sc, material, snapshots, None, doc, animation)
 
 
+def _tables(items, name: str, where: str) -> list:
+    """The tables of an array of tables ([[name]]), or one table."""
+    if isinstance(items, dict):
+        return [items]
+    if not isinstance(items, list):
+        raise ScenarioError(f"{where}[[{name}]] must be tables (sections [[{name}]]), got {items!r}")
+    return items
+
+
 def _fixed(items, mesh, where):
     from .constraints import fixed
 
-    if isinstance(items, dict):
-        items = [items]
+    items = _tables(items, "fixed", where)
     out = []
     for k, item in enumerate(items):
         sec = _Section(f"fixed[{k}]", item, where, "fixed")
@@ -479,8 +489,7 @@ def _fixed(items, mesh, where):
 def _instruments(items, where, dim=2):
     from .contact import box_instrument, halfplane, polygon_instrument, rectangle_instrument, square
 
-    if isinstance(items, dict):
-        items = [items]
+    items = _tables(items, "instrument", where)
     shapes = ("square", "rectangle", "polygon", "halfplane") if dim == 2 else ("box", "halfspace")
     axes = "xyz"[:dim]
     out = []
