@@ -717,11 +717,19 @@ PSI_TIMES = 100.0  # ψ · (shortest phase) at least: a lag of the constraints o
 
 def _check_psi(psi: float, schedule: Schedule) -> None:
     """The constraints follow their targets with a lag of ~1/ψ (CSM): it must be far
-    shorter than the protocol's shortest phase (between two kinks, releases or the
-    start and end), or the prescribed motion is not what the body gets."""
-    marks = np.unique(np.r_[0.0, schedule.end_time, schedule.kinks, [seg.t1 for seg in schedule.segments]])
-    moving = any(c.moving for c in schedule.constraints) or bool(schedule.instruments)
-    if len(marks) < 2 or not moving:
+    shorter than the protocol's shortest phase (between two velocity kinks of the
+    targets), or the prescribed motion is not what the body gets."""
+    T = schedule.end_time
+    moving = [c.trajectory for c in schedule.constraints if c.moving and c.trajectory is not None]
+    moves_at = lambda t: any(np.any(tr.velocity_np(np.asarray(t)) != 0) for tr in moving)  # noqa: E731
+    # the phases: between the velocity kinks of the targets, from the start if they move at
+    # once, to the end if they still move there (a constant offset has no lag to speak of)
+    marks = list(schedule.kinks) + [i for ins in schedule.instruments for i in np.asarray(ins.kinks)]
+    marks += [0.0] if moves_at(0.0) else []
+    marks += [T] if moves_at(np.nextafter(T, 0.0)) else []
+    marks = np.unique(np.asarray(marks, float))
+    marks = marks[(marks >= 0) & (marks <= T)]
+    if len(marks) < 2:
         return
     tau = float(np.min(np.diff(marks)))
     if psi * tau < PSI_TIMES:

@@ -95,5 +95,5 @@ def test_experiment_file_errors(tmp_path):
     with pytest.raises(rj.ScenarioError, match=r"data.forse: unknown key"):
         load_experiment(exp)
     exp = _write(tmp_path / "e4.toml", SCENARIO + '[data]\nforce = "nope.csv"\n')
-    with pytest.raises(DataError, match=r"nope.csv: file not found"):
+    with pytest.raises(DataError, match=r"data file .*nope.csv does not exist"):
         load_experiment(exp)
