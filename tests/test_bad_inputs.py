@@ -99,25 +99,23 @@ def test_psi_that_misses_the_targets_warns(flat_mesh, body):
 
 # -- 2. locking ---------------------------------------------------------------------
 def test_nearly_incompressible_on_plain_elements_warns_and_auto_does_not_lock(flat_mesh):
+    """The warning where plain P1 locks; none with the default (averaged nodal volume).
+    Convergence of both formulations: tests/test_volumetric.py."""
     prot = rj.push_hold_release(1e-4, 3.0, 1.0, 5.0)
     m = rj.Material.preset("clay")
     m = rj.Material(0.49999, m.E, m.c, m.alpha, m.c3)
-    fine = rj.mesh.rectangle(0.03, 0.015, 24, 12)
     peaks = {}
     for vol in ("element", "auto"):
-        for name, mesh in (("coarse", flat_mesh), ("fine", fine)):
-            sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03, volumetric=vol))
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                peaks[vol, name] = float(np.max(rj.simulate(m, sc).force))
-            locking = [w for w in caught if issubclass(w.category, LockingWarning)]
-            assert len(locking) == (vol == "element")
-            if locking:
-                assert 'volumetric="nodal"' in str(locking[0].message)
-    # locked: four times stiffer on the coarse mesh than on the fine one (and 300 times the
-    # averaged result); averaged nodal volume: the two meshes agree to the corner singularity
-    assert peaks["element", "coarse"] > 3 * peaks["element", "fine"] > 60 * peaks["auto", "fine"]
-    assert abs(peaks["auto", "coarse"] / peaks["auto", "fine"] - 1) < 0.15
+        sc = rj.flat_compression(flat_mesh, prot, body=rj.Body(thickness=0.03, volumetric=vol))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            peaks[vol] = float(np.max(rj.simulate(m, sc).force))
+        locking = [w for w in caught if issubclass(w.category, LockingWarning)]
+        assert len(locking) == (vol == "element")
+        if locking:
+            assert 'volumetric="nodal"' in str(locking[0].message)
+    # measured 1,863 N against 5.9 N (24 x 12: 483 N against 5.4 N)
+    assert peaks["element"] > 100 * peaks["auto"]
 
 
 # -- 3. switch time -----------------------------------------------------------------
@@ -469,10 +467,17 @@ def test_a_second_cli_run_reads_the_compilation_cache(tmp_path):
             assert any(n.startswith("jit__simulate") for n in entries), entries
     # the simulation's compilation (~4 s here) is read back, not redone
     assert walls[1] < walls[0] - 1.5, walls
-    r = subprocess.run(
-        [*cmd, "--out", str(tmp_path / "o3"), "--no-cache"], env={**env, "RHEOJAX_CACHE_DIR": str(tmp_path / "c2")}
-    )
-    assert r.returncode == 0 and not (tmp_path / "c2").exists()
+
+
+def test_no_cache_leaves_the_cache_alone(tmp_path, monkeypatch):
+    import argparse
+
+    from rheojax import cli
+
+    monkeypatch.setenv("RHEOJAX_CACHE_DIR", str(tmp_path / "c"))
+    assert cli.cache_dir() == tmp_path / "c"
+    cli._enable_cache(argparse.Namespace(no_cache=True))
+    assert not (tmp_path / "c").exists()
 
 
 def test_many_monitored_runs_leave_no_threads(flat_mesh, body, protocol):

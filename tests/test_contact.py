@@ -230,7 +230,7 @@ def _rotated(phi):
     return np.array([[c, -s], [s, c]])
 
 
-@pytest.mark.parametrize("phi_deg", [0.0, 30.0])
+@pytest.mark.parametrize("phi_deg", [pytest.param(0.0, marks=pytest.mark.slow), 30.0])  # 0: the identity
 def test_sticking_contact_on_slanted_faces_is_rotation_invariant(phi_deg):
     """Sticking contact holds every component, so it works on faces of any orientation:
     the flat sample pressed by a sticking plate that touches it mid-run (and lifted off

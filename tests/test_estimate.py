@@ -120,7 +120,10 @@ def test_fe_route_recovers_every_parameter_and_shows_the_four_step_bias(switched
     assert (tmp_path / "cmp.png").stat().st_size > 10000
 
 
-@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()])
+# the dynamic mode's reverse-mode gradient is checked in the fast tier through contact
+# (test_contact.py::test_gradient_through_contact_switched_simulation) and its forward-mode
+# Jacobian by the finite-strain gradient test; here it repeats the quasi-static check (119 s)
+@pytest.mark.parametrize("mode", [rj.QuasiStatic(), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)])
 def test_fe_gradients_match_finite_differences(mode):
     from rheojax.simulate import reverse_adjoint
 
