@@ -2,7 +2,8 @@
 
 The 16 s semicircle case of ``examples/semicircle_square*.toml`` (sweets, radius 40 mm,
 477 nodes; a square instrument down 25 mm in 4 s, hold 4 s, back in 4 s, 4 s more),
-with contact-loss switching and without, in both modes. For each case (own process,
+switching at the onset of separation (the example), when contact is lost entirely, and
+not at all, in both modes. For each case (own process,
 so peak RSS is per case): wall time after JIT (median of several runs), compile time,
 accepted/rejected steps, number of contact events, time of contact loss, switch time,
 peak instrument force and the final height change of the top point.
@@ -32,7 +33,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-FILES = {"switch": "semicircle_square.toml", "noswitch": "semicircle_square_noswitch.toml"}
+FILES = {
+    "separation-onset": "semicircle_square.toml",  # the example's own criterion
+    "contact-loss": "semicircle_square.toml",  # the same, switching when contact is lost entirely
+    "noswitch": "semicircle_square_noswitch.toml",
+}
 
 
 def run_case(variant: str, mode: str, rtol: float, repeats: int) -> dict:
@@ -47,6 +52,8 @@ def run_case(variant: str, mode: str, rtol: float, repeats: int) -> dict:
     doc = tomllib.loads(path.read_text())
     doc["solver"]["mode"] = mode
     doc["solver"]["rtol"] = rtol
+    if variant in ("separation-onset", "contact-loss"):
+        doc["switch"]["criterion"] = variant
     sf = parse_scenario(doc, path.parent, f"{path.name}: ")
     sc, mat = sf.scenario, sf.material
     out = {"variant": variant, "mode": mode, "rtol": rtol, "nodes": sc.mesh.n_nodes}

@@ -279,6 +279,7 @@ class ContactSetup(eqx.Module):
     max_events: int = eqx.field(static=True)
     loss_instrument: int = eqx.field(static=True)  # index of the contact-loss instrument, -1: none
     loss_after: float = eqx.field(static=True, default=0.0)  # losses before this time do not switch
+    loss_onset: bool = eqx.field(static=True, default=False)  # switch at the first separation, not the last
 
     def pair_instrument(self, n_instruments: int) -> Int[Array, " P"]:
         """Instrument index of every pair."""
@@ -306,6 +307,7 @@ def contact_setup(
     max_events: int | None = None,
     loss_instrument: int = -1,
     loss_after: float = 0.0,
+    loss_onset: bool = False,
 ) -> ContactSetup:
     """The contact problem of a scenario.
 
@@ -319,6 +321,8 @@ def contact_setup(
         max_events: bound on contact events (segments) per simulation.
         loss_instrument, loss_after: the instrument whose contact loss switches κ
             (-1: none), and the time before which losses do not switch.
+        loss_onset: switch when the first node in contact with that instrument
+            separates (criterion "separation-onset"), not when the last one does.
     """
     d = mesh.dim
     always_fixed = set()
@@ -364,6 +368,7 @@ def contact_setup(
         bound,
         int(loss_instrument),
         float(loss_after),
+        bool(loss_onset),
     )
 
 

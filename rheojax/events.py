@@ -287,7 +287,14 @@ class EventLoop(eqx.Module):
         t_lost = jnp.where(lost, t_end, c.t_lost)
         t_sw = c.t_switch
         if st.loss_instrument >= 0:
-            sw = lost[st.loss_instrument] & (kap > 0) & (t_end >= st.loss_after)
+            if st.loss_onset:
+                # a node in contact with the instrument let go (the active set shrinks),
+                # after the instrument had touched the body
+                released = ((pairs.active > 0.5) & (new_pairs.active < 0.5)).astype(float)
+                separated = c.had & (instrument_totals(st, released, ni) > 0)
+            else:
+                separated = lost
+            sw = separated[st.loss_instrument] & (kap > 0) & (t_end >= st.loss_after)
             t_sw = jnp.where(sw, t_end, t_sw)
             kap = jnp.where(sw, -1.0, kap)
         t_sw = jnp.where((kap < kappa) & jnp.isnan(t_sw), t_end, t_sw)

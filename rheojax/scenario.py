@@ -108,15 +108,22 @@ class Body:
         return g
 
 
+CRITERIA = ("time", "contact-loss", "separation-onset", "none")
+CONTACT_CRITERIA = ("contact-loss", "separation-onset")
+
+
 @dataclass(frozen=True)
 class Switch:
     """When κ switches from +1 (force set) to -1 (deformation set).
 
-    criterion: ``"time"`` (at ``time``), ``"none"`` (never: force set throughout) or
-    ``"contact-loss"`` (when the named instrument lets go of the body; for a
-    prescribed plate, at its release). ``after``: contact losses before this time do
-    not switch -- in the dynamic mode an instrument that strikes a body can bounce off
-    it for a moment (a real loss of contact, but not the release one means).
+    criterion: ``"time"`` (at ``time``), ``"none"`` (never: force set throughout),
+    ``"contact-loss"`` (when the named instrument lets go of the body: the last node in
+    contact with it separates; for a prescribed plate, at its release) or
+    ``"separation-onset"`` (when the body starts to separate from it: the first node in
+    contact with it lets go, after contact was established; for a prescribed plate, at
+    its release). ``after``: separations before this time do not switch -- in the
+    dynamic mode an instrument that strikes a body can bounce off it for a moment (a
+    real loss of contact, but not the release one means).
     """
 
     criterion: str = "time"
@@ -125,14 +132,21 @@ class Switch:
     after: float = 0.0
 
     def __post_init__(self):
-        if self.criterion not in ("time", "none", "contact-loss"):
-            raise ScenarioError(f"switch.criterion must be time | contact-loss | none, got {self.criterion!r}")
+        if self.criterion not in CRITERIA:
+            raise ScenarioError(f"switch.criterion must be {' | '.join(CRITERIA)}, got {self.criterion!r}")
         if self.time is not None and not (np.isfinite(self.time) and self.time >= 0):
             raise ScenarioError(f"switch.time must be a finite time >= 0 s, got {self.time}")
         if not (np.isfinite(self.after) and self.after >= 0):
             raise ScenarioError(f"switch.after must be a finite time >= 0, got {self.after}")
-        if self.after > 0 and self.criterion != "contact-loss":
-            raise ScenarioError(f"switch.after applies to criterion 'contact-loss' only, not {self.criterion!r}")
+        if self.after > 0 and self.criterion not in CONTACT_CRITERIA:
+            raise ScenarioError(
+                f"switch.after applies to criteria 'contact-loss' and 'separation-onset' only, not {self.criterion!r}"
+            )
+
+    @property
+    def on_contact(self) -> bool:
+        """Whether a contact event (not a time) switches κ."""
+        return self.criterion in CONTACT_CRITERIA
 
 
 class Segment(eqx.Module):
@@ -423,7 +437,7 @@ class Schedule(eqx.Module):
         contact = None
         if instruments:
             loss_name = switch.instrument or force_on
-            loss = inames.index(loss_name) if switch.criterion == "contact-loss" and loss_name in inames else -1
+            loss = inames.index(loss_name) if switch.on_contact and loss_name in inames else -1
             contact = contact_setup(
                 mesh,
                 constraints,
@@ -435,6 +449,7 @@ class Schedule(eqx.Module):
                 max_events=max_events,
                 loss_instrument=loss,
                 loss_after=switch.after,
+                loss_onset=switch.criterion == "separation-onset",
             )
         su = displacement_scale(mesh.size, [c.trajectory for c in constraints])
         return cls(
@@ -690,7 +705,7 @@ def _switch_time(switch: Switch, constraints, force_on, instrument_names=()) -> 
     """Static switch time (None: never, or decided by a contact-loss event)."""
     if switch.criterion == "none":
         return None
-    if switch.criterion == "contact-loss" and (switch.instrument or force_on) in instrument_names:
+    if switch.on_contact and (switch.instrument or force_on) in instrument_names:
         return None  # an event during the run
     if switch.criterion == "time":
         if switch.time is not None:
@@ -708,7 +723,9 @@ def _switch_time(switch: Switch, constraints, force_on, instrument_names=()) -> 
             f"switch.instrument {name!r} is neither a constraint nor an instrument (have {have})"
         ) from None
     if not np.isfinite(con.end):
-        raise ScenarioError(f"contact-loss switching on prescribed constraint {name!r} needs a release (its end time)")
+        raise ScenarioError(
+            f"{switch.criterion} switching on prescribed constraint {name!r} needs a release (its end time)"
+        )
     return float(con.end)
 
 

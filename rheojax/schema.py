@@ -32,7 +32,7 @@ from .files import read_text
 from .material import Material, MaterialError
 from .modes import mode_from_name
 from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
-from .scenario import Body, Scenario, ScenarioError, Switch, flat_compression
+from .scenario import CRITERIA, Body, Scenario, ScenarioError, Switch, flat_compression
 
 __all__ = [
     "KEYS",
@@ -121,10 +121,11 @@ KEYS: dict[str, dict[str, str]] = {
         "<axis>": "x, y (, z): the translation at each knot (m; default 0)",
     },
     "switch": {
-        "criterion": 'when kappa switches from +1 to -1: "time" (default with a release) | "contact-loss" | "none"',
+        "criterion": 'when kappa switches from +1 to -1: "time" (default with a release) | "contact-loss" (the '
+        'body has let go of the instrument) | "separation-onset" (the body starts to let go) | "none"',
         "time": "time criterion: the switch time (s; default: the release)",
-        "instrument": "contact-loss criterion: the instrument (or prescribed plate) whose loss of contact switches",
-        "after": "contact-loss criterion: losses before this time do not switch (s; default 0)",
+        "instrument": "contact criteria: the instrument (or prescribed plate) whose separation switches",
+        "after": "contact criteria: separations before this time do not switch (s; default 0)",
     },
     "solver": {
         "mode": '"quasi-static" (default) | "dynamic"',
@@ -407,7 +408,7 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
         "criterion",
         str,
         "time" if np.isfinite(protocol.release_time) else "none",
-        choices=("time", "contact-loss", "none"),
+        choices=CRITERIA,
     )
     switch = Switch(
         crit, sw.get("time", float, None), sw.get("instrument", str, None), sw.get("after", float, 0.0, nonneg=True)

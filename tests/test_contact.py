@@ -2,6 +2,7 @@
 and no pulling, event location, gravity on a contact floor, switching direction,
 gradients through contact-switched simulations."""
 
+import tomllib
 from pathlib import Path
 
 import jax
@@ -66,7 +67,7 @@ def semicircle():
     traj = rj.Trajectory([0, 4, 8, 12, 16], [[0, 0], [0, -0.025], [0, -0.025], [0, 0], [0, 0]])
     inst = square("square", (0.0, 0.0405 + 0.05), 0.1, trajectory=traj)
     out = {}
-    for sw in ("contact-loss", "none"):
+    for sw in ("contact-loss", "separation-onset", "none"):
         sc = rj.Scenario.build(
             m,
             [rj.fixed("floor", m.node_set("bottom"))],
@@ -104,6 +105,62 @@ def test_switching_leaves_more_residual_deformation(semicircle):
     r_sw = out["contact-loss"][1]
     assert float(r_sw.switch_time) == pytest.approx(float(r_sw.contact_lost[0]))
     assert np.isnan(float(out["none"][1].switch_time))
+
+
+def _in_contact(res, m):
+    """Number of nodes the square pushes on (a downward multiplier) at each save time."""
+    top_side = m.nodes[:, 1] > 1e-9
+    return np.sum(np.asarray(res.lam)[:, top_side, 1] < -1e-9, axis=1)
+
+
+def test_separation_onset_switches_at_the_first_separation(semicircle):
+    """Criterion "separation-onset": κ switches when the first node in contact with the
+    square lets go (here as the square starts back), not when the last one does; the
+    body then recovers faster and loses contact earlier than without switching."""
+    m, _, out = semicircle
+    r_on, r_loss, r_none = (out[k][1] for k in ("separation-onset", "contact-loss", "none"))
+    ts = np.asarray(r_on.ts)
+    t_on, t_lost_on = float(r_on.switch_time), float(r_on.contact_lost[0])
+    t_lost_none = float(r_none.contact_lost[0])
+    assert 8.0 < t_on < t_lost_on < t_lost_none  # starts back at 8 s
+    assert float(r_loss.switch_time) == pytest.approx(float(r_loss.contact_lost[0]))
+    # up to the switch the run is the unswitched one; in that run the number of nodes in
+    # contact first falls between the save times around t_on (the active set shrinks)
+    before = ts < t_on
+    assert np.allclose(np.asarray(r_on.u)[before], np.asarray(r_none.u)[before], rtol=0, atol=1e-9)
+    n = _in_contact(r_none, m)
+    k_fall = int(np.flatnonzero(np.diff(n) < 0)[0]) + 1
+    assert ts[k_fall - 1] < t_on <= ts[k_fall]
+    assert n[k_fall] > 0  # still touching: an onset, not the loss
+    # the switch leaves more of the deformation in place than no switch (deformation set)
+    top = m.node_set("top")[0]
+    assert -float(np.asarray(r_on.u)[-1, top, 1]) > 1.5 * -float(np.asarray(r_none.u)[-1, top, 1])
+
+
+def test_separation_onset_after_ignores_earlier_separations(semicircle):
+    m, inst, out = semicircle
+    sc0, r_on = out["separation-onset"]
+    t_on = float(r_on.switch_time)
+    later = sc0.replace(switch=rj.Switch("separation-onset", instrument="square", after=t_on + 0.3))
+    r = rj.simulate(rj.Material.preset("sweets"), later)
+    t_sw = float(r.switch_time)
+    assert t_sw >= t_on + 0.3 and t_sw <= float(r.contact_lost[0])
+
+
+def test_separation_onset_of_a_prescribed_plate_is_its_release(flat_mesh, body, protocol):
+    """A prescribed plate lets go of every node at once: onset = loss = the release; the
+    scenario file takes the criterion by name."""
+    from rheojax.io import parse_scenario
+
+    sc = rj.flat_compression(flat_mesh, protocol, body=body, switch=rj.Switch("separation-onset"))
+    assert sc.switch_time == protocol.release_time
+    doc = tomllib.loads((ROOT / "examples" / "semicircle_square.toml").read_text())
+    assert doc["switch"]["criterion"] == "separation-onset"
+    doc["switch"]["after"] = 2.0
+    sf = parse_scenario(doc, ROOT / "examples")
+    assert sf.scenario.switch == rj.Switch("separation-onset", instrument="square", after=2.0)
+    with pytest.raises(rj.ScenarioError, match="after applies to criteria 'contact-loss' and 'separation-onset'"):
+        rj.Switch("time", after=1.0)
 
 
 def test_contact_loss_event_located():
