@@ -108,8 +108,9 @@ def simulate(
         adjoint: diffrax adjoint (default :func:`reverse_adjoint`: ``RecursiveCheckpointAdjoint``,
             the exact gradient of the discrete solve; ``diffrax.ForwardMode()`` for
             ``jax.jacfwd``).
-        progress: show a tqdm progress bar per segment (not under vmap); or a
-            :class:`rheojax.monitor.RunMonitor` (status line, outputs so far, stop on request).
+        progress: show a status line on stderr (simulated time, steps, wall time; not
+            under vmap); or a :class:`rheojax.monitor.RunMonitor` (the status line, the
+            outputs so far, stop on request).
         throw: raise if a solve fails (e.g. max_steps reached); else NaN-free
             partial results with ``num_steps`` at the limit.
 
@@ -134,7 +135,9 @@ def simulate(
         len(scenario.ts),
         finite=isinstance(scenario.body.kinematics, Finite),
     )
-    meter = progress if isinstance(progress, RunMonitor) else bool(progress)
+    meter = progress if isinstance(progress, RunMonitor) else None
+    if meter is None and progress:
+        meter = RunMonitor(scenario.end_time, record=False)  # equal across calls: no recompiling
     # A concrete call runs without diffrax's in-graph error (an equinox host callback,
     # which also keeps the computation out of JAX's persistent cache) and checks the
     # result here instead; under jit/grad/vmap the in-graph error stays.
@@ -305,14 +308,14 @@ def _averaged(material: Material, scenario: Scenario) -> bool:
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
 def _simulate(
-    material: Material, scenario_ref: Ref, adjoint, progress: bool | RunMonitor, throw: bool, averaged: bool
+    material: Material, scenario_ref: Ref, adjoint, progress: RunMonitor | None, throw: bool, averaged: bool
 ) -> Result:
     # The scenario is static (hashed by identity): its index arrays stay numpy and its
     # matrices become compile-time constants; only the material is traced.
     scenario: Scenario = scenario_ref.obj
     ops = operators(material, scenario, averaged)
     if scenario.instruments:
-        return simulate_events(ops, scenario, adjoint, throw, progress if isinstance(progress, RunMonitor) else None)
+        return simulate_events(ops, scenario, adjoint, throw, progress)
     return _simulate_segments(ops, scenario, adjoint, progress, throw)
 
 
@@ -321,17 +324,16 @@ def _saved(monitor: RunMonitor | None, t, ops: Operators, term, y):
     return out if monitor is None else monitor.saving(t, out)
 
 
-def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: bool | RunMonitor, throw: bool) -> Result:
+def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: RunMonitor | None, throw: bool) -> Result:
     """One ``diffeqsolve`` per segment of the schedule (constraint sets known in advance)."""
     mode, opts, sched = scenario.mode, scenario.options, scenario.schedule
     y = mode.initial_state(ops)
     prepared = mode.prepare(ops)
     cache: dict = {}
     outs, kappas, steps, rejected = [], [], [], []
-    monitor = progress if isinstance(progress, RunMonitor) else None
-    tqdm = diffrax.TqdmProgressMeter() if progress is True else diffrax.NoProgressMeter()
+    monitor = progress
     for seg in sched.segments:
-        meter = monitor.meter(seg.t0, seg.t1) if monitor is not None else tqdm
+        meter = monitor.meter(seg.t0, seg.t1) if monitor is not None else diffrax.NoProgressMeter()
         term = mode.term(ops, prepared, seg.kappa, seg.view(sched.constraints), cache)
         y = mode.start_segment(term, y, seg.t0)
         ctrl = mode.step_controller(opts.rtol, opts.atol, np.asarray(seg.kinks))

@@ -310,25 +310,39 @@ def test_a_stop_request_ends_a_solve_within_a_step_with_what_was_saved(flat_mesh
     sc = rj.flat_compression(flat_mesh, prot, body=body, mode=rj.Dynamic(), rtol=1e-9)
     full = rj.simulate(rj.Material.preset("clay"), sc)
     mon = monitor_mod.RunMonitor(sc.end_time, stream=None)
-    mon.on_step = _stop_after(mon, 200)  # the 200th step asks to stop
+    asked = []
+    step = mon.on_step
+
+    def on_step(t, n=None):  # the report at step 200 or after asks to stop
+        step(t, n)
+        if mon.steps >= 200 and not asked:
+            asked.append(mon.steps)
+            mon.request_stop()
+
+    mon.on_step = on_step
     with pytest.raises(Exception, match="StopRequested"):
         rj.simulate(rj.Material.preset("clay"), sc, progress=mon)
-    assert mon.steps == 201  # the step after the request raised
+    every = monitor_mod._MonitorMeter.every
+    assert 200 <= asked[0] < 200 + every and asked[0] < mon.steps <= asked[0] + every  # the next report raised
     ts, out = mon.saved()
     assert 0 < len(ts) < len(np.unique(np.asarray(full.ts)))
     k = np.searchsorted(np.asarray(full.ts), ts[-1])
     assert np.allclose(out.u[-1], np.asarray(full.u)[k].ravel(), rtol=0, atol=1e-12)
 
 
-def _stop_after(mon, n):
-    step = monitor_mod.RunMonitor.on_step
+def test_progress_true_shows_the_status_and_does_not_recompile(flat_mesh, body, protocol, capsys):
+    import importlib
 
-    def on_step(t):
-        if mon.steps == n:
-            mon.request_stop()
-        step(mon, t)
-
-    return on_step
+    sc = rj.flat_compression(flat_mesh, protocol, body=body, mode=rj.Dynamic())
+    sim = importlib.import_module("rheojax.simulate")
+    plain = rj.simulate(rj.Material.preset("clay"), sc)
+    n0 = sim._simulate._cache_size()
+    for _ in range(2):
+        res = rj.simulate(rj.Material.preset("clay"), sc, progress=True)
+    assert sim._simulate._cache_size() == n0 + 1  # one more executable, shared by both calls
+    assert np.array_equal(np.asarray(res.u), np.asarray(plain.u))
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"t = 20 s of 20 s · {int(res.num_steps):,} steps · ")
 
 
 def test_ctrl_c_during_a_cli_solve_writes_partial_results(tmp_path):

@@ -276,7 +276,9 @@ def test_dropped_disk_between_two_instruments_bounces_lands_and_switches_on_rele
 
 
 def test_switch_after_is_validated():
-    with pytest.raises(rj.ScenarioError, match=r"switch.after applies to criteria 'contact-loss' and 'separation-onset' only"):
+    with pytest.raises(
+        rj.ScenarioError, match=r"switch.after applies to criteria 'contact-loss' and 'separation-onset' only"
+    ):
         rj.Switch("time", 1.0, after=2.0)
     with pytest.raises(rj.ScenarioError, match=r"switch.after must be a finite time >= 0"):
         rj.Switch("contact-loss", after=-1.0)
