@@ -52,7 +52,7 @@ class RunMonitor:
         end_time: float,
         stream: TextIO | io.TextIOBase | Literal["stderr"] | None = "stderr",
         refresh: float = 0.25,
-        record=True,
+        record: bool = True,
     ):
         out: TextIO | io.TextIOBase | None = sys.stderr if isinstance(stream, str) else stream  # the current one
         self.end_time = float(end_time)
