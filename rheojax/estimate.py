@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import diffrax
@@ -20,6 +21,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import optimistix as optx
 from jaxtyping import Array, Float
 
@@ -39,8 +41,9 @@ from .fourstep import (
 from .kinematics import Finite
 from .material import Material
 from .modes import AbstractMode, QuasiStatic
+from .optimize import minimize
 from .result import Result
-from .simulate import simulate
+from .simulate import reverse_adjoint, simulate
 from .uncertainty import IdentifiabilityWarning, gauss_newton_covariance, grouped_sandwich
 
 __all__ = [
@@ -51,6 +54,9 @@ __all__ = [
     "four_step_warnings",
     "FEFit",
     "FEResiduals",
+    "FELoss",
+    "JointResiduals",
+    "fe_loss",
     "fit_fe",
     "IdentifiabilityWarning",
     "gauss_newton_covariance",
@@ -129,7 +135,10 @@ class FEFit(eqx.Module):
         information: share of each parameter's Fisher information from each data group
             (rows: parameters; columns: ``groups``).
         force_rms, shape_rms: RMS residuals of force (N) and markers (m).
-        steps: Levenberg-Marquardt iterations; wall_s: seconds (incl. compilation).
+        steps: iterations (Levenberg-Marquardt, or the optax optimiser's); wall_s:
+            seconds (incl. compilation).
+        history: the loss ½ Σ r² at every iteration (optax optimisers; None for
+            Levenberg-Marquardt).
     """
 
     material: Material
@@ -145,6 +154,7 @@ class FEFit(eqx.Module):
     steps: int = eqx.field(static=True, default=0)
     wall_s: float = eqx.field(static=True, default=float("nan"))
     warnings: tuple[str, ...] = eqx.field(static=True, default=())
+    history: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         out: dict[str, Any] = dict(self.material.to_dict())
@@ -244,6 +254,91 @@ class FEResiduals:
         return np.concatenate(g)
 
 
+class JointResiduals:
+    """The residuals of several experiments that share one parameter set (a joint
+    fit: e.g. two push speeds, or a flat and a semicircle test), concatenated; each
+    experiment's data groups stay groups of their own."""
+
+    def __init__(self, parts: Sequence[FEResiduals], labels: Sequence[str] | None = None):
+        if not parts:
+            raise ValueError("a joint fit needs at least one experiment")
+        self.parts = tuple(parts)
+        if labels is None:
+            labels = [f"experiment {k + 1}" for k in range(len(parts))]
+        if len(parts) == 1:
+            self.groups = list(parts[0].groups)
+        else:
+            self.groups = [f"{lab}: {g}" for lab, p in zip(labels, parts) for g in p.groups]
+
+    def material(self, theta: Float[Array, " p"]) -> Material:
+        return self.parts[0].material(theta)
+
+    def __call__(self, theta: Float[Array, " p"], args: Any = None) -> Float[Array, " r"]:
+        return jnp.concatenate([p(theta, args) for p in self.parts])
+
+    def group_index(self) -> np.ndarray:
+        out, off = [], 0
+        for p in self.parts:
+            out.append(p.group_index() + off)
+            off += len(p.groups)
+        return np.concatenate(out)
+
+    def rms(self, r: np.ndarray) -> tuple[float, float]:
+        """RMS force residual (N) and marker residual (m), over all experiments."""
+        f2, nf, u2, nu, k = 0.0, 0, 0.0, 0, 0
+        for p in self.parts:
+            n_f = len(p.fi)
+            rf = r[k : k + n_f] / p.wf * p.fscale
+            f2, nf = f2 + float(np.sum(rf**2)), nf + n_f
+            k += n_f
+            if p.markers is not None:
+                n_u = int(p.udata.size)
+                ru = r[k : k + n_u] / p.wm * p.uscale
+                u2, nu = u2 + float(np.sum(ru**2)), nu + n_u
+                k += n_u
+        return float(np.sqrt(f2 / max(nf, 1))), (float(np.sqrt(u2 / nu)) if nu else float("nan"))
+
+
+class FELoss(eqx.Module):
+    """½ Σ r² of :class:`JointResiduals`: a scalar loss of the unconstrained parameters
+    for gradient-based optimisers (reverse-mode gradients through the simulations)."""
+
+    residuals: JointResiduals = eqx.field(static=True)
+
+    def __call__(self, theta: Float[Array, " p"]) -> Float[Array, ""]:
+        r = self.residuals(theta)
+        return 0.5 * jnp.sum(r * r)
+
+
+def fe_loss(
+    experiments: Experiment | Sequence[Experiment],
+    *,
+    n_branches: int = 2,
+    fit_c3: bool = False,
+    c3: float = 0.0,
+    poisson: float | None = None,
+    **kw: Any,
+) -> FELoss:
+    """The FE route's loss over one or several experiments sharing one material, as a
+    function ``theta -> scalar`` (:func:`material_to_theta` maps a Material to theta);
+    ``jax.grad`` of it differentiates through every simulation (reverse mode).
+    ``kw`` as for :class:`FEResiduals` (mode, weights, rtol)."""
+    exps = [experiments] if isinstance(experiments, Experiment) else list(experiments)
+    parts = [
+        FEResiduals(
+            e,
+            n_branches=n_branches,
+            fit_c3=fit_c3,
+            c3=c3,
+            poisson=poisson,
+            adjoint=reverse_adjoint(e.scenario),
+            **kw,
+        )
+        for e in exps
+    ]
+    return FELoss(JointResiduals(parts))
+
+
 def initial_guess(experiment: Experiment, *, n_branches: int = 2, fit_c3: bool = False) -> Material:
     """Start for the FE route: γ and the force set from the four-step route (steps 1-2,
     exact in the quasi-static regime), the deformation set fitted to the recovery track
@@ -285,7 +380,7 @@ def initial_guess(experiment: Experiment, *, n_branches: int = 2, fit_c3: bool =
 
 
 def fit_fe(
-    experiment: Experiment,
+    experiment: Experiment | Sequence[Experiment],
     init: Material | None = None,
     *,
     mode: AbstractMode | None = None,
@@ -296,6 +391,8 @@ def fit_fe(
     rtol: float | None = None,
     max_steps: int = 60,
     verbose: bool = False,
+    optimizer: optax.GradientTransformation | None = None,
+    labels: Sequence[str] | None = None,
 ) -> FEFit:
     """Fit (γ, E_i, η_i⁺ = c_i + α_i, η_i⁻ = c_i - α_i[, c3]) by Levenberg-Marquardt on
     the residuals of the full FE simulation (force and all marker frames), with the
@@ -305,16 +402,27 @@ def fit_fe(
     held shape fixes γ; the force curve fixes E_i and the force set η_i⁺ (and c3); the
     recovery fixes the deformation set η_i⁻ -- a single recovered frame only fixes one
     combination of them (mainly Σ η_i⁻), a recovery track resolves each.
+
+    Several experiments (a sequence) are fitted jointly: one material for all, their
+    residuals concatenated (``labels`` name them in ``FEFit.groups``); ``init``
+    defaults to the first one's four-step estimate.
+
+    ``optimizer``: an optax optimiser (e.g. ``optax.lbfgs()``) to minimise ½ Σ r² with
+    reverse-mode gradients instead of Levenberg-Marquardt (:func:`rheojax.optimize.minimize`,
+    at most ``max_steps`` iterations; ``FEFit.history`` holds the loss history).
     """
     t0 = time.perf_counter()
     warns = []
-    experiment.require_force("fe", len(param_names(n_branches, fit_c3)))
+    exps = [experiment] if isinstance(experiment, Experiment) else list(experiment)
+    if not exps or not all(isinstance(e, Experiment) for e in exps):
+        raise TypeError("fit_fe takes an Experiment or a sequence of Experiments")
+    for e in exps:
+        e.require_force("fe", len(param_names(n_branches, fit_c3)))
     if init is None:
-        init = initial_guess(experiment, n_branches=n_branches, fit_c3=fit_c3)
+        init = initial_guess(exps[0], n_branches=n_branches, fit_c3=fit_c3)
     if init.n_branches != n_branches:
         raise ValueError(f"init has {init.n_branches} branches, n_branches={n_branches}")
-    resid = FEResiduals(
-        experiment,
+    common: dict[str, Any] = dict(
         mode=mode,
         n_branches=n_branches,
         fit_c3=fit_c3,
@@ -324,6 +432,7 @@ def fit_fe(
         rtol=rtol,
         poisson=float(init.poisson),
     )
+    resid = JointResiduals([FEResiduals(e, **common) for e in exps], labels)
     theta0 = material_to_theta(init, fit_c3)
     solver = optx.LevenbergMarquardt(rtol=1e-7, atol=1e-9, verbose=bool(verbose))
     fn = eqx.filter_jit(lambda th, args: resid(th, args))
@@ -341,10 +450,18 @@ def fit_fe(
                 "FE route: the simulation fails from the initial parameters (step limit reached or non-finite "
                 f"results: {theta_to_material(theta0, N, fit_c3, float(init.c3)).to_dict()}); pass `init`"
             )
-    sol = optx.least_squares(fn, solver, theta0, max_steps=max_steps, throw=False)
-    theta = sol.value
+    history = None
+    if optimizer is None:
+        sol = optx.least_squares(fn, solver, theta0, max_steps=max_steps, throw=False)
+        theta, n_iter = sol.value, int(sol.stats["num_steps"])
+    else:
+        loss = FELoss(JointResiduals([FEResiduals(e, adjoint=reverse_adjoint(e.scenario), **common) for e in exps]))
+        run = minimize(loss, theta0, optimizer, steps=max_steps, progress=verbose or None)
+        theta, n_iter, history = run.theta, run.steps, run.history
+        if not run.converged:
+            warns.append(f"FE route ({type(optimizer).__name__}): stopped after {run.steps} iterations ({run.reason})")
     r = np.asarray(fn(theta, None))
-    J = jax.jit(jax.jacfwd(lambda th: resid(th)))(theta)
+    J = jax.jit(jax.jacfwd(lambda th: resid(th)))(theta)  # forward mode: the residuals' own adjoint
     names = param_names(n_branches, fit_c3)
 
     def to_phys(th):
@@ -363,13 +480,11 @@ def fit_fe(
             warns.append(f"{n} is poorly determined by these data (relative standard error {rr:.2g})")
     if cond > 1e8:
         warns.append(f"the parameters are strongly correlated: condition number of their correlation matrix {cond:.3g}")
-    mk = experiment.markers
-    warns += data_warnings(experiment, n_branches)
+    if len(exps) == 1:
+        warns += data_warnings(exps[0], n_branches)
     for w in warns:
         warnings.warn(w, IdentifiabilityWarning, stacklevel=2)
-    f_n = len(resid.fi)
-    force_rms = float(np.sqrt(np.mean((r[:f_n] / resid.wf * resid.fscale) ** 2)))
-    shape_rms = float(np.sqrt(np.mean((r[f_n:] / resid.wm * resid.uscale) ** 2))) if mk is not None else float("nan")
+    force_rms, shape_rms = resid.rms(r)
     return FEFit(
         material=resid.material(theta),
         theta=theta,
@@ -381,7 +496,8 @@ def fit_fe(
         groups=tuple(resid.groups),
         force_rms=force_rms,
         shape_rms=shape_rms,
-        steps=int(sol.stats["num_steps"]),
+        steps=n_iter,
         wall_s=time.perf_counter() - t0,
         warnings=tuple(warns),
+        history=history,
     )

@@ -17,13 +17,14 @@ Both simulation drivers (:mod:`rheojax.simulate` for static constraint sets,
 from __future__ import annotations
 
 import abc
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from typing import Any, ClassVar, Literal
 
 import diffrax
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from . import hyperelastic as hy
@@ -163,17 +164,22 @@ class AbstractMode(eqx.Module):
         """The first step of a segment [t0, t1]."""
 
     @abc.abstractmethod
-    def controller(self, rtol: float, atol: float) -> diffrax.AbstractAdaptiveStepSizeController:
-        """The step-size controller (before clipping to the protocol's kinks)."""
+    def controller(
+        self, rtol: float, atol: float, norm: Callable = optx.rms_norm
+    ) -> diffrax.AbstractAdaptiveStepSizeController:
+        """The step-size controller (before clipping to the protocol's kinks); ``norm``
+        measures the scaled error of a step (a batch: :func:`rheojax.lockstep.batch_norm`)."""
 
     @abc.abstractmethod
     def adjoint(self) -> diffrax.AbstractAdjoint:
         """The reverse-mode adjoint ``simulate`` uses by default."""
 
-    def step_controller(self, rtol: float, atol: float, kinks) -> diffrax.AbstractStepSizeController:
+    def step_controller(
+        self, rtol: float, atol: float, kinks, norm: Callable = optx.rms_norm
+    ) -> diffrax.AbstractStepSizeController:
         """:meth:`controller`, told the velocity kinks of the forcing (``jump_ts``)
         so that no step straddles one."""
-        ctrl = self.controller(rtol, atol)
+        ctrl = self.controller(rtol, atol, norm)
         if len(kinks):
             ctrl = diffrax.ClipStepSizeController(ctrl, jump_ts=kinks)
         return ctrl
@@ -243,8 +249,8 @@ class QuasiStatic(AbstractMode):
         # a segment that starts at a contact event starts at a kink of the solution
         return 1e-5 * (t1 - t0) if after_event else (t1 - t0) * 1e-3
 
-    def controller(self, rtol: float, atol: float) -> diffrax.PIDController:
-        return diffrax.PIDController(rtol=rtol, atol=atol)
+    def controller(self, rtol: float, atol: float, norm: Callable = optx.rms_norm) -> diffrax.PIDController:
+        return diffrax.PIDController(rtol=rtol, atol=atol, norm=norm)
 
     def adjoint(self) -> diffrax.RecursiveCheckpointAdjoint:
         # Quasi-static solves take few steps per segment (12 for a push-hold-release):
@@ -336,9 +342,9 @@ class Dynamic(AbstractMode):
     def dt0(self, t0, t1, *, after_event: bool = False):
         return jnp.minimum(1e-5, 1e-3 * (t1 - t0)) if after_event else min(1e-5, (t1 - t0) * 1e-3)
 
-    def controller(self, rtol: float, atol: float) -> QuantisedStepSize:
+    def controller(self, rtol: float, atol: float, norm: Callable = optx.rms_norm) -> QuantisedStepSize:
         # the wrapped controller supplies rtol, atol, norm (properties; pyright expects fields)
-        return QuantisedStepSize(diffrax.PIDController(rtol=rtol, atol=atol))  # pyright: ignore[reportCallIssue]
+        return QuantisedStepSize(diffrax.PIDController(rtol=rtol, atol=atol, norm=norm))  # pyright: ignore[reportCallIssue]
 
     def adjoint(self) -> diffrax.RecursiveCheckpointAdjoint:
         # hundreds of steps per segment and a banded factor in the solver state: keep

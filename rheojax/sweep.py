@@ -1,28 +1,38 @@
-"""Parameter sweeps: ``jax.vmap`` over batches, chunked for batches larger than memory,
-sharded across devices when there are several.
+"""Parameter sweeps: batches of simulations, analytic forces and four-step fits,
+compiled once per shape, chunked to fit memory, sharded across devices.
 
-:func:`batch_map` is the one mechanism; :func:`sweep_simulate`, :func:`sweep_analytic`
-and :func:`sweep_four_step` apply it to the FE simulation (one scenario, many
-materials), the analytic force and the four-step estimator (many data sets).
+* :func:`sweep_simulate` runs one scenario for a batch of materials. Its ``strategy``
+  says how: :class:`Lockstep` (the default where it applies) advances the whole batch
+  with one shared step sequence (:mod:`rheojax.lockstep`: no batched branch, the loop's
+  overhead paid once); :class:`PerMember` is ``jax.vmap`` of :func:`rheojax.simulate`
+  (each member its own steps; contact and finite strain). A member whose run fails is
+  reported (:class:`SweepWarning`, ``with_status=True``), and never stalls the others.
+* :func:`sweep_analytic` and :func:`sweep_four_step` map the analytic force and the
+  four-step estimator over batches; :func:`batch_map` is the mechanism for any function.
 
-* Without ``chunk_size`` the whole batch is one ``jit(vmap(fn))`` call.
-* With ``chunk_size`` the batch is cut into chunks processed one after the other by the
-  same compiled function (padded to full chunks), and the results are gathered on the
-  host: device memory is bounded by one chunk.
-* With more than one device (``jax.devices()``, or ``devices=``) each call's batch is
-  laid out along a 1-D device mesh with ``jax.sharding.NamedSharding`` and XLA
-  partitions the vmapped computation across them. On CPU, try it with
-  ``XLA_FLAGS=--xla_force_host_platform_device_count=2``.
+The compiled batch function is cached by what it computes (the scenario object, the
+``outputs`` function, the strategy): calling a sweep again with the same arguments
+does not recompile. Pass the same ``outputs`` function object each time (a new lambda
+per call is a new function, and compiles anew).
 
-A note on speed: vmap runs every member of a batch of adaptive solves until the slowest
-finishes, and turns branches into selects; see the benchmarks for what it buys.
+Batches are cut into chunks (one compiled shape for all of them, the last padded) when
+``chunk_size`` says so, or when the batch would not fit in memory (``chunk_size=None``,
+the default, sizes chunks from :mod:`rheojax.resources`' estimate). With several
+devices (``jax.devices()``, or ``devices=``) each chunk is laid out along a 1-D device
+mesh (``jax.sharding.NamedSharding``); try it on CPU with
+``XLA_FLAGS=--xla_force_host_platform_device_count=2``. ``progress=True`` shows a tqdm
+bar over the chunks (default: when there are several chunks and stderr is a terminal).
 """
 
 from __future__ import annotations
 
+import functools
+import sys
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -30,12 +40,40 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from .analytic import GeometryFactor, plate_force
+from .kinematics import Finite
+from .lockstep import batch_discretisation, lockstep_core, lockstep_supported
 from .material import Material
 from .protocol import Trajectory
-from .scenario import Scenario
+from .resources import available_memory, estimate_bytes
+from .scenario import Ref, Scenario
 from .simulate import simulate
 
-__all__ = ["batch_map", "stack", "sweep_simulate", "sweep_analytic", "sweep_four_step"]
+__all__ = [
+    "batch_map",
+    "stack",
+    "sweep_simulate",
+    "sweep_analytic",
+    "sweep_four_step",
+    "Lockstep",
+    "PerMember",
+    "SweepWarning",
+]
+
+
+class SweepWarning(UserWarning):
+    """Some members of a sweep failed (their outputs are NaN)."""
+
+
+class Lockstep(eqx.Module):
+    """Advance the batch with one shared step sequence (:mod:`rheojax.lockstep`).
+    Each member is integrated at least as accurately as its own adaptive run; results
+    equal a loop of :func:`rheojax.simulate` to the solver tolerance."""
+
+
+class PerMember(eqx.Module):
+    """``jax.vmap`` of :func:`rheojax.simulate`: every member its own step sequence
+    (and, with instruments, its own contact events). The batched loop runs until the
+    slowest member is done, and its branches are computed for every member."""
 
 
 def stack(items: Sequence) -> object:
@@ -61,53 +99,166 @@ def _pad(xs, n: int):
     return jax.tree_util.tree_map(p, xs)
 
 
+@eqx.filter_jit
+def _vmapped(fn: Callable, xs: PyTree) -> PyTree:
+    # the compiled function is cached on ``fn``'s static part (a plain function: by
+    # identity; a Module: its static fields, its arrays traced): it compiles once
+    return jax.vmap(fn)(xs)
+
+
+def _run_chunks(
+    run: Callable[[PyTree], PyTree],
+    xs: PyTree,
+    *,
+    chunk_size: int | None,
+    devices: Sequence | None,
+    progress: bool | None,
+) -> PyTree:
+    """``run`` (a batch -> batched outputs) over ``xs`` in chunks, sharded over devices."""
+    B = _batch_size(xs)
+    if B == 0:
+        raise ValueError("the batch is empty")
+    devices = list(jax.devices() if devices is None else devices)
+    nd = len(devices)
+    mesh = Mesh(np.array(devices), ("batch",)) if nd > 1 else None
+
+    def one(chunk, n):
+        m = -(-n // nd) * nd  # a multiple of the device count
+        chunk = _pad(chunk, m)
+        if mesh is not None:
+            chunk = jax.device_put(chunk, NamedSharding(mesh, PartitionSpec("batch")))
+        return jax.tree_util.tree_map(lambda y: y[:n], run(chunk))
+
+    if chunk_size is None or chunk_size >= B:
+        return one(xs, B)
+    chunk_size = max(int(chunk_size), 1)
+    starts = range(0, B, chunk_size)
+    if progress is None:
+        progress = len(starts) > 1 and sys.stderr.isatty()
+    if progress:
+        from tqdm.auto import tqdm
+
+        starts = tqdm(starts, desc="sweep", unit="chunk")
+    outs = []
+    for s in starts:
+        n = min(chunk_size, B - s)
+        chunk = jax.tree_util.tree_map(lambda x, s=s, n=n: x[s : s + n], xs)
+        out = one(_pad(chunk, chunk_size), chunk_size)  # one compiled shape for every chunk
+        outs.append(jax.tree_util.tree_map(lambda y, n=n: np.asarray(y)[:n], out))
+    return jax.tree_util.tree_map(lambda *ys: np.concatenate(ys), *outs)
+
+
 def batch_map(
     fn: Callable,
     xs: PyTree,
     *,
     chunk_size: int | None = None,
     devices: Sequence | None = None,
-    progress: bool = False,
+    progress: bool | None = None,
 ) -> PyTree:
     """``vmap(fn)(xs)`` over the leading axis of the pytree ``xs``, optionally in
     chunks and sharded over devices (see the module docstring). Returns stacked results
-    (numpy arrays on the host when chunked)."""
-    B = _batch_size(xs)
-    devices = list(jax.devices() if devices is None else devices)
-    nd = len(devices)
-    vf = jax.jit(jax.vmap(fn))
-    mesh = Mesh(np.array(devices), ("batch",)) if nd > 1 else None
-
-    def run(chunk, n):
-        m = -(-n // nd) * nd  # a multiple of the device count
-        chunk = _pad(chunk, m)
-        if mesh is not None:
-            chunk = jax.device_put(chunk, NamedSharding(mesh, PartitionSpec("batch")))
-        out = vf(chunk)
-        return jax.tree_util.tree_map(lambda y: y[:n], out)
-
-    if chunk_size is None or chunk_size >= B:
-        return run(xs, B)
-    outs = []
-    starts = range(0, B, chunk_size)
-    if progress:
-        from tqdm.auto import tqdm
-
-        starts = tqdm(starts, desc="sweep", unit="chunk")
-    for s in starts:
-        n = min(chunk_size, B - s)
-        chunk = jax.tree_util.tree_map(lambda x, s=s, n=n: x[s : s + n], xs)
-        chunk = _pad(chunk, chunk_size)  # one compiled shape for every chunk
-        out = run(chunk, chunk_size)
-        outs.append(jax.tree_util.tree_map(lambda y, n=n: np.asarray(y)[:n], out))
-    return jax.tree_util.tree_map(lambda *ys: np.concatenate(ys), *outs)
+    (numpy arrays on the host when chunked). Compiled once per ``fn`` and shape."""
+    return _run_chunks(functools.partial(_vmapped, fn), xs, chunk_size=chunk_size, devices=devices, progress=progress)
 
 
-def sweep_simulate(materials: Material, scenario: Scenario, *, outputs: Callable | None = None, **kw: Any) -> PyTree:
-    """Simulate one scenario for a batch of materials (leading axis). ``outputs``
-    selects what to keep from each :class:`Result` (default: the whole result)."""
-    outputs = outputs or (lambda r: r)
-    return batch_map(lambda m: outputs(simulate(m, scenario)), materials, **kw)
+def _whole(result):
+    return result
+
+
+class _PerMemberRun(eqx.Module):
+    scenario: Ref = eqx.field(static=True)
+    outputs: Callable = eqx.field(static=True)
+
+    def __call__(self, m: Material):
+        res = simulate(m, self.scenario.obj, throw=False)
+        return self.outputs(res), jnp.all(jnp.isfinite(res.u))
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _lockstep_run(materials: Material, scenario: Ref, outputs: Callable, averaged: bool):
+    batch = lockstep_core(materials, scenario, averaged)
+    return eqx.filter_vmap(outputs)(batch.result), batch.ok
+
+
+def _auto_chunk(scenario: Scenario, B: int) -> int | None:
+    """A chunk size that fits in half the available memory (None: the batch fits)."""
+    avail = available_memory()
+    if avail is None:
+        return None
+    disc = scenario.discretisation
+    est = estimate_bytes(
+        disc.asm.n_dof,
+        disc.layout.nb,
+        disc.layout.b,
+        len(scenario.ts),
+        finite=isinstance(scenario.body.kinematics, Finite),
+    )
+    per = max(est["total"], 1)
+    fit = max(int(0.5 * avail // per), 1)
+    return None if fit >= B else fit
+
+
+def sweep_simulate(
+    materials: Material,
+    scenario: Scenario,
+    *,
+    outputs: Callable | None = None,
+    strategy: Lockstep | PerMember | None = None,
+    chunk_size: int | None = None,
+    devices: Sequence | None = None,
+    progress: bool | None = None,
+    with_status: bool = False,
+) -> PyTree:
+    """Simulate one scenario for a batch of materials (leading axis).
+
+    Args:
+        materials: a batch (:func:`stack` of Materials).
+        scenario: the scenario every member runs.
+        outputs: what to keep from each member's :class:`rheojax.Result` (default: the
+            whole result). Pass the same function object on every call (see the module
+            docstring).
+        strategy: :class:`Lockstep` (the default where it applies: no instruments,
+            small strain) or :class:`PerMember`.
+        chunk_size: members per compiled call (default: what fits in memory).
+        devices: devices to shard each chunk over (default: all).
+        progress: a progress bar over the chunks.
+        with_status: also return which members succeeded, ``(outputs, ok)``.
+
+    Failed members (a run that stops being finite or uses up ``max_steps``) have NaN
+    outputs and are named in a :class:`SweepWarning`.
+    """
+    if not isinstance(materials, Material) or materials.E.ndim != 2:
+        raise ValueError("sweep_simulate takes a batch of materials: rheojax.sweep.stack([...])")
+    outputs = _whole if outputs is None else outputs
+    if strategy is None:
+        strategy = Lockstep() if lockstep_supported(scenario) is None else PerMember()
+    if isinstance(strategy, Lockstep):
+        why = lockstep_supported(scenario)
+        if why is not None:
+            raise ValueError(f"strategy Lockstep() cannot run this scenario: {why}; use PerMember()")
+        ref = Ref(scenario)  # hashed by the scenario's identity: the same scenario compiles once
+        averaged = batch_discretisation(materials, scenario)
+        run = lambda xs: _lockstep_run(xs, ref, outputs, averaged)  # noqa: E731
+    elif isinstance(strategy, PerMember):
+        run = functools.partial(_vmapped, _PerMemberRun(Ref(scenario), outputs))
+    else:
+        raise TypeError(f"strategy must be Lockstep() or PerMember(), got {strategy!r}")
+    B = _batch_size(materials)
+    if chunk_size is None:
+        chunk_size = _auto_chunk(scenario, B)
+    out, ok = _run_chunks(run, materials, chunk_size=chunk_size, devices=devices, progress=progress)
+    ok = np.asarray(ok)
+    if not ok.all():
+        bad = np.flatnonzero(~ok)
+        shown = ", ".join(str(int(i)) for i in bad[:20]) + (" ..." if len(bad) > 20 else "")
+        warnings.warn(
+            f"{len(bad)} of {len(ok)} members failed (non-finite state or max_steps reached): {shown}; "
+            "their outputs are NaN or incomplete",
+            SweepWarning,
+            stacklevel=2,
+        )
+    return (out, ok) if with_status else out
 
 
 def sweep_analytic(
@@ -120,16 +271,26 @@ def sweep_analytic(
     **kw: Any,
 ) -> Float[Array, "B T"]:
     """Analytic plate force (Eq. 5-6 generalised) for a batch of materials, (B, T)."""
-    return batch_map(lambda m: plate_force(m, geometry, trajectory, ts, t_release, t_switch), materials, **kw)
+    ts_key = tuple(float(t) for t in np.ravel(np.asarray(ts)))
+    fn = _AnalyticForce(Ref(geometry), Ref(trajectory), ts_key, float(t_release), t_switch)
+    return batch_map(fn, materials, **kw)
+
+
+class _AnalyticForce(eqx.Module):
+    # all static (the geometry and trajectory by identity): the same arguments compile once
+    geometry: Ref = eqx.field(static=True)
+    trajectory: Ref = eqx.field(static=True)
+    ts: tuple[float, ...] = eqx.field(static=True)
+    t_release: float = eqx.field(static=True)
+    t_switch: float | None = eqx.field(static=True)
+
+    def __call__(self, m: Material) -> Array:
+        return plate_force(
+            m, self.geometry.obj, self.trajectory.obj, np.asarray(self.ts), self.t_release, self.t_switch
+        )
 
 
 def sweep_four_step(estimator: Callable, data: PyTree, **kw: Any) -> PyTree:
-    """The four-step estimator over a batch of data sets (e.g. noise realisations).
-
-    On CPU a Python loop over the jitted estimator is faster (0.43x for vmap at 64
-    fits: every member iterates until the slowest has converged), and a vmap of the
-    estimator's Levenberg-Marquardt while-loops over 128 or more data sets was seen to
-    hang on XLA's CPU runtime (0 % CPU, jax 0.10.2, with and without async dispatch;
-    the cause is not yet known). Use it on accelerators, or in chunks.
-    """
+    """The four-step estimator (:func:`rheojax.estimate.four_step_estimator`) over a
+    batch of data sets (e.g. noise realisations), chunked like every sweep."""
     return batch_map(estimator, data, **kw)

@@ -16,7 +16,7 @@ from .material import Material
 from .scenario import Scenario
 from .simulate import simulate
 
-__all__ = ["default_markers", "default_frames", "synthetic_experiment"]
+__all__ = ["default_markers", "default_frames", "synthetic_experiment", "random_materials"]
 
 
 def default_markers(scenario: Scenario, nx: int = 5, ny: int = 3) -> np.ndarray:
@@ -98,3 +98,17 @@ def synthetic_experiment(
             f"force noise {force_noise:g} x peak, marker noise {marker_noise:g} m, seed {seed}"
         )
     return Experiment(scenario, ft, f, mk, el, w, note)
+
+
+def random_materials(n: int, *, base: Material | None = None, spread: float = 0.3, seed: int = 0) -> list[Material]:
+    """``n`` two-branch materials around ``base`` (default: the clay preset): moduli,
+    viscosities and α scaled by independent log-normal factors (standard deviation
+    ``spread``), Poisson's ratio uniform in [0.25, 0.35] -- for sweeps and their tests."""
+    rng = np.random.default_rng(seed)
+    base = Material.preset("clay") if base is None else base
+    out = []
+    for _ in range(n):
+        f = np.exp(rng.normal(0, spread, size=5))
+        nu = 0.25 + 0.1 * rng.random()
+        out.append(Material(nu, base.E * f[:2], base.c * f[2:4], base.alpha * f[4], base.c3))
+    return out

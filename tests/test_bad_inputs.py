@@ -355,12 +355,16 @@ def test_ctrl_c_during_a_cli_solve_writes_partial_results(tmp_path):
     f = scenario_file(tmp_path, head + prot + tail.replace("psi = 2000.0", "psi = 2000.0\nmax_steps = 1000000"))
     out = tmp_path / "o"
     env = {**os.environ, "RHEOJAX_CACHE_DIR": str(tmp_path / "cache")}
+    # pytest-xdist's workers ignore SIGINT, and an ignored signal stays ignored across
+    # exec (Python then installs no KeyboardInterrupt handler): give the child the
+    # default disposition, as a terminal would
     p = subprocess.Popen(
         [sys.executable, "-m", "rheojax.cli", "simulate", str(f), "--out", str(out), "--progress", "--no-plots"],
         stderr=subprocess.PIPE,
         stdout=subprocess.DEVNULL,
         text=True,
         env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     assert p.stderr is not None
     lines = []

@@ -1,46 +1,120 @@
-"""Sweeps: vmap equals a Python loop; chunked equals unchunked; sharding over devices."""
+"""Sweeps: batched runs equal a Python loop (both strategies, both modes); failing
+members are reported, not stalling the batch; chunked equals unchunked; a second call
+does not recompile; sharding over devices."""
 
 import json
 import os
 import subprocess
 import sys
 import textwrap
+import warnings
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import rheojax as rj
 from rheojax import analytic as an
-from rheojax.sweep import stack, sweep_analytic, sweep_simulate
+from rheojax.lockstep import simulate_lockstep
+from rheojax.sweep import Lockstep, PerMember, SweepWarning, stack, sweep_analytic, sweep_simulate
+from rheojax.synthetic import random_materials
 
 MESH = rj.mesh.rectangle(0.03, 0.015, 6, 3)
 BODY = rj.Body(thickness=0.03, density=1000.0)
 
 
 def _materials(n, seed=0):
-    rng = np.random.default_rng(seed)
-    base = rj.Material.preset("clay")
-    out = []
-    for _ in range(n):
-        f = np.exp(rng.normal(0, 0.3, size=5))
-        out.append(rj.Material(0.25 + 0.1 * rng.random(), base.E * f[:2], base.c * f[2:4], base.alpha * f[4]))
-    return out
+    return random_materials(n, seed=seed)
 
 
-def test_sweep_simulate_equals_loop_and_chunks():
-    # a batched adaptive solve rounds differently from a single one, so steps may differ
-    # at the level of rtol: use a tight rtol to make the comparison sharp
-    sc = rj.flat_compression(MESH, rj.push_hold_release(1e-3, 5.0, 5.0, 20.0), body=BODY, ts=21, rtol=1e-10)
-    mats = _materials(5)
-    pick = lambda r: {"force": r.force, "u": r.u}
-    full = sweep_simulate(stack(mats), sc, outputs=pick)
-    chunked = sweep_simulate(stack(mats), sc, outputs=pick, chunk_size=2)
-    for k, m in enumerate(mats):
-        one = rj.simulate(m, sc)
-        assert np.allclose(full["force"][k], one.force, rtol=1e-9, atol=1e-12)
-        assert np.allclose(full["u"][k], one.u, rtol=1e-9, atol=1e-15)
+def _pick(r):
+    return {"force": r.force, "u": r.u}
+
+
+def _rel(a, b):
+    return float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / np.max(np.abs(np.asarray(b))))
+
+
+# one scenario (and batch shapes 4 and 2) for the quasi-static sweeps: compiled once per strategy
+SC = rj.flat_compression(MESH, rj.push_hold_release(1e-3, 5.0, 5.0, 20.0), body=BODY, ts=21, rtol=1e-10)
+MATS = _materials(4)
+
+
+@pytest.fixture(scope="module")
+def loop():
+    return [rj.simulate(m, SC) for m in MATS]
+
+
+@pytest.mark.parametrize("strategy", [Lockstep(), PerMember()], ids=["lockstep", "per-member"])
+def test_sweep_simulate_equals_loop_and_chunks(strategy, loop):
+    # the batch's steps differ from each member's own (lockstep: shared; per member:
+    # rounded differently), so the results agree to the integration error: at rtol
+    # 1e-10 that is below 1e-8
+    full = sweep_simulate(stack(MATS), SC, outputs=_pick, strategy=strategy)
+    chunked = sweep_simulate(stack(MATS), SC, outputs=_pick, strategy=strategy, chunk_size=2)
+    for k, one in enumerate(loop):
+        assert _rel(full["force"][k], one.force) < 1e-8
+        assert _rel(full["u"][k], one.u) < 1e-8
     assert np.allclose(chunked["force"], full["force"], rtol=1e-12)
     assert isinstance(chunked["force"], np.ndarray)  # gathered on the host
+
+
+@pytest.mark.parametrize("strategy", [Lockstep(), PerMember()], ids=["lockstep", "per-member"])
+def test_a_failing_member_is_reported_and_does_not_stall_the_batch(strategy, loop):
+    batch = stack(MATS)
+    batch = eqx.tree_at(lambda m: m.E, batch, batch.E.at[2, 0].set(jnp.nan))  # past Material's checks
+    with pytest.warns(SweepWarning, match=r"1 of 4 members failed .*: 2;"):
+        out, ok = sweep_simulate(batch, SC, outputs=_pick, strategy=strategy, with_status=True)
+    assert ok.tolist() == [True, True, False, True]
+    for k in (0, 1, 3):  # the others are unharmed
+        assert _rel(out["force"][k], loop[k].force) < 1e-8
+    assert not np.all(np.isfinite(np.asarray(out["force"][2])))
+
+
+def test_lockstep_dynamic_equals_loop_and_shares_one_step_sequence():
+    prot = rj.push_hold_release(1e-3, 0.5, 0.5, 2.0)
+    sc = rj.flat_compression(MESH, prot, body=BODY, mode=rj.Dynamic(), ts=21, rtol=1e-9)
+    mats = _materials(3, seed=2)
+    batch = simulate_lockstep(stack(mats), sc)
+    assert bool(np.all(batch.ok))
+    steps = np.asarray(batch.result.num_steps)
+    assert np.all(steps == steps[0])  # one step sequence for the batch
+    own = []
+    for k, m in enumerate(mats):
+        one = rj.simulate(m, sc)
+        own.append(int(one.num_steps))
+        assert _rel(batch.result.force[k], one.force) < 1e-7
+        assert _rel(batch.result.u[k], one.u) < 1e-7
+    # every step is accurate enough for every member: at least the most any member needs, roughly
+    assert steps[0] >= 0.9 * max(own)
+
+
+def test_a_second_sweep_does_not_recompile():
+    sc = SC
+    traced = []
+
+    def force(r):
+        traced.append(1)  # runs only while tracing
+        return r.force
+
+    mats = stack(MATS[:2])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        a = sweep_simulate(mats, sc, outputs=force)
+        b = sweep_simulate(mats, sc, outputs=force)
+    assert len(traced) == 1
+    assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_lockstep_refuses_what_it_cannot_run():
+    sc = rj.flat_compression(
+        MESH, rj.push_hold_release(1e-3, 5.0, 5.0, 20.0), body=rj.Body(thickness=0.03, kinematics="finite")
+    )
+    with pytest.raises(ValueError, match="finite-strain"):
+        sweep_simulate(stack(_materials(2)), sc, strategy=Lockstep())
+    with pytest.raises(ValueError, match="batch of materials"):
+        sweep_simulate(_materials(1)[0], sc)
 
 
 def test_sweep_analytic_equals_loop():

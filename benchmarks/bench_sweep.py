@@ -1,0 +1,154 @@
+"""Sweep benchmark (issue: batched sweeps). Prints one JSON line.
+
+Throughput of the public sweep API against a Python loop of the same jitted single
+runs, in the same process (XLA single-threaded unless XLA_FLAGS is set):
+
+* ``qs91``: 64 quasi-static simulations of the 91-node flat clay example, random
+  materials -- ``sweep_simulate`` (Lockstep, and PerMember = vmap) against a loop of
+  ``jax.jit(simulate)``.
+* ``qs1k``: the same on a ~1,000-node flat sample.
+* ``dyn91``: 64 dynamic simulations, 91 nodes.
+* ``fits``: four-step fits (noise realisations of the example experiment) with
+  ``sweep_four_step`` against a loop of the jitted estimator.
+
+For each: the first call (compilation included), the median of repeated calls (the
+compiled function is cached: no recompilation), the loop, the speedup, the step
+counts (lockstep: the batch's; loop: the members' median and maximum) and the cost per
+member.
+
+Usage: python benchmarks/bench_sweep.py [--n 64] [--repeats 3] [--parts qs91,qs1k,dyn91,fits]
+       [--n-fits 256]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+import numpy as np  # noqa: E402
+
+import rheojax as rj  # noqa: E402
+from rheojax.io import load_experiment  # noqa: E402
+from rheojax.sweep import Lockstep, PerMember, stack, sweep_four_step, sweep_simulate  # noqa: E402
+from rheojax.synthetic import random_materials  # noqa: E402
+
+ROOT = Path(__file__).parents[1]
+
+
+def log(*a):
+    print(*a, file=sys.stderr, flush=True)
+
+
+def timed(f, repeats):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(f())
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f())
+        ts.append(time.perf_counter() - t0)
+    return out, first, float(np.median(ts))
+
+
+def sims(name, sc, n, repeats, out):
+    mats = random_materials(n)
+    batch = stack(mats)
+    one = jax.jit(lambda m: rj.simulate(m, sc, throw=False))
+    r0 = jax.block_until_ready(one(mats[0]))  # compile the loop's function
+    t0 = time.perf_counter()
+    loop_steps = []
+    for m in mats:
+        loop_steps.append(int(jax.block_until_ready(one(m)).num_steps))
+    t_loop = time.perf_counter() - t0
+    del r0
+    row = {"nodes": sc.mesh.n_nodes, "n": n, "loop_s": round(t_loop, 4)}
+    row["loop_steps_median"], row["loop_steps_max"] = int(np.median(loop_steps)), int(max(loop_steps))
+    for label, strat in (("lockstep", Lockstep()), ("vmap", PerMember())):
+        res, first, med = timed(
+            lambda s=strat: sweep_simulate(batch, sc, outputs=_steps_and_force, strategy=s), repeats
+        )
+        row[f"{label}_first_s"] = round(first, 3)
+        row[f"{label}_s"] = round(med, 4)
+        row[f"{label}_speedup"] = round(t_loop / med, 2)
+        row[f"{label}_ms_per_member"] = round(1e3 * med / n, 3)
+        row[f"{label}_steps"] = int(np.max(np.asarray(res[0])))
+    row["loop_ms_per_member"] = round(1e3 * t_loop / n, 3)
+    out[name] = row
+    log(name, row)
+
+
+def _steps_and_force(r):
+    return r.num_steps, r.force
+
+
+def fits(n, repeats, out):
+    from rheojax.estimate import FourStepData, four_step_estimator
+
+    exp = load_experiment(ROOT / "examples/experiment_clay/experiment.toml")
+    est, data = four_step_estimator(exp)
+    rng = np.random.default_rng(0)
+    scale = 0.002 * float(np.max(np.abs(data.force)))
+    datas = [
+        FourStepData(
+            data.t, data.force + scale * rng.normal(size=data.force.shape), data.weight, data.u_held, data.u_rec
+        )
+        for _ in range(n)
+    ]
+    jax.block_until_ready(est(datas[0]))
+    t0 = time.perf_counter()
+    for d in datas:
+        jax.block_until_ready(est(d))
+    t_loop = time.perf_counter() - t0
+    batch = stack(datas)
+    _, first, med = timed(lambda: sweep_four_step(est, batch), repeats)
+    out["fits"] = {
+        "n": n,
+        "loop_s": round(t_loop, 3),
+        "sweep_first_s": round(first, 2),
+        "sweep_s": round(med, 3),
+        "speedup": round(t_loop / med, 2),
+        "loop_ms_per_fit": round(1e3 * t_loop / n, 3),
+        "sweep_ms_per_fit": round(1e3 * med / n, 3),
+    }
+    log("fits", out["fits"])
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=64)
+    ap.add_argument("--n-fits", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--parts", default="qs91,qs1k,dyn91,fits")
+    a = ap.parse_args()
+    parts = set(a.parts.split(","))
+    warnings.simplefilter("ignore")  # the random clays go past small strain; not the point here
+    out: dict = {"benchmark": "sweep", "device": jax.devices()[0].platform, "xla_flags": os.environ["XLA_FLAGS"]}
+    exp = load_experiment(ROOT / "examples/experiment_clay/experiment.toml")
+    sc91 = exp.scenario
+    if "qs91" in parts:
+        sims("qs91", sc91, a.n, a.repeats, out)
+    if "qs1k" in parts:
+        mesh = rj.mesh.rectangle(0.03, 0.015, 44, 22)
+        sc = rj.flat_compression(mesh, rj.push_hold_release(1e-3, 5.0, 5.0, 20.0), body=rj.Body(thickness=0.03))
+        sims("qs1k", sc, a.n, a.repeats, out)
+    if "dyn91" in parts:
+        sims("dyn91", sc91.replace(mode=rj.Dynamic()), a.n, a.repeats, out)
+    if "fits" in parts:
+        fits(a.n_fits, a.repeats, out)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
