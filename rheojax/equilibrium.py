@@ -245,6 +245,14 @@ def equilibrium_tangent(
 def solve_equilibrium(p: EquilibriumParams, guess: Float[Array, " ndof"], *, problem: EquilibriumProblem):
     """(u*, factorisation, converged, iterations): the equilibrium nearest ``guess``
     (see the module docstring). Differentiable in ``p``; ``guess`` only starts Newton."""
+    return _newton(problem, p, guess)
+
+
+@eqx.filter_jit
+def _newton(problem: EquilibriumProblem, p: EquilibriumParams, guess: Float[Array, " ndof"]):
+    # one trace per problem structure: a vector field calls this at every stage, save
+    # and output, each of which diffrax traces separately (the trace is cached here
+    # instead of repeated: finite-strain compiles took minutes before)
     return problem.newton(p, guess)
 
 
@@ -252,7 +260,7 @@ def solve_equilibrium(p: EquilibriumParams, guess: Float[Array, " ndof"], *, pro
 def _solve_equilibrium_jvp(primals, tangents, *, problem: EquilibriumProblem):
     p, guess = primals
     dp, _ = tangents
-    u, fac, ok, it = problem.newton(p, guess)
+    u, fac, ok, it = _newton(problem, p, guess)
     nofac = jtu.tree_map(lambda _: None, fac)
     if dp is None:
         return (u, fac, ok, it), (None, nofac, None, None)

@@ -249,12 +249,14 @@ def _averaged(el: Elements, F: Float[Array, "m 3 3"]) -> Float[Array, "m 3 3"]:
     return F.at[:, :d, :d].multiply(scale[:, None, None])
 
 
+@eqx.filter_jit
 def modified_gradients(el: Elements, u: Float[Array, " ndof"]) -> Float[Array, "m 3 3"]:
     """The deformation gradient every element law sees: F, or F̄ with the averaged
     nodal volume."""
     return _averaged(el, deformation_gradients(el, u))
 
 
+@eqx.filter_jit
 def jacobians(el: Elements, u: Float[Array, " ndof"]) -> Float[Array, " m"]:
     """J = det F per element (area or volume ratio)."""
     return _det3(deformation_gradients(el, u))
@@ -292,6 +294,7 @@ def _branch_tensors(xi: Float[Array, "N m c"], dim: int) -> Float[Array, "N m 3 
     return jnp.eye(3) - 2.0 * to_matrix(xi, dim)
 
 
+@eqx.filter_jit
 def energy(
     el: Elements,
     u: Float[Array, " ndof"],
@@ -310,6 +313,7 @@ def _weighted_energy(el: Elements, u, xi, mu, lam, weights):
     return jnp.sum(jnp.asarray(el.w) * jnp.sum(weights[:, None] * psi, axis=0))
 
 
+@eqx.filter_jit
 def internal_force(
     el: Elements,
     u: Float[Array, " ndof"],
@@ -330,6 +334,7 @@ def _band(layout: BandedLayout, el: Elements, Ke):
     return layout.band_scatter(Ke.ravel(), el.band_index)
 
 
+@eqx.filter_jit
 def tangent_band(
     el: Elements,
     layout: BandedLayout,
@@ -374,6 +379,7 @@ def _flow_tensors(F, Cvi, gl, gm):
     return b, tau, A
 
 
+@eqx.filter_jit
 def flow(
     el: Elements,
     u: Float[Array, " ndof"],
@@ -424,6 +430,7 @@ def _dissipation_potential(el: Elements, u, v, c, gl, gm):
     return jnp.sum(jnp.asarray(el.w) * _dashpot_potential(F, Fdot, c, gl, gm))
 
 
+@eqx.filter_jit
 def dashpot_force(
     el: Elements,
     u: Float[Array, " ndof"],
@@ -441,6 +448,7 @@ def _element_dashpot(Ve, G, w, F, c, gl, gm):
     return w * _dashpot_potential(F, Fdot, c, gl, gm)
 
 
+@eqx.filter_jit
 def dashpot_band(
     el: Elements,
     layout: BandedLayout,

@@ -1,10 +1,22 @@
-"""Test configuration: 64-bit floats (rheojax requires them; see README)."""
+"""Test configuration: 64-bit floats (rheojax requires them; see README), and a
+compilation cache on disk that the two test workers share."""
+
+import os
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# Many tests build the same scenario (the same compiled program) in different modules,
+# often on the other worker: a persistent cache compiles each once per run. It is keyed
+# by the program and the compiler options, so a cached entry never stands in for a
+# changed program; RHEOJAX_TEST_JAX_CACHE="" turns it off.
+_cache = os.environ.get("RHEOJAX_TEST_JAX_CACHE", str(Path(__file__).parents[1] / ".pytest_cache" / "jax"))
+if _cache:
+    jax.config.update("jax_compilation_cache_dir", _cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 import rheojax as rj  # noqa: E402
 
