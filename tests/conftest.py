@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
-# Many tests build the same scenario (the same compiled program) in different modules,
-# often on the other worker: a persistent cache compiles each once per run. It is keyed
-# by the program and the compiler options, so a cached entry never stands in for a
-# changed program; RHEOJAX_TEST_JAX_CACHE="" turns it off.
+# Tests that build the same program in different modules, often on the other worker,
+# compile it once per run through a persistent cache (keyed by the program and the
+# compiler options, so an entry never stands in for a changed program). JAX keeps no
+# entry for a program with host callbacks (every simulation's: its monitor), so this
+# serves the analytic and four-step programs. RHEOJAX_TEST_JAX_CACHE="" turns it off.
 _cache = os.environ.get("RHEOJAX_TEST_JAX_CACHE", str(Path(__file__).parents[1] / ".pytest_cache" / "jax"))
 if _cache:
     jax.config.update("jax_compilation_cache_dir", _cache)

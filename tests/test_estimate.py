@@ -93,6 +93,38 @@ def test_four_step_vmap_equals_loop(unswitched):
         assert np.allclose(batch.E[k], one.E, rtol=1e-9) and np.allclose(batch.sum_c[k], one.sum_c, rtol=1e-9)
 
 
+def test_a_sweep_of_256_four_step_fits_finishes_in_chunks_and_equals_a_loop():
+    """256 noise realisations of a small record (batches of 128 and more once hung):
+    the chunked sweep finishes, every member is finite, and members equal their own
+    fits. The material's relaxation times (4 s, 0.45 s) lie inside the 10 s push and
+    hold, so every fit is well determined; on a record that leaves a branch undetermined
+    (clay's 300 s branch in 10 s), batched and single fits of the same noisy data differ
+    by the rounding of the batched arithmetic times the condition number (measured:
+    2e-7 relative on E where its standard error is 60 %), as two loops over differently
+    ordered sums would."""
+    from rheojax.estimate import FourStepData
+    from rheojax.sweep import sweep_four_step
+
+    T = 20.0
+    truth = rj.Material(0.33, [4e4, 1e5], [1.6e5, 4.5e4], [4e4, 5e3])
+    exp = _experiment(truth, "none", T, [0.0, 9.9, T], np.linspace(0, T, 81))
+    est, data = four_step_estimator(exp)
+    rng = np.random.default_rng(7)
+    scale = 0.002 * float(np.max(np.abs(data.force)))
+    datas = [
+        FourStepData(data.t, data.force + scale * rng.normal(size=data.force.shape), data.weight, data.u_held, data.u_rec)
+        for _ in range(256)
+    ]
+    out = sweep_four_step(est, stack(datas), chunk_size=64, progress=False)
+    assert np.shape(out.E) == (256, 2)
+    for leaf in jax.tree_util.tree_leaves(out):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    for k in (0, 101, 255):  # the first and last chunks and one between
+        one = est(datas[k])
+        for a, b in [(out.E[k], one.E), (out.eta_force[k], one.eta_force), (out.sum_c[k], one.sum_c)]:
+            assert np.allclose(a, b, rtol=1e-8), (k, a, b)
+
+
 @pytest.fixture(scope="module")
 def switched_clay():
     frames = [0.0, 9.9, 10.2, 10.5, 11.0, 12.0, 14.0, 17.0, 20.0]
