@@ -111,10 +111,8 @@ def test_a_sweep_of_256_four_step_fits_finishes_in_chunks_and_equals_a_loop():
     est, data = four_step_estimator(exp)
     rng = np.random.default_rng(7)
     scale = 0.002 * float(np.max(np.abs(data.force)))
-    datas = [
-        FourStepData(data.t, data.force + scale * rng.normal(size=data.force.shape), data.weight, data.u_held, data.u_rec)
-        for _ in range(256)
-    ]
+    noisy = [data.force + scale * rng.normal(size=data.force.shape) for _ in range(256)]
+    datas = [FourStepData(data.t, f, data.weight, data.u_held, data.u_rec) for f in noisy]
     out = sweep_four_step(est, stack(datas), chunk_size=64, progress=False)
     assert np.shape(out.E) == (256, 2)
     for leaf in jax.tree_util.tree_leaves(out):
