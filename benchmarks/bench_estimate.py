@@ -14,9 +14,10 @@
 Usage: python benchmarks/bench_estimate.py [--repeats 7] [--n-fits 64] [--n-sims 64]
        [--parts 1,2,3a,3b]
 
-XLA runs single-threaded for stable numbers unless XLA_FLAGS is set. A vmap of >= 128
-fits hangs XLA's CPU runtime (0 % CPU) with these flags, with XLA's default threading and
-with async dispatch off alike; 64 ran, but not reliably when repeated.
+XLA runs single-threaded for stable numbers unless XLA_FLAGS is set, on one core: a vmap
+of >= 128 fits used to hang (0 % CPU): with jaxlib 0.10 a batched LAPACK kernel splits its
+batch over XLA's CPU thread pool and blocks its own pool thread until the parts finish, so
+as many concurrent kernels as pool threads deadlock it (README, "Batched sweeps on CPU").
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+# one core: jaxlib 0.10's batched LAPACK kernels can deadlock a larger pool (README)
+if hasattr(os, "sched_setaffinity"):
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import jax  # noqa: E402

@@ -27,6 +27,8 @@ bar over the chunks (default: when there are several chunks and stderr is a term
 from __future__ import annotations
 
 import functools
+import importlib.metadata
+import os
 import sys
 import warnings
 from collections.abc import Callable, Sequence
@@ -57,11 +59,13 @@ __all__ = [
     "Lockstep",
     "PerMember",
     "SweepWarning",
+    "deadlock_risk",
 ]
 
 
 class SweepWarning(UserWarning):
-    """Some members of a sweep failed (their outputs are NaN)."""
+    """Some members of a sweep failed (their outputs are NaN), or the sweep runs where
+    batched kernels can deadlock (:func:`deadlock_risk`)."""
 
 
 class Lockstep(eqx.Module):
@@ -106,6 +110,32 @@ def _vmapped(fn: Callable, xs: PyTree) -> PyTree:
     return jax.vmap(fn)(xs)
 
 
+def deadlock_risk(jaxlib_version: str | None = None, cores: int | None = None) -> str | None:
+    """Why a batched run may deadlock here, or None. With jaxlib < 0.11 on CPU, a
+    batched LAPACK kernel (the Cholesky, LU or QR of a vmapped batch) splits its batch
+    over XLA's CPU thread pool and blocks its pool thread until the parts finish: as
+    many such kernels at once as the pool has threads sleep forever. A process limited
+    to one core (its pool has one thread) runs them inline. ``jaxlib_version`` and
+    ``cores`` default to the installed jaxlib and this process's CPU affinity."""
+    if jaxlib_version is None:
+        jaxlib_version = importlib.metadata.version("jaxlib")
+    try:
+        major, minor = (int(p) for p in jaxlib_version.split(".")[:2])
+    except ValueError:  # pragma: no cover - an unusual version string
+        return None
+    if cores is None:
+        if not hasattr(os, "sched_getaffinity") or jax.default_backend() != "cpu":
+            return None
+        cores = len(os.sched_getaffinity(0))
+    if (major, minor) >= (0, 11) or cores <= 1:
+        return None
+    return (
+        f"jaxlib {jaxlib_version} on CPU with {cores} cores: batched LAPACK kernels can deadlock XLA's "
+        "thread pool (0 % CPU, forever). Limit JAX to one core before it starts (taskset -c 0, or "
+        "os.sched_setaffinity(0, {0}) before importing jax), or use jaxlib >= 0.11"
+    )
+
+
 def _run_chunks(
     run: Callable[[PyTree], PyTree],
     xs: PyTree,
@@ -118,6 +148,9 @@ def _run_chunks(
     B = _batch_size(xs)
     if B == 0:
         raise ValueError("the batch is empty")
+    risk = deadlock_risk()
+    if risk is not None:
+        warnings.warn(risk, SweepWarning, stacklevel=3)
     devices = list(jax.devices() if devices is None else devices)
     nd = len(devices)
     mesh = Mesh(np.array(devices), ("batch",)) if nd > 1 else None

@@ -4,9 +4,23 @@ compilation cache on disk that the two test workers share."""
 import os
 from pathlib import Path
 
-import jax
-import numpy as np
-import pytest
+# Each test process runs on one core (worker k of pytest-xdist on core k), before JAX
+# starts its CPU thread pool, whose size follows the affinity. With jaxlib 0.10, a
+# batched LAPACK kernel (Cholesky, LU, QR of a vmapped batch) splits its batch over that
+# pool and blocks its own pool thread until the parts finish: when as many such kernels
+# run at once as the pool has threads, each waits for work that no free thread can take,
+# and the process sleeps forever (seen in the 256-fit sweep: every XLA worker in
+# BlockingCounter::Wait under lapack_dpotrf_ffi). A pool of one thread runs the batch
+# inline and cannot deadlock. See the README, "Batched sweeps on CPU".
+if hasattr(os, "sched_setaffinity"):
+    _cores = sorted(os.sched_getaffinity(0))
+    _worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    _k = int(_worker[2:]) if _worker[2:].isdigit() else 0
+    os.sched_setaffinity(0, {_cores[_k % len(_cores)]})
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 # Tests that build the same program in different modules, often on the other worker,

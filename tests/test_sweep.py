@@ -160,3 +160,16 @@ def test_sharding_across_two_host_devices(tmp_path):
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2 and out["shards"] == 2
     assert out["err"] < 1e-12 and out["sim_err"] < 1e-9
+
+
+def test_deadlock_risk_is_named_where_batched_lapack_kernels_can_deadlock():
+    """jaxlib < 0.11 on a CPU pool of several threads: a warning that names the remedy;
+    one core (as in this suite) or a newer jaxlib: none."""
+    from rheojax.sweep import deadlock_risk
+
+    msg = deadlock_risk("0.10.2", cores=2)
+    assert msg is not None and "0.10.2" in msg and "2 cores" in msg and "sched_setaffinity" in msg
+    assert deadlock_risk("0.10.2", cores=1) is None
+    assert deadlock_risk("0.11.2", cores=2) is None
+    assert deadlock_risk("1.0.0", cores=16) is None
+    assert deadlock_risk() is None  # this suite runs each worker on one core (conftest)
