@@ -4,23 +4,9 @@ compilation cache on disk that the two test workers share."""
 import os
 from pathlib import Path
 
-# Each test process runs on one core (worker k of pytest-xdist on core k), before JAX
-# starts its CPU thread pool, whose size follows the affinity. With jaxlib 0.10, a
-# batched LAPACK kernel (Cholesky, LU, QR of a vmapped batch) splits its batch over that
-# pool and blocks its own pool thread until the parts finish: when as many such kernels
-# run at once as the pool has threads, each waits for work that no free thread can take,
-# and the process sleeps forever (seen in the 256-fit sweep: every XLA worker in
-# BlockingCounter::Wait under lapack_dpotrf_ffi). A pool of one thread runs the batch
-# inline and cannot deadlock. See the README, "Batched sweeps on CPU".
-if hasattr(os, "sched_setaffinity"):
-    _cores = sorted(os.sched_getaffinity(0))
-    _worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
-    _k = int(_worker[2:]) if _worker[2:].isdigit() else 0
-    os.sched_setaffinity(0, {_cores[_k % len(_cores)]})
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import numpy as np
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 # Tests that build the same program in different modules, often on the other worker,
@@ -34,6 +20,26 @@ if _cache:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 import rheojax as rj  # noqa: E402
+
+
+def pytest_configure(config):
+    """Each test process runs on one core (pytest-xdist's worker k on core k), set before
+    JAX starts its CPU thread pool, whose size follows the affinity. With jaxlib 0.10 a
+    batched LAPACK kernel (the Cholesky, LU or QR of a vmapped batch) splits its batch over
+    that pool and blocks its own pool thread until the parts finish: as many such kernels
+    at once as the pool has threads wait for work no free thread can take, and the process
+    sleeps forever (seen in the 256-fit sweep: every XLA worker in BlockingCounter::Wait
+    under lapack_dpotrf_ffi). A pool of one thread runs the batch inline. See the README,
+    "Batched sweeps on CPU". The xdist controller, which runs no test, keeps every core
+    for its workers to share out."""
+    if not hasattr(os, "sched_setaffinity"):
+        return
+    if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
+        return
+    cores = sorted(os.sched_getaffinity(0))
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    k = int(worker[2:]) if worker[2:].isdigit() else 0
+    os.sched_setaffinity(0, {cores[k % len(cores)]})
 
 
 @pytest.fixture(scope="module", autouse=True)
