@@ -1,8 +1,21 @@
-"""Shared timing helper of the benchmark scripts (imported as a sibling module)."""
+"""Shared helpers of the benchmark scripts (imported as a sibling module)."""
 
 from __future__ import annotations
 
+import os
 import time
+
+
+def single_threaded() -> None:
+    """Run XLA and the BLAS libraries single-threaded, on one core, for stable numbers
+    (XLA_FLAGS, OPENBLAS_NUM_THREADS and OMP_NUM_THREADS only where not set already).
+    One core also keeps jaxlib 0.10's batched LAPACK kernels from deadlocking a larger
+    thread pool (README, "Batched sweeps on CPU"). Call before importing jax."""
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
 
 def compile_and_time(fn, arg, repeats: int) -> dict:

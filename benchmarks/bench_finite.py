@@ -17,18 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
-from _timing import compile_and_time
+from _timing import compile_and_time, single_threaded
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
-# one core: jaxlib 0.10's batched LAPACK kernels can deadlock a larger pool (README)
-if hasattr(os, "sched_setaffinity"):
-    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+single_threaded()
 
 ROOT = Path(__file__).resolve().parents[1]
 

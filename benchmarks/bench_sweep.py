@@ -30,11 +30,9 @@ import time
 import warnings
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
-# one core: jaxlib 0.10's batched LAPACK kernels can deadlock a larger pool (README)
-if hasattr(os, "sched_setaffinity"):
-    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+from _timing import single_threaded
+
+single_threaded()
 
 import jax  # noqa: E402
 

@@ -110,6 +110,12 @@ def _vmapped(fn: Callable, xs: PyTree) -> PyTree:
     return jax.vmap(fn)(xs)
 
 
+@functools.cache
+def _installed_jaxlib() -> str:
+    # package metadata is read from disk: once per process, not at every sweep call
+    return importlib.metadata.version("jaxlib")
+
+
 def deadlock_risk(jaxlib_version: str | None = None, cores: int | None = None) -> str | None:
     """Why a batched run may deadlock here, or None. With jaxlib < 0.11 on CPU, a
     batched LAPACK kernel (the Cholesky, LU or QR of a vmapped batch) splits its batch
@@ -118,7 +124,7 @@ def deadlock_risk(jaxlib_version: str | None = None, cores: int | None = None) -
     to one core (its pool has one thread) runs them inline. ``jaxlib_version`` and
     ``cores`` default to the installed jaxlib and this process's CPU affinity."""
     if jaxlib_version is None:
-        jaxlib_version = importlib.metadata.version("jaxlib")
+        jaxlib_version = _installed_jaxlib()
     try:
         major, minor = (int(p) for p in jaxlib_version.split(".")[:2])
     except ValueError:  # pragma: no cover - an unusual version string

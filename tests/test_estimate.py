@@ -97,8 +97,8 @@ def test_a_sweep_of_256_four_step_fits_finishes_in_chunks_and_equals_a_loop():
     """256 noise realisations of a small record: the chunked sweep finishes, every member
     is finite, and members equal their own fits. (Batches of 128 and more hung in
     jaxlib 0.10's batched LAPACK kernels on a pool of several threads; the workers here
-    run on one core each, see conftest.) The material's relaxation times (4 s, 0.45 s) lie inside the 10 s push and
-    hold, so every fit is well determined; on a record that leaves a branch undetermined
+    run on one core each, see conftest.) The material's relaxation times (4 s, 0.45 s)
+    lie inside the 10 s push and hold, so every fit is well determined; on a record that leaves a branch undetermined
     (clay's 300 s branch in 10 s), batched and single fits of the same noisy data differ
     by the rounding of the batched arithmetic times the condition number (measured:
     2e-7 relative on E where its standard error is 60 %), as two loops over differently
