@@ -1,23 +1,47 @@
-"""Test configuration: 64-bit floats (rheojax requires them; see README), and a
-compilation cache on disk that the two test workers share."""
+"""Test configuration: 64-bit floats (rheojax requires them; see README), cheap
+compiler settings, equinox errors as NaNs, and a compilation cache on disk that the two
+test workers share (the suite's time is almost all compilation)."""
 
 import os
+import sys
 from pathlib import Path
 
-import jax
-import numpy as np
-import pytest
+# The suite is compile-bound (each test builds its own programs; their runs take
+# milliseconds to seconds), so its programs are compiled with LLVM's cheap settings:
+# -30 % on a simulation test's wall time (44 -> 31 s; these flags change how fast the
+# machine code runs, not the arithmetic it does, IEEE and without fast-math as before).
+# Set before JAX starts its backend; a user's own XLA_FLAGS are kept and come last (they win).
+_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if os.environ.get("RHEOJAX_TEST_FAST_COMPILE", "1") != "0":
+    os.environ["XLA_FLAGS"] = f"{_FAST_COMPILE} {os.environ.get('XLA_FLAGS', '')}".strip()
+
+# diffrax checks its inputs in-graph with equinox runtime errors, host callbacks that keep
+# every simulation out of JAX's persistent compilation cache. With errors as NaNs (read by
+# equinox on import; the CLI does the same for its own process) a program that another
+# test, module or worker already compiled is read from the cache below instead. No test
+# relies on an in-graph raise: a concrete simulate() checks its results on the host.
+os.environ.setdefault("EQX_ON_ERROR", "nan")
+if "equinox" in sys.modules and os.environ["EQX_ON_ERROR"] == "nan":
+    raise RuntimeError("equinox was imported before the test configuration could set EQX_ON_ERROR")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 # Tests that build the same program in different modules, often on the other worker,
 # compile it once per run through a persistent cache (keyed by the program and the
 # compiler options, so an entry never stands in for a changed program). JAX keeps no
-# entry for a program with host callbacks (every simulation's: its monitor), so this
-# serves the analytic and four-step programs. RHEOJAX_TEST_JAX_CACHE="" turns it off.
+# entry for a program with host callbacks (a live status line's), so those compile
+# each time. The processes tests start (CLI runs, the notebook) share the cache.
+# RHEOJAX_TEST_JAX_CACHE="" turns it off.
 _cache = os.environ.get("RHEOJAX_TEST_JAX_CACHE", str(Path(__file__).parents[1] / ".pytest_cache" / "jax"))
 if _cache:
     jax.config.update("jax_compilation_cache_dir", _cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    os.environ.setdefault("RHEOJAX_CACHE_DIR", _cache)  # the CLI's own setting
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _cache)  # other processes (the notebook's kernel)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1.0")
 
 import rheojax as rj  # noqa: E402
 

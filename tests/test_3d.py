@@ -93,7 +93,7 @@ def test_3d_force_equals_eq_5_6():
     assert rel_err(res.force[sel], an.push_hold_force(mat, G, 1e-3, 5.0, ts[sel])) <= 1e-4
 
 
-@pytest.mark.parametrize("lateral", ["free", "confined"])
+@pytest.mark.parametrize("lateral", [pytest.param("free", marks=pytest.mark.slow), "confined"])  # free: as confined
 def test_uniaxial_box_closed_form(lateral):
     """Frictionless top and bottom: a single spring branch gives the plate force
     E A/H δ, times (1-ν)/((1+ν)(1-2ν)) when the side faces are held normally."""
@@ -162,6 +162,7 @@ MARKERS3 = np.array([[0.005, 0.01, 0.004], [0.015, 0.015, 0.0075], [0.025, 0.02,
 FRAMES3 = [0.0, 9.9, 10.5, 11.5, 13.0, 16.0, 20.0]
 
 
+@pytest.mark.slow  # fast tier: test_3d_force_equals_eq_5_6 (3D geometry factor), test_estimate's four-step tests
 def test_3d_four_step_recovers_parameters():
     """Synthetic 3D experiment (box, markers inside the body), no switching: the
     four-step route (geometry factor from a 3D static solve) recovers γ, E_i and the
@@ -208,7 +209,12 @@ BOX = rj.mesh.box(0.02, 0.02, 0.01, 3, 3, 2)
 
 @pytest.mark.parametrize(
     "friction, plate, shape",
-    [("frictionless", "slip", "box"), ("stick", "stick", "box"), ("frictionless", "slip", "halfspace")],
+    [
+        ("frictionless", "slip", "box"),
+        # fast tier for 3D sticking: test_3d_sticking_contact_made_during_the_run_holds_both_tangential_directions
+        pytest.param("stick", "stick", "box", marks=pytest.mark.slow),
+        pytest.param("frictionless", "slip", "halfspace", marks=pytest.mark.slow),  # fast tier: the box
+    ],
 )
 def test_3d_wide_box_instrument_equals_prescribed_plate(friction, plate, shape):
     """3D contact: a box wider than the sample (or a half-space), touching its top from

@@ -29,8 +29,9 @@ def _plate_instrument(traj2, friction):
     "friction, plate, mode",
     [
         ("frictionless", "slip", rj.QuasiStatic()),
-        ("stick", "stick", rj.QuasiStatic()),
-        ("frictionless", "slip", rj.Dynamic()),
+        # fast tier for sticking: the slanted-faces test; for dynamic contact: the contact floor
+        pytest.param("stick", "stick", rj.QuasiStatic(), marks=pytest.mark.slow),
+        pytest.param("frictionless", "slip", rj.Dynamic(), marks=pytest.mark.slow),
         pytest.param("stick", "stick", rj.Dynamic(), marks=pytest.mark.slow),
     ],
 )
@@ -234,6 +235,8 @@ def test_gradient_through_contact_switched_simulation(semicircle):
         assert abs(fd - g[i]) <= 1e-4 * np.abs(g).max() + 1e-9, (i, fd, g[i])
 
 
+# fast tier: test_gravity_on_a_contact_floor_equals_weight (dynamic contact), test_3d.py's contact events
+@pytest.mark.slow
 def test_dropped_disk_between_two_instruments_bounces_lands_and_switches_on_release(tmp_path):
     """The disk example in small: free fall onto a lower instrument (chatter: many
     events), an upper one that strikes, stops at a kink of its trajectory (an event on

@@ -84,6 +84,7 @@ def test_four_step_recovers_parameters_noise_free(unswitched):
         assert float(res.losses[1]) < 1e-4 * float(np.max(exp.force))
 
 
+@pytest.mark.slow  # fast tier: test_a_sweep_of_256_four_step_fits_... (sweep members = single fits)
 def test_four_step_vmap_equals_loop(unswitched):
     est, _ = four_step_estimator(unswitched["clay"])
     datas = [four_step_estimator(e)[1] for e in unswitched.values()]
@@ -154,7 +155,11 @@ def test_fe_route_recovers_every_parameter_and_shows_the_four_step_bias(switched
 # the dynamic mode's reverse-mode gradient is checked in the fast tier through contact
 # (test_contact.py::test_gradient_through_contact_switched_simulation) and its forward-mode
 # Jacobian by the finite-strain gradient test; here it repeats the quasi-static check (119 s)
-@pytest.mark.parametrize("mode", [rj.QuasiStatic(), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)])
+# fast tier for FE gradients against differences: test_contact's switched-simulation gradient,
+# test_finite_gradients (both modes), test_solver's
+@pytest.mark.parametrize(
+    "mode", [pytest.param(rj.QuasiStatic(), marks=pytest.mark.slow), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)]
+)
 def test_fe_gradients_match_finite_differences(mode):
     from rheojax.simulate import reverse_adjoint
 

@@ -178,6 +178,7 @@ def test_small_strain_difference_is_of_the_order_of_the_strain(flat):
     assert 2.0 < d4 / d1 < 8.0
 
 
+@pytest.mark.slow  # fast tier: test_small_strain_difference_is_of_the_order_of_the_strain and the contact tests
 def test_small_strain_limit_with_contact(flat):
     """The same limit with the plate as a contact instrument (frictionless)."""
     mat = rj.Material.preset("clay")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -123,6 +124,7 @@ RESIDUAL = rj.flat_compression(
 )
 
 
+@pytest.mark.slow  # fast tier: test_simulate's test_residual_identity_eq_7 (Table I materials)
 @SIM
 @given(materials())
 def test_residual_identity_for_any_material(mat):

@@ -88,6 +88,7 @@ def test_residual_identity_eq_7(name, switch, flat_mesh, body):
         assert rel_err(lhs, rhs) <= 1e-3
 
 
+@pytest.mark.slow  # fast tier: test_contact.py's test of the same name (semicircle)
 def test_switching_leaves_more_residual_deformation(flat_mesh, body):
     mat = rj.Material.preset("sweets")
     prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
@@ -161,6 +162,7 @@ def test_uniaxial_compression_closed_form(plane):
     assert rel_err(res.force, F) < 1e-5
 
 
+@pytest.mark.slow  # fast tier: test_uniaxial_compression_closed_form, test_quasi_static_force_equals_eq_5_6
 def test_mesh_refinement_converges(body, protocol):
     mat = rj.Material.preset("clay")
     forces = []
@@ -173,6 +175,7 @@ def test_mesh_refinement_converges(body, protocol):
     assert d[-1] / forces[-1] < 0.01
 
 
+@pytest.mark.slow  # fast tier: test_dynamic_force_equals_eq_5_6_after_transient
 def test_dynamic_recovery_matches_quasi_static(flat_mesh, body, protocol):
     """With stiffness-proportional damping the release waves die within ~0.1 s and the
     recovery agrees with the massless limit; consistent mass agrees too."""
@@ -187,6 +190,7 @@ def test_dynamic_recovery_matches_quasi_static(flat_mesh, body, protocol):
         assert rel_err(dy.force[sel], qs.force[sel]) < 1e-3
 
 
+@pytest.mark.slow  # fast tier: test_properties' reactions-balance-the-weight test
 def test_gravity_floor_reaction_equals_weight(body):
     mesh = rj.mesh.rectangle(0.03, 0.015, 8, 4)
     mat = rj.Material.preset("clay")

@@ -42,6 +42,8 @@ def test_formulations_agree_where_nothing_locks():
     assert rel_err(_peak(0.3, _flat(24, "nodal")), _peak(0.3, _flat(24, "element"))) <= 5e-3
 
 
+# fast tier: test_bad_inputs' test_nearly_incompressible_on_plain_elements_warns_and_auto_does_not_lock
+@pytest.mark.slow
 def test_auto_picks_by_poisson_ratio():
     """ "auto" (the default) is exactly the element model at ν = 0.3 and exactly the
     nodal one at ν = 0.499; the choice is a type after construction."""
@@ -79,7 +81,7 @@ def test_small_strain_nodal_stiffness_is_the_linearised_finite_one(dim):
     assert np.linalg.eigvalsh(K).min() >= -1e-9 * np.abs(K).max()
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dim", [2, pytest.param(3, marks=pytest.mark.slow)])  # 3D tangents: the next test
 def test_coloured_tangent_equals_the_dense_hessian(dim):
     """The band tangent from coloured Hessian-vector products equals jax.hessian of the
     energy at a large deformation with viscous strains, branch weights included."""
@@ -109,6 +111,7 @@ def test_coloured_tangent_equals_the_dense_hessian(dim):
     assert np.abs(H).max() > 10.0  # a real tangent (N/m), not zeros
 
 
+@pytest.mark.slow  # fast tier: test_formulations_agree_where_nothing_locks
 def test_homogeneous_compression_is_unchanged_by_the_average():
     """A homogeneous deformation has J̄ = J: the nodal formulation gives the element
     formulation's finite-strain plate force (the neo-Hookean closed form) to 1e-10."""
