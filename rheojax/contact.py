@@ -17,11 +17,14 @@ event root finder (see :mod:`rheojax.simulate`).
 In 3D the same holds with half-spaces and axis-aligned boxes (:func:`box_instrument`).
 
 A *sticking* contact holds every component of the node (it moves with the instrument
-from where it touched), so any face will do: convex polygons (:func:`polygon_instrument`)
-and half-planes / half-spaces of any orientation. A *frictionless* contact constrains
-the normal component only, which the dof-wise constraint machinery can impose when the
-face is axis-aligned (normals ±x, ±y or ±z); frictionless slanted faces would need
-rotated nodal frames and are refused with an error.
+from where it touched). A *frictionless* contact constrains the normal component only;
+the constraint machinery is dof-wise, which is exact when the face normal is an axis
+(±x, ±y or ±z). On a slanted face the node's dofs are rotated into a frame whose axis
+is the face normal (:mod:`rheojax.frames`) for as long as the contact lasts, so both
+kinds work on faces of any orientation: convex polygons (:func:`polygon_instrument`)
+and half-planes / half-spaces. (A node held by a boundary constraint keeps the global
+frame: while that constraint is active, a slanted frictionless face does not act on
+the node. Slanted frictionless faces need small-strain kinematics.)
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .constraints import Constraint, target_vector
+from .frames import face_frame, is_axis_aligned
 from .mesh import Mesh
 from .protocol import Trajectory, displacement_scale
 
@@ -76,18 +80,17 @@ class Instrument(eqx.Module):
     faces_c: np.ndarray
     vertices: np.ndarray | None
     trajectory: Trajectory | None
+    # whether each face normal is a coordinate axis (static: known where faces_n is traced)
+    aligned: tuple[bool, ...] = eqx.field(static=True, default=())
+
+    def __post_init__(self):
+        if not self.aligned:
+            self.aligned = tuple(bool(a) for a in is_axis_aligned(self.faces_n))
 
     def __check_init__(self):
         if self.friction not in ("frictionless", "stick"):
             raise ValueError(f"instrument {self.name!r}: friction must be frictionless | stick, got {self.friction!r}")
         n = np.asarray(self.faces_n)
-        aligned = np.isclose(np.abs(n).max(axis=1), 1.0) & np.isclose(np.abs(n).min(axis=1), 0.0)
-        if self.friction == "frictionless" and not np.all(aligned):
-            raise NotImplementedError(
-                f"instrument {self.name!r}: frictionless contact needs axis-aligned faces (normals ±x, ±y or ±z); "
-                "slanted faces would need rotated nodal frames, which are not implemented "
-                '(friction = "stick" works with any face)'
-            )
         d = n.shape[1]
         if (
             self.trajectory is not None
@@ -114,6 +117,12 @@ class Instrument(eqx.Module):
     def axis_j(self) -> Int[Array, " F"]:
         """Constrained component of each face (traceable)."""
         return jnp.argmax(jnp.abs(jnp.asarray(self.faces_n)), axis=1)
+
+    @property
+    def needs_frames(self) -> bool:
+        """Frictionless with a face whose normal is not an axis: its contacts rotate
+        the nodes they press (:mod:`rheojax.frames`)."""
+        return self.friction == "frictionless" and not all(self.aligned)
 
     @property
     def moving(self) -> bool:
@@ -182,8 +191,7 @@ def polygon_instrument(
     friction: str = "frictionless",
 ) -> Instrument:
     """A rigid convex polygon (2D) with the given vertices (either orientation), at its
-    reference position. Frictionless contact needs axis-aligned edges; sticking
-    contact works with any convex polygon."""
+    reference position (frictionless or sticking, edges of any orientation)."""
     v = np.asarray(vertices, dtype=float)
     if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3:
         raise ValueError(f"instrument {name!r}: vertices must be at least three [x, y] points, got shape {v.shape}")
@@ -272,6 +280,7 @@ class ContactSetup(eqx.Module):
     s_cand: np.ndarray  # candidate index of the node (or -1)
     s_comp: np.ndarray
     s_X: np.ndarray  # reference coordinate of the dof
+    s_Xn: np.ndarray  # (n_S, dim) reference position of the dof's node
     cand_nodes: np.ndarray
     bounds: np.ndarray  # static segment boundaries (0 ... T)
     seg_kappa: np.ndarray  # κ of each static segment (time switch)
@@ -361,6 +370,7 @@ def contact_setup(
         s_cand,
         S % d,
         mesh.nodes[S // d, S % d] if len(S) else np.zeros(0),
+        mesh.nodes[S // d] if len(S) else np.zeros((0, d)),
         cand,
         np.asarray(bounds, float),
         np.asarray(seg_kappa, float),
@@ -390,14 +400,66 @@ class ContactTargets(eqx.Module):
     pairs: PairState
     static_active: Float[Array, " nS"]
 
+    @property
+    def needs_frames(self) -> bool:
+        """Whether some instrument's contacts rotate nodal frames (static)."""
+        return any(ins.needs_frames for ins in self.instruments)
+
+    def _node_static(self) -> Bool[Array, " nc"]:
+        """Whether a boundary constraint is active on some dof of each candidate node."""
+        st = self.setup
+        has = jnp.asarray(st.s_cand) >= 0
+        k = jnp.maximum(jnp.asarray(st.s_cand), 0)
+        on = jax.ops.segment_max(self.static_active * has, k, num_segments=len(st.cand_nodes))
+        return on > 0.5
+
+    def frame_owner(self) -> Int[Array, " nc"]:
+        """For each candidate node, the instrument whose slanted frictionless face it
+        presses, and whose frame it takes (the lowest index wins; -1: none, global
+        frame). A node under an active boundary constraint keeps the global frame."""
+        ni = len(self.instruments)
+        nc = len(self.setup.cand_nodes)
+        owner = -jnp.ones(nc, dtype=jnp.int32)
+        if not self.needs_frames:
+            return owner
+        free = ~self._node_static()
+        for i in reversed(range(ni)):
+            inst = self.instruments[i]
+            if not inst.needs_frames:
+                continue
+            p = jnp.arange(nc) * ni + i
+            face = self.pairs.face[p]
+            slanted = ~jnp.asarray(inst.aligned)[face]
+            owner = jnp.where((self.pairs.active[p] > 0.5) & slanted & free, i, owner)
+        return owner
+
+    def node_frames(self, n_nodes: int) -> Float[Array, "n dim dim"]:
+        """The frame of every node (:mod:`rheojax.frames`): the face frame of the
+        slanted frictionless face a node presses (:meth:`frame_owner`), else the
+        identity."""
+        st = self.setup
+        ni = len(self.instruments)
+        d = self.instruments[0].dim
+        nc = len(st.cand_nodes)
+        owner = self.frame_owner()
+        R = jnp.broadcast_to(jnp.eye(d), (nc, d, d))
+        for i, inst in enumerate(self.instruments):
+            if not inst.needs_frames:
+                continue
+            n = jnp.asarray(inst.faces_n)[self.pairs.face[jnp.arange(nc) * ni + i]]
+            R = jnp.where((owner == i)[:, None, None], face_frame(n), R)
+        return jnp.broadcast_to(jnp.eye(d), (n_nodes, d, d)).at[jnp.asarray(st.cand_nodes)].set(R)
+
     def pair_dofs(self) -> tuple[Int[Array, " nS"], Int[Array, " nS"], Bool[Array, " nS"]]:
         """For each superset dof: the instrument whose active pair constrains it
-        (-1: none), that pair's index, and whether it is the normal direction."""
+        (-1: none), that pair's index, and whether it is the normal direction (in the
+        node's frame: the frame's axis along the face normal)."""
         st = self.setup
         ni = len(self.instruments)
         k = jnp.maximum(jnp.asarray(st.s_cand), 0)
         has = jnp.asarray(st.s_cand) >= 0
         comp = jnp.asarray(st.s_comp)
+        fowner = self.frame_owner()[k]
         inst_pick = -jnp.ones(len(st.S), dtype=jnp.int32)
         pair_pick = jnp.zeros(len(st.S), dtype=jnp.int32)
         normal_pick = jnp.zeros(len(st.S), dtype=bool)
@@ -405,6 +467,12 @@ class ContactTargets(eqx.Module):
             inst = self.instruments[i]
             p = k * ni + i
             act = (self.pairs.active[p] > 0.5) & has
+            if inst.needs_frames:
+                # a slanted face acts only through the node's frame (not on a node that
+                # a boundary constraint holds, nor beside another instrument's frame)
+                act = act & ((fowner == i) | jnp.asarray(inst.aligned)[self.pairs.face[p]])
+            # a node in another instrument's frame: its components are not global ones
+            act = act & ((fowner < 0) | (fowner == i))
             axis = inst.axis_j[self.pairs.face[p]]
             stick = inst.friction == "stick"
             normal = axis == comp
@@ -412,7 +480,7 @@ class ContactTargets(eqx.Module):
             inst_pick = jnp.where(cons, i, inst_pick)
             pair_pick = jnp.where(cons, p, pair_pick)
             # a sticking node keeps where it touched in every direction (any face);
-            # a frictionless one follows the (axis-aligned) face along its normal
+            # a frictionless one follows the face along its normal
             normal_pick = jnp.where(cons, normal & (not stick), normal_pick)
         return inst_pick, pair_pick, normal_pick
 
@@ -429,25 +497,30 @@ class ContactTargets(eqx.Module):
     def __call__(
         self, t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None = None
     ) -> tuple[Float[Array, " nS"], Float[Array, " nS"]]:
+        """Targets (position, velocity) of the superset dofs, in the nodes' frames: a
+        frictionless normal dof follows its face, σ n·u = σ (c + n·o(t) - n·X) with
+        σ = the sign of n along the dof's axis (for an axis-aligned face simply
+        u_a = σ c + o_a - X_a); a sticking dof stays where it touched, relative to the
+        instrument's offset o(t)."""
         st = self.setup
         pos, vel = target_vector(self.constraints, range(len(self.constraints)), t, ref)
         d_s, v_s = pos[jnp.asarray(st.s_col)], vel[jnp.asarray(st.s_col)]
         inst, p, normal = self.pair_dofs()
         comp = jnp.asarray(st.s_comp)
+        Xn = jnp.asarray(st.s_Xn)
         d_c = jnp.zeros(len(st.S))
         v_c = jnp.zeros(len(st.S))
         for i, ins in enumerate(self.instruments):
             off, doff = ins.offset(t, ref)
             f = self.pairs.face[p]
-            n = jnp.asarray(ins.faces_n)[f]  # (n_S, 2)
+            n = jnp.asarray(ins.faces_n)[f]  # (n_S, dim)
             c = jnp.asarray(ins.faces_c)[f]
-            sigma = jnp.take_along_axis(n, comp[:, None], axis=1)[:, 0]
-            d_norm = sigma * c + off[comp] - jnp.asarray(st.s_X)
+            sigma = jnp.sign(jnp.take_along_axis(n, comp[:, None], axis=1)[:, 0])
+            d_norm = sigma * (c + n @ off - jnp.sum(n * Xn, axis=1))
             d_tan = self.pairs.tbase[p, comp] + off[comp]
-            di = jnp.where(normal, d_norm, d_tan)
             sel = inst == i
-            d_c = jnp.where(sel, di, d_c)
-            v_c = jnp.where(sel, doff[comp], v_c)
+            d_c = jnp.where(sel, jnp.where(normal, d_norm, d_tan), d_c)
+            v_c = jnp.where(sel, jnp.where(normal, sigma * (n @ doff), doff[comp]), v_c)
         use_static = self.static_active > 0.5
         return jnp.where(use_static, d_s, d_c), jnp.where(use_static, v_s, v_c)
 

@@ -18,6 +18,11 @@ end at the static boundaries (releases of prescribed constraints, a time switch)
 The pair state (active, face, sticking offset) lives in the scan carry
 (:class:`EventCarry`), so the event times are differentiable (diffrax's event root
 finding) and so is the solution.
+
+A segment in which nodes press slanted frictionless faces runs in nodal frames
+(:mod:`rheojax.frames`): its operators and its state are rotated at the segment's
+start, and its state back at its end; the carry, the saved outputs and the event
+functions are always in global coordinates.
 """
 
 from __future__ import annotations
@@ -32,8 +37,9 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .assembly import scatter_dofs
 from .contact import ContactSetup, ContactTargets, PairState, instrument_totals, pair_force, pair_geometry
-from .dynamics import Outputs, State
+from .dynamics import Outputs, SegmentTerm, State
 from .finite import FiniteState
+from .frames import rotate_dofs
 from .modes import ConstraintView, Operators
 from .monitor import RunMonitor
 from .result import Result, build_result
@@ -136,41 +142,75 @@ class EventLoop(eqx.Module):
             rep=np.arange(len(st.S)),
         )
 
-    def term(self, pairs: PairState, kappa, t_start):
+    def term(self, pairs: PairState, kappa, t_start) -> tuple[SegmentTerm, Float[Array, "n d d"] | None]:
+        """The segment's term and the nodal frames it runs in (None: global
+        coordinates; only where some instrument has slanted frictionless faces)."""
         # lift_key is None: contact segments share no lifting, nothing is cached
-        return self.scenario.mode.term(self.ops, self.prepared, kappa, self.view(pairs, t_start), {})
+        view = self.view(pairs, t_start)
+        ops, prepared, frames = self.ops, self.prepared, None
+        if view.targets.needs_frames:
+            frames = view.targets.node_frames(self.ops.asm.n_dof // self.ops.asm.dim)
+            ops = self.ops.rotated(frames)
+            prepared = self.scenario.mode.prepare(ops)
+        return self.scenario.mode.term(ops, prepared, kappa, view, {}), frames
 
     # -- what is saved, and what ends a segment -------------------------------------
-    def outputs(self, term, pairs: PairState, t, y: State | FiniteState) -> Outputs:
+    def global_outputs(self, term: SegmentTerm, frames, t, y: State | FiniteState) -> Outputs:
+        """The term's displacements, multipliers and reactions in global coordinates.
+        A node in a frame reports its whole multiplier to the instrument whose face
+        set the frame (its normal dof's owner)."""
         out = term.outputs(t, y, None)
+        if frames is None:
+            return out
+        st = self.setup
+        d = self.ops.asm.dim
+        u = rotate_dofs(out.u, frames, inverse=True)
+        lam = rotate_dofs(out.lam, frames, inverse=True)
+        targets = term.targets
+        assert isinstance(targets, ContactTargets)
+        cand = jnp.asarray(st.s_cand)
+        fowner = targets.frame_owner()[jnp.maximum(cand, 0)]
+        framed = (cand >= 0) & (fowner >= 0)
+        owner = jnp.where(framed, len(self.scenario.constraints) + fowner, jnp.asarray(term.owner))
+        act = jnp.where(framed, 1.0, term.cactive)
+        seg = owner * d + jnp.asarray(st.s_comp)
+        reactions = jax.ops.segment_sum(lam[jnp.asarray(st.S)] * act, seg, num_segments=term.n_owner * d)
+        return Outputs(u, lam, reactions.reshape(term.n_owner, d))
+
+    def outputs(self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState) -> Outputs:
+        out = self.global_outputs(term, frames, t, y)
         fp = pair_force(self.setup, self.scenario.instruments, pairs, out.lam, self.ops.asm.dim)
         return self.ops.diagnose(
             Outputs(out.u, out.lam, out.reactions, instrument_totals(self.setup, fp, self.n_instruments))
         )
 
-    def saved(self, term, pairs: PairState, t, y: State | FiniteState) -> Outputs:
-        out = self.outputs(term, pairs, t, y)
+    def saved(self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState) -> Outputs:
+        out = self.outputs(term, frames, pairs, t, y)
         return out if self.monitor is None else self.monitor.saving(t, out)
 
     def geometry(self, u, t):
         return pair_geometry(self.setup, self.scenario.instruments, self.scenario.mesh.nodes, u, t)
 
-    def event_values(self, term, pairs: PairState, t, y: State | FiniteState) -> Float[Array, " P"]:
+    def event_values(
+        self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState
+    ) -> Float[Array, " P"]:
         """Per pair: scaled gap + ε_g (inactive) or compressive force + ε_λ (active);
         the segment ends where the smallest reaches zero."""
         su = self.ops.su
-        out = term.outputs(t, y, None)
+        out = self.global_outputs(term, frames, t, y)
         gap, _ = self.geometry(out.u, t)
         fp = pair_force(self.setup, self.scenario.instruments, pairs, out.lam, self.ops.asm.dim)
         return jnp.where(pairs.active > 0.5, (fp + self.eps_f) / self.fscale, (gap + self.setup.eps_g) / su)
 
-    def flip(self, pairs: PairState, t, y: State | FiniteState, term) -> PairState:
+    def flip(self, pairs: PairState, t, y: State | FiniteState, term: SegmentTerm, frames) -> PairState:
         """Activate the pairs that reached a face, release those that pull."""
         st = self.setup
         d = self.ops.asm.dim
         ni = self.n_instruments
-        hit = self.event_values(term, pairs, t, y) <= 1e-7
+        hit = self.event_values(term, frames, pairs, t, y) <= 1e-7
         u = term.displacement(t, y)
+        if frames is not None:
+            u = rotate_dofs(u, frames, inverse=True)
         _, face = self.geometry(u, t)
         activate = hit & (pairs.active < 0.5)
         release = hit & (pairs.active > 0.5)
@@ -208,7 +248,7 @@ class EventLoop(eqx.Module):
         gap0, face0 = self.geometry(jnp.zeros(n), 0.0)
         pairs0 = PairState((gap0 <= st.eps_g).astype(float), face0, jnp.zeros((self.n_pairs, self.ops.asm.dim)))
         kappa0 = jnp.asarray(float(st.seg_kappa[0]))
-        shapes = jax.eval_shape(lambda: self.outputs(self.term(pairs0, kappa0, 0.0), pairs0, 0.0, y0))
+        shapes = jax.eval_shape(lambda: self.outputs(*self.term(pairs0, kappa0, 0.0), pairs0, 0.0, y0))
         acc0 = jax.tree_util.tree_map(lambda s: jnp.zeros((len(self.save_times),) + s.shape, s.dtype), shapes)
         return EventCarry(
             t=jnp.asarray(0.0),
@@ -238,18 +278,18 @@ class EventLoop(eqx.Module):
         t_prev = c.t
         t0 = self.start_time(c.t)
         pairs, kappa = c.pairs, c.kappa
-        term = self.term(pairs, kappa, t0)
-        y = mode.start_segment(term, c.y, t0)
+        term, frames = self.term(pairs, kappa, t0)
+        y = mode.start_segment(term, _rotate_state(c.y, frames), t0)
         j = jnp.clip(jnp.searchsorted(bounds, t0, side="right"), 1, len(st.bounds) - 1)
         t1 = bounds[j]
         P = self.n_pairs
-        cond = lambda t, y, args, **kw: jnp.min(self.event_values(term, pairs, t, y)) if P else 1.0  # noqa: E731
+        cond = lambda t, y, args, **kw: jnp.min(self.event_values(term, frames, pairs, t, y)) if P else 1.0  # noqa: E731
         ev = diffrax.Event(cond, root_finder=StepBisection(rtol=0.0, atol=1e-10 * T, flip=True), direction=False)
         ctrl = mode.step_controller(opts.rtol, opts.atol, jnp.asarray(sc.schedule.kinks))
         save_ts = jnp.clip(ts_all, t0, t1)
         saveat = diffrax.SaveAt(
             subs=[
-                diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.saved(term, pairs, t, y)),
+                diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.saved(term, frames, pairs, t, y)),
                 diffrax.SubSaveAt(t1=True),
             ]
         )
@@ -278,7 +318,8 @@ class EventLoop(eqx.Module):
             lambda a, o: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), o, a), c.acc, out
         )
         fired = jnp.asarray(sol.event_mask) if P else jnp.asarray(False)
-        new_pairs = jax.lax.cond(fired, lambda: self.flip(pairs, t_end, y_end, term), lambda: pairs)
+        new_pairs = jax.lax.cond(fired, lambda: self.flip(pairs, t_end, y_end, term, frames), lambda: pairs)
+        y_end = _rotate_state(y_end, frames, inverse=True)
         # κ: static schedule at boundaries, contact loss at events
         nxt = jnp.clip(jnp.searchsorted(bounds, t_end, side="right") - 1, 0, len(st.seg_kappa) - 1)
         kap = jnp.minimum(kappa, jnp.asarray(st.seg_kappa)[nxt])
@@ -319,6 +360,18 @@ class EventLoop(eqx.Module):
 
         final, _ = jax.lax.scan(body, self.initial_carry(), None, length=self.setup.max_events)
         return final
+
+
+def _rotate_state(y: State | FiniteState, frames, *, inverse: bool = False) -> State | FiniteState:
+    """A small-strain state (u, q, v: dof fields) into the nodal frames, or back."""
+    if frames is None:
+        return y
+    assert isinstance(y, State)  # frames are refused with finite kinematics (Scenario)
+
+    def rot(x):
+        return rotate_dofs(x, frames, inverse=inverse)
+
+    return State(q=jax.vmap(rot)(y.q), u=rot(y.u), v=None if y.v is None else rot(y.v))
 
 
 def simulate_events(

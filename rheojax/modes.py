@@ -31,6 +31,7 @@ from . import hyperelastic as hy
 from .assembly import Assembly
 from .dynamics import DynamicTerm, Outputs, QuasiStaticTerm, SegmentTerm, State, dynamic_bands
 from .finite import FiniteDynamicTerm, FiniteQuasiStaticTerm, FiniteState
+from .frames import block_map, rotate_dofs, rotate_values
 from .kinematics import AbstractKinematics, Finite, Small
 from .lifting import lifting, selection
 from .linalg import BandedLayout
@@ -55,6 +56,8 @@ class Operators(eqx.Module):
         el: element data for the finite-strain laws and the strain diagnostics.
         gl, gm: Lamé factors per unit modulus.
         kinematics: small or finite strain.
+        frames: nodal frames (n_nodes, d, d) the operators are expressed in
+            (:mod:`rheojax.frames`; None: global coordinates), see :meth:`rotated`.
     """
 
     asm: Assembly
@@ -70,10 +73,23 @@ class Operators(eqx.Module):
     gl: Float[Array, ""] | float = 0.0
     gm: Float[Array, ""] | float = 0.0
     kinematics: AbstractKinematics = eqx.field(static=True, default=Small())
+    frames: Float[Array, "n d d"] | None = None
 
     @property
     def finite(self) -> bool:
         return isinstance(self.kinematics, Finite)
+
+    def rotated(self, frames: Float[Array, "n d d"]) -> Operators:
+        """The operators in the nodal frames ``frames`` (:mod:`rheojax.frames`): the
+        stiffness Tᵀ K T on the same pattern and the body force Tᵀ f (the mass follows
+        in the dynamic mode: :meth:`Dynamic.mass_values`). Small strain only."""
+        if self.finite:
+            raise NotImplementedError("nodal frames (frictionless slanted faces) with finite kinematics")
+        bmap = block_map(self.asm.rows, self.asm.cols, self.asm.n_dof, self.asm.dim)
+        K = rotate_values(self.K, bmap, frames)
+        return eqx.tree_at(
+            lambda o: (o.K, o.f, o.frames), self, (K, rotate_dofs(self.f, frames), frames), is_leaf=lambda x: x is None
+        )
 
     def diagnose(self, out: Outputs) -> Outputs:
         """``out`` with the smallest element J and the peak principal strain of its u."""
@@ -292,19 +308,29 @@ class Dynamic(AbstractMode):
             return FiniteState(xi=xi, u=jnp.zeros(n), v=jnp.zeros(n))
         return State(u=jnp.zeros(n), q=jnp.zeros((nb, n)), v=jnp.zeros(n))
 
-    def mass_values(self, asm: Assembly) -> Float[Array, " n"]:
-        return jnp.asarray(asm.mass_consistent if self.consistent else asm.mass_lumped)
+    def mass_values(self, ops: Operators) -> Float[Array, " n"]:
+        """The lumped (per dof) or consistent (on the pattern) mass, in the operators'
+        frames. A lumped mass is the same for every component of a node, so rotating
+        it changes nothing."""
+        asm = ops.asm
+        if not self.consistent:
+            return jnp.asarray(asm.mass_lumped)
+        mass = jnp.asarray(asm.mass_consistent)
+        if ops.frames is None:
+            return mass
+        return rotate_values(mass, block_map(asm.rows, asm.cols, asm.n_dof, asm.dim), ops.frames)
 
     def prepare(self, ops: Operators) -> DynamicBands:
-        """K row by row, K and the mass matrix in band form: once per simulation."""
-        mass = self.mass_values(ops.asm)
+        """K row by row, K and the mass matrix in band form: once per simulation (per
+        segment where the segment has its own nodal frames)."""
+        mass = self.mass_values(ops)
         K_band, M_band = dynamic_bands(ops.asm, ops.layout, ops.K, mass, self.consistent)
         return DynamicBands(ops.asm.ell(ops.K), K_band, M_band)
 
     def term(
         self, ops: Operators, prepared: DynamicBands, kappa, view: ConstraintView, cache: dict
     ) -> DynamicTerm | FiniteDynamicTerm:
-        mass = self.mass_values(ops.asm)
+        mass = self.mass_values(ops)
         mfac = None
         if self.consistent:
             key = ("mass factor", view.lift_key)

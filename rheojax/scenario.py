@@ -562,6 +562,13 @@ class Scenario(eqx.Module):
         if self.mode.needs_support:
             _check_quasi_static_support(self.mesh, self.schedule)
         _check_psi(self.options.psi, self.schedule)
+        slanted = [i.name for i in self.schedule.instruments if i.needs_frames]
+        if slanted and isinstance(self.body.kinematics, Finite):
+            raise ScenarioError(
+                f"instrument(s) {slanted}: frictionless contact on slanted faces (rotated nodal frames) is "
+                'implemented for small strain only; use kinematics = "small", axis-aligned faces, or '
+                'friction = "stick"'
+            )
 
     @classmethod
     def build(

@@ -108,7 +108,7 @@ KEYS: dict[str, dict[str, str]] = {
     "instrument": {
         "name": "label of its force",
         "shape": '2D: "square" | "rectangle" | "polygon" | "halfplane"; 3D: "box" | "halfspace"',
-        "friction": '"frictionless" (default; axis-aligned faces) | "stick" (any face)',
+        "friction": '"frictionless" (default; slanted faces: small strain only) | "stick"',
         "center": "square, rectangle, box: centre (m)",
         "side": "square: side length (m)",
         "width": "rectangle: size along x (m)",

@@ -356,3 +356,55 @@ def test_3d_sticking_contact_made_during_the_run_holds_both_tangential_direction
     )
     ref = rj.simulate(mat, rj.Scenario.build(BOX, [rj.fixed("bottom", BOX.node_set("bottom")), plate], 2.5, ts=ts))
     assert rel_err(np.asarray(res.instrument_forces)[:, 0], ref.force) <= 1e-3
+
+
+def test_3d_block_on_a_frictionless_tilted_half_space_slides_along_the_plane():
+    """Dynamic mode, 3D: a box resting on a frictionless half-space tilted by 20° about
+    the axis (1, 1, 0)/√2 (so every normal component is nonzero) under gravity -z. The
+    floor pushes along its normal only, so the centre of mass moves in the plane at
+    the part of g in it, ½ (g - (g·n) n) t² (≤ 1e-6 relative; normal to it only the
+    elastic settling, ≤ 1e-4 of the slide), and the floor carries the
+    weight's normal part; the same problem rotated so that the floor is z = 0 (gravity
+    tilted instead, no nodal frames) gives the same motion rotated back (≤ 1e-6)."""
+    from rheojax.contact import halfspace
+
+    th, g, T = np.deg2rad(20.0), 9.81, 0.1
+    k = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    Q = np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx  # Rodrigues
+    block = rj.mesh.box(0.01, 0.01, 0.005, 2, 2, 1)
+    gvec = np.array([0.0, 0.0, -g])
+
+    def run(slanted):
+        mesh = rj.mesh.Mesh(block.nodes @ Q.T, block.elements, block.node_sets) if slanted else block
+        normal, grav = (Q[:, 2], gvec) if slanted else (np.array([0.0, 0.0, 1.0]), Q.T @ gvec)
+        floor = halfspace("floor", (0.0, 0.0, 0.0), normal, friction="frictionless")
+        sc = rj.Scenario.build(
+            mesh,
+            [],
+            T,
+            body=rj.Body(density=1000.0, gravity=tuple(grav)),
+            mode=rj.Dynamic(damping=1e-3),
+            instruments=[floor],
+            ts=11,
+            rtol=1e-8,
+        )
+        return sc, rj.simulate(rj.Material.preset("clay"), sc)
+
+    sc, res = run(True)
+    _, ref = run(False)
+    assert sc.instruments[0].needs_frames
+    u, ts = np.asarray(res.u), np.asarray(res.ts)
+    m = sc.discretisation.asm.mass_lumped.reshape(-1, 3)[:, 0]
+    u_cm = np.einsum("n,tnd->td", m, u) / m.sum()
+    n = Q[:, 2]
+    a_plane = gvec - (gvec @ n) * n
+    slide = 0.5 * ts[:, None] ** 2 * a_plane[None]
+    u_n = u_cm @ n  # the elastic settling under the weight
+    assert rel_err(u_cm - u_n[:, None] * n[None], slide) <= 1e-6
+    assert np.abs(u_n).max() <= 1e-4 * np.abs(slide).max()
+    weight = 1000.0 * 0.01 * 0.01 * 0.005 * g
+    F = np.asarray(res.instrument_forces)[:, 0]
+    assert F[-1] == pytest.approx(weight * np.cos(th), rel=1e-6)
+    assert rel_err(u @ Q, ref.u) <= 1e-6
+    assert np.abs(F - np.asarray(ref.instrument_forces)[:, 0]).max() <= 1e-6 * weight

@@ -292,17 +292,18 @@ def _rotated(phi):
     return np.array([[c, -s], [s, c]])
 
 
-@pytest.mark.parametrize("phi_deg", [pytest.param(0.0, marks=pytest.mark.slow), 30.0])  # 0: the identity
-def test_sticking_contact_on_slanted_faces_is_rotation_invariant(phi_deg):
-    """Sticking contact holds every component, so it works on faces of any orientation:
-    the flat sample pressed by a sticking plate that touches it mid-run (and lifted off
-    again), with mesh, instrument and stroke all rotated by φ, gives the unrotated
-    run's displacements rotated by φ and the same normal force; no penetration beyond
-    ε_g, no pulling. A frictionless slanted face is refused with a clear error."""
+@pytest.mark.parametrize("friction", ["stick", "frictionless"])
+def test_contact_on_slanted_faces_is_rotation_invariant(friction):
+    """The flat sample pressed by a plate that touches it mid-run (and lifts off
+    again), with mesh, instrument and stroke all rotated by 30°, gives the unrotated
+    run's displacements rotated by 30° and the same normal force (≤ 1e-6; ~1e-10
+    measured); no penetration beyond ε_g, no pulling. Sticking holds every component,
+    so it needs nothing special; frictionless contact on the slanted face runs in
+    rotated nodal frames (rheojax.frames), the unrotated run in the global frame."""
     from rheojax.contact import polygon_instrument
 
     mat = rj.Material.preset("clay")
-    R = _rotated(np.deg2rad(phi_deg))
+    R = _rotated(np.deg2rad(30.0))
     times = [0.0, 2.5, 4.0, 6.0]
     stroke = np.array([[0.0, 0.0], [0.0, -2.5e-3], [0.0, -2.5e-3], [0.0, 0.0]])  # touches at 0.5 s
     verts = np.array([[-0.015, 0.0155], [0.045, 0.0155], [0.045, 0.0255], [-0.015, 0.0255]])
@@ -310,34 +311,80 @@ def test_sticking_contact_on_slanted_faces_is_rotation_invariant(phi_deg):
     def run(Rm):
         mesh = rj.mesh.Mesh(MESH.nodes @ Rm.T, MESH.elements, MESH.node_sets)
         inst = polygon_instrument(
-            "plate", verts @ Rm.T, trajectory=rj.Trajectory(times, stroke @ Rm.T), friction="stick"
+            "plate", verts @ Rm.T, trajectory=rj.Trajectory(times, stroke @ Rm.T), friction=friction
         )
         sc = rj.Scenario.build(
             mesh, [rj.fixed("bottom", mesh.node_set("bottom"))], 6.0, body=BODY, instruments=[inst], ts=25, rtol=1e-8
         )
         return mesh, inst, sc, rj.simulate(mat, sc)
 
-    _, _, _, ref = run(np.eye(2))
+    _, ref_inst, _, ref = run(np.eye(2))
     mesh, inst, sc, res = run(R)
+    assert inst.needs_frames == (friction == "frictionless") and not ref_inst.needs_frames
     u_back = np.asarray(res.u) @ R  # rows: R^T u
     assert rel_err(u_back, ref.u) <= 1e-6
     F, F_ref = np.asarray(res.instrument_forces)[:, 0], np.asarray(ref.instrument_forces)[:, 0]
     assert F_ref.max() > 1.0 and rel_err(F, F_ref) <= 1e-6
+    # the reaction vector (global components) is the unrotated one rotated
+    assert rel_err(np.asarray(res.reaction("plate")), np.asarray(ref.reaction("plate")) @ R.T) <= 1e-6
     assert F.min() >= -1e-8  # only pushes
     assert not np.isnan(float(res.contact_lost[0]))  # lifted off again
     # no node inside the instrument by more than the stated tolerance
     x = mesh.nodes[None] + np.asarray(res.u)
     gaps = np.stack([np.asarray(inst.gap(jnp.asarray(x[k]), float(t))[0]) for k, t in enumerate(np.asarray(res.ts))])
     assert gaps.min() >= -sc.schedule.contact.eps_g - 1e-12
-    if phi_deg:
-        with pytest.raises(NotImplementedError, match="frictionless contact needs axis-aligned faces"):
-            polygon_instrument("plate", verts @ R.T, friction="frictionless")
+
+
+@pytest.mark.parametrize("mass", ["lumped", pytest.param("consistent", marks=pytest.mark.slow)])
+def test_a_block_on_a_frictionless_slope_slides_at_g_sin_theta(mass):
+    """Dynamic mode: a block resting on a frictionless floor tilted by θ = 20° under
+    gravity. The contact force is normal to the floor, so the centre of mass slides
+    down the slope at exactly g sin θ, -½ g sin θ t² (≤ 1e-6 relative; 6e-12
+    measured), stays on it (normal motion: the elastic settling, ~1e-6 of the slide),
+    and the floor carries W cos θ. The same problem rotated so that the floor is
+    horizontal (gravity tilted instead, no nodal frames) gives the same motion rotated
+    back (≤ 1e-6) and the same floor force."""
+    th, g, T = np.deg2rad(20.0), 9.81, 0.2
+    R = _rotated(th)
+    block = rj.mesh.rectangle(0.01, 0.005, 4, 2)
+    mat = rj.Material.preset("clay")
+
+    def run(slanted):
+        mesh = rj.mesh.Mesh(block.nodes @ R.T, block.elements, block.node_sets) if slanted else block
+        normal, grav = (R @ [0.0, 1.0], (0.0, -g)) if slanted else ((0.0, 1.0), tuple(R.T @ [0.0, -g]))
+        floor = halfplane("floor", (0.0, 0.0), normal, friction="frictionless")
+        sc = rj.Scenario.build(
+            mesh,
+            [],
+            T,
+            body=rj.Body(thickness=0.01, density=1000.0, gravity=grav),
+            mode=rj.Dynamic(damping=1e-3, mass=mass),
+            instruments=[floor],
+            ts=21,
+            rtol=1e-8,
+        )
+        return sc, rj.simulate(mat, sc)
+
+    sc, res = run(True)
+    _, ref = run(False)
+    u, ts = np.asarray(res.u), np.asarray(res.ts)
+    m = sc.discretisation.asm.mass_lumped.reshape(-1, 2)[:, 0]  # nodal masses (equal per component)
+    u_cm = np.einsum("n,tnd->td", m, u) / m.sum()
+    slide = -0.5 * g * np.sin(th) * ts**2
+    assert rel_err(u_cm @ (R @ [1.0, 0.0]), slide) <= 1e-6
+    assert np.abs(u_cm @ (R @ [0.0, 1.0])).max() <= 1e-4 * np.abs(slide).max()
+    weight = 1000.0 * 0.01 * 0.005 * 0.01 * g
+    F = np.asarray(res.instrument_forces)[:, 0]
+    assert F[-1] == pytest.approx(weight * np.cos(th), rel=1e-6)
+    assert rel_err(u @ R, ref.u) <= 1e-6
+    assert np.abs(F - np.asarray(ref.instrument_forces)[:, 0]).max() <= 1e-6 * weight
 
 
 def test_polygon_instrument_in_scenario_files(tmp_path):
-    """``shape = "polygon"`` with ``vertices``: a sticking wedge parses (either vertex
-    orientation); bad vertices, a non-convex polygon and a frictionless slanted face
-    are reported with the file and the key."""
+    """``shape = "polygon"`` with ``vertices``: a sticking or frictionless wedge parses
+    (either vertex orientation); bad vertices and a non-convex polygon are reported
+    with the file and the key, and so is a frictionless slanted face under finite
+    kinematics."""
     from rheojax.io import load_scenario
 
     base = """
@@ -382,7 +429,13 @@ y = [0.0, -0.002]
         ("[[0.0, 0.0], [1.0, 0.0]]", "stick", r"instrument\[0\].vertices: must be at least three"),
         ('"abc"', "stick", r"instrument\[0\].vertices"),
         ("[[0, 0], [2, 0], [1, 0.2], [1, 1]]", "stick", r"instrument\[0\]: .*must be convex"),
-        (wedge, "frictionless", r"instrument\[0\]: .*frictionless contact needs axis-aligned faces"),
     ]:
         with pytest.raises(rj.ScenarioError, match=msg):
             load(verts, friction)
+    # a frictionless wedge loads (its contacts will rotate nodal frames), except with
+    # finite kinematics, where frames are not implemented
+    assert load(wedge, "frictionless").scenario.instruments[0].needs_frames
+    p = tmp_path / "f.toml"
+    p.write_text(base.replace("VERTS", wedge).replace("FRICTION", "frictionless") + '[body]\nkinematics = "finite"\n')
+    with pytest.raises(rj.ScenarioError, match="slanted faces .* small strain only"):
+        load_scenario(p)
