@@ -3,7 +3,10 @@
 The 16 s semicircle case of ``examples/semicircle_square*.toml`` (sweets, radius 40 mm,
 477 nodes; a square instrument down 25 mm in 4 s, hold 4 s, back in 4 s, 4 s more),
 switching at the onset of separation (the example), when contact is lost entirely, and
-not at all, in both modes. For each case (own process,
+not at all, in both modes; and the example rotated by 30° ("rotated-30": body, square and
+stroke turned, so the square's faces are slanted and its frictionless contact runs in
+rotated nodal frames; it should reproduce the example's numbers, and its time over the
+example's, ``frames_overhead``, is what the frames cost). For each case (own process,
 so peak RSS is per case): wall time after JIT (median of several runs), compile time,
 accepted/rejected steps, number of contact events, time of contact loss, switch time,
 peak instrument force and the final height change of the top point.
@@ -34,7 +37,29 @@ FILES = {
     "separation-onset": "semicircle_square.toml",  # the example's own criterion
     "contact-loss": "semicircle_square.toml",  # the same, switching when contact is lost entirely
     "noswitch": "semicircle_square_noswitch.toml",
+    "rotated-30": "semicircle_square.toml",  # the example turned by 30 degrees: nodal frames
 }
+
+
+def rotated(sc, degrees: float):
+    """The scenario with body, instruments and strokes turned by ``degrees`` about the
+    origin (the bottom's support fixes every component, so it turns with the body)."""
+    import numpy as np
+
+    import rheojax as rj
+    from rheojax.contact import polygon_instrument
+
+    c, s = np.cos(np.deg2rad(degrees)), np.sin(np.deg2rad(degrees))
+    R = np.array([[c, -s], [s, c]])
+    mesh = rj.mesh.Mesh(sc.mesh.nodes @ R.T, sc.mesh.elements, sc.mesh.node_sets)
+    insts = []
+    for ins in sc.instruments:
+        tr = ins.trajectory
+        traj = None if tr is None else rj.Trajectory(tr.times, np.asarray(tr.values).reshape(len(tr.times), 2) @ R.T)
+        insts.append(
+            polygon_instrument(ins.name, np.asarray(ins.vertices) @ R.T, trajectory=traj, friction=ins.friction)
+        )
+    return sc.replace(mesh=mesh, instruments=insts), R
 
 
 def run_case(variant: str, mode: str, rtol: float, repeats: int) -> dict:
@@ -53,6 +78,10 @@ def run_case(variant: str, mode: str, rtol: float, repeats: int) -> dict:
         doc["switch"]["criterion"] = variant
     sf = parse_scenario(doc, path.parent, f"{path.name}: ")
     sc, mat = sf.scenario, sf.material
+    up = np.array([0.0, 1.0])
+    if variant == "rotated-30":
+        sc, R = rotated(sc, 30.0)
+        up = R @ up
     out = {"variant": variant, "mode": mode, "rtol": rtol, "nodes": sc.mesh.n_nodes}
     tm = compile_and_time(lambda m: rj.simulate(m, sc), mat, repeats)
     res = tm["out"]
@@ -68,8 +97,8 @@ def run_case(variant: str, mode: str, rtol: float, repeats: int) -> dict:
         out["switch_time_s"] = nan_none(res.switch_time)
     F = np.asarray(res.instrument_forces)
     out["peak_force_N"] = round(float(F.max()), 4)
-    top = int(np.argmax(sc.mesh.nodes[:, 1]))
-    out["top_dy_final_mm"] = round(float(np.asarray(res.u)[-1, top, 1]) * 1e3, 4)
+    top = int(np.argmax(sc.mesh.nodes @ up))
+    out["top_dy_final_mm"] = round(float(np.asarray(res.u)[-1, top] @ up) * 1e3, 4)  # along the body's "up"
     out["peak_rss_MB"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return out
 
@@ -98,6 +127,18 @@ def main():
                     results.append({"variant": variant, "mode": mode, "rtol": rtol, "error": p.stderr[-2000:]})
                 else:
                     results.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    for r in results:
+        if r.get("variant") == "rotated-30" and "wall_s_median" in r:
+            base = next(
+                (
+                    b
+                    for b in results
+                    if b.get("variant") == "separation-onset" and b["mode"] == r["mode"] and b["rtol"] == r["rtol"]
+                ),
+                None,
+            )
+            if base is not None and "wall_s_median" in base:
+                r["frames_overhead"] = round(r["wall_s_median"] / base["wall_s_median"], 3)
     print(
         json.dumps({"benchmark": "contact_semicircle_16s", "targets": {"dynamic_500_nodes_s": 2.0}, "cases": results})
     )

@@ -42,7 +42,7 @@ from .linalg import BandedLayout, banded_layout
 from .mesh import Mesh
 from .modes import AbstractMode, ConstraintView, QuasiStatic
 from .protocol import Protocol, Trajectory, displacement_scale
-from .resources import check_mesh
+from .resources import check_memory, check_mesh, estimate_bytes
 from .volumetric import AbstractVolumetric, AutoVolumetric, ElementVolume, NodalVolume, volumetric_from_name
 
 __all__ = [
@@ -689,6 +689,21 @@ class Scenario(eqx.Module):
     def sv(self) -> float:
         """Velocity unit of the state: ψ·su (m/s)."""
         return self.options.psi * self.schedule.su
+
+    def memory_estimate(self, averaged: bool | None = None) -> dict[str, int]:
+        """Bytes one simulation of this scenario needs (:func:`rheojax.resources.estimate_bytes`),
+        on the discretisation it runs on (``averaged``: the averaged-nodal-volume one;
+        None: the default)."""
+        return estimate_bytes(*self._sizes(averaged), finite=isinstance(self.body.kinematics, Finite))
+
+    def check_memory(self, averaged: bool | None = None) -> dict[str, int]:
+        """:meth:`memory_estimate`, raising :class:`rheojax.resources.ResourceError` when
+        it exceeds the available memory (:func:`rheojax.resources.check_memory`)."""
+        return check_memory(*self._sizes(averaged), finite=isinstance(self.body.kinematics, Finite))
+
+    def _sizes(self, averaged: bool | None) -> tuple[int, int, int, int]:
+        disc = self.discretisation if averaged is None else self.discretisation.select(averaged)
+        return disc.asm.n_dof, disc.layout.nb, disc.layout.b, len(self.ts)
 
     def plate_trajectory(self) -> Trajectory:
         """The trajectory of the prescribed constraint whose force is ``Result.force``

@@ -32,7 +32,6 @@ from .kinematics import Finite, kinematics_from_name
 from .material import Material
 from .modes import Operators, QuasiStatic
 from .monitor import RunMonitor
-from .resources import check_memory
 from .result import Result, build_result
 from .scenario import Ref, Scenario
 from .volumetric import LOCKING_POISSON
@@ -127,14 +126,7 @@ def simulate(
     if isinstance(scenario.body.kinematics, Finite) and isinstance(scenario.mode, QuasiStatic):
         check_finite_material(material.c3)
     adjoint = reverse_adjoint(scenario) if adjoint is None else adjoint
-    disc = scenario.discretisation.select(_averaged(material, scenario))
-    check_memory(
-        disc.asm.n_dof,
-        disc.layout.nb,
-        disc.layout.b,
-        len(scenario.ts),
-        finite=isinstance(scenario.body.kinematics, Finite),
-    )
+    scenario.check_memory(_averaged(material, scenario))
     meter = progress if isinstance(progress, RunMonitor) else None
     if meter is None and progress:
         meter = RunMonitor(scenario.end_time, record=False)  # equal across calls: no recompiling

@@ -42,11 +42,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from .analytic import GeometryFactor, plate_force
-from .kinematics import Finite
 from .lockstep import batch_discretisation, lockstep_core, lockstep_supported
 from .material import Material
 from .protocol import Trajectory
-from .resources import available_memory, estimate_bytes
+from .resources import available_memory
 from .scenario import Ref, Scenario
 from .simulate import simulate
 
@@ -225,15 +224,7 @@ def _auto_chunk(scenario: Scenario, B: int) -> int | None:
     avail = available_memory()
     if avail is None:
         return None
-    disc = scenario.discretisation
-    est = estimate_bytes(
-        disc.asm.n_dof,
-        disc.layout.nb,
-        disc.layout.b,
-        len(scenario.ts),
-        finite=isinstance(scenario.body.kinematics, Finite),
-    )
-    per = max(est["total"], 1)
+    per = max(scenario.memory_estimate()["total"], 1)
     fit = max(int(0.5 * avail // per), 1)
     return None if fit >= B else fit
 
