@@ -459,7 +459,7 @@ class ContactTargets(eqx.Module):
         k = jnp.maximum(jnp.asarray(st.s_cand), 0)
         has = jnp.asarray(st.s_cand) >= 0
         comp = jnp.asarray(st.s_comp)
-        fowner = self.frame_owner()[k]
+        fowner = self.frame_owner()[k] if len(st.cand_nodes) else -jnp.ones(len(st.S), dtype=jnp.int32)
         inst_pick = -jnp.ones(len(st.S), dtype=jnp.int32)
         pair_pick = jnp.zeros(len(st.S), dtype=jnp.int32)
         normal_pick = jnp.zeros(len(st.S), dtype=bool)
@@ -535,6 +535,8 @@ def pair_geometry(
     """Gap and contacted face of every pair, for displacement u (n_dof,) of a body
     with reference ``nodes`` (n, dim)."""
     d = nodes.shape[1]
+    if not instruments or not len(setup.cand_nodes):
+        return jnp.zeros(0), jnp.zeros(0, dtype=jnp.int32)
     x = jnp.asarray(nodes[setup.cand_nodes]) + u.reshape(-1, d)[jnp.asarray(setup.cand_nodes)]
     gaps, faces = [], []
     for ins in instruments:

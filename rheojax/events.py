@@ -280,7 +280,7 @@ class EventLoop(eqx.Module):
         pairs, kappa = c.pairs, c.kappa
         term, frames = self.term(pairs, kappa, t0)
         y = mode.start_segment(term, _rotate_state(c.y, frames), t0)
-        j = jnp.clip(jnp.searchsorted(bounds, t0, side="right"), 1, len(st.bounds) - 1)
+        j = jnp.clip(jnp.searchsorted(bounds, t0, side="right", method="compare_all"), 1, len(st.bounds) - 1)
         t1 = bounds[j]
         P = self.n_pairs
         cond = lambda t, y, args, **kw: jnp.min(self.event_values(term, frames, pairs, t, y)) if P else 1.0  # noqa: E731
@@ -321,7 +321,7 @@ class EventLoop(eqx.Module):
         new_pairs = jax.lax.cond(fired, lambda: self.flip(pairs, t_end, y_end, term, frames), lambda: pairs)
         y_end = _rotate_state(y_end, frames, inverse=True)
         # κ: static schedule at boundaries, contact loss at events
-        nxt = jnp.clip(jnp.searchsorted(bounds, t_end, side="right") - 1, 0, len(st.seg_kappa) - 1)
+        nxt = jnp.clip(jnp.searchsorted(bounds, t_end, side="right", method="compare_all") - 1, 0, len(st.seg_kappa) - 1)
         kap = jnp.minimum(kappa, jnp.asarray(st.seg_kappa)[nxt])
         count = instrument_totals(st, new_pairs.active, ni)
         lost = c.had & (count == 0) & (instrument_totals(st, pairs.active, ni) > 0)

@@ -67,7 +67,9 @@ class Trajectory(eqx.Module):
         return self.times[jumps]
 
     def _piece(self, ref):
-        return jnp.searchsorted(jnp.asarray(self.times), ref, side="right")
+        # a few knots: compare with all of them (no while loop in the vector field; the
+        # default "scan" method compiles to a loop kernel per call site)
+        return jnp.searchsorted(jnp.asarray(self.times), ref, side="right", method="compare_all")
 
     def position(self, t: Float[ArrayLike, ...], ref: Float[ArrayLike, ...] | None = None) -> Float[Array, ...]:
         """d(t) on the piece containing ``ref`` (default: t); t a time or an array of

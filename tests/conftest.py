@@ -97,3 +97,14 @@ def rel_err(a, b, ref=None):
     a, b = np.asarray(a), np.asarray(b)
     ref = np.max(np.abs(b)) if ref is None else ref
     return float(np.max(np.abs(a - b)) / ref)
+
+
+# The longest files first (sums of test durations, in the last full run's order), so that
+# the two workers, which take whole files (--dist loadfile), finish together instead of
+# one running the notebook alone at the end.
+_FIRST = ("test_estimate", "test_notebook", "test_contact", "test_finite_gradients", "test_finite", "test_identify")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(_FIRST)}
+    items.sort(key=lambda item: rank.get(Path(str(item.fspath)).stem, len(_FIRST)))

@@ -358,6 +358,7 @@ def test_3d_sticking_contact_made_during_the_run_holds_both_tangential_direction
     assert rel_err(np.asarray(res.instrument_forces)[:, 0], ref.force) <= 1e-3
 
 
+@pytest.mark.slow  # fast tier: test_contact's slope (2D: the same frames code) and test_frames (3D frames)
 def test_3d_block_on_a_frictionless_tilted_half_space_slides_along_the_plane():
     """Dynamic mode, 3D: a box resting on a frictionless half-space tilted by 20° about
     the axis (1, 1, 0)/√2 (so every normal component is nonzero) under gravity -z. The

@@ -292,7 +292,9 @@ def _rotated(phi):
     return np.array([[c, -s], [s, c]])
 
 
-@pytest.mark.parametrize("friction", ["stick", "frictionless"])
+# stick: fast tier for sticking on slanted faces: test_3d's sticking contact made during the run
+# (any face: every component held) and test_polygon_instrument_in_scenario_files
+@pytest.mark.parametrize("friction", [pytest.param("stick", marks=pytest.mark.slow), "frictionless"])
 def test_contact_on_slanted_faces_is_rotation_invariant(friction):
     """The flat sample pressed by a plate that touches it mid-run (and lifts off
     again), with mesh, instrument and stroke all rotated by 30°, gives the unrotated

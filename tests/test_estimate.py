@@ -219,7 +219,13 @@ def test_identifiability_warnings():
         MATERIALS["sweets"], "time", 20.0, [0.0, 9.9, 11.0, 14.0, 20.0], np.linspace(0, 20, 51), rtol=1e-6
     )
     assert data_warnings(track) == []
-    # the FE route's information matrix says which data determine which parameter
+
+
+@pytest.mark.slow  # fast tier: every fit_fe computes it (the FE-route tests); the notebook shows it
+def test_the_information_matrix_says_which_data_determine_which_parameter():
+    track = _experiment(
+        MATERIALS["sweets"], "time", 20.0, [0.0, 9.9, 11.0, 14.0, 20.0], np.linspace(0, 20, 51), rtol=1e-6
+    )
     R = FEResiduals(track, rtol=1e-6)
     theta = material_to_theta(MATERIALS["sweets"], False)
     J = np.asarray(jax.jit(jax.jacfwd(lambda th: R(th)))(theta))

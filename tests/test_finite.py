@@ -111,7 +111,8 @@ def _neo_hookean_force(dim, stretch, E, nu, area):
     return -(mu * (b - 1 / b) + lam * np.log(a**k * b) / b) * area, a
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+# 2D in the fast tier: the same law (3D here), and the 2D tests below
+@pytest.mark.parametrize("dim", [pytest.param(2, marks=pytest.mark.slow), 3])
 def test_homogeneous_compression_equals_neo_hookean_closed_form(dim):
     """45 % compression, branches frozen: the plate force at every save time equals the
     closed form, the lateral stretch too, and J is the same in every element."""
@@ -178,7 +179,6 @@ def test_small_strain_difference_is_of_the_order_of_the_strain(flat):
     assert 2.0 < d4 / d1 < 8.0
 
 
-@pytest.mark.slow  # fast tier: test_small_strain_difference_is_of_the_order_of_the_strain and the contact tests
 def test_small_strain_limit_with_contact(flat):
     """The same limit with the plate as a contact instrument (frictionless)."""
     mat = rj.Material.preset("clay")

@@ -11,7 +11,11 @@ from conftest import rel_err
 import rheojax as rj
 
 
-@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
+# dyn in the fast tier: the finite dynamic solve by test_finite's energy balance, forward-mode
+# Jacobians by the FE-route tests, gradients through the Newton solves by [qs]
+@pytest.mark.parametrize(
+    "mode", [rj.QuasiStatic(), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)], ids=["qs", "dyn"]
+)
 def test_gradients_match_finite_differences(mode):
     """d(Σ force²)/d(E1, c2) through a 30 % finite-strain push-hold-release against
     central differences: reverse mode in the quasi-static mode, forward mode
