@@ -321,7 +321,8 @@ class EventLoop(eqx.Module):
         new_pairs = jax.lax.cond(fired, lambda: self.flip(pairs, t_end, y_end, term, frames), lambda: pairs)
         y_end = _rotate_state(y_end, frames, inverse=True)
         # κ: static schedule at boundaries, contact loss at events
-        nxt = jnp.clip(jnp.searchsorted(bounds, t_end, side="right", method="compare_all") - 1, 0, len(st.seg_kappa) - 1)
+        nxt = jnp.searchsorted(bounds, t_end, side="right", method="compare_all") - 1
+        nxt = jnp.clip(nxt, 0, len(st.seg_kappa) - 1)
         kap = jnp.minimum(kappa, jnp.asarray(st.seg_kappa)[nxt])
         count = instrument_totals(st, new_pairs.active, ni)
         lost = c.had & (count == 0) & (instrument_totals(st, pairs.active, ni) > 0)
