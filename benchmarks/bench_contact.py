@@ -15,7 +15,7 @@ The scenario is read from the example TOML and only ``solver.mode`` / ``solver.r
 are overridden, so the benchmark measures exactly what ``rheojax simulate`` runs.
 
 Usage: python benchmarks/bench_contact.py [--repeats 3] [--rtols 1e-5,1e-6]
-       [--modes dynamic,quasi-static]
+       [--modes dynamic,quasi-static] [--variants separation-onset,rotated-30]
 """
 
 from __future__ import annotations
@@ -108,6 +108,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--rtols", default="1e-5,1e-6")
     ap.add_argument("--modes", default="dynamic,quasi-static")
+    ap.add_argument("--variants", default=",".join(FILES), help="comma-separated subset of " + ", ".join(FILES))
     ap.add_argument("--case", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.case:
@@ -117,7 +118,7 @@ def main():
     results = []
     for mode in a.modes.split(","):
         for rtol in a.rtols.split(","):
-            for variant in FILES:
+            for variant in a.variants.split(","):
                 p = subprocess.run(
                     [sys.executable, __file__, "--case", f"{variant}:{mode}:{rtol}", "--repeats", str(a.repeats)],
                     capture_output=True,

@@ -90,10 +90,14 @@ def test_finite_strain_resolvent_exact_at_rest_and_contracting_when_deformed():
                 assert np.abs(np.linalg.eigvals(np.eye(len(flat)) - R @ A)).max() < 0.05
 
 
-@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
-def test_resolvent_of_a_contact_segment(mode):
-    """A segment with some contacts active (a sticking floor under half the bottom)."""
-    floor = halfplane("floor", (0.0, 0.0), (0.0, 1.0), friction="stick")
+@pytest.mark.parametrize(
+    "mode, friction", [(rj.QuasiStatic(), "stick"), (rj.Dynamic(), "stick"), (rj.Dynamic(), "frictionless")]
+)
+def test_resolvent_of_a_contact_segment(mode, friction):
+    """A segment with some contacts active (a floor under half the bottom): sticking, or
+    frictionless and slanted by 20°, so that the segment runs in nodal frames."""
+    normal = (0.0, 1.0) if friction == "stick" else (np.sin(0.35), np.cos(0.35))
+    floor = halfplane("floor", (0.0, 0.0), normal, friction=friction)
     fixed = [rj.fixed("left", MESH.node_set("left"))]
     sc = rj.Scenario.build(MESH, fixed, 1.0, mode=mode, instruments=[floor])
     mat = rj.Material.preset("clay")
@@ -103,7 +107,8 @@ def test_resolvent_of_a_contact_segment(mode):
     bottom = set(MESH.node_set("bottom").tolist())
     active = np.array([float(int(n) in bottom and k % 2 == 0) for k, n in enumerate(st.cand_nodes)])
     pairs = PairState(jnp.asarray(active), jnp.zeros(len(active), int), jnp.zeros((len(active), 2)))
-    term = loop.term(pairs, jnp.asarray(1.0), 0.0)
+    term, frames = loop.term(pairs, jnp.asarray(1.0), 0.0)
+    assert (frames is not None) == (friction == "frictionless")
     assert 0 < float(jnp.sum(term.cactive)) < len(st.S)
     _check_resolvent(term, mode.initial_state(ops), 0.3, 0.05)
 
