@@ -99,10 +99,21 @@ def rel_err(a, b, ref=None):
     return float(np.max(np.abs(a - b)) / ref)
 
 
-# The longest files first (sums of test durations, in the last full run's order), so that
-# the two workers, which take whole files (--dist loadfile), finish together instead of
-# one running the notebook alone at the end.
-_FIRST = ("test_estimate", "test_notebook", "test_contact", "test_finite_gradients", "test_finite", "test_identify")
+# The longest files first (sums of test durations in the last full run, 2026-12-18), so that
+# the two workers, which take whole files (--dist loadfile, in collection order with
+# --no-loadscope-reorder), finish together instead of one running the notebook alone at
+# the end (xdist's default order is by the number of tests in a file).
+_FIRST = (
+    "test_estimate",
+    "test_contact",
+    "test_notebook",
+    "test_finite",
+    "test_bad_inputs",
+    "test_sweep",
+    "test_identify",
+    "test_finite_gradients",
+    "test_3d",
+)
 
 
 def pytest_collection_modifyitems(config, items):
