@@ -337,6 +337,37 @@ def test_contact_on_slanted_faces_is_rotation_invariant(friction):
     assert gaps.min() >= -sc.schedule.contact.eps_g - 1e-12
 
 
+@pytest.mark.slow  # fast tier: test_gradient_through_contact_switched_simulation (the event loop's gradient)
+def test_gradient_through_a_slanted_frictionless_contact_matches_differences():
+    """d(Σ force²)/dE1 through a QS run whose plate, turned by 0.5 rad, touches the body
+    mid-run on a slanted frictionless face (nodal frames) against central differences
+    (≤ 1e-6 relative; 1.8e-9 measured)."""
+    from rheojax.contact import polygon_instrument
+
+    R = _rotated(0.5)
+    m0 = rj.mesh.rectangle(0.03, 0.015, 4, 2)
+    mesh = rj.mesh.Mesh(m0.nodes @ R.T, m0.elements, m0.node_sets)
+    verts = np.array([[-0.015, 0.0155], [0.045, 0.0155], [0.045, 0.0255], [-0.015, 0.0255]]) @ R.T
+    stroke = np.array([[0.0, 0.0], [0.0, -2.5e-3], [0.0, -2.5e-3]]) @ R.T
+    inst = polygon_instrument(
+        "plate", verts, trajectory=rj.Trajectory([0.0, 2.5, 4.0], stroke), friction="frictionless"
+    )
+    sc = rj.Scenario.build(
+        mesh, [rj.fixed("bottom", mesh.node_set("bottom"))], 4.0, body=BODY, instruments=[inst], ts=9, rtol=1e-9
+    )
+    base = rj.Material.preset("clay")
+
+    def loss(e1):
+        m = rj.Material(base.poisson, jnp.stack([e1, base.E[1]]), base.c, base.alpha)
+        return jnp.sum(rj.simulate(m, sc).force ** 2)
+
+    e = float(base.E[0])
+    g = float(jax.jit(jax.grad(loss))(e))
+    h = 1e-4 * e
+    fd = float((loss(e + h) - loss(e - h)) / (2 * h))
+    assert g == pytest.approx(fd, rel=1e-6) and abs(g) > 0
+
+
 @pytest.mark.parametrize("mass", ["lumped", pytest.param("consistent", marks=pytest.mark.slow)])
 def test_a_block_on_a_frictionless_slope_slides_at_g_sin_theta(mass):
     """Dynamic mode: a block resting on a frictionless floor tilted by θ = 20° under
