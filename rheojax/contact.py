@@ -535,8 +535,6 @@ def pair_geometry(
     """Gap and contacted face of every pair, for displacement u (n_dof,) of a body
     with reference ``nodes`` (n, dim)."""
     d = nodes.shape[1]
-    if not instruments or not len(setup.cand_nodes):
-        return jnp.zeros(0), jnp.zeros(0, dtype=jnp.int32)
     x = jnp.asarray(nodes[setup.cand_nodes]) + u.reshape(-1, d)[jnp.asarray(setup.cand_nodes)]
     gaps, faces = [], []
     for ins in instruments:

@@ -31,7 +31,7 @@ from . import hyperelastic as hy
 from .assembly import Assembly
 from .dynamics import DynamicTerm, Outputs, QuasiStaticTerm, SegmentTerm, State, dynamic_bands
 from .finite import FiniteDynamicTerm, FiniteQuasiStaticTerm, FiniteState
-from .frames import block_map, rotate_dofs, rotate_values
+from .frames import BlockMap, block_map, rotate_dofs, rotate_values
 from .kinematics import AbstractKinematics, Finite, Small
 from .lifting import lifting, selection
 from .linalg import BandedLayout
@@ -57,7 +57,8 @@ class Operators(eqx.Module):
         gl, gm: Lamé factors per unit modulus.
         kinematics: small or finite strain.
         frames: nodal frames (n_nodes, d, d) the operators are expressed in
-            (:mod:`rheojax.frames`; None: global coordinates), see :meth:`rotated`.
+            (:mod:`rheojax.frames`; None: global coordinates), see :meth:`rotated`;
+            blocks: the pattern's node blocks that rotate matrix values (with frames).
     """
 
     asm: Assembly
@@ -74,6 +75,7 @@ class Operators(eqx.Module):
     gm: Float[Array, ""] | float = 0.0
     kinematics: AbstractKinematics = eqx.field(static=True, default=Small())
     frames: Float[Array, "n d d"] | None = None
+    blocks: BlockMap | None = None
 
     @property
     def finite(self) -> bool:
@@ -86,9 +88,11 @@ class Operators(eqx.Module):
         if self.finite:
             raise NotImplementedError("nodal frames (frictionless slanted faces) with finite kinematics")
         bmap = block_map(self.asm.rows, self.asm.cols, self.asm.n_dof, self.asm.dim)
-        K = rotate_values(self.K, bmap, frames)
         return eqx.tree_at(
-            lambda o: (o.K, o.f, o.frames), self, (K, rotate_dofs(self.f, frames), frames), is_leaf=lambda x: x is None
+            lambda o: (o.K, o.f, o.frames, o.blocks),
+            self,
+            (rotate_values(self.K, bmap, frames), rotate_dofs(self.f, frames), frames, bmap),
+            is_leaf=lambda x: x is None,
         )
 
     def diagnose(self, out: Outputs) -> Outputs:
@@ -318,7 +322,8 @@ class Dynamic(AbstractMode):
         mass = jnp.asarray(asm.mass_consistent)
         if ops.frames is None:
             return mass
-        return rotate_values(mass, block_map(asm.rows, asm.cols, asm.n_dof, asm.dim), ops.frames)
+        assert ops.blocks is not None  # set with the frames (Operators.rotated)
+        return rotate_values(mass, ops.blocks, ops.frames)
 
     def prepare(self, ops: Operators) -> DynamicBands:
         """K row by row, K and the mass matrix in band form: once per simulation (per
