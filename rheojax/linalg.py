@@ -14,6 +14,14 @@ the constraint set, so one layout serves every constraint set and every paramete
 
 All index work (ordering, scatter maps) is numpy, done once per mesh. Values are JAX
 arrays; derivatives flow through the factorisation by ordinary autodiff.
+
+Coulomb friction makes some systems nonsymmetric: the equation of a sliding node's
+tangential dof is premultiplied by E = I + c e_b e_aᵀ (its row gains c times the row of
+the node's normal dof, :class:`RowMix`). E is block diagonal in the band layout (a
+node's dofs share a block), so E A keeps A's block-tridiagonal structure and is
+factored by a block LU (:class:`BandedLU`: dense partially pivoted inverses of the
+b x b Schur complements, no pivoting across blocks; for the small c of friction the
+pivots stay those of the SPD matrix).
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ import numpy as np
 from jax.scipy.linalg import solve_triangular
 from jaxtyping import Array, ArrayLike, Float, Int
 
-__all__ = ["BandedLayout", "BandedCholesky", "banded_layout"]
+__all__ = ["BandedLayout", "BandedCholesky", "BandedLU", "RowMix", "banded_layout"]
 
 
 class BandedCholesky(eqx.Module):
@@ -128,6 +136,112 @@ def _band_solve_jvp(primals, tangents):
     return x, fac.solve(drhs - band_matvec(dD, dL, x))
 
 
+class BandedLU(eqx.Module):
+    """Block LU factor of a (nonsymmetric) block-tridiagonal matrix with diagonal
+    blocks D_k, sub-diagonal L_k = A[k+1, k] and super-diagonal U_k = A[k, k+1].
+
+    S_0 = D_0, S_k = D_k - L_{k-1} S_{k-1}^{-1} U_{k-1}; stored ``Sinv[k] = S_k^{-1}``,
+    ``G[k] = L_k S_k^{-1}`` (forward sweep) and ``U`` (backward sweep).
+    """
+
+    Sinv: Float[Array, "nb b b"]
+    G: Float[Array, "nb1 b b"]
+    U: Float[Array, "nb1 b b"]
+
+    def solve(self, rhs: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
+        """x = A^{-1} rhs in block layout; rhs may have trailing (batch of rhs) dims."""
+        Sinv, G, U = self.Sinv, self.G, self.U
+        if Sinv.shape[0] == 1:
+            return jnp.einsum("kij,kj...->ki...", Sinv, rhs)
+
+        def fwd(w, xs):  # (I + G) w = rhs, G block-subdiagonal
+            bk, Gk = xs
+            wk = bk - _mm(Gk, w)
+            return wk, wk
+
+        _, ws = jax.lax.scan(fwd, rhs[0], (rhs[1:], G))
+        w = jnp.concatenate([rhs[:1], ws])
+        x_last = jnp.einsum("ij,j...->i...", Sinv[-1], w[-1])
+
+        def bwd(x, xs):  # x_k = S_k^{-1} (w_k - U_k x_{k+1})
+            wk, Uk, Sk = xs
+            xk = _mm(Sk, wk - _mm(Uk, x))
+            return xk, xk
+
+        _, xs = jax.lax.scan(bwd, x_last, (w[:-1], U, Sinv[:-1]), reverse=True)
+        return jnp.concatenate([xs, x_last[None]])
+
+
+def factor_block_tridiagonal_lu(
+    D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], U: Float[Array, "nb1 b b"]
+) -> BandedLU:
+    """Block LU factor (:class:`BandedLU`) of the block-tridiagonal matrix with blocks
+    D, L (sub-diagonal) and U (super-diagonal)."""
+    S0inv = jnp.linalg.inv(D[0])
+    if D.shape[0] == 1:
+        return BandedLU(S0inv[None], jnp.zeros_like(L), jnp.zeros_like(U))
+
+    def step(Sinv, xs):
+        Dk, Lk, Uk = xs  # L_{k-1}, U_{k-1}
+        Sk = jnp.linalg.inv(Dk - Lk @ Sinv @ Uk)
+        return Sk, Sk
+
+    _, Ss = jax.lax.scan(step, S0inv, (D[1:], L, U))
+    Sinv = jnp.concatenate([S0inv[None], Ss])
+    G = jnp.einsum("kij,kjl->kil", L, Sinv[:-1])
+    return BandedLU(Sinv, G, U)
+
+
+def band_matvec_lu(
+    D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], U: Float[Array, "nb1 b b"], x: Float[Array, "nb b ..."]
+) -> Float[Array, "nb b ..."]:
+    """y = A x for the block-tridiagonal A (blocks D, L, U) in block layout."""
+    y = jnp.einsum("kij,kj...->ki...", D, x)
+    if D.shape[0] > 1:
+        y = y.at[1:].add(jnp.einsum("kij,kj...->ki...", L, x[:-1]))
+        y = y.at[:-1].add(jnp.einsum("kij,kj...->ki...", U, x[1:]))
+    return y
+
+
+@jax.custom_jvp
+def band_solve_lu(
+    D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], U: Float[Array, "nb1 b b"], rhs: Float[Array, "nb b ..."]
+) -> Float[Array, "nb b ..."]:
+    """A^{-1} rhs for the block-tridiagonal A (blocks D, L, U), block layout;
+    differentiated implicitly like :func:`band_solve`."""
+    return factor_block_tridiagonal_lu(D, L, U).solve(rhs)
+
+
+@band_solve_lu.defjvp
+def _band_solve_lu_jvp(primals, tangents):
+    D, L, U, rhs = primals
+    dD, dL, dU, drhs = tangents
+    fac = factor_block_tridiagonal_lu(D, L, U)
+    x = fac.solve(rhs)
+    return x, fac.solve(drhs - band_matvec_lu(dD, dL, dU, x))
+
+
+class RowMix(eqx.Module):
+    """The row operation E = I + Σ_i c_i e_i e_{s_i}ᵀ: row i gains ``coef[i]`` times row
+    ``src[i]`` (``coef`` zero where nothing is mixed; ``src[i]`` a dof of the same
+    node as i). Coulomb friction: the sliding dof's equation gains the normal one's."""
+
+    coef: Float[Array, " ndof"]
+    src: Int[Array, " ndof"]
+
+    def apply(self, x: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
+        """E x (x may have trailing dims)."""
+        c = self.coef.reshape((-1,) + (1,) * (jnp.ndim(x) - 1))
+        return x + c * x[self.src]
+
+    def blocks(self, layout: BandedLayout) -> Float[Array, "nb b b"]:
+        """E in the band layout: one b x b block per block row."""
+        pos = jnp.asarray(layout.pos)
+        pi, ps = pos, pos[self.src]
+        eye = jnp.broadcast_to(jnp.eye(layout.b, dtype=self.coef.dtype), (layout.nb, layout.b, layout.b))
+        return eye.at[pi // layout.b, pi % layout.b, ps % layout.b].add(self.coef)
+
+
 class BandedLayout(eqx.Module):
     """Renumbering and block structure of a symmetric sparse pattern.
 
@@ -201,6 +315,41 @@ class BandedLayout(eqx.Module):
         L = L * fb[1:, :, None] * fb[:-1, None, :]
         return D, L
 
+    def mixed_band(
+        self, D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], mix: RowMix, free: Float[ArrayLike, " ndof"]
+    ) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"], Float[Array, "nb1 b b"]]:
+        """The blocks (D, L, U) of diag(f) E A diag(f) + diag(1 - f) for the symmetric
+        A with band (D, L) and the row operation E (:class:`RowMix`), which mixes the
+        rows before the constrained ones are masked out."""
+        Eb = mix.blocks(self)
+        D2 = jnp.einsum("kij,kjl->kil", Eb, D)
+        L2 = jnp.einsum("kij,kjl->kil", Eb[1:], L)
+        U2 = jnp.einsum("kij,klj->kil", Eb[:-1], L)
+        fb = self.to_blocks(jnp.asarray(free, D.dtype))
+        D2 = D2 * fb[:, :, None] * fb[:, None, :] + jax.vmap(jnp.diag)(1.0 - fb)
+        L2 = L2 * fb[1:, :, None] * fb[:-1, None, :]
+        U2 = U2 * fb[:-1, :, None] * fb[1:, None, :]
+        return D2, L2, U2
+
+    def factor_mixed(
+        self, D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], mix: RowMix, free: Float[ArrayLike, " ndof"]
+    ) -> BandedLU:
+        """LU factor of the free-free block of E A (A symmetric with band (D, L))."""
+        return factor_block_tridiagonal_lu(*self.mixed_band(D, L, mix, free))
+
+    def solve_values_mixed(
+        self,
+        values: Float[Array, " nnz"],
+        mix: RowMix,
+        rhs: Float[Array, "ndof ..."],
+        free: Float[ArrayLike, " ndof"],
+    ) -> Float[Array, "ndof ..."]:
+        """x_f = (E A)_ff^{-1} rhs_f (rhs already premultiplied by E), differentiated
+        implicitly (:func:`band_solve_lu`)."""
+        D, L, U = self.mixed_band(*self.band(values), mix, free)
+        f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
+        return self.from_blocks(band_solve_lu(D, L, U, self.to_blocks(rhs * f))) * f
+
     def solve_values(
         self, values: Float[Array, " nnz"], rhs: Float[Array, "ndof ..."], free: Float[ArrayLike, " ndof"]
     ) -> Float[Array, "ndof ..."]:
@@ -211,7 +360,7 @@ class BandedLayout(eqx.Module):
         return self.from_blocks(band_solve(D, L, self.to_blocks(rhs * f))) * f
 
     def solve(
-        self, fac: BandedCholesky, rhs: Float[Array, "ndof ..."], free: Float[ArrayLike, " ndof"]
+        self, fac: BandedCholesky | BandedLU, rhs: Float[Array, "ndof ..."], free: Float[ArrayLike, " ndof"]
     ) -> Float[Array, "ndof ..."]:
         """x_f = A_ff^{-1} rhs_f, x_c = 0 (rhs in dof layout, trailing dims allowed)."""
         f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))

@@ -82,3 +82,68 @@ def test_repeated_pattern_entries_sum_and_single_block(setup):
     x = lay_s.solve(lay_s.factor(jnp.asarray(Ks), jnp.asarray(free_s)), jnp.asarray(rhs), jnp.asarray(free_s))
     xd = _dense_solve(asm_s.dense(Ks), rhs, free_s)
     assert np.abs(np.asarray(x) - xd).max() < 1e-10 * np.abs(xd).max()
+
+
+def _mix(asm, mesh, free, seed=0):
+    """The free mask and RowMix of Coulomb friction: a few nodes off the bottom have
+    their y dof constrained (a normal contact) and x free (sliding); the x row gains c
+    times the (constrained) y row of the same node."""
+    from rheojax.linalg import RowMix
+
+    rng = np.random.default_rng(seed)
+    nodes = rng.choice(np.setdiff1d(np.arange(mesh.n_nodes), mesh.node_set("bottom")), 5, replace=False)
+    fr = free.copy()
+    fr[2 * nodes + 1] = 0.0
+    coef = np.zeros(asm.n_dof)
+    src = np.arange(asm.n_dof)
+    coef[2 * nodes] = rng.uniform(-0.8, 0.8, len(nodes))
+    src[2 * nodes] = 2 * nodes + 1
+    return fr, RowMix(jnp.asarray(coef), jnp.asarray(src)), coef, src
+
+
+def test_mixed_rows_solve_matches_dense(setup):
+    """(E K)_ff x = rhs with E = I + c e_b e_aᵀ at some nodes (b free, a constrained:
+    the unmasked row a enters the free row b) equals the dense solve, by the block LU on
+    the band; E x is the dense product; a factor made once solves again."""
+    mesh, asm, lay, free = setup
+    K = asm.stiffness(*lame_factors(0.35))
+    fr, mix, coef, src = _mix(asm, mesh, free)
+    E = np.eye(asm.n_dof)
+    E[np.arange(asm.n_dof), src] += coef
+    rhs = np.random.default_rng(1).normal(size=(asm.n_dof, 3))
+    assert np.abs(np.asarray(mix.apply(jnp.asarray(rhs))) - E @ rhs).max() <= 1e-14 * np.abs(rhs).max()
+    x = np.asarray(lay.solve_values_mixed(jnp.asarray(K), mix, jnp.asarray(rhs), jnp.asarray(fr)))
+    ref = _dense_solve(E @ asm.dense(K), rhs, fr)
+    assert np.abs(ref).max() > 1.0  # a nonsingular system, a solution that is not zero
+    assert np.abs(x - ref).max() <= 1e-10 * np.abs(ref).max()
+    D, L = lay.band(jnp.asarray(K))
+    fac = lay.factor_mixed(D, L, mix, jnp.asarray(fr))
+    x2 = np.asarray(lay.solve(fac, jnp.asarray(rhs), jnp.asarray(fr)))
+    assert np.abs(x2 - ref).max() <= 1e-10 * np.abs(ref).max()
+
+
+def test_mixed_rows_solve_derivatives_match_differences(setup):
+    """The implicit jvp of the mixed solve, through the stiffness values (Poisson's
+    ratio) and the mixing coefficients, against central differences; reverse mode
+    equals forward mode."""
+    mesh, asm, lay, free = setup
+    from rheojax.linalg import RowMix
+
+    fr, _, coef, src = _mix(asm, mesh, free, seed=2)
+    rhs = jnp.asarray(np.random.default_rng(3).normal(size=asm.n_dof))
+
+    def f(p):
+        K = asm.stiffness(*lame_factors(p[0]))
+        mix = RowMix(jnp.asarray(coef) * p[1], jnp.asarray(src))
+        return lay.solve_values_mixed(K, mix, mix.apply(asm.matvec(K, rhs)), jnp.asarray(fr))
+
+    p0 = jnp.array([0.3, 1.0])
+    J = np.asarray(jax.jacfwd(f)(p0))
+    h = 1e-6
+    for k in range(2):
+        e = jnp.zeros(2).at[k].set(h)
+        fd = (np.asarray(f(p0 + e)) - np.asarray(f(p0 - e))) / (2 * h)
+        assert np.abs(fd).max() > 1e-3 * np.abs(np.asarray(f(p0))).max()  # a derivative that is not zero
+        assert np.abs(J[:, k] - fd).max() <= 1e-6 * np.abs(fd).max()
+    Jr = np.asarray(jax.jacrev(f)(p0))
+    assert np.abs(Jr - J).max() <= 1e-10 * np.abs(J).max()
