@@ -17,7 +17,13 @@ event root finder (see :mod:`rheojax.simulate`).
 In 3D the same holds with half-spaces and axis-aligned boxes (:func:`box_instrument`).
 
 A *sticking* contact holds every component of the node (it moves with the instrument
-from where it touched). A *frictionless* contact constrains the normal component only;
+from where it touched). A *Coulomb* contact (``friction = μ``, 2D) sticks while the
+tangential force stays inside the cone, |λ_t| ≤ μ f_n, and slides otherwise: the
+tangential dof is then free and carries the force -s μ f_n, s the sliding direction,
+with f_n the (constrained) normal multiplier -- a row operation on the equations
+(:class:`rheojax.linalg.RowMix`), so each segment stays affine. Stick -> slip is an
+event where the cone is left, slip -> stick one where the sliding velocity reverses.
+A *frictionless* contact constrains the normal component only;
 the constraint machinery is dof-wise, which is exact when the face normal is an axis
 (±x, ±y or ±z). On a slanted face the node's dofs are rotated into a frame whose axis
 is the face normal (:mod:`rheojax.frames`) for as long as the contact lasts, so both
@@ -39,6 +45,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .constraints import Constraint, target_vector
 from .frames import face_frame, is_axis_aligned
+from .linalg import RowMix
 from .mesh import Mesh
 from .protocol import Trajectory, displacement_scale
 
@@ -68,7 +75,9 @@ class Instrument(eqx.Module):
 
     Attributes:
         name: label (forces are reported under it).
-        friction: ``"frictionless"`` or ``"stick"``.
+        friction: ``"frictionless"``, ``"stick"`` or ``"coulomb"`` (constructors take
+            the coefficient μ, a number, for Coulomb friction).
+        mu: the Coulomb friction coefficient (``"coulomb"`` only).
         faces_n: outward unit normals of the faces, (F, 2).
         faces_c: face offsets: a point x is on the outer side of face f if
             n_f · x > c_f, (F,).
@@ -82,16 +91,30 @@ class Instrument(eqx.Module):
     trajectory: Trajectory | None
     # whether each face normal is a coordinate axis (static: known where faces_n is traced)
     aligned: tuple[bool, ...] = eqx.field(static=True, default=())
+    mu: float = eqx.field(static=True, default=0.0)
 
     def __post_init__(self):
         if not self.aligned:
             self.aligned = tuple(bool(a) for a in is_axis_aligned(self.faces_n))
 
     def __check_init__(self):
-        if self.friction not in ("frictionless", "stick"):
-            raise ValueError(f"instrument {self.name!r}: friction must be frictionless | stick, got {self.friction!r}")
+        if self.friction not in ("frictionless", "stick", "coulomb"):
+            raise ValueError(
+                f"instrument {self.name!r}: friction must be frictionless | stick | a Coulomb coefficient (a "
+                f"number >= 0), got {self.friction!r}"
+            )
         n = np.asarray(self.faces_n)
         d = n.shape[1]
+        if self.coulomb:
+            if not (np.isfinite(self.mu) and self.mu >= 0):
+                raise ValueError(
+                    f"instrument {self.name!r}: the friction coefficient must be finite and >= 0, got {self.mu}"
+                )
+            if d != 2:
+                raise NotImplementedError(
+                    f"instrument {self.name!r}: Coulomb friction is implemented in 2D (in 3D the sliding direction "
+                    'turns with the motion); use friction = "stick" or "frictionless"'
+                )
         if (
             self.trajectory is not None
             and np.asarray(self.trajectory.values).reshape(len(self.trajectory.times), -1).shape[1] != d
@@ -119,10 +142,15 @@ class Instrument(eqx.Module):
         return jnp.argmax(jnp.abs(jnp.asarray(self.faces_n)), axis=1)
 
     @property
+    def coulomb(self) -> bool:
+        """Coulomb friction (stick inside the cone, slide outside)."""
+        return self.friction == "coulomb"
+
+    @property
     def needs_frames(self) -> bool:
-        """Frictionless with a face whose normal is not an axis: its contacts rotate
-        the nodes they press (:mod:`rheojax.frames`)."""
-        return self.friction == "frictionless" and not all(self.aligned)
+        """Frictionless or Coulomb with a face whose normal is not an axis: its contacts
+        rotate the nodes they press (:mod:`rheojax.frames`)."""
+        return self.friction in ("frictionless", "coulomb") and not all(self.aligned)
 
     @property
     def moving(self) -> bool:
@@ -166,6 +194,15 @@ class Instrument(eqx.Module):
         return np.asarray(self.vertices) + self.offset_np(np.asarray(t, dtype=float))
 
 
+def _friction(friction: str | float) -> dict:
+    """The friction arguments of :class:`Instrument`: a number is a Coulomb coefficient."""
+    if isinstance(friction, str):
+        return dict(friction=friction)
+    if isinstance(friction, bool) or not isinstance(friction, (int, float, np.number)):
+        return dict(friction=repr(friction))  # refused by Instrument's check
+    return dict(friction="coulomb", mu=float(friction))
+
+
 def _polygon(name, vertices, trajectory, friction) -> Instrument:
     v = np.asarray(vertices, dtype=float)
     area = 0.5 * np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1])
@@ -180,7 +217,7 @@ def _polygon(name, vertices, trajectory, friction) -> Instrument:
     # convexity: every vertex inside every face's half-plane
     if np.any(v @ n.T - c[None] > 1e-12 * np.abs(v).max()):
         raise ValueError(f"instrument {name!r}: the polygon must be convex")
-    return Instrument(name, friction, n, c, v, trajectory)
+    return Instrument(name, faces_n=n, faces_c=c, vertices=v, trajectory=trajectory, **_friction(friction))
 
 
 def polygon_instrument(
@@ -188,7 +225,7 @@ def polygon_instrument(
     vertices: ArrayLike | Sequence[Sequence[float]],
     *,
     trajectory: Trajectory | None = None,
-    friction: str = "frictionless",
+    friction: str | float = "frictionless",
 ) -> Instrument:
     """A rigid convex polygon (2D) with the given vertices (either orientation), at its
     reference position (frictionless or sticking, edges of any orientation)."""
@@ -205,7 +242,7 @@ def rectangle_instrument(
     height: float,
     *,
     trajectory: Trajectory | None = None,
-    friction: str = "frictionless",
+    friction: str | float = "frictionless",
 ) -> Instrument:
     """An axis-aligned rectangle centred at ``center``."""
     if not (width > 0 and height > 0):
@@ -228,7 +265,7 @@ def box_instrument(
     size: ArrayLike | Sequence[float],
     *,
     trajectory: Trajectory | None = None,
-    friction: str = "frictionless",
+    friction: str | float = "frictionless",
 ) -> Instrument:
     """An axis-aligned box (3D) centred at ``center`` with edge lengths ``size`` (x, y, z)."""
     c, s = np.asarray(center, float), np.asarray(size, float)
@@ -238,7 +275,7 @@ def box_instrument(
         raise ValueError(f"instrument {name!r}: the box's edge lengths must be > 0, got {s.tolist()}")
     n = np.concatenate([np.eye(3), -np.eye(3)])
     off = np.einsum("fd,d->f", n, c) + np.r_[s, s] / 2
-    return Instrument(name, friction, n, off, None, trajectory)
+    return Instrument(name, faces_n=n, faces_c=off, vertices=None, trajectory=trajectory, **_friction(friction))
 
 
 def halfplane(
@@ -247,13 +284,14 @@ def halfplane(
     normal: ArrayLike | Sequence[float],
     *,
     trajectory: Trajectory | None = None,
-    friction: str = "frictionless",
+    friction: str | float = "frictionless",
 ) -> Instrument:
     """The half-plane (2D) or half-space (3D) behind ``point`` with outward ``normal``
     (e.g. a floor: point (0, 0), normal (0, 1))."""
     n = np.asarray(normal, dtype=float)
     n = n / np.linalg.norm(n)
-    return Instrument(name, friction, n[None], np.array([float(n @ np.asarray(point, float))]), None, trajectory)
+    c = np.array([float(n @ np.asarray(point, float))])
+    return Instrument(name, faces_n=n[None], faces_c=c, vertices=None, trajectory=trajectory, **_friction(friction))
 
 
 halfspace = halfplane
@@ -388,6 +426,11 @@ class PairState(eqx.Module):
     active: Float[Array, " P"]  # 0/1
     face: Int[Array, " P"]  # the instrument face the node touches
     tbase: Float[Array, "P dim"]  # where a sticking node met the instrument, relative to its offset
+    # Coulomb pairs: 0 sticking, ±1 sliding along ± the tangential axis of the node's
+    # frame, 2 held (sticking without the cone: see rheojax.events, EventLoop.flip)
+    slip: Float[Array, " P"]
+    onset: Float[Array, " P"]  # when the pair's current slide began
+    turned: Float[Array, " P"]  # 1.0: that slide's direction was reversed at its onset
 
 
 class ContactTargets(eqx.Module):
@@ -435,8 +478,14 @@ class ContactTargets(eqx.Module):
 
     def node_frames(self, n_nodes: int) -> Float[Array, "n dim dim"]:
         """The frame of every node (:mod:`rheojax.frames`): the face frame of the
-        slanted frictionless face a node presses (:meth:`frame_owner`), else the
-        identity."""
+        slanted frictionless or Coulomb face a node presses (:meth:`frame_owner`),
+        else the identity."""
+        d = self.instruments[0].dim
+        R = self.cand_frames()
+        return jnp.broadcast_to(jnp.eye(d), (n_nodes, d, d)).at[jnp.asarray(self.setup.cand_nodes)].set(R)
+
+    def cand_frames(self) -> Float[Array, "nc dim dim"]:
+        """:meth:`node_frames` at the candidate nodes."""
         st = self.setup
         ni = len(self.instruments)
         d = self.instruments[0].dim
@@ -448,7 +497,29 @@ class ContactTargets(eqx.Module):
                 continue
             n = jnp.asarray(inst.faces_n)[self.pairs.face[jnp.arange(nc) * ni + i]]
             R = jnp.where((owner == i)[:, None, None], face_frame(n), R)
-        return jnp.broadcast_to(jnp.eye(d), (n_nodes, d, d)).at[jnp.asarray(st.cand_nodes)].set(R)
+        return R
+
+    @property
+    def has_coulomb(self) -> bool:
+        """Whether some instrument has Coulomb friction (static)."""
+        return any(ins.coulomb for ins in self.instruments)
+
+    def _acting(self, i: int, k: Int[Array, " nS"], fowner: Int[Array, " nS"]) -> Bool[Array, " nS"]:
+        """Whether instrument i's pair with each superset dof's node is active and acts
+        on it (a slanted face only through the node's frame; a node in another
+        instrument's frame is left alone)."""
+        st = self.setup
+        inst = self.instruments[i]
+        p = k * len(self.instruments) + i
+        act = (self.pairs.active[p] > 0.5) & (jnp.asarray(st.s_cand) >= 0)
+        if inst.needs_frames:
+            act = act & ((fowner == i) | jnp.asarray(inst.aligned)[self.pairs.face[p]])
+        return act & ((fowner < 0) | (fowner == i))
+
+    def _cand_frame_owner(self) -> Int[Array, " nS"]:
+        st = self.setup
+        k = jnp.maximum(jnp.asarray(st.s_cand), 0)
+        return self.frame_owner()[k] if len(st.cand_nodes) else -jnp.ones(len(st.S), dtype=jnp.int32)
 
     def pair_dofs(self) -> tuple[Int[Array, " nS"], Int[Array, " nS"], Bool[Array, " nS"]]:
         """For each superset dof: the instrument whose active pair constrains it
@@ -457,40 +528,77 @@ class ContactTargets(eqx.Module):
         st = self.setup
         ni = len(self.instruments)
         k = jnp.maximum(jnp.asarray(st.s_cand), 0)
-        has = jnp.asarray(st.s_cand) >= 0
         comp = jnp.asarray(st.s_comp)
-        fowner = self.frame_owner()[k] if len(st.cand_nodes) else -jnp.ones(len(st.S), dtype=jnp.int32)
+        fowner = self._cand_frame_owner()
         inst_pick = -jnp.ones(len(st.S), dtype=jnp.int32)
         pair_pick = jnp.zeros(len(st.S), dtype=jnp.int32)
         normal_pick = jnp.zeros(len(st.S), dtype=bool)
         for i in reversed(range(ni)):  # the lowest instrument index wins
             inst = self.instruments[i]
             p = k * ni + i
-            act = (self.pairs.active[p] > 0.5) & has
-            if inst.needs_frames:
-                # a slanted face acts only through the node's frame (not on a node that
-                # a boundary constraint holds, nor beside another instrument's frame)
-                act = act & ((fowner == i) | jnp.asarray(inst.aligned)[self.pairs.face[p]])
-            # a node in another instrument's frame: its components are not global ones
-            act = act & ((fowner < 0) | (fowner == i))
+            act = self._acting(i, k, fowner)
             axis = inst.axis_j[self.pairs.face[p]]
             stick = inst.friction == "stick"
             normal = axis == comp
-            cons = act & (normal | stick)
+            # a Coulomb pair holds its tangential dof while it sticks
+            held = (jnp.abs(self.pairs.slip[p]) != 1) if inst.coulomb else stick
+            cons = act & (normal | held)
             inst_pick = jnp.where(cons, i, inst_pick)
             pair_pick = jnp.where(cons, p, pair_pick)
             # a sticking node keeps where it touched in every direction (any face);
-            # a frictionless one follows the face along its normal
+            # a frictionless or Coulomb one follows the face along its normal
             normal_pick = jnp.where(cons, normal & (not stick), normal_pick)
         return inst_pick, pair_pick, normal_pick
+
+    def slide_dofs(self) -> tuple[Int[Array, " nS"], Float[Array, " nS"], Int[Array, " nS"]]:
+        """The sliding Coulomb contacts, per superset dof: the instrument it slides on
+        (-1: none), and the row operation that puts the friction force -s μ f_n on a
+        sliding tangential dof b: row b gains ``coef`` = s μ σ times row ``src``, the
+        node's normal dof a (f_n = σ λ_a; :class:`rheojax.linalg.RowMix`)."""
+        st = self.setup
+        ni = len(self.instruments)
+        d = self.instruments[0].dim
+        k = jnp.maximum(jnp.asarray(st.s_cand), 0)
+        comp = jnp.asarray(st.s_comp)
+        node = jnp.asarray(st.S) // d
+        fowner = self._cand_frame_owner()
+        inst_pick = -jnp.ones(len(st.S), dtype=jnp.int32)
+        coef = jnp.zeros(len(st.S))
+        src = jnp.asarray(st.S)
+        for i in reversed(range(ni)):
+            inst = self.instruments[i]
+            if not inst.coulomb:
+                continue
+            p = k * ni + i
+            face = self.pairs.face[p]
+            axis = inst.axis_j[face]
+            n = jnp.asarray(inst.faces_n)[face]
+            sigma = jnp.sign(jnp.take_along_axis(n, axis[:, None], axis=1)[:, 0])
+            sliding = self._acting(i, k, fowner) & (axis != comp) & (jnp.abs(self.pairs.slip[p]) == 1)
+            inst_pick = jnp.where(sliding, i, inst_pick)
+            coef = jnp.where(sliding, self.pairs.slip[p] * inst.mu * sigma, coef)
+            src = jnp.where(sliding, node * d + axis, src)
+        on = inst_pick >= 0
+        return inst_pick, jnp.where(on, coef, 0.0), jnp.where(on, src, jnp.asarray(st.S))
+
+    def row_mix(self, n_dof: int) -> tuple[RowMix, Float[Array, " nS"]]:
+        """:meth:`slide_dofs` as the row operation on all ``n_dof`` dofs, and the
+        superset dofs that slide (1.0)."""
+        inst, coef, src = self.slide_dofs()
+        S = jnp.asarray(self.setup.S)
+        return RowMix(jnp.zeros(n_dof).at[S].set(coef), jnp.arange(n_dof).at[S].set(src)), (inst >= 0).astype(float)
 
     def active_mask(self) -> Float[Array, " nS"]:
         inst, _, _ = self.pair_dofs()
         return jnp.maximum(self.static_active, (inst >= 0).astype(float))
 
     def owner(self, n_con: int) -> Int[Array, " nS"]:
-        """Constraint (0..n_con-1) or instrument (n_con + i) each superset dof reports to."""
+        """Constraint (0..n_con-1) or instrument (n_con + i) each superset dof reports to
+        (a sliding Coulomb dof: its instrument)."""
         inst, _, _ = self.pair_dofs()
+        if self.has_coulomb:
+            slide_inst, _, _ = self.slide_dofs()
+            inst = jnp.where(slide_inst >= 0, slide_inst, inst)
         static = jnp.maximum(jnp.asarray(self.setup.s_owner), 0)
         return jnp.where(self.static_active > 0.5, static, jnp.where(inst >= 0, n_con + inst, 0))
 
@@ -510,6 +618,11 @@ class ContactTargets(eqx.Module):
         Xn = jnp.asarray(st.s_Xn)
         d_c = jnp.zeros(len(st.S))
         v_c = jnp.zeros(len(st.S))
+        # a held tangential dof in a node's frame: the frame's axis of where it stuck
+        axis_s = None
+        if self.needs_frames:
+            Rn = self.cand_frames()[jnp.maximum(jnp.asarray(st.s_cand), 0)]  # (n_S, d, d)
+            axis_s = jnp.take_along_axis(Rn, comp[:, None, None], axis=2)[:, :, 0]  # (n_S, d)
         for i, ins in enumerate(self.instruments):
             off, doff = ins.offset(t, ref)
             f = self.pairs.face[p]
@@ -517,10 +630,15 @@ class ContactTargets(eqx.Module):
             c = jnp.asarray(ins.faces_c)[f]
             sigma = jnp.sign(jnp.take_along_axis(n, comp[:, None], axis=1)[:, 0])
             d_norm = sigma * (c + n @ off - jnp.sum(n * Xn, axis=1))
-            d_tan = self.pairs.tbase[p, comp] + off[comp]
+            if axis_s is None:
+                d_tan = self.pairs.tbase[p, comp] + off[comp]
+                v_tan = doff[comp]
+            else:
+                d_tan = jnp.sum(axis_s * (self.pairs.tbase[p] + off), axis=1)
+                v_tan = axis_s @ doff
             sel = inst == i
             d_c = jnp.where(sel, jnp.where(normal, d_norm, d_tan), d_c)
-            v_c = jnp.where(sel, jnp.where(normal, sigma * (n @ doff), doff[comp]), v_c)
+            v_c = jnp.where(sel, jnp.where(normal, sigma * (n @ doff), v_tan), v_c)
         use_static = self.static_active > 0.5
         return jnp.where(use_static, d_s, d_c), jnp.where(use_static, v_s, v_c)
 

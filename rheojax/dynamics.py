@@ -48,7 +48,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .assembly import Assembly, scatter_dofs
-from .linalg import BandedCholesky, BandedLayout
+from .linalg import BandedCholesky, BandedLayout, BandedLU, RowMix
 from .solvers import AffineTerm, LinearESDIRK
 
 __all__ = ["State", "Outputs", "SegmentTerm", "QuasiStaticTerm", "DynamicTerm", "dynamic_bands"]
@@ -118,10 +118,25 @@ class SegmentTerm(AffineTerm):
     psi: float
     su: float
     sv: float
+    mix: RowMix | None  # sliding Coulomb contacts: their row operation (None: none)
+    slide: Float[Array, " nc"] | None  # which cdofs slide (their friction force is reported)
 
     @property
     def n_dof(self) -> int:
         return self.asm.n_dof
+
+    @property
+    def report(self) -> Float[Array, " nc"]:
+        """1.0 on the cdofs whose contact force is reported: the active constraints and
+        the sliding Coulomb dofs."""
+        return self.cactive if self.slide is None else self.cactive + self.slide
+
+    def _mixed(self, x: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
+        return x if self.mix is None else self.mix.apply(x)
+
+    def node_velocity(self, t: Float[ArrayLike, ""], y: Any) -> Float[Array, " ndof"]:
+        """The nodal velocities (m/s) at (t, y) (for slip events)."""
+        raise NotImplementedError(f"{type(self).__name__} has no velocity for Coulomb friction")
 
     def target(
         self, t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None
@@ -133,7 +148,7 @@ class SegmentTerm(AffineTerm):
         d = self.asm.dim
         comp = jnp.asarray(self.cdofs) % d
         seg = jnp.asarray(self.owner) * d + comp
-        out = jax.ops.segment_sum(lam_c * self.cactive, seg, num_segments=self.n_owner * d)
+        out = jax.ops.segment_sum(lam_c * self.report, seg, num_segments=self.n_owner * d)
         return out.reshape(self.n_owner, d)
 
     def packed_outputs(self, u: Float[Array, " ndof"], lam_c: Float[Array, " nc"]) -> Outputs:
@@ -236,8 +251,11 @@ class QuasiStaticTerm(SegmentTerm):
         rows = np.isin(self.asm.rows, c)
         local = np.searchsorted(c, self.asm.rows[rows])
         Kz = jax.ops.segment_sum(self.K[np.flatnonzero(rows)] * z[self.asm.cols[rows]], local, num_segments=len(c))
-        lam_c = (Kz - self.f[jnp.asarray(c)]) * self.cactive
+        lam_c = (Kz - self.f[jnp.asarray(c)]) * self.report
         return self.packed_outputs(u, lam_c)
+
+    def node_velocity(self, t: Float[ArrayLike, ""], y: State) -> Float[Array, " ndof"]:
+        return self.velocity(t, y)
 
 
 def dynamic_bands(
@@ -255,7 +273,7 @@ class DynamicTerm(SegmentTerm):
     mass_values: Float[Array, " n"]  # lumped (ndof,) or consistent (nnz,) values
     consistent: bool = eqx.field(static=True)
     layout: BandedLayout
-    mass_factor: BandedCholesky | None
+    mass_factor: BandedCholesky | BandedLU | None
     c_v: Float[Array, ""]
     K_ell: Float[Array, "ndof w"]  # K row by row (Assembly.ell, made once per simulation)
     K_band: tuple  # K and the mass matrix in band form (BandedLayout.band), made once
@@ -284,9 +302,11 @@ class DynamicTerm(SegmentTerm):
         a_c = scatter_dofs(self.n_dof, c, self.cactive * (-2.0 * self.psi * (v[c] - dv) - self.psi**2 * (u[c] - d)))
         if self.consistent:
             assert self.mass_factor is not None  # made by Dynamic.term with consistent mass
-            a = self.layout.solve(self.mass_factor, F - self._mass_mv(a_c), self.free) + a_c
-        else:
+            a = self.layout.solve(self.mass_factor, self._mixed(F - self._mass_mv(a_c)), self.free) + a_c
+        elif self.mix is None:
             a = self.free * F / self.mass_values + a_c
+        else:  # a sliding row b: m_b a_b = F_b - s μ σ λ_a, λ_a = m_a a_a - F_a
+            a = self.free * self._mixed(F - self.mass_values * a_c) / self.mass_values + a_c
         return a, F
 
     def rhs(self, t: Float[ArrayLike, ""], y: State, args: Any, ref: Float[ArrayLike, ""] | None = None) -> State:
@@ -302,6 +322,8 @@ class DynamicTerm(SegmentTerm):
     def prepare(self, theta: Float[ArrayLike, ""], ref: Float[ArrayLike, ""], args: Any) -> Any:
         _, s = self._shift(theta)
         (KD, KL), (MD, ML) = self.K_band, self.M_band
+        if self.mix is not None:  # sliding Coulomb contacts: the free rows of E (θ s K + M)
+            return theta, self.layout.factor_mixed(theta * s * KD + MD, theta * s * KL + ML, self.mix, self.free)
         return theta, self.layout.factor_band(theta * s * KD + MD, theta * s * KL + ML, self.free)
 
     def resolve(self, prepared: Any, x: State, args: Any) -> State:
@@ -315,11 +337,15 @@ class DynamicTerm(SegmentTerm):
         zb = jnp.tensordot(self.E * w, xq, axes=1)
         # A Wc = θ s K Wc + M Wc: one product with K for both terms
         rhs = self._mass_mv(xv - Wc) - theta * self._K_mv(zb + s * Wc)
-        Wv = self.layout.solve(fac, rhs, self.free) + Wc
+        Wv = self.layout.solve(fac, self._mixed(rhs), self.free) + Wc
         return self._pack(xu + theta * Wv, Wv, (xq + theta * Wv[None]) * w[:, None])
 
     def outputs(self, t: Float[ArrayLike, ""], y: State, args: Any) -> Outputs:
         u, _, _ = self._split(y)
         a, F = self.acceleration(t, y)
-        lam_c = (self._mass_mv(a) - F)[jnp.asarray(self.cdofs)] * self.cactive
+        lam_c = (self._mass_mv(a) - F)[jnp.asarray(self.cdofs)] * self.report
         return self.packed_outputs(u, lam_c)
+
+    def node_velocity(self, t: Float[ArrayLike, ""], y: State) -> Float[Array, " ndof"]:
+        assert y.v is not None
+        return y.v * self.sv

@@ -39,7 +39,7 @@ from .assembly import scatter_dofs
 from .contact import ContactSetup, ContactTargets, PairState, instrument_totals, pair_force, pair_geometry
 from .dynamics import Outputs, SegmentTerm, State
 from .finite import FiniteState
-from .frames import rotate_dofs
+from .frames import face_frame, rotate_dofs
 from .modes import ConstraintView, Operators
 from .monitor import RunMonitor
 from .result import Result, build_result
@@ -128,6 +128,7 @@ class EventLoop(eqx.Module):
         targets = ContactTargets(sc.constraints, sc.instruments, st, pairs, st.static_active(tm))
         cact = targets.active_mask()
         n_con = len(sc.constraints)
+        mix, slide = targets.row_mix(self.ops.asm.n_dof) if targets.has_coulomb else (None, None)
         return ConstraintView(
             free=1.0 - scatter_dofs(self.ops.asm.n_dof, jnp.asarray(st.S), cact),
             cdofs=st.S,
@@ -140,6 +141,8 @@ class EventLoop(eqx.Module):
             lift_vals=cact,
             n_lift=len(st.S),
             rep=np.arange(len(st.S)),
+            mix=mix,
+            slide=slide,
         )
 
     def term(self, pairs: PairState, kappa, t_start) -> tuple[SegmentTerm, Float[Array, "n d d"] | None]:
@@ -172,7 +175,7 @@ class EventLoop(eqx.Module):
         fowner = targets.frame_owner()[jnp.maximum(cand, 0)]
         framed = (cand >= 0) & (fowner >= 0)
         owner = jnp.where(framed, len(self.scenario.constraints) + fowner, jnp.asarray(term.owner))
-        act = jnp.where(framed, 1.0, term.cactive)
+        act = jnp.where(framed, 1.0, term.report)
         seg = owner * d + jnp.asarray(st.s_comp)
         reactions = jax.ops.segment_sum(lam[jnp.asarray(st.S)] * act, seg, num_segments=term.n_owner * d)
         return Outputs(u, lam, reactions.reshape(term.n_owner, d))
@@ -191,40 +194,146 @@ class EventLoop(eqx.Module):
     def geometry(self, u, t):
         return pair_geometry(self.setup, self.scenario.instruments, self.scenario.mesh.nodes, u, t)
 
+    @property
+    def has_coulomb(self) -> bool:
+        return any(ins.coulomb for ins in self.scenario.instruments)
+
+    def pair_values(
+        self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState
+    ) -> tuple[Float[Array, " P"], dict | None]:
+        """Per pair: scaled gap + ε_g (inactive) or compressive force + ε_λ (active),
+        and for Coulomb pairs (None without any) the cone margin of a sticking pair,
+        (μ f_n - |λ_t| + ε_λ) / s_F, and the sliding velocity of a sliding one,
+        s·w / s_v + 1e-9 (w: the node's velocity relative to the instrument along the
+        frame's tangential axis), with what :meth:`flip` needs."""
+        su = self.ops.su
+        st = self.setup
+        sc = self.scenario
+        d = self.ops.asm.dim
+        ni = self.n_instruments
+        out = self.global_outputs(term, frames, t, y)
+        gap, _ = self.geometry(out.u, t)
+        fp = pair_force(st, sc.instruments, pairs, out.lam, d)
+        base = jnp.where(pairs.active > 0.5, (fp + self.eps_f) / self.fscale, (gap + st.eps_g) / su)
+        if not self.has_coulomb:
+            return base, None
+        inst = st.pair_instrument(ni)
+        n = jnp.zeros((self.n_pairs, d))
+        mu = jnp.zeros(self.n_pairs)
+        vrel = jnp.zeros((self.n_pairs, d))
+        coul = jnp.zeros(self.n_pairs, dtype=bool)
+        v = term.node_velocity(t, y)
+        if frames is not None:
+            v = rotate_dofs(v, frames, inverse=True)
+        v_node = v.reshape(-1, d)[st.pair_nodes(ni)]
+        for i, ins in enumerate(sc.instruments):
+            sel = inst == i
+            n = jnp.where(sel[:, None], jnp.asarray(ins.faces_n)[pairs.face], n)
+            if ins.coulomb:
+                _, doff = ins.offset(t)
+                mu = jnp.where(sel, ins.mu, mu)
+                vrel = jnp.where(sel[:, None], v_node - doff[None, :], vrel)
+                coul = coul | sel
+        R = face_frame(n)  # (P, d, d): the frame of each pair's face
+        b = 1 - jnp.argmax(jnp.abs(n), axis=1)  # the tangential axis (2D)
+        tang = jnp.take_along_axis(R, b[:, None, None], axis=2)[:, :, 0]  # (P, d)
+        lam_node = out.lam.reshape(-1, d)[st.pair_nodes(ni)]
+        lt = jnp.sum(tang * lam_node, axis=1)
+        w = jnp.sum(tang * vrel, axis=1)
+        on = coul & (pairs.active > 0.5)
+        stick = on & (pairs.slip == 0)
+        sliding = on & (jnp.abs(pairs.slip) == 1)
+        cone = (mu * fp - jnp.abs(lt) + self.eps_f) / self.fscale
+        vel = pairs.slip * w / self.scenario.sv + 1e-9
+        info = dict(stick=stick, sliding=sliding, cone=cone, vel=vel, lt=lt, w=w, fn=fp, mu=mu)
+        return base, info
+
+    @staticmethod
+    def combined(values: tuple, pairs: PairState) -> Float[Array, " P"]:
+        """Per pair, the smallest of its :meth:`pair_values`."""
+        base, info = values
+        if info is None:
+            return base
+        return jnp.where(
+            info["stick"],
+            jnp.minimum(base, info["cone"]),
+            jnp.where(info["sliding"], jnp.minimum(base, info["vel"]), base),
+        )
+
     def event_values(
         self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState
     ) -> Float[Array, " P"]:
-        """Per pair: scaled gap + ε_g (inactive) or compressive force + ε_λ (active);
-        the segment ends where the smallest reaches zero."""
-        su = self.ops.su
-        out = self.global_outputs(term, frames, t, y)
-        gap, _ = self.geometry(out.u, t)
-        fp = pair_force(self.setup, self.scenario.instruments, pairs, out.lam, self.ops.asm.dim)
-        return jnp.where(pairs.active > 0.5, (fp + self.eps_f) / self.fscale, (gap + self.setup.eps_g) / su)
+        """Per pair, the smallest of its :meth:`pair_values`; the segment ends where
+        the smallest over the pairs reaches zero."""
+        return self.combined(self.pair_values(term, frames, pairs, t, y), pairs)
 
-    def flip(self, pairs: PairState, t, y: State | FiniteState, term: SegmentTerm, frames) -> PairState:
-        """Activate the pairs that reached a face, release those that pull."""
+    def flip(
+        self, pairs: PairState, t, y: State | FiniteState, term: SegmentTerm, frames, start: tuple, past
+    ) -> PairState:
+        """Activate the pairs that reached a face, release those that pull; a sticking
+        Coulomb pair that left the cone slides (against its stick force, so the
+        friction force is continuous), a sliding one whose velocity reversed sticks.
+
+        A pair flips where its value is at the threshold (≤ 1e-7) *and* fell during the
+        segment (``start``: :meth:`pair_values` at its start): a pair that was loaded
+        just now (force and cone margin rising from ε_λ) is not released because some
+        other pair's event came early. ``past``: the segment did not run because some
+        pairs were past their thresholds at its start; those flip."""
         st = self.setup
         d = self.ops.asm.dim
         ni = self.n_instruments
-        hit = self.event_values(term, frames, pairs, t, y) <= 1e-7
+        base, info = self.pair_values(term, frames, pairs, t, y)
+        base0, info0 = start
+
+        def crossed(v, v0):
+            return jnp.where(past, v <= 0.0, (v <= 1e-7) & (v < v0))
+
+        hit = crossed(base, base0)
         u = term.displacement(t, y)
         if frames is not None:
             u = rotate_dofs(u, frames, inverse=True)
         _, face = self.geometry(u, t)
         activate = hit & (pairs.active < 0.5)
         release = hit & (pairs.active > 0.5)
-        # sticking: remember where the node met the instrument, relative to the
-        # instrument's offset, in every direction (the tangential ones are used)
+        slip = pairs.slip
+        restick = jnp.zeros_like(activate)
+        if info is not None:
+            assert info0 is not None
+            left = crossed(info["cone"], info0["cone"])
+            to_slip = info["stick"] & left & (jnp.abs(info["lt"]) > info["mu"] * info["fn"]) & ~release
+            reversed_ = crossed(info["vel"], info0["vel"])
+            restick = info["sliding"] & reversed_ & (slip * info["w"] < 0) & ~release
+            # A slide that reverses the moment it begins moves against its friction
+            # force: it slides the other way instead (Coulomb's law, the friction force
+            # jumping by 2 μ f_n; e.g. a tangential force of ~0 whose sign is noise). If
+            # that reverses at once too, no Coulomb state is consistent (the cone is
+            # left, yet either slide runs against its friction: a normal force that
+            # vanishes under a large μ), and the pair is held as a sticking contact
+            # (slip = 2, no cone) until the next event that is not such a flip.
+            fresh = restick & past & (jnp.abs(t - pairs.onset) <= 1e-9 * (1.0 + jnp.abs(t)))
+            turn = fresh & (pairs.turned < 0.5)
+            hold = fresh & (pairs.turned > 0.5)
+            unhold = ~past & (slip == 2)
+            slip = jnp.where(to_slip, -jnp.sign(info["lt"]), slip)
+            slip = jnp.where(turn, -slip, jnp.where(hold, 2.0, jnp.where((restick & ~fresh) | unhold, 0.0, slip)))
+            onset = jnp.where(to_slip | turn, t, pairs.onset)
+            turned = jnp.where(turn, 1.0, jnp.where(to_slip, 0.0, pairs.turned))
+            restick = restick & ~turn
+        else:
+            onset, turned = pairs.onset, pairs.turned
+        slip = jnp.where(activate | release, 0.0, slip)
+        # sticking: remember where the node met the instrument (or stopped sliding on
+        # it), relative to the instrument's offset, in every direction (the tangential
+        # ones are used)
         ud = u.reshape(-1, d)[st.pair_nodes(ni)]
         inst_idx = st.pair_instrument(ni)
         tb = pairs.tbase
         fc = jnp.where(activate, face, pairs.face)
         for i, ins in enumerate(self.scenario.instruments):
             off, _ = ins.offset(t)
-            tb = jnp.where((activate & (inst_idx == i))[:, None], ud - off[None, :], tb)
+            tb = jnp.where(((activate | restick) & (inst_idx == i))[:, None], ud - off[None, :], tb)
         act = jnp.where(activate, 1.0, jnp.where(release, 0.0, pairs.active))
-        return PairState(act, fc, tb)
+        return PairState(act, fc, tb, slip, onset, turned)
 
     # -- the scan -------------------------------------------------------------------
     def start_time(self, t):
@@ -246,7 +355,14 @@ class EventLoop(eqx.Module):
         ni = self.n_instruments
         y0 = mode.initial_state(self.ops)
         gap0, face0 = self.geometry(jnp.zeros(n), 0.0)
-        pairs0 = PairState((gap0 <= st.eps_g).astype(float), face0, jnp.zeros((self.n_pairs, self.ops.asm.dim)))
+        pairs0 = PairState(
+            (gap0 <= st.eps_g).astype(float),
+            face0,
+            jnp.zeros((self.n_pairs, self.ops.asm.dim)),
+            jnp.zeros(self.n_pairs),
+            jnp.full(self.n_pairs, -jnp.inf),
+            jnp.zeros(self.n_pairs),
+        )
         kappa0 = jnp.asarray(float(st.seg_kappa[0]))
         shapes = jax.eval_shape(lambda: self.outputs(*self.term(pairs0, kappa0, 0.0), pairs0, 0.0, y0))
         acc0 = jax.tree_util.tree_map(lambda s: jnp.zeros((len(self.save_times),) + s.shape, s.dtype), shapes)
@@ -293,32 +409,57 @@ class EventLoop(eqx.Module):
                 diffrax.SubSaveAt(t1=True),
             ]
         )
-        sol = diffrax.diffeqsolve(
-            term,
-            term.solver(),
-            t0,
-            t1,
-            mode.dt0(t0, t1, after_event=True),
-            y,
-            saveat=saveat,
-            stepsize_controller=ctrl,
-            max_steps=opts.max_steps,
-            adjoint=self.adjoint,
-            event=ev if P else None,
-            throw=self.throw,
-            progress_meter=diffrax.NoProgressMeter() if self.monitor is None else self.monitor.meter(t0, t1),
-        )
-        assert sol.ys is not None and sol.ts is not None
-        out, y_end = sol.ys
-        t_end = sol.ts[1][-1]
-        y_end = jax.tree_util.tree_map(lambda a: a[-1], y_end)
+
+        def integrate():
+            sol = diffrax.diffeqsolve(
+                term,
+                term.solver(),
+                t0,
+                t1,
+                mode.dt0(t0, t1, after_event=True),
+                y,
+                saveat=saveat,
+                stepsize_controller=ctrl,
+                max_steps=opts.max_steps,
+                adjoint=self.adjoint,
+                event=ev if P else None,
+                throw=self.throw,
+                progress_meter=diffrax.NoProgressMeter() if self.monitor is None else self.monitor.meter(t0, t1),
+            )
+            assert sol.ys is not None and sol.ts is not None
+            out, y_end = sol.ys
+            fired = jnp.asarray(sol.event_mask) if P else jnp.asarray(False)
+            y_end = jax.tree_util.tree_map(lambda a: a[-1], y_end)
+            stats = (jnp.asarray(sol.stats["num_steps"]), jnp.asarray(sol.stats["num_rejected_steps"]))
+            return out, y_end, sol.ts[1][-1], fired, stats
+
+        if P:
+            # a pair already past its threshold where the segment starts (a value that
+            # jumped: a QS force or velocity at a kink of the forcing, the springs'
+            # jump at a release) would never cross zero and would hide every later
+            # event: flip it now, in a segment of zero length
+            start = self.pair_values(term, frames, pairs, t0, y)
+            past = jnp.any(self.combined(start, pairs) <= 0.0)
+            out_shape = jax.eval_shape(integrate)[0]
+
+            def skip():
+                out0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
+                zero = jnp.asarray(0, dtype=jnp.result_type(int))
+                return out0, y, t0, jnp.asarray(True), (zero, zero)
+
+            out, y_end, t_end, fired, (n_steps, n_rej) = jax.lax.cond(past, skip, integrate)
+            new_pairs = jax.lax.cond(
+                fired, lambda: self.flip(pairs, t_end, y_end, term, frames, start, past), lambda: pairs
+            )
+        else:
+            past = jnp.asarray(False)
+            out, y_end, t_end, fired, (n_steps, n_rej) = integrate()
+            new_pairs = pairs
         last = t_end >= T * (1 - 1e-14)
-        keep = (ts_all >= t_prev) & ((ts_all < t_end) | (last & (ts_all <= t_end)))
+        keep = (ts_all >= t_prev) & ((ts_all < t_end) | (last & (ts_all <= t_end))) & ~past
         acc = jax.tree_util.tree_map(
             lambda a, o: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), o, a), c.acc, out
         )
-        fired = jnp.asarray(sol.event_mask) if P else jnp.asarray(False)
-        new_pairs = jax.lax.cond(fired, lambda: self.flip(pairs, t_end, y_end, term, frames), lambda: pairs)
         y_end = _rotate_state(y_end, frames, inverse=True)
         # κ: static schedule at boundaries, contact loss at events
         nxt = jnp.searchsorted(bounds, t_end, side="right", method="compare_all") - 1
@@ -341,7 +482,7 @@ class EventLoop(eqx.Module):
             kap = jnp.where(sw, -1.0, kap)
         t_sw = jnp.where((kap < kappa) & jnp.isnan(t_sw), t_end, t_sw)
         return EventCarry(
-            t=t_end,
+            t=jnp.where(past, t_prev, t_end),  # a skipped segment: save times from t_prev on stay to record
             y=y_end,
             pairs=new_pairs,
             kappa=kap,
@@ -350,8 +491,8 @@ class EventLoop(eqx.Module):
             had=c.had | (count > 0),
             t_switch=t_sw,
             t_lost=t_lost,
-            steps=c.steps + sol.stats["num_steps"],
-            rejected=c.rejected + sol.stats["num_rejected_steps"],
+            steps=c.steps + n_steps,
+            rejected=c.rejected + n_rej,
             n_events=c.n_events + fired.astype(int),
         )
 

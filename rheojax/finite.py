@@ -42,7 +42,7 @@ from .assembly import scatter_dofs
 from .dynamics import Outputs, SegmentTerm
 from .equilibrium import EquilibriumParams, EquilibriumProblem, equilibrium_tangent, solve_equilibrium
 from .kinematics import Finite
-from .linalg import BandedCholesky, BandedLayout, band_matvec
+from .linalg import BandedCholesky, BandedLayout, BandedLU, band_matvec
 from .solvers import GuardedTsit5, NewtonESDIRK
 
 __all__ = ["FiniteState", "FiniteQuasiStaticTerm", "FiniteDynamicTerm"]
@@ -156,7 +156,7 @@ class FiniteDynamicTerm(_FiniteTerm):
 
     mass_values: Float[Array, " n"]
     consistent: bool = eqx.field(static=True)
-    mass_factor: BandedCholesky | None
+    mass_factor: BandedCholesky | BandedLU | None
     M_band: tuple
     c_v: Float[Array, ""]
 

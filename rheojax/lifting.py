@@ -22,7 +22,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .assembly import Assembly
-from .linalg import BandedLayout
+from .linalg import BandedLayout, RowMix
 
 __all__ = ["selection", "lifting", "lift_pattern"]
 
@@ -45,10 +45,18 @@ def lifting(
     f: Float[Array, " ndof"],
     free: Float[Array, " ndof"],
     P: Float[Array, "ndof k"],
+    mix: RowMix | None = None,
 ) -> tuple[Float[Array, "ndof k"], Float[Array, " ndof"]]:
-    """(H P, g) = (-K_ff^{-1} K_fc P, K_ff^{-1} f_f), zero on constrained rows."""
+    """(H P, g) = (-K_ff^{-1} K_fc P, K_ff^{-1} f_f), zero on constrained rows.
+
+    With sliding Coulomb contacts (``mix``: the row operation E of their friction
+    forces, :class:`rheojax.linalg.RowMix`) the free equations are those of E K:
+    H = -(EK)_ff^{-1} (EK)_fc and g = (EK)_ff^{-1} (Ef)_f."""
     rhs = jnp.concatenate([asm.matvec(K, P), f[:, None]], axis=1)
-    X = layout.solve_values(K, rhs, free)
+    if mix is None:
+        X = layout.solve_values(K, rhs, free)
+    else:
+        X = layout.solve_values_mixed(K, mix, mix.apply(rhs), free)
     return -X[:, :-1], X[:, -1]
 
 

@@ -34,7 +34,7 @@ from .finite import FiniteDynamicTerm, FiniteQuasiStaticTerm, FiniteState
 from .frames import BlockMap, block_map, rotate_dofs, rotate_values
 from .kinematics import AbstractKinematics, Finite, Small
 from .lifting import lifting, selection
-from .linalg import BandedLayout
+from .linalg import BandedLayout, RowMix
 from .material import Material
 from .solvers import QuantisedStepSize
 
@@ -126,6 +126,9 @@ class ConstraintView(eqx.Module):
             per column of P (a constrained value is constant on a column's dofs).
         lift_key: a hashable key under which the segment's lifting may be shared with
             other segments of the same simulation (None: not shared).
+        mix, slide: sliding Coulomb contacts (None: no Coulomb instrument): the row
+            operation that puts the friction forces on the sliding dofs, and which of
+            ``cdofs`` slide (their contact force is reported like a multiplier).
     """
 
     free: Float[Array, " ndof"]
@@ -140,6 +143,8 @@ class ConstraintView(eqx.Module):
     n_lift: int = eqx.field(static=True, default=0)
     rep: np.ndarray | None = None
     lift_key: Hashable | None = eqx.field(static=True, default=None)
+    mix: RowMix | None = None
+    slide: Float[Array, " nc"] | None = None
 
 
 class DynamicBands(eqx.Module):
@@ -222,6 +227,8 @@ class AbstractMode(eqx.Module):
             psi=ops.psi,
             su=ops.su,
             sv=ops.sv,
+            mix=view.mix,
+            slide=view.slide,
         )
 
 
@@ -248,7 +255,7 @@ class QuasiStatic(AbstractMode):
             out = (jnp.zeros((n, 0)), jnp.zeros(n))
         else:
             P = selection(n, view.lift_dofs, view.lift_cols, view.n_lift, view.lift_vals)
-            out = lifting(ops.asm, ops.layout, ops.K, ops.f, view.free, P)
+            out = lifting(ops.asm, ops.layout, ops.K, ops.f, view.free, P, view.mix)
         if view.lift_key is not None:
             cache[key] = out
         return out
@@ -341,7 +348,10 @@ class Dynamic(AbstractMode):
             key = ("mass factor", view.lift_key)
             mfac = cache.get(key) if view.lift_key is not None else None
             if mfac is None:
-                mfac = ops.layout.factor(mass, view.free)
+                if view.mix is None:
+                    mfac = ops.layout.factor(mass, view.free)
+                else:  # sliding Coulomb contacts: the free rows of E M
+                    mfac = ops.layout.factor_mixed(*ops.layout.band(mass), view.mix, view.free)
                 if view.lift_key is not None:
                     cache[key] = mfac
         c_v = ops.material.c3 + self.damping * jnp.sum(ops.material.E)

@@ -562,6 +562,12 @@ class Scenario(eqx.Module):
         if self.mode.needs_support:
             _check_quasi_static_support(self.mesh, self.schedule)
         _check_psi(self.options.psi, self.schedule)
+        coulomb = [i.name for i in self.schedule.instruments if i.coulomb]
+        if coulomb and isinstance(self.body.kinematics, Finite):
+            raise ScenarioError(
+                f"instrument(s) {coulomb}: Coulomb friction is implemented for small strain only; use "
+                'kinematics = "small", or friction = "stick" | "frictionless"'
+            )
         slanted = [i.name for i in self.schedule.instruments if i.needs_frames]
         if slanted and isinstance(self.body.kinematics, Finite):
             raise ScenarioError(

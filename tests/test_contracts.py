@@ -106,7 +106,13 @@ def test_resolvent_of_a_contact_segment(mode, friction):
     st = sc.schedule.contact
     bottom = set(MESH.node_set("bottom").tolist())
     active = np.array([float(int(n) in bottom and k % 2 == 0) for k, n in enumerate(st.cand_nodes)])
-    pairs = PairState(jnp.asarray(active), jnp.zeros(len(active), int), jnp.zeros((len(active), 2)))
+    pairs = PairState(
+        jnp.asarray(active),
+        jnp.zeros(len(active), int),
+        jnp.zeros((len(active), 2)),
+        jnp.zeros(len(active)),
+        jnp.zeros(len(active)),
+    )
     term, frames = loop.term(pairs, jnp.asarray(1.0), 0.0)
     assert (frames is not None) == (friction == "frictionless")
     assert 0 < float(jnp.sum(term.cactive)) < len(st.S)
