@@ -108,7 +108,8 @@ KEYS: dict[str, dict[str, str]] = {
     "instrument": {
         "name": "label of its force",
         "shape": '2D: "square" | "rectangle" | "polygon" | "halfplane"; 3D: "box" | "halfspace"',
-        "friction": '"frictionless" (default; slanted faces: small strain only) | "stick"',
+        "friction": '"frictionless" (default; slanted faces: small strain only) | "stick" | a number μ >= 0: '
+        "Coulomb friction with that coefficient (2D, small strain)",
         "center": "square, rectangle, box: centre (m)",
         "side": "square: side length (m)",
         "width": "rectangle: size along x (m)",
@@ -498,7 +499,10 @@ def _instruments(items, where, dim=2):
         sec = _Section(f"instrument[{k}]", item, where, "instrument")
         name = sec.get("name", str, f"instrument{k}")
         shape = sec.get("shape", str, choices=shapes)
-        friction = sec.get("friction", str, "frictionless", choices=("frictionless", "stick"))
+        if isinstance(sec.t.get("friction"), _NUM) and not isinstance(sec.t.get("friction"), bool):
+            friction = sec.get("friction", float, nonneg=True)  # a Coulomb coefficient
+        else:
+            friction = sec.get("friction", str, "frictionless", choices=("frictionless", "stick"))
         times = sec.floats("times", None)
         traj = None
         if times is not None:

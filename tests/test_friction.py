@@ -1,0 +1,206 @@
+"""Coulomb friction (``friction = μ``): stick inside the cone, slide outside, events at
+the transitions; checked against closed forms (a block on a slope, a pushed block's
+plateau) and against the frictionless and sticking contacts it must tend to."""
+
+import numpy as np
+import pytest
+from conftest import rel_err
+
+import rheojax as rj
+from rheojax.contact import halfplane
+from rheojax.protocol import Trajectory
+from rheojax.schema import ScenarioError
+
+G = 9.81
+THETA = np.deg2rad(20.0)  # tan θ = 0.364
+
+
+def _rotated(phi):
+    c, s = np.cos(phi), np.sin(phi)
+    return np.array([[c, -s], [s, c]])
+
+
+def _slope_run(mu, slanted=True):
+    """A 10 x 5 mm clay block resting on a floor tilted by θ (dynamic, gravity): the
+    floor slanted (contacts in nodal frames), or horizontal with gravity tilted."""
+    R = _rotated(THETA)
+    block = rj.mesh.rectangle(0.01, 0.005, 4, 2)
+    mesh = rj.mesh.Mesh(block.nodes @ R.T, block.elements, block.node_sets) if slanted else block
+    normal, grav = (R @ [0.0, 1.0], (0.0, -G)) if slanted else ((0.0, 1.0), tuple(R.T @ [0.0, -G]))
+    floor = halfplane("floor", (0.0, 0.0), normal, friction=mu)
+    sc = rj.Scenario.build(
+        mesh,
+        [],
+        0.2,
+        body=rj.Body(thickness=0.01, density=1000.0, gravity=grav),
+        mode=rj.Dynamic(damping=1e-3),
+        instruments=[floor],
+        ts=21,
+        rtol=1e-8,
+    )
+    res = rj.simulate(rj.Material.preset("clay"), sc)
+    m = sc.discretisation.asm.mass_lumped.reshape(-1, 2)[:, 0]
+    u_cm = np.einsum("n,tnd->td", m, np.asarray(res.u)) / m.sum()
+    frame = R if slanted else np.eye(2)  # columns: along the slope, normal to it
+    return res, u_cm @ frame, np.asarray(res.reaction("floor")) @ frame
+
+
+@pytest.mark.parametrize("mu", [0.2, 0.6])
+def test_a_block_on_a_coulomb_slope(mu):
+    """θ = 20°. With μ < tan θ the block slides and its centre of mass accelerates at
+    g (sin θ - μ cos θ) once sliding (fit over the second half: ≤ 1e-6 relative,
+    1.8e-10 measured; the issue asks ≤ 1e-3), the floor's tangential force being μ
+    times its normal force W cos θ. With μ > tan θ it stays: the centre moves by the
+    elastic settling only (< 1 µm against 30 mm of sliding at μ = 0.2), and the floor
+    carries the weight, tangentially W sin θ."""
+    res, x, F = _slope_run(mu)
+    ts = np.asarray(res.ts)
+    W = 1000.0 * 0.01 * 0.005 * 0.01 * G
+    assert F[-1, 1] == pytest.approx(W * np.cos(THETA), rel=1e-6)
+    assert np.abs(x[:, 1]).max() <= 1e-6  # stays on the floor (settling: 0.5 µm)
+    if mu < np.tan(THETA):
+        assert int(res.n_events) >= 1  # the bottom nodes left the cone
+        sel = ts >= 0.1
+        accel = 2 * np.polyfit(ts[sel], x[sel, 0], 2)[0]
+        assert accel == pytest.approx(-G * (np.sin(THETA) - mu * np.cos(THETA)), rel=1e-6)
+        assert F[-1, 0] == pytest.approx(mu * F[-1, 1], rel=1e-6)  # friction up the slope
+    else:
+        assert int(res.n_events) == 0  # no node ever leaves the cone
+        assert np.abs(x[:, 0]).max() <= 1e-6
+        assert F[-1, 0] == pytest.approx(W * np.sin(THETA), rel=1e-6)
+
+
+@pytest.mark.slow  # fast tier: test_a_block_on_a_coulomb_slope (slanted floor, nodal frames)
+def test_a_coulomb_slope_equals_a_floor_under_tilted_gravity():
+    """The sliding block on the slanted floor (frames) equals a horizontal floor under
+    gravity tilted by θ (no frames), rotated back (≤ 1e-6)."""
+    res, x, F = _slope_run(0.2, slanted=True)
+    ref, x_ref, F_ref = _slope_run(0.2, slanted=False)
+    assert rel_err(x, x_ref) <= 1e-6
+    assert rel_err(F, F_ref) <= 1e-6
+
+
+def _push_run(friction, mode):
+    """A 10 x 5 mm clay block on a fixed base, pressed 50 µm by a plate (0-1 s), which
+    then moves 200 µm sideways (1-3 s)."""
+    W, H = 0.01, 0.005
+    block = rj.mesh.rectangle(W, H, 4, 2)
+    traj = Trajectory(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [0.0, -5e-5], [2e-4, -5e-5]]))
+    plate = halfplane("plate", (0.0, H), (0.0, -1.0), trajectory=traj, friction=friction)
+    sc = rj.Scenario.build(
+        block,
+        [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1])],
+        3.0,
+        mode=mode,
+        instruments=[plate],
+        ts=31,
+        rtol=1e-8,
+        atol=1e-10,
+    )
+    return sc, rj.simulate(rj.Material.preset("clay"), sc)
+
+
+def test_a_pushed_block_plateaus_at_mu_times_the_normal_force():
+    """Quasi-static. While pressed, the top corners slide outwards (their tangential
+    force at the cone, |λ_t| = μ f_n) and the middle nodes stick; pushed sideways,
+    every node of the top ends up sliding, and the plate's tangential force plateaus
+    at μ times its normal force (≤ 1e-8), node by node too."""
+    mu = 0.3
+    sc, res = _push_run(mu, rj.QuasiStatic())
+    top = sc.mesh.node_set("top")
+    lam = np.asarray(res.lam)[:, top]  # (T, n_top, 2): forces on the body
+    F = np.asarray(res.reaction("plate"))
+    ts = np.asarray(res.ts)
+    k1 = int(np.argmin(np.abs(ts - 1.0)))  # end of the press
+    ratio1 = -lam[k1, :, 0] / lam[k1, :, 1]
+    corners = np.isin(top, [top[np.argmin(sc.mesh.nodes[top, 0])], top[np.argmax(sc.mesh.nodes[top, 0])]])
+    assert np.abs(np.abs(ratio1[corners]) - mu).max() <= 1e-8
+    assert np.all(np.abs(ratio1[~corners]) < mu)  # inside the cone: sticking
+    late = ts >= 2.0
+    assert np.abs(-F[late, 0] / F[late, 1] - mu).max() <= 1e-8  # plateau; F_y < 0 presses
+    assert np.abs(-lam[-1, :, 0] / lam[-1, :, 1] - mu).max() <= 1e-8
+    assert F[k1 + 2, 0] > 0 and F[-1, 0] < 1.05 * mu * abs(F[-1, 1])  # builds up, then holds
+
+
+@pytest.mark.slow  # fast tier: test_a_pushed_block_plateaus_at_mu_times_the_normal_force (QS)
+def test_a_pushed_block_plateaus_in_dynamic_mode():
+    """The same in the dynamic mode: the plateau at μ times the normal force."""
+    mu = 0.3
+    sc, res = _push_run(mu, rj.Dynamic())
+    F = np.asarray(res.reaction("plate"))
+    late = np.asarray(res.ts) >= 2.0
+    assert np.abs(-F[late, 0] / F[late, 1] - mu).max() <= 1e-6
+
+
+@pytest.mark.slow  # fast tier: the plateau test (QS) and the slope test (dynamic)
+@pytest.mark.parametrize("mode", ["quasi-static", "dynamic"])
+def test_coulomb_tends_to_frictionless_and_to_stick(mode):
+    """μ = 0 equals the frictionless plate, μ = 1e-6 differs from it by O(μ), and
+    μ = 1000 equals the sticking plate (to the solver tolerance: ≤ 1e-7; measured
+    1e-11 / 3e-6 / 5e-9). Near μ = ∞ a top corner whose normal force vanishes leaves
+    the cone with both slides running against their friction (no consistent Coulomb
+    state) and is held, as the sticking plate holds it."""
+    md = rj.mode_from_name(mode)
+
+    def cmp(a, b):
+        ra, rb = np.asarray(a.reaction("plate")), np.asarray(b.reaction("plate"))
+        return rel_err(a.u, b.u), rel_err(ra, rb)
+
+    _, free = _push_run("frictionless", md)
+    _, zero = _push_run(0.0, md)
+    _, tiny = _push_run(1e-6, md)
+    _, stick = _push_run("stick", md)
+    _, huge = _push_run(1e3, md)
+    assert max(cmp(zero, free)) <= 1e-7
+    du, dF = cmp(tiny, free)
+    assert 1e-7 < du <= 1e-4 and dF <= 1e-4  # O(μ): friction acts, weakly
+    assert max(cmp(huge, stick)) <= 1e-7
+
+
+def test_coulomb_friction_in_scenario_files_and_refusals(tmp_path):
+    """``friction = 0.3`` in a scenario file is a Coulomb coefficient; a negative one,
+    3D Coulomb friction and finite kinematics are refused with clear errors."""
+    from rheojax.contact import box_instrument
+    from rheojax.io import load_scenario
+
+    text = """
+[mesh]
+shape = "rectangle"
+width = 0.01
+height = 0.005
+nx = 4
+ny = 2
+[material]
+preset = "clay"
+[protocol]
+kind = "instruments"
+end_time = 1.0
+[[fixed]]
+node_set = "bottom"
+[[instrument]]
+name = "plate"
+shape = "halfplane"
+point = [0.0, 0.005]
+normal = [0.0, -1.0]
+friction = FRICTION
+times = [0.0, 1.0]
+y = [0.0, -0.00005]
+"""
+    path = tmp_path / "s.toml"
+    path.write_text(text.replace("FRICTION", "0.3"))
+    sc = load_scenario(path)
+    (plate,) = sc.scenario.instruments
+    assert plate.coulomb and plate.mu == 0.3
+    path.write_text(text.replace("FRICTION", "0.3") + '[body]\nkinematics = "finite"\n')
+    with pytest.raises(ScenarioError, match="Coulomb friction is implemented for small strain only"):
+        load_scenario(path)
+    path.write_text(text.replace("FRICTION", "-0.1"))
+    with pytest.raises(ScenarioError, match="friction"):
+        load_scenario(path)
+    path.write_text(text.replace("FRICTION", '"sticky"'))
+    with pytest.raises(ScenarioError, match="friction"):
+        load_scenario(path)
+    with pytest.raises(NotImplementedError, match="2D"):
+        box_instrument("b", (0, 0, 0), (1, 1, 1), friction=0.3)
+    with pytest.raises(ValueError, match="friction"):
+        halfplane("p", (0, 0), (0, 1), friction=float("nan"))
