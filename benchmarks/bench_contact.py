@@ -6,7 +6,10 @@ switching at the onset of separation (the example), when contact is lost entirel
 not at all, in both modes; and the example rotated by 30° ("rotated-30": body, square and
 stroke turned, so the square's faces are slanted and its frictionless contact runs in
 rotated nodal frames; it should reproduce the example's numbers, and its time over the
-example's, ``frames_overhead``, is what the frames cost). For each case (own process,
+example's, ``frames_overhead``, is what the frames cost); and the example with Coulomb
+friction μ = 0.3 on the square ("friction-0.3": the semicircle sticks, then slides
+outwards under the square; ``friction_overhead`` is its time over the frictionless
+example's, target ≤ 2). For each case (own process,
 so peak RSS is per case): wall time after JIT (median of several runs), compile time,
 accepted/rejected steps, number of contact events, time of contact loss, switch time,
 peak instrument force and the final height change of the top point.
@@ -15,7 +18,7 @@ The scenario is read from the example TOML and only ``solver.mode`` / ``solver.r
 are overridden, so the benchmark measures exactly what ``rheojax simulate`` runs.
 
 Usage: python benchmarks/bench_contact.py [--repeats 3] [--rtols 1e-5,1e-6]
-       [--modes dynamic,quasi-static] [--variants separation-onset,rotated-30]
+       [--modes dynamic,quasi-static] [--variants separation-onset,rotated-30,friction-0.3]
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ FILES = {
     "contact-loss": "semicircle_square.toml",  # the same, switching when contact is lost entirely
     "noswitch": "semicircle_square_noswitch.toml",
     "rotated-30": "semicircle_square.toml",  # the example turned by 30 degrees: nodal frames
+    "friction-0.3": "semicircle_square.toml",  # Coulomb friction (μ = 0.3) on the square
 }
 
 
@@ -57,7 +61,12 @@ def rotated(sc, degrees: float):
         tr = ins.trajectory
         traj = None if tr is None else rj.Trajectory(tr.times, np.asarray(tr.values).reshape(len(tr.times), 2) @ R.T)
         insts.append(
-            polygon_instrument(ins.name, np.asarray(ins.vertices) @ R.T, trajectory=traj, friction=ins.friction)
+            polygon_instrument(
+                ins.name,
+                np.asarray(ins.vertices) @ R.T,
+                trajectory=traj,
+                friction=ins.mu if ins.coulomb else ins.friction,
+            )
         )
     return sc.replace(mesh=mesh, instruments=insts), R
 
@@ -76,6 +85,8 @@ def run_case(variant: str, mode: str, rtol: float, repeats: int) -> dict:
     doc["solver"]["rtol"] = rtol
     if variant in ("separation-onset", "contact-loss"):
         doc["switch"]["criterion"] = variant
+    if variant == "friction-0.3":
+        doc["instrument"][0]["friction"] = 0.3
     sf = parse_scenario(doc, path.parent, f"{path.name}: ")
     sc, mat = sf.scenario, sf.material
     up = np.array([0.0, 1.0])
@@ -128,8 +139,9 @@ def main():
                     results.append({"variant": variant, "mode": mode, "rtol": rtol, "error": p.stderr[-2000:]})
                 else:
                     results.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    overheads = {"rotated-30": "frames_overhead", "friction-0.3": "friction_overhead"}
     for r in results:
-        if r.get("variant") == "rotated-30" and "wall_s_median" in r:
+        if r.get("variant") in overheads and "wall_s_median" in r:
             base = next(
                 (
                     b
@@ -139,9 +151,15 @@ def main():
                 None,
             )
             if base is not None and "wall_s_median" in base:
-                r["frames_overhead"] = round(r["wall_s_median"] / base["wall_s_median"], 3)
+                r[overheads[r["variant"]]] = round(r["wall_s_median"] / base["wall_s_median"], 3)
     print(
-        json.dumps({"benchmark": "contact_semicircle_16s", "targets": {"dynamic_500_nodes_s": 2.0}, "cases": results})
+        json.dumps(
+            {
+                "benchmark": "contact_semicircle_16s",
+                "targets": {"dynamic_500_nodes_s": 2.0, "friction_overhead": 2.0},
+                "cases": results,
+            }
+        )
     )
 
 

@@ -113,6 +113,7 @@ _FIRST = (
     "test_identify",
     "test_finite_gradients",
     "test_3d",
+    "test_friction",  # ~120 s (2026-12-18, alone)
 )
 
 

@@ -112,6 +112,7 @@ def test_resolvent_of_a_contact_segment(mode, friction):
         jnp.zeros((len(active), 2)),
         jnp.zeros(len(active)),
         jnp.zeros(len(active)),
+        jnp.zeros(len(active)),
     )
     term, frames = loop.term(pairs, jnp.asarray(1.0), 0.0)
     assert (frames is not None) == (friction == "frictionless")

@@ -8,6 +8,7 @@ from conftest import rel_err
 
 import rheojax as rj
 from rheojax.contact import halfplane
+from rheojax.modes import mode_from_name
 from rheojax.protocol import Trajectory
 from rheojax.schema import ScenarioError
 
@@ -140,7 +141,7 @@ def test_coulomb_tends_to_frictionless_and_to_stick(mode):
     1e-11 / 3e-6 / 5e-9). Near μ = ∞ a top corner whose normal force vanishes leaves
     the cone with both slides running against their friction (no consistent Coulomb
     state) and is held, as the sticking plate holds it."""
-    md = rj.mode_from_name(mode)
+    md = mode_from_name(mode)
 
     def cmp(a, b):
         ra, rb = np.asarray(a.reaction("plate")), np.asarray(b.reaction("plate"))
