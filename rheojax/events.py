@@ -9,11 +9,15 @@ with a ``diffrax.Event`` whose condition is
                     \min_{p\ \text{active}} \frac{f_p + ε_λ}{s_F}\Big),
 
 g_p the gap of contact pair p (node, instrument) and f_p its compressive normal force
-(the multiplier along the face normal). The event is located by bisection on the
-step where it fired; then every pair at its threshold flips (a reached node
-activates, a pulling one releases), the contact-loss criterion may switch κ, and in
-the quasi-static mode the springs re-equilibrate with the new free set. Segments also
-end at the static boundaries (releases of prescribed constraints, a time switch).
+(the multiplier along the face normal); for Coulomb friction also the cone margin
+(μ f_p - |λ_t| + ε_λ)/s_F of a sticking pair and the sliding velocity of a sliding one.
+The event is located by bisection on the step where it fired; then every pair at its
+threshold whose value fell during the segment flips (a reached node activates, a
+pulling one releases, a Coulomb pair starts or stops sliding), the contact-loss
+criterion may switch κ, and in the quasi-static mode the springs re-equilibrate with
+the new free set. A pair already past its threshold where a segment starts flips
+there, in a segment of zero length. Segments also end at the static boundaries
+(releases of prescribed constraints, a time switch).
 
 The pair state (active, face, sticking offset) lives in the scan carry
 (:class:`EventCarry`), so the event times are differentiable (diffrax's event root
