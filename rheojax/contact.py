@@ -17,12 +17,15 @@ event root finder (see :mod:`rheojax.simulate`).
 In 3D the same holds with half-spaces and axis-aligned boxes (:func:`box_instrument`).
 
 A *sticking* contact holds every component of the node (it moves with the instrument
-from where it touched). A *Coulomb* contact (``friction = μ``, 2D) sticks while the
+from where it touched). A *Coulomb* contact (``friction = μ``) sticks while the
 tangential force stays inside the cone, |λ_t| ≤ μ f_n, and slides otherwise: the
 tangential dof is then free and carries the force -s μ f_n, s the sliding direction,
 with f_n the (constrained) normal multiplier -- a row operation on the equations
 (:class:`rheojax.linalg.RowMix`), so each segment stays affine. Stick -> slip is an
 event where the cone is left, slip -> stick one where the sliding velocity reverses.
+In 3D a slide keeps its direction ŝ between events (so that the segment stays affine)
+and a new segment starts, with ŝ along the velocity, where the velocity leaves a cone
+of 1° about ŝ: the friction force's direction is right to within that angle.
 A *frictionless* contact constrains the normal component only;
 the constraint machinery is dof-wise, which is exact when the face normal is an axis
 (±x, ±y or ±z). On a slanted face the node's dofs are rotated into a frame whose axis
@@ -110,11 +113,7 @@ class Instrument(eqx.Module):
                 raise ValueError(
                     f"instrument {self.name!r}: the friction coefficient must be finite and >= 0, got {self.mu}"
                 )
-            if d != 2:
-                raise NotImplementedError(
-                    f"instrument {self.name!r}: Coulomb friction is implemented in 2D (in 3D the sliding direction "
-                    'turns with the motion); use friction = "stick" or "frictionless"'
-                )
+
         if (
             self.trajectory is not None
             and np.asarray(self.trajectory.values).reshape(len(self.trajectory.times), -1).shape[1] != d
@@ -399,7 +398,11 @@ def contact_setup(
         eps = float(penetration_tol)
     n_pairs = len(cand) * len(instruments)
     n_segments = len(bounds) - 1
-    bound = int(max_events) if max_events is not None else int(min(4 * n_pairs + 2 * n_segments + 8, 2000))
+    # 3D Coulomb friction: a slide also ends where its velocity turns (rheojax.events.TURN_DEG),
+    # many times while the block's vibrations die out (a box sliding down a slope: ~30 per pair)
+    turns = d == 3 and any(i.coulomb for i in instruments)
+    per_pair, cap = (40, 5000) if turns else (4, 2000)
+    bound = int(max_events) if max_events is not None else int(min(per_pair * n_pairs + 2 * n_segments + 8, cap))
     return ContactSetup(
         S,
         owner,
@@ -426,9 +429,10 @@ class PairState(eqx.Module):
     active: Float[Array, " P"]  # 0/1
     face: Int[Array, " P"]  # the instrument face the node touches
     tbase: Float[Array, "P dim"]  # where a sticking node met the instrument, relative to its offset
-    # Coulomb pairs: 0 sticking, ±1 sliding along ± the tangential axis of the node's
-    # frame, 2 held (sticking without the cone: see rheojax.events, EventLoop.flip)
+    # Coulomb pairs: 0 sticking, 1 sliding, 2 held (sticking without the cone: see
+    # rheojax.events, EventLoop.flip)
     slip: Float[Array, " P"]
+    sdir: Float[Array, "P dim"]  # the sliding direction (unit, tangent to the face, global)
     onset: Float[Array, " P"]  # when the pair's current slide began
     turned: Float[Array, " P"]  # 1.0: that slide's direction was reversed at its onset
 
@@ -541,7 +545,7 @@ class ContactTargets(eqx.Module):
             stick = inst.friction == "stick"
             normal = axis == comp
             # a Coulomb pair holds its tangential dof while it sticks
-            held = (jnp.abs(self.pairs.slip[p]) != 1) if inst.coulomb else stick
+            held = (self.pairs.slip[p] != 1) if inst.coulomb else stick
             cons = act & (normal | held)
             inst_pick = jnp.where(cons, i, inst_pick)
             pair_pick = jnp.where(cons, p, pair_pick)
@@ -565,6 +569,12 @@ class ContactTargets(eqx.Module):
         inst_pick = -jnp.ones(len(st.S), dtype=jnp.int32)
         coef = jnp.zeros(len(st.S))
         src = jnp.asarray(st.S)
+        # each dof's axis in global coordinates (a column of its node's frame)
+        if self.needs_frames:
+            Rn = self.cand_frames()[k]
+            axis_s = jnp.take_along_axis(Rn, comp[:, None, None], axis=2)[:, :, 0]
+        else:
+            axis_s = jnp.eye(d)[comp]
         for i in reversed(range(ni)):
             inst = self.instruments[i]
             if not inst.coulomb:
@@ -574,9 +584,11 @@ class ContactTargets(eqx.Module):
             axis = inst.axis_j[face]
             n = jnp.asarray(inst.faces_n)[face]
             sigma = jnp.sign(jnp.take_along_axis(n, axis[:, None], axis=1)[:, 0])
-            sliding = self._acting(i, k, fowner) & (axis != comp) & (jnp.abs(self.pairs.slip[p]) == 1)
+            sliding = self._acting(i, k, fowner) & (axis != comp) & (self.pairs.slip[p] == 1)
             inst_pick = jnp.where(sliding, i, inst_pick)
-            coef = jnp.where(sliding, self.pairs.slip[p] * inst.mu * sigma, coef)
+            # the friction force -μ f_n ŝ along this tangential axis t: -μ σ λ_a (t·ŝ)
+            along = jnp.sum(axis_s * self.pairs.sdir[p], axis=1)
+            coef = jnp.where(sliding, inst.mu * sigma * along, coef)
             src = jnp.where(sliding, node * d + axis, src)
         on = inst_pick >= 0
         return inst_pick, jnp.where(on, coef, 0.0), jnp.where(on, src, jnp.asarray(st.S))

@@ -43,13 +43,20 @@ from .assembly import scatter_dofs
 from .contact import ContactSetup, ContactTargets, PairState, instrument_totals, pair_force, pair_geometry
 from .dynamics import Outputs, SegmentTerm, State
 from .finite import FiniteState
-from .frames import face_frame, rotate_dofs
+from .frames import rotate_dofs
 from .modes import ConstraintView, Operators
 from .monitor import RunMonitor
 from .result import Result, build_result
 from .scenario import Scenario
 
 __all__ = ["StepBisection", "EventCarry", "EventLoop", "simulate_events"]
+
+# 3D Coulomb friction: a slide keeps its direction until its velocity leaves a cone of
+# this half-angle (degrees) about it; the friction force's direction errs by less
+TURN_DEG = 1.0
+# ... once it is faster than ~TURN_FLOOR s_v (s_v = ψ s_u): a slow, wandering slide (a corner
+# of a resting block, vibrating) keeps its direction rather than end a segment each degree
+TURN_FLOOR = 1e-4
 
 
 class StepBisection(optx.Bisection):
@@ -238,18 +245,39 @@ class EventLoop(eqx.Module):
                 mu = jnp.where(sel, ins.mu, mu)
                 vrel = jnp.where(sel[:, None], v_node - doff[None, :], vrel)
                 coul = coul | sel
-        R = face_frame(n)  # (P, d, d): the frame of each pair's face
-        b = 1 - jnp.argmax(jnp.abs(n), axis=1)  # the tangential axis (2D)
-        tang = jnp.take_along_axis(R, b[:, None, None], axis=2)[:, :, 0]  # (P, d)
+        n_out = n / jnp.linalg.norm(n, axis=1, keepdims=True)
+        proj = jnp.eye(d)[None] - n_out[:, :, None] * n_out[:, None, :]  # onto the face's tangent plane
         lam_node = out.lam.reshape(-1, d)[st.pair_nodes(ni)]
-        lt = jnp.sum(tang * lam_node, axis=1)
-        w = jnp.sum(tang * vrel, axis=1)
+        lt = jnp.einsum("pij,pj->pi", proj, lam_node)  # tangential force on the body (P, d)
+        w = jnp.einsum("pij,pj->pi", proj, vrel)  # sliding velocity relative to the instrument
+        lt_norm = jnp.sqrt(jnp.sum(lt**2, axis=1))
+        w_norm = jnp.sqrt(jnp.sum(w**2, axis=1))
+        along = jnp.sum(pairs.sdir * w, axis=1)
         on = coul & (pairs.active > 0.5)
         stick = on & (pairs.slip == 0)
-        sliding = on & (jnp.abs(pairs.slip) == 1)
-        cone = (mu * fp - jnp.abs(lt) + self.eps_f) / self.fscale
-        vel = pairs.slip * w / self.scenario.sv + 1e-9
-        info = dict(stick=stick, sliding=sliding, cone=cone, vel=vel, lt=lt, w=w, fn=fp, mu=mu)
+        sliding = on & (pairs.slip == 1)
+        cone = (mu * fp - lt_norm + self.eps_f) / self.fscale
+        vel = along / self.scenario.sv + 1e-9
+        # in 3D a slide keeps its direction between events: a new segment where the
+        # velocity leaves a cone of TURN_DEG about it (a margin of 1e-6 s_v: a slide
+        # slower than ~1e-2 s_v does not turn, so a creeping node whose direction
+        # wanders does not end a segment each time)
+        cos_turn = np.cos(np.deg2rad(TURN_DEG))
+        veer = (along - cos_turn * w_norm) / self.scenario.sv + TURN_FLOOR if d == 3 and TURN_DEG > 0 else None
+        info = dict(
+            stick=stick,
+            sliding=sliding,
+            cone=cone,
+            vel=vel,
+            veer=veer,
+            lt=lt,
+            lt_norm=lt_norm,
+            w=w,
+            w_norm=w_norm,
+            along=along,
+            fn=fp,
+            mu=mu,
+        )
         return base, info
 
     @staticmethod
@@ -258,11 +286,10 @@ class EventLoop(eqx.Module):
         base, info = values
         if info is None:
             return base
-        return jnp.where(
-            info["stick"],
-            jnp.minimum(base, info["cone"]),
-            jnp.where(info["sliding"], jnp.minimum(base, info["vel"]), base),
-        )
+        slide = jnp.minimum(base, info["vel"])
+        if info["veer"] is not None:
+            slide = jnp.minimum(slide, info["veer"])
+        return jnp.where(info["stick"], jnp.minimum(base, info["cone"]), jnp.where(info["sliding"], slide, base))
 
     def event_values(
         self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState
@@ -304,27 +331,37 @@ class EventLoop(eqx.Module):
         if info is not None:
             assert info0 is not None
             left = crossed(info["cone"], info0["cone"])
-            to_slip = info["stick"] & left & (jnp.abs(info["lt"]) > info["mu"] * info["fn"]) & ~release
+            to_slip = info["stick"] & left & (info["lt_norm"] > info["mu"] * info["fn"]) & ~release
             reversed_ = crossed(info["vel"], info0["vel"])
-            restick = info["sliding"] & reversed_ & (slip * info["w"] < 0) & ~release
+            restick = info["sliding"] & reversed_ & (info["along"] < 0) & ~release
             # A slide that reverses the moment it begins moves against its friction
-            # force: it slides the other way instead (Coulomb's law, the friction force
-            # jumping by 2 μ f_n; e.g. a tangential force of ~0 whose sign is noise). If
-            # that reverses at once too, no Coulomb state is consistent (the cone is
-            # left, yet either slide runs against its friction: a normal force that
-            # vanishes under a large μ), and the pair is held as a sticking contact
-            # (slip = 2, no cone) until the next event that is not such a flip.
+            # force: it slides the way it moves instead (Coulomb's law, the friction
+            # force jumping by up to 2 μ f_n; e.g. a tangential force of ~0 whose sign
+            # is noise). If that reverses at once too, no Coulomb state is consistent
+            # (the cone is left, yet either slide runs against its friction: a normal
+            # force that vanishes under a large μ), and the pair is held as a sticking
+            # contact (slip = 2, no cone) until the next event that is not such a flip.
             fresh = restick & past & (jnp.abs(t - pairs.onset) <= 1e-9 * (1.0 + jnp.abs(t)))
             turn = fresh & (pairs.turned < 0.5)
             hold = fresh & (pairs.turned > 0.5)
             unhold = ~past & (slip == 2)
-            slip = jnp.where(to_slip, -jnp.sign(info["lt"]), slip)
-            slip = jnp.where(turn, -slip, jnp.where(hold, 2.0, jnp.where((restick & ~fresh) | unhold, 0.0, slip)))
+            # 3D: a slide whose velocity left the cone about its direction takes the
+            # velocity's direction (a turn of more than 90°: the reversal above)
+            reorient = jnp.zeros_like(turn)
+            if info["veer"] is not None:
+                reorient = (
+                    info["sliding"] & crossed(info["veer"], info0["veer"]) & (info["along"] > 0) & ~restick & ~release
+                )
+            unit = lambda v, nv: v / jnp.where(nv > 0, nv, 1.0)[:, None]  # noqa: E731
+            sdir = jnp.where(to_slip[:, None], -unit(info["lt"], info["lt_norm"]), pairs.sdir)
+            sdir = jnp.where((turn | reorient)[:, None], unit(info["w"], info["w_norm"]), sdir)
+            slip = jnp.where(to_slip, 1.0, slip)
+            slip = jnp.where(hold, 2.0, jnp.where((restick & ~fresh) | unhold, 0.0, slip))
             onset = jnp.where(to_slip | turn, t, pairs.onset)
             turned = jnp.where(turn, 1.0, jnp.where(to_slip, 0.0, pairs.turned))
             restick = restick & ~turn
         else:
-            onset, turned = pairs.onset, pairs.turned
+            onset, turned, sdir = pairs.onset, pairs.turned, pairs.sdir
         slip = jnp.where(activate | release, 0.0, slip)
         # sticking: remember where the node met the instrument (or stopped sliding on
         # it), relative to the instrument's offset, in every direction (the tangential
@@ -337,7 +374,7 @@ class EventLoop(eqx.Module):
             off, _ = ins.offset(t)
             tb = jnp.where(((activate | restick) & (inst_idx == i))[:, None], ud - off[None, :], tb)
         act = jnp.where(activate, 1.0, jnp.where(release, 0.0, pairs.active))
-        return PairState(act, fc, tb, slip, onset, turned)
+        return PairState(act, fc, tb, slip, sdir, onset, turned)
 
     # -- the scan -------------------------------------------------------------------
     def start_time(self, t):
@@ -364,6 +401,7 @@ class EventLoop(eqx.Module):
             face0,
             jnp.zeros((self.n_pairs, self.ops.asm.dim)),
             jnp.zeros(self.n_pairs),
+            jnp.zeros((self.n_pairs, self.ops.asm.dim)),
             jnp.full(self.n_pairs, -jnp.inf),
             jnp.zeros(self.n_pairs),
         )

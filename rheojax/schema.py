@@ -109,7 +109,7 @@ KEYS: dict[str, dict[str, str]] = {
         "name": "label of its force",
         "shape": '2D: "square" | "rectangle" | "polygon" | "halfplane"; 3D: "box" | "halfspace"',
         "friction": '"frictionless" (default; slanted faces: small strain only) | "stick" | a number μ >= 0: '
-        "Coulomb friction with that coefficient (2D, small strain)",
+        "Coulomb friction with that coefficient (small strain)",
         "center": "square, rectangle, box: centre (m)",
         "side": "square: side length (m)",
         "width": "rectangle: size along x (m)",

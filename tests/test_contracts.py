@@ -111,6 +111,7 @@ def test_resolvent_of_a_contact_segment(mode, friction):
         jnp.zeros(len(active), int),
         jnp.zeros((len(active), 2)),
         jnp.zeros(len(active)),
+        jnp.zeros((len(active), 2)),
         jnp.zeros(len(active)),
         jnp.zeros(len(active)),
     )

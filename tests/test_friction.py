@@ -81,6 +81,62 @@ def test_a_coulomb_slope_equals_a_floor_under_tilted_gravity():
     assert rel_err(F, F_ref) <= 1e-6
 
 
+def _slope_run_3d(mu):
+    """3D: a 10 x 10 x 5 mm clay box resting on a half-space tilted by θ about the axis
+    (1, 1, 0)/√2 (every normal component nonzero: nodal frames), gravity -z."""
+    from rheojax.contact import halfspace
+
+    k = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    Q = np.eye(3) + np.sin(THETA) * Kx + (1 - np.cos(THETA)) * Kx @ Kx  # Rodrigues
+    block = rj.mesh.box(0.01, 0.01, 0.005, 2, 2, 1)
+    mesh = rj.mesh.Mesh(block.nodes @ Q.T, block.elements, block.node_sets)
+    g = np.array([0.0, 0.0, -G])
+    floor = halfspace("floor", (0.0, 0.0, 0.0), Q[:, 2], friction=mu)
+    sc = rj.Scenario.build(
+        mesh,
+        [],
+        0.1,
+        body=rj.Body(density=1000.0, gravity=tuple(g)),
+        mode=rj.Dynamic(damping=1e-3),
+        instruments=[floor],
+        ts=11,
+        rtol=1e-8,
+    )
+    res = rj.simulate(rj.Material.preset("clay"), sc)
+    m = sc.discretisation.asm.mass_lumped.reshape(-1, 3)[:, 0]
+    u_cm = np.einsum("n,tnd->td", m, np.asarray(res.u)) / m.sum()
+    n = Q[:, 2]
+    down = g - (g @ n) * n
+    down /= np.linalg.norm(down)
+    side = np.cross(n, down)
+    frame = np.stack([down, side, n], axis=1)  # downhill, across, normal
+    return res, u_cm @ frame, np.asarray(res.reaction("floor")) @ frame
+
+
+@pytest.mark.parametrize("mu", [0.2, pytest.param(0.6, marks=pytest.mark.slow)])  # 0.6: 2D covers staying
+def test_a_box_on_a_coulomb_tilted_half_space(mu):
+    """3D, θ = 20° about (1, 1, 0)/√2. μ = 0.2: the box slides straight downhill, its
+    centre accelerating at g (sin θ - μ cos θ) (≤ 1e-4; 1.6e-5 measured: a slide keeps
+    its direction between events, and turns where the velocity leaves a 1° cone), the
+    sideways drift ≤ 1e-3 of the slide (5e-5), friction = μ·normal (≤ 1e-4). μ = 0.6: it
+    stays (< 1 µm), the floor carrying the weight."""
+    res, x, F = _slope_run_3d(mu)
+    ts = np.asarray(res.ts)
+    W = 1000.0 * 0.01 * 0.01 * 0.005 * G
+    assert F[-1, 2] == pytest.approx(W * np.cos(THETA), rel=1e-6)
+    assert np.abs(x[:, 2]).max() <= 1e-6
+    if mu < np.tan(THETA):
+        sel = ts >= 0.05
+        accel = 2 * np.polyfit(ts[sel], x[sel, 0], 2)[0]
+        assert accel == pytest.approx(G * (np.sin(THETA) - mu * np.cos(THETA)), rel=1e-4)
+        assert np.abs(x[:, 1]).max() <= 1e-3 * np.abs(x[:, 0]).max()
+        assert -F[-1, 0] == pytest.approx(mu * F[-1, 2], rel=1e-4)
+    else:
+        assert np.abs(x[:, :2]).max() <= 1e-6
+        assert -F[-1, 0] == pytest.approx(W * np.sin(THETA), rel=1e-6)
+
+
 def _push_run(friction, mode):
     """A 10 x 5 mm clay block on a fixed base, pressed 50 µm by a plate (0-1 s), which
     then moves 200 µm sideways (1-3 s)."""
@@ -159,8 +215,8 @@ def test_coulomb_tends_to_frictionless_and_to_stick(mode):
 
 
 def test_coulomb_friction_in_scenario_files_and_refusals(tmp_path):
-    """``friction = 0.3`` in a scenario file is a Coulomb coefficient; a negative one,
-    3D Coulomb friction and finite kinematics are refused with clear errors."""
+    """``friction = 0.3`` in a scenario file is a Coulomb coefficient; a negative or
+    non-number one and finite kinematics are refused with clear errors."""
     from rheojax.contact import box_instrument
     from rheojax.io import load_scenario
 
@@ -201,7 +257,6 @@ y = [0.0, -0.00005]
     path.write_text(text.replace("FRICTION", '"sticky"'))
     with pytest.raises(ScenarioError, match="friction"):
         load_scenario(path)
-    with pytest.raises(NotImplementedError, match="2D"):
-        box_instrument("b", (0, 0, 0), (1, 1, 1), friction=0.3)
+    assert box_instrument("b", (0, 0, 0), (1, 1, 1), friction=0.3).coulomb  # 3D too
     with pytest.raises(ValueError, match="friction"):
         halfplane("p", (0, 0), (0, 1), friction=float("nan"))
