@@ -569,6 +569,11 @@ def simulate_events(
     loop = EventLoop(ops, scenario.mode.prepare(ops), scenario, adjoint, bool(throw), monitor)
     fin = loop.run()
     ts = loop.save_times
+    # the event budget ran out before the end: the save times never reached are NaN (not
+    # the zeros they were initialised with), so that simulate() reports it
+    missing = ~fin.done & (ts >= fin.t)
+    acc = jax.tree_util.tree_map(lambda a: jnp.where(missing.reshape((-1,) + (1,) * (a.ndim - 1)), jnp.nan, a), fin.acc)
+    fin = eqx.tree_at(lambda c: c.acc, fin, acc)
     kappa = jnp.where(jnp.isnan(fin.t_switch) | (ts < fin.t_switch), 1.0, -1.0)
     return build_result(
         scenario,

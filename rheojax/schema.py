@@ -136,6 +136,8 @@ KEYS: dict[str, dict[str, str]] = {
         "mass": 'dynamic mode: "lumped" (default) | "consistent"',
         "damping": "dynamic mode: stiffness-proportional damping beta_K (s; default 1e-4; 0: none)",
         "max_steps": "step limit of each segment (default 16384)",
+        "max_events": "bound on contact events (segments) per simulation (default: from the number of contact "
+        "pairs; instruments only)",
     },
     "output": {
         "n_save": "number of evenly spaced save times (default 201)",
@@ -425,6 +427,7 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
     mass = so.get("mass", str, "lumped", choices=("lumped", "consistent"))
     damping = so.get("damping", float, 1e-4, nonneg=True)
     opts["mode"] = mode_from_name(mode_name, mass=mass, damping=damping)
+    max_events = so.get("max_events", int, None, positive=True)
     out = secs["output"]
     times = out.floats("times", None)
     n_save = out.get("n_save", int, 201, positive=True)
@@ -444,6 +447,7 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
                 ts=ts,
                 instruments=instruments,
                 protocol=protocol,
+                max_events=max_events,
                 **opts,
             )
         else:

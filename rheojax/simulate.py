@@ -46,6 +46,7 @@ __all__ = [
     "FiniteStrainError",
     "SimulationError",
     "StepLimitError",
+    "EventLimitError",
     "ConstraintWarning",
     "LockingWarning",
     "constraint_residual",
@@ -140,6 +141,9 @@ def simulate(
     if throw and concrete and not np.all(np.isfinite(np.asarray(res.u))):
         if isinstance(scenario.body.kinematics, Finite):
             raise FiniteStrainError(_diagnose_failure(res, material, scenario))
+        contact = scenario.schedule.contact
+        if contact is not None and res.n_events is not None and int(res.n_events) >= contact.max_events:
+            raise EventLimitError(_diagnose_event_limit(res, scenario, contact.max_events))
         raise StepLimitError(_diagnose_step_limit(res, scenario))
     _warn_large_strain(res)
     _warn_constraint_residual(res, scenario)
@@ -218,6 +222,20 @@ class FiniteStrainError(SimulationError):
 
 class StepLimitError(SimulationError):
     """A solve used up ``max_steps`` before the end of its segment."""
+
+
+class EventLimitError(SimulationError):
+    """A contact simulation used up its ``max_events`` segments before the end."""
+
+
+def _diagnose_event_limit(res: Result, scenario: Scenario, max_events: int) -> str:
+    t_last = float(np.asarray(res.ts)[_last_reached(res)])
+    return (
+        f"the contact events ran out: max_events = {max_events} segments were used up; the last save time "
+        f"reached is t = {t_last:.6g} s of {scenario.end_time:g} s. Raise [solver] max_events "
+        "(Scenario.build(..., max_events=...)); many events come from nodes that chatter between states "
+        "(contact, or Coulomb stick and slip, e.g. a sliding 3D contact whose direction keeps turning)"
+    )
 
 
 def _last_reached(res: Result) -> int:

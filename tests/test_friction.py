@@ -260,3 +260,25 @@ y = [0.0, -0.00005]
     assert box_instrument("b", (0, 0, 0), (1, 1, 1), friction=0.3).coulomb  # 3D too
     with pytest.raises(ValueError, match="friction"):
         halfplane("p", (0, 0), (0, 1), friction=float("nan"))
+
+
+def test_running_out_of_contact_events_is_an_error_not_zeros():
+    """A contact run whose event budget (``max_events``) ends before the end time raises
+    EventLimitError naming the time reached; the save times it never reached would
+    otherwise be silent zeros."""
+    from rheojax.simulate import EventLimitError
+
+    W, H = 0.01, 0.005
+    block = rj.mesh.rectangle(W, H, 4, 2)
+    traj = Trajectory(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [0.0, -5e-5], [2e-4, -5e-5]]))
+    plate = halfplane("plate", (0.0, H), (0.0, -1.0), trajectory=traj, friction=0.3)
+    sc = rj.Scenario.build(
+        block,
+        [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1])],
+        3.0,
+        instruments=[plate],
+        ts=31,
+        max_events=2,
+    )
+    with pytest.raises(EventLimitError, match=r"max_events = 2 .* t = [0-9.]+ s of 3 s"):
+        rj.simulate(rj.Material.preset("clay"), sc)
