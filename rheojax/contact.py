@@ -25,7 +25,8 @@ with f_n the (constrained) normal multiplier -- a row operation on the equations
 event where the cone is left, slip -> stick one where the sliding velocity reverses.
 In 3D a slide keeps its direction ŝ between events (so that the segment stays affine)
 and a new segment starts, with ŝ along the velocity, where the velocity leaves a cone
-of 1° about ŝ: the friction force's direction is right to within that angle.
+of 1° about ŝ: the friction force's direction is right to within that angle (slow
+slides keep their direction: see :mod:`rheojax.events`).
 A *frictionless* contact constrains the normal component only;
 the constraint machinery is dof-wise, which is exact when the face normal is an axis
 (±x, ±y or ±z). On a slanted face the node's dofs are rotated into a frame whose axis

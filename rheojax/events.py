@@ -44,7 +44,7 @@ from .contact import ContactSetup, ContactTargets, PairState, instrument_totals,
 from .dynamics import Outputs, SegmentTerm, State
 from .finite import FiniteState
 from .frames import rotate_dofs
-from .modes import ConstraintView, Operators
+from .modes import ConstraintView, Dynamic, Operators
 from .monitor import RunMonitor
 from .result import Result, build_result
 from .scenario import Scenario
@@ -54,9 +54,9 @@ __all__ = ["StepBisection", "EventCarry", "EventLoop", "simulate_events"]
 # 3D Coulomb friction: a slide keeps its direction until its velocity leaves a cone of
 # this half-angle (degrees) about it; the friction force's direction errs by less
 TURN_DEG = 1.0
-# ... once it is faster than ~TURN_FLOOR s_v (s_v = ψ s_u): a slow, wandering slide (a corner
-# of a resting block, vibrating) keeps its direction rather than end a segment each degree
-TURN_FLOOR = 1e-4
+# ... once it is faster than ~TURN_FLOOR / (1 - cos TURN_DEG) velocity units (quasi-static,
+# dynamic; see EventLoop.pair_values)
+TURN_FLOOR = (1e-6, 1e-4)
 
 
 class StepBisection(optx.Bisection):
@@ -259,11 +259,16 @@ class EventLoop(eqx.Module):
         cone = (mu * fp - lt_norm + self.eps_f) / self.fscale
         vel = along / self.scenario.sv + 1e-9
         # in 3D a slide keeps its direction between events: a new segment where the
-        # velocity leaves a cone of TURN_DEG about it (a margin of 1e-6 s_v: a slide
-        # slower than ~1e-2 s_v does not turn, so a creeping node whose direction
-        # wanders does not end a segment each time)
+        # velocity leaves a cone of TURN_DEG about it, with a margin (TURN_FLOOR) in a
+        # velocity unit: a slide slower than ~margin / (1 - cos TURN_DEG) keeps its
+        # direction, so that a node whose direction wanders does not end a segment
+        # each degree. Quasi-static: s_u / T; dynamic: ψ s_u, for the elastic
+        # vibrations make slow slides wobble (a corner of a resting block)
         cos_turn = np.cos(np.deg2rad(TURN_DEG))
-        veer = (along - cos_turn * w_norm) / self.scenario.sv + TURN_FLOOR if d == 3 and TURN_DEG > 0 else None
+        dyn = isinstance(sc.mode, Dynamic)
+        v_ref = sc.sv if dyn else su / sc.end_time
+        floor = TURN_FLOOR[1] if dyn else TURN_FLOOR[0]
+        veer = (along - cos_turn * w_norm) / v_ref + floor if d == 3 and TURN_DEG > 0 else None
         info = dict(
             stick=stick,
             sliding=sliding,

@@ -116,11 +116,13 @@ def _slope_run_3d(mu):
 
 @pytest.mark.parametrize("mu", [0.2, pytest.param(0.6, marks=pytest.mark.slow)])  # 0.6: 2D covers staying
 def test_a_box_on_a_coulomb_tilted_half_space(mu):
-    """3D, θ = 20° about (1, 1, 0)/√2. μ = 0.2: the box slides straight downhill, its
-    centre accelerating at g (sin θ - μ cos θ) (≤ 1e-4; 1.6e-5 measured: a slide keeps
-    its direction between events, and turns where the velocity leaves a 1° cone), the
-    sideways drift ≤ 1e-3 of the slide (5e-5), friction = μ·normal (≤ 1e-4). μ = 0.6: it
-    stays (< 1 µm), the floor carrying the weight."""
+    """3D, θ = 20° about (1, 1, 0)/√2. μ = 0.2: the box slides downhill, its centre
+    accelerating at g (sin θ - μ cos θ). A slide keeps its direction between events and
+    turns where its velocity leaves a 1° cone, so the friction force errs in direction
+    by < 1°: the bound on the acceleration's error is μ g cos θ (1 - cos 1°) / a = 1.8e-4
+    (asserted ≤ 2e-4; 1.6e-5 measured), on the sideways drift μ g cos θ sin 1° / a = 2e-2
+    of the slide (asserted; 5e-5 measured), and friction = μ·normal to 2e-4 (1.3e-5).
+    μ = 0.6: it stays (< 1 µm), the floor carrying the weight."""
     res, x, F = _slope_run_3d(mu)
     ts = np.asarray(res.ts)
     W = 1000.0 * 0.01 * 0.01 * 0.005 * G
@@ -129,9 +131,9 @@ def test_a_box_on_a_coulomb_tilted_half_space(mu):
     if mu < np.tan(THETA):
         sel = ts >= 0.05
         accel = 2 * np.polyfit(ts[sel], x[sel, 0], 2)[0]
-        assert accel == pytest.approx(G * (np.sin(THETA) - mu * np.cos(THETA)), rel=1e-4)
-        assert np.abs(x[:, 1]).max() <= 1e-3 * np.abs(x[:, 0]).max()
-        assert -F[-1, 0] == pytest.approx(mu * F[-1, 2], rel=1e-4)
+        assert accel == pytest.approx(G * (np.sin(THETA) - mu * np.cos(THETA)), rel=2e-4)
+        assert np.abs(x[:, 1]).max() <= 2e-2 * np.abs(x[:, 0]).max()
+        assert -F[-1, 0] == pytest.approx(mu * F[-1, 2], rel=2e-4)
     else:
         assert np.abs(x[:, :2]).max() <= 1e-6
         assert -F[-1, 0] == pytest.approx(W * np.sin(THETA), rel=1e-6)
@@ -212,6 +214,36 @@ def test_coulomb_tends_to_frictionless_and_to_stick(mode):
     du, dF = cmp(tiny, free)
     assert 1e-7 < du <= 1e-4 and dF <= 1e-4  # O(μ): friction acts, weakly
     assert max(cmp(huge, stick)) <= 1e-7
+
+
+def test_a_box_pushed_diagonally_by_a_coulomb_plate_3d():
+    """3D, quasi-static: a 10 x 10 x 5 mm box on a fixed base, pressed 50 µm by a plate
+    with μ = 0.3, which then moves 200 µm along (1, 1)/√2. Every top node ends up
+    sliding, and the plate's tangential force points along the push and is μ times
+    its normal force (≤ 1e-7; 1e-8 measured: the slide directions follow the velocity
+    to within the 1° cone, here exactly the push direction)."""
+    from rheojax.contact import halfspace
+
+    block = rj.mesh.box(0.01, 0.01, 0.005, 2, 2, 1)
+    d = np.array([1.0, 1.0]) / np.sqrt(2.0) * 2e-4
+    traj = Trajectory(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -5e-5], [d[0], d[1], -5e-5]]))
+    plate = halfspace("plate", (0.0, 0.0, 0.005), (0.0, 0.0, -1.0), trajectory=traj, friction=0.3)
+    sc = rj.Scenario.build(
+        block,
+        [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1, 2])],
+        3.0,
+        instruments=[plate],
+        ts=31,
+        rtol=1e-8,
+        atol=1e-10,
+    )
+    res = rj.simulate(rj.Material.preset("clay"), sc)
+    F = np.asarray(res.reaction("plate"))
+    late = np.asarray(res.ts) >= 1.5
+    Ft, Fn = F[late, :2], -F[late, 2]
+    assert np.all(Fn > 0)
+    assert np.abs(np.linalg.norm(Ft, axis=1) / Fn - 0.3).max() <= 1e-7
+    assert np.abs(Ft / np.linalg.norm(Ft, axis=1, keepdims=True) - d / np.linalg.norm(d)).max() <= 1e-7
 
 
 def test_coulomb_friction_in_scenario_files_and_refusals(tmp_path):
