@@ -214,9 +214,10 @@ class EventLoop(eqx.Module):
     ) -> tuple[Float[Array, " P"], dict | None]:
         """Per pair: scaled gap + ε_g (inactive) or compressive force + ε_λ (active),
         and for Coulomb pairs (None without any) the cone margin of a sticking pair,
-        (μ f_n - |λ_t| + ε_λ) / s_F, and the sliding velocity of a sliding one,
-        s·w / s_v + 1e-9 (w: the node's velocity relative to the instrument along the
-        frame's tangential axis), with what :meth:`flip` needs."""
+        (μ f_n - |λ_t| + ε_λ) / s_F (λ_t: the tangential force), the sliding velocity of
+        a sliding one along its direction, ŝ·w / s_v + 1e-9 (w: the node's velocity
+        relative to the instrument, in the face's plane), in 3D its turn (see below),
+        with what :meth:`flip` needs."""
         su = self.ops.su
         st = self.setup
         sc = self.scenario
