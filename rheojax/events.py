@@ -251,8 +251,8 @@ class EventLoop(eqx.Module):
         lam_node = out.lam.reshape(-1, d)[st.pair_nodes(ni)]
         lt = jnp.einsum("pij,pj->pi", proj, lam_node)  # tangential force on the body (P, d)
         w = jnp.einsum("pij,pj->pi", proj, vrel)  # sliding velocity relative to the instrument
-        lt_norm = jnp.sqrt(jnp.sum(lt**2, axis=1))
-        w_norm = jnp.sqrt(jnp.sum(w**2, axis=1))
+        lt_norm = _norm(lt)
+        w_norm = _norm(w)
         along = jnp.sum(pairs.sdir * w, axis=1)
         on = coul & (pairs.active > 0.5)
         stick = on & (pairs.slip == 0)
@@ -550,6 +550,14 @@ class EventLoop(eqx.Module):
 
         final, _ = jax.lax.scan(body, self.initial_carry(), None, length=self.setup.max_events)
         return final
+
+
+def _norm(v: Float[Array, "P d"]) -> Float[Array, " P"]:
+    """Row norms with a finite derivative at zero (sqrt's is infinite there, and zero
+    tangential forces and velocities are common: every pair not in Coulomb contact)."""
+    s = jnp.sum(v**2, axis=1)
+    pos = s > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
 
 
 def _rotate_state(y: State | FiniteState, frames, *, inverse: bool = False) -> State | FiniteState:

@@ -314,3 +314,37 @@ def test_running_out_of_contact_events_is_an_error_not_zeros():
     )
     with pytest.raises(EventLimitError, match=r"max_events = 2 .* t = [0-9.]+ s of 3 s"):
         rj.simulate(rj.Material.preset("clay"), sc)
+
+
+def test_gradient_through_sliding_coulomb_contact_is_finite():
+    """Reverse mode through a run in which the plate's contacts stick, slide and
+    re-stick: the gradient of a force-and-shape loss with respect to the branch moduli
+    is finite and nonzero (the norms of zero tangential forces and velocities had an
+    infinite derivative: NaN). Its agreement with central differences is not asserted
+    here: 1.4e-3 relative is measured against 4e-9 for the sticking plate, a
+    discrepancy whose cause is open (docs/issue-notes.md)."""
+    import jax
+    import jax.numpy as jnp
+
+    W, H = 0.01, 0.005
+    block = rj.mesh.rectangle(W, H, 4, 2)
+    traj = Trajectory(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [0.0, -5e-5], [2e-4, -5e-5]]))
+    plate = halfplane("plate", (0.0, H), (0.0, -1.0), trajectory=traj, friction=0.3)
+    sc = rj.Scenario.build(
+        block,
+        [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1])],
+        3.0,
+        instruments=[plate],
+        ts=13,
+        rtol=1e-9,
+        atol=1e-12,
+    )
+    base = rj.Material.preset("clay")
+    top = block.node_set("top")
+
+    def loss(log_e):
+        r = rj.simulate(rj.Material(base.poisson, jnp.exp(log_e), base.c, base.alpha), sc)
+        return jnp.sum(r.reaction("plate")[:, 0] ** 2) * 1e-2 + 1e8 * jnp.sum(r.u[-1, top, 0] ** 2)
+
+    g = np.asarray(jax.jit(jax.grad(loss))(jnp.log(base.E)))
+    assert np.all(np.isfinite(g)) and np.all(np.abs(g) > 0.1)
