@@ -61,6 +61,7 @@ __all__ = [
     "box_instrument",
     "halfplane",
     "halfspace",
+    "has_coulomb",
     "ContactSetup",
     "contact_setup",
     "PairState",
@@ -297,6 +298,11 @@ def halfplane(
 halfspace = halfplane
 
 
+def has_coulomb(instruments: Sequence[Instrument]) -> bool:
+    """Whether some instrument has Coulomb friction."""
+    return any(ins.coulomb for ins in instruments)
+
+
 # ---------------------------------------------------------------------------------------
 # The contact problem of a scenario: which dofs may be constrained, and by what
 # ---------------------------------------------------------------------------------------
@@ -401,7 +407,7 @@ def contact_setup(
     n_segments = len(bounds) - 1
     # 3D Coulomb friction: a slide also ends where its velocity turns (rheojax.events.TURN_DEG),
     # many times while the block's vibrations die out (a box sliding down a slope: ~30 per pair)
-    turns = d == 3 and any(i.coulomb for i in instruments)
+    turns = d == 3 and has_coulomb(instruments)
     per_pair, cap = (40, 5000) if turns else (4, 2000)
     bound = int(max_events) if max_events is not None else int(min(per_pair * n_pairs + 2 * n_segments + 8, cap))
     return ContactSetup(
@@ -507,7 +513,7 @@ class ContactTargets(eqx.Module):
     @property
     def has_coulomb(self) -> bool:
         """Whether some instrument has Coulomb friction (static)."""
-        return any(ins.coulomb for ins in self.instruments)
+        return has_coulomb(self.instruments)
 
     def _acting(self, i: int, k: Int[Array, " nS"], fowner: Int[Array, " nS"]) -> Bool[Array, " nS"]:
         """Whether instrument i's pair with each superset dof's node is active and acts
@@ -557,9 +563,9 @@ class ContactTargets(eqx.Module):
 
     def slide_dofs(self) -> tuple[Int[Array, " nS"], Float[Array, " nS"], Int[Array, " nS"]]:
         """The sliding Coulomb contacts, per superset dof: the instrument it slides on
-        (-1: none), and the row operation that puts the friction force -s μ f_n on a
-        sliding tangential dof b: row b gains ``coef`` = s μ σ times row ``src``, the
-        node's normal dof a (f_n = σ λ_a; :class:`rheojax.linalg.RowMix`)."""
+        (-1: none), and the row operation that puts the friction force -μ f_n ŝ on a
+        sliding node: its tangential row b (axis t_b) gains ``coef`` = μ σ (t_b·ŝ) times
+        row ``src``, the node's normal dof a (f_n = σ λ_a; :class:`rheojax.linalg.RowMix`)."""
         st = self.setup
         ni = len(self.instruments)
         d = self.instruments[0].dim
@@ -570,12 +576,7 @@ class ContactTargets(eqx.Module):
         inst_pick = -jnp.ones(len(st.S), dtype=jnp.int32)
         coef = jnp.zeros(len(st.S))
         src = jnp.asarray(st.S)
-        # each dof's axis in global coordinates (a column of its node's frame)
-        if self.needs_frames:
-            Rn = self.cand_frames()[k]
-            axis_s = jnp.take_along_axis(Rn, comp[:, None, None], axis=2)[:, :, 0]
-        else:
-            axis_s = jnp.eye(d)[comp]
+        axis_s = self.dof_axes()
         for i in reversed(range(ni)):
             inst = self.instruments[i]
             if not inst.coulomb:
@@ -593,6 +594,16 @@ class ContactTargets(eqx.Module):
             src = jnp.where(sliding, node * d + axis, src)
         on = inst_pick >= 0
         return inst_pick, jnp.where(on, coef, 0.0), jnp.where(on, src, jnp.asarray(st.S))
+
+    def dof_axes(self) -> Float[Array, "nS dim"]:
+        """Each superset dof's axis in global coordinates: a column of its node's frame
+        (:meth:`cand_frames`; the coordinate axis where no frame is needed)."""
+        st = self.setup
+        comp = jnp.asarray(st.s_comp)
+        if not self.needs_frames:
+            return jnp.eye(self.instruments[0].dim)[comp]
+        Rn = self.cand_frames()[jnp.maximum(jnp.asarray(st.s_cand), 0)]  # (n_S, d, d)
+        return jnp.take_along_axis(Rn, comp[:, None, None], axis=2)[:, :, 0]
 
     def row_mix(self, n_dof: int) -> tuple[RowMix, Float[Array, " nS"]]:
         """:meth:`slide_dofs` as the row operation on all ``n_dof`` dofs, and the
@@ -631,11 +642,8 @@ class ContactTargets(eqx.Module):
         Xn = jnp.asarray(st.s_Xn)
         d_c = jnp.zeros(len(st.S))
         v_c = jnp.zeros(len(st.S))
-        # a held tangential dof in a node's frame: the frame's axis of where it stuck
-        axis_s = None
-        if self.needs_frames:
-            Rn = self.cand_frames()[jnp.maximum(jnp.asarray(st.s_cand), 0)]  # (n_S, d, d)
-            axis_s = jnp.take_along_axis(Rn, comp[:, None, None], axis=2)[:, :, 0]  # (n_S, d)
+        # a held tangential dof: its axis (in a node's frame, the frame's) of where it stuck
+        axis_s = self.dof_axes()
         for i, ins in enumerate(self.instruments):
             off, doff = ins.offset(t, ref)
             f = self.pairs.face[p]
@@ -643,12 +651,8 @@ class ContactTargets(eqx.Module):
             c = jnp.asarray(ins.faces_c)[f]
             sigma = jnp.sign(jnp.take_along_axis(n, comp[:, None], axis=1)[:, 0])
             d_norm = sigma * (c + n @ off - jnp.sum(n * Xn, axis=1))
-            if axis_s is None:
-                d_tan = self.pairs.tbase[p, comp] + off[comp]
-                v_tan = doff[comp]
-            else:
-                d_tan = jnp.sum(axis_s * (self.pairs.tbase[p] + off), axis=1)
-                v_tan = axis_s @ doff
+            d_tan = jnp.sum(axis_s * (self.pairs.tbase[p] + off), axis=1)
+            v_tan = axis_s @ doff
             sel = inst == i
             d_c = jnp.where(sel, jnp.where(normal, d_norm, d_tan), d_c)
             v_c = jnp.where(sel, jnp.where(normal, sigma * (n @ doff), v_tan), v_c)

@@ -40,7 +40,15 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from .assembly import scatter_dofs
-from .contact import ContactSetup, ContactTargets, PairState, instrument_totals, pair_force, pair_geometry
+from .contact import (
+    ContactSetup,
+    ContactTargets,
+    PairState,
+    has_coulomb,
+    instrument_totals,
+    pair_force,
+    pair_geometry,
+)
 from .dynamics import Outputs, SegmentTerm, State
 from .finite import FiniteState
 from .frames import rotate_dofs
@@ -207,7 +215,7 @@ class EventLoop(eqx.Module):
 
     @property
     def has_coulomb(self) -> bool:
-        return any(ins.coulomb for ins in self.scenario.instruments)
+        return has_coulomb(self.scenario.instruments)
 
     def pair_values(
         self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState

@@ -139,23 +139,21 @@ def test_a_box_on_a_coulomb_tilted_half_space(mu):
         assert -F[-1, 0] == pytest.approx(W * np.sin(THETA), rel=1e-6)
 
 
-def _push_run(friction, mode):
+def _push_scenario(friction, **options):
     """A 10 x 5 mm clay block on a fixed base, pressed 50 µm by a plate (0-1 s), which
-    then moves 200 µm sideways (1-3 s)."""
+    then moves 200 µm sideways (1-3 s); ``options`` go to Scenario.build."""
     W, H = 0.01, 0.005
     block = rj.mesh.rectangle(W, H, 4, 2)
     traj = Trajectory(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [0.0, -5e-5], [2e-4, -5e-5]]))
     plate = halfplane("plate", (0.0, H), (0.0, -1.0), trajectory=traj, friction=friction)
-    sc = rj.Scenario.build(
-        block,
-        [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1])],
-        3.0,
-        mode=mode,
-        instruments=[plate],
-        ts=31,
-        rtol=1e-8,
-        atol=1e-10,
+    return rj.Scenario.build(
+        block, [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1])], 3.0, instruments=[plate], **options
     )
+
+
+def _push_run(friction, mode):
+    """:func:`_push_scenario`, run in ``mode`` (31 saves, rtol 1e-8)."""
+    sc = _push_scenario(friction, mode=mode, ts=31, rtol=1e-8, atol=1e-10)
     return sc, rj.simulate(rj.Material.preset("clay"), sc)
 
 
@@ -300,18 +298,7 @@ def test_running_out_of_contact_events_is_an_error_not_zeros():
     otherwise be silent zeros."""
     from rheojax.simulate import EventLimitError
 
-    W, H = 0.01, 0.005
-    block = rj.mesh.rectangle(W, H, 4, 2)
-    traj = Trajectory(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [0.0, -5e-5], [2e-4, -5e-5]]))
-    plate = halfplane("plate", (0.0, H), (0.0, -1.0), trajectory=traj, friction=0.3)
-    sc = rj.Scenario.build(
-        block,
-        [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1])],
-        3.0,
-        instruments=[plate],
-        ts=31,
-        max_events=2,
-    )
+    sc = _push_scenario(0.3, ts=31, max_events=2)
     with pytest.raises(EventLimitError, match=r"max_events = 2 .* t = [0-9.]+ s of 3 s"):
         rj.simulate(rj.Material.preset("clay"), sc)
 
@@ -326,21 +313,9 @@ def test_gradient_through_sliding_coulomb_contact_is_finite():
     import jax
     import jax.numpy as jnp
 
-    W, H = 0.01, 0.005
-    block = rj.mesh.rectangle(W, H, 4, 2)
-    traj = Trajectory(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [0.0, -5e-5], [2e-4, -5e-5]]))
-    plate = halfplane("plate", (0.0, H), (0.0, -1.0), trajectory=traj, friction=0.3)
-    sc = rj.Scenario.build(
-        block,
-        [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1])],
-        3.0,
-        instruments=[plate],
-        ts=13,
-        rtol=1e-9,
-        atol=1e-12,
-    )
+    sc = _push_scenario(0.3, ts=13, rtol=1e-9, atol=1e-12)
     base = rj.Material.preset("clay")
-    top = block.node_set("top")
+    top = sc.mesh.node_set("top")
 
     def loss(log_e):
         r = rj.simulate(rj.Material(base.poisson, jnp.exp(log_e), base.c, base.alpha), sc)
