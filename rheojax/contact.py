@@ -49,7 +49,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .constraints import Constraint, target_vector
 from .frames import face_frame, is_axis_aligned
-from .linalg import RowMix
+from .linalg import NodeCoupling, RowMix
 from .mesh import Mesh
 from .protocol import Trajectory, displacement_scale
 
@@ -442,6 +442,15 @@ class PairState(eqx.Module):
     sdir: Float[Array, "P dim"]  # the sliding direction (unit, tangent to the face, global)
     onset: Float[Array, " P"]  # when the pair's current slide began
     turned: Float[Array, " P"]  # 1.0: that slide's direction was reversed at its onset
+    # dynamic 3D slides: the damping ζ = μ f_n / |w| (N s/m) of the linearised friction
+    # direction, set with sdir (0: none; see ContactTargets.damper)
+    sdamp: Float[Array, " P"]
+    # 3D slides: 1.0 where the velocity was still off the direction set again and again
+    # at the same instant (events.REAIMS times); the slide then keeps its direction until the velocity turns from its
+    # own direction at that instant, wdir (unit, global; see EventLoop.flip)
+    aimed: Float[Array, " P"]
+    wdir: Float[Array, "P dim"]
+    reaims: Float[Array, " P"]  # how often the direction was set again at the instant `onset`
 
 
 class ContactTargets(eqx.Module):
@@ -595,15 +604,58 @@ class ContactTargets(eqx.Module):
         on = inst_pick >= 0
         return inst_pick, jnp.where(on, coef, 0.0), jnp.where(on, src, jnp.asarray(st.S))
 
+    def damper(self, n_dof: int) -> NodeCoupling:
+        """The linearised direction of the friction force on sliding nodes (3D).
+
+        Coulomb's force on a node sliding at w (relative to the instrument, in the
+        face's plane) is -μ f_n w/|w|; about the slide's direction ŝ it is
+        -μ f_n ŝ - ζ (I - ŝŝᵀ) w to first order, with ζ = μ f_n / |w| frozen where ŝ
+        was set (:attr:`PairState.sdamp`). The second term, a damper on the velocity
+        across ŝ, lets the force follow a turning velocity within a segment, which
+        keeps the segment affine. On the tangential dofs k, l of a node (frame axes
+        t_k, s_k = t_k·ŝ): C_kk = ζ (1 - s_k²), C_kl = -ζ s_k s_l."""
+        st = self.setup
+        ni = len(self.instruments)
+        d = self.instruments[0].dim
+        k = jnp.maximum(jnp.asarray(st.s_cand), 0)
+        comp = jnp.asarray(st.s_comp)
+        node = jnp.asarray(st.S) // d
+        S = jnp.asarray(st.S)
+        fowner = self._cand_frame_owner()
+        axis_s = self.dof_axes()
+        diag = jnp.zeros(len(st.S))
+        off = jnp.zeros(len(st.S))
+        partner = S
+        for i in reversed(range(ni)):
+            inst = self.instruments[i]
+            if not inst.coulomb:
+                continue
+            p = k * ni + i
+            axis = inst.axis_j[self.pairs.face[p]]
+            sliding = self._acting(i, k, fowner) & (axis != comp) & (self.pairs.slip[p] == 1)
+            other = jnp.clip(3 - axis - comp, 0, d - 1)  # the node's other tangential axis (d = 3)
+            s_k = jnp.sum(axis_s * self.pairs.sdir[p], axis=1)
+            axis_o = self.dof_axes_of(other)
+            s_l = jnp.sum(axis_o * self.pairs.sdir[p], axis=1)
+            z = self.pairs.sdamp[p]
+            diag = jnp.where(sliding, z * (1.0 - s_k**2), diag)
+            off = jnp.where(sliding, -z * s_k * s_l, off)
+            partner = jnp.where(sliding, node * d + other, partner)
+        return NodeCoupling(
+            jnp.zeros(n_dof).at[S].set(diag), jnp.zeros(n_dof).at[S].set(off), jnp.arange(n_dof).at[S].set(partner)
+        )
+
+    def dof_axes_of(self, comp: Int[Array, " nS"]) -> Float[Array, "nS dim"]:
+        """Axis ``comp`` of each superset dof's node frame, in global coordinates."""
+        if not self.needs_frames:
+            return jnp.eye(self.instruments[0].dim)[comp]
+        Rn = self.cand_frames()[jnp.maximum(jnp.asarray(self.setup.s_cand), 0)]  # (n_S, d, d)
+        return jnp.take_along_axis(Rn, comp[:, None, None], axis=2)[:, :, 0]
+
     def dof_axes(self) -> Float[Array, "nS dim"]:
         """Each superset dof's axis in global coordinates: a column of its node's frame
         (:meth:`cand_frames`; the coordinate axis where no frame is needed)."""
-        st = self.setup
-        comp = jnp.asarray(st.s_comp)
-        if not self.needs_frames:
-            return jnp.eye(self.instruments[0].dim)[comp]
-        Rn = self.cand_frames()[jnp.maximum(jnp.asarray(st.s_cand), 0)]  # (n_S, d, d)
-        return jnp.take_along_axis(Rn, comp[:, None, None], axis=2)[:, :, 0]
+        return self.dof_axes_of(jnp.asarray(self.setup.s_comp))
 
     def row_mix(self, n_dof: int) -> tuple[RowMix, Float[Array, " nS"]]:
         """:meth:`slide_dofs` as the row operation on all ``n_dof`` dofs, and the
@@ -633,7 +685,8 @@ class ContactTargets(eqx.Module):
         frictionless normal dof follows its face, σ n·u = σ (c + n·o(t) - n·X) with
         σ = the sign of n along the dof's axis (for an axis-aligned face simply
         u_a = σ c + o_a - X_a); a sticking dof stays where it touched, relative to the
-        instrument's offset o(t)."""
+        instrument's offset o(t). A sliding Coulomb dof is not constrained; its target
+        velocity is its instrument's along its axis (for :meth:`damper`)."""
         st = self.setup
         pos, vel = target_vector(self.constraints, range(len(self.constraints)), t, ref)
         d_s, v_s = pos[jnp.asarray(st.s_col)], vel[jnp.asarray(st.s_col)]
@@ -656,6 +709,12 @@ class ContactTargets(eqx.Module):
             sel = inst == i
             d_c = jnp.where(sel, jnp.where(normal, d_norm, d_tan), d_c)
             v_c = jnp.where(sel, jnp.where(normal, sigma * (n @ doff), v_tan), v_c)
+        if self.has_coulomb:  # a sliding dof: the velocity of its instrument along its axis
+            slide_inst, _, _ = self.slide_dofs()
+            for i, ins in enumerate(self.instruments):
+                if ins.coulomb:
+                    _, doff = ins.offset(t, ref)
+                    v_c = jnp.where(slide_inst == i, axis_s @ doff, v_c)
         use_static = self.static_active > 0.5
         return jnp.where(use_static, d_s, d_c), jnp.where(use_static, v_s, v_c)
 

@@ -48,7 +48,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .assembly import Assembly, scatter_dofs
-from .linalg import BandedCholesky, BandedLayout, BandedLU, RowMix
+from .linalg import BandedCholesky, BandedLayout, BandedLU, NodeCoupling, RowMix
 from .solvers import AffineTerm, LinearESDIRK
 
 __all__ = ["State", "Outputs", "SegmentTerm", "QuasiStaticTerm", "DynamicTerm", "dynamic_bands"]
@@ -120,6 +120,7 @@ class SegmentTerm(AffineTerm):
     sv: float
     mix: RowMix | None  # sliding Coulomb contacts: their row operation (None: none)
     slide: Float[Array, " nc"] | None  # which cdofs slide (their friction force is reported)
+    damp: NodeCoupling | None  # dynamic 3D slides: the linearised friction direction (None: none)
 
     @property
     def n_dof(self) -> int:
@@ -300,13 +301,16 @@ class DynamicTerm(SegmentTerm):
         z = jnp.tensordot(self.E, q, axes=1) + self.c_v * v
         F = self.f - self._K_mv(z)
         a_c = scatter_dofs(self.n_dof, c, self.cactive * (-2.0 * self.psi * (v[c] - dv) - self.psi**2 * (u[c] - d)))
+        Fa = F
+        if self.damp is not None:  # the friction force's turn with the sliding velocity
+            Fa = F - self.damp.apply(v - scatter_dofs(self.n_dof, c, dv))
         if self.consistent:
             assert self.mass_factor is not None  # made by Dynamic.term with consistent mass
-            a = self.layout.solve(self.mass_factor, self._mixed(F - self._mass_mv(a_c)), self.free) + a_c
+            a = self.layout.solve(self.mass_factor, self._mixed(Fa - self._mass_mv(a_c)), self.free) + a_c
         elif self.mix is None:
-            a = self.free * F / self.mass_values + a_c
+            a = self.free * Fa / self.mass_values + a_c
         else:  # a sliding row b: m_b a_b = F_b - s μ σ λ_a, λ_a = m_a a_a - F_a
-            a = self.free * self._mixed(F - self.mass_values * a_c) / self.mass_values + a_c
+            a = self.free * self._mixed(Fa - self.mass_values * a_c) / self.mass_values + a_c
         return a, F
 
     def rhs(self, t: Float[ArrayLike, ""], y: State, args: Any, ref: Float[ArrayLike, ""] | None = None) -> State:
@@ -322,6 +326,8 @@ class DynamicTerm(SegmentTerm):
     def prepare(self, theta: Float[ArrayLike, ""], ref: Float[ArrayLike, ""], args: Any) -> Any:
         _, s = self._shift(theta)
         (KD, KL), (MD, ML) = self.K_band, self.M_band
+        if self.damp is not None:  # its damper C enters as θ C (C lies in the diagonal blocks)
+            MD = MD + theta * self.damp.blocks(self.layout)
         if self.mix is not None:  # sliding Coulomb contacts: the free rows of E (θ s K + M)
             return theta, self.layout.factor_mixed(theta * s * KD + MD, theta * s * KL + ML, self.mix, self.free)
         return theta, self.layout.factor_band(theta * s * KD + MD, theta * s * KL + ML, self.free)
@@ -337,6 +343,8 @@ class DynamicTerm(SegmentTerm):
         zb = jnp.tensordot(self.E * w, xq, axes=1)
         # A Wc = θ s K Wc + M Wc: one product with K for both terms
         rhs = self._mass_mv(xv - Wc) - theta * self._K_mv(zb + s * Wc)
+        if self.damp is not None:
+            rhs = rhs - theta * self.damp.apply(Wc)
         Wv = self.layout.solve(fac, self._mixed(rhs), self.free) + Wc
         return self._pack(xu + theta * Wv, Wv, (xq + theta * Wv[None]) * w[:, None])
 

@@ -65,6 +65,8 @@ TURN_DEG = 1.0
 # ... once it is faster than ~TURN_FLOOR / (1 - cos TURN_DEG) velocity units (quasi-static,
 # dynamic; see EventLoop.pair_values)
 TURN_FLOOR = (1e-6, 1e-4)
+# ... and turns at most this often at one instant (see EventLoop.flip)
+REAIMS = 10
 
 
 class StepBisection(optx.Bisection):
@@ -148,6 +150,7 @@ class EventLoop(eqx.Module):
         cact = targets.active_mask()
         n_con = len(sc.constraints)
         mix, slide = targets.row_mix(self.ops.asm.n_dof) if targets.has_coulomb else (None, None)
+        damp = targets.damper(self.ops.asm.n_dof) if self.damped else None
         return ConstraintView(
             free=1.0 - scatter_dofs(self.ops.asm.n_dof, jnp.asarray(st.S), cact),
             cdofs=st.S,
@@ -162,6 +165,7 @@ class EventLoop(eqx.Module):
             rep=np.arange(len(st.S)),
             mix=mix,
             slide=slide,
+            damp=damp,
         )
 
     def term(self, pairs: PairState, kappa, t_start) -> tuple[SegmentTerm, Float[Array, "n d d"] | None]:
@@ -216,6 +220,22 @@ class EventLoop(eqx.Module):
     @property
     def has_coulomb(self) -> bool:
         return has_coulomb(self.scenario.instruments)
+
+    @property
+    def damped(self) -> bool:
+        """Whether sliding nodes carry the damper of the linearised friction direction
+        (:meth:`rheojax.contact.ContactTargets.damper`): 3D Coulomb contacts in the
+        dynamic mode, where a light sliding node turns its velocity faster than
+        events could follow. (In 2D the direction can only reverse; quasi-static
+        velocities follow the equilibrium.)"""
+        return self.has_coulomb and self.ops.asm.dim == 3 and isinstance(self.scenario.mode, Dynamic)
+
+    def slide_floor(self) -> float:
+        """The speed (m/s) below which a slide's direction is not followed (see
+        :meth:`pair_values`), and the least speed of the damper's ζ = μ f_n / |w|."""
+        dyn = isinstance(self.scenario.mode, Dynamic)
+        v_ref = self.scenario.sv if dyn else self.ops.su / self.scenario.end_time
+        return (TURN_FLOOR[1] if dyn else TURN_FLOOR[0]) * v_ref
 
     def pair_values(
         self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState
@@ -277,13 +297,27 @@ class EventLoop(eqx.Module):
         dyn = isinstance(sc.mode, Dynamic)
         v_ref = sc.sv if dyn else su / sc.end_time
         floor = TURN_FLOOR[1] if dyn else TURN_FLOOR[0]
-        veer = (along - cos_turn * w_norm) / v_ref + floor if d == 3 and TURN_DEG > 0 else None
+        veer = veer_w = None
+        if d == 3 and TURN_DEG > 0:
+            veer = (along - cos_turn * w_norm) / v_ref + floor
+            # a slide whose velocity was off its direction where that was set (aimed):
+            # where the velocity turns from its own direction at that instant
+            veer_w = (jnp.sum(pairs.wdir * w, axis=1) - cos_turn * w_norm) / v_ref + floor
+        # with the damper, also where the force it adds across ŝ leaves that cone:
+        # ζ |w_⊥| > tan(TURN_DEG) μ f_n (ζ frozen when ŝ was set; a new segment
+        # sets both afresh)
+        aim = None
+        if self.damped and TURN_DEG > 0:
+            w_perp = _norm(w - along[:, None] * pairs.sdir)
+            aim = (np.tan(np.deg2rad(TURN_DEG)) * mu * fp - pairs.sdamp * w_perp + self.eps_f) / self.fscale
         info = dict(
             stick=stick,
             sliding=sliding,
             cone=cone,
             vel=vel,
             veer=veer,
+            veer_w=veer_w,
+            aim=aim,
             lt=lt,
             lt_norm=lt_norm,
             w=w,
@@ -302,7 +336,9 @@ class EventLoop(eqx.Module):
             return base
         slide = jnp.minimum(base, info["vel"])
         if info["veer"] is not None:
-            slide = jnp.minimum(slide, info["veer"])
+            slide = jnp.minimum(slide, jnp.where(pairs.aimed < 0.5, info["veer"], info["veer_w"]))
+        if info["aim"] is not None:
+            slide = jnp.minimum(slide, info["aim"])
         return jnp.where(info["stick"], jnp.minimum(base, info["cone"]), jnp.where(info["sliding"], slide, base))
 
     def event_values(
@@ -361,21 +397,52 @@ class EventLoop(eqx.Module):
             unhold = ~past & (slip == 2)
             # 3D: a slide whose velocity left the cone about its direction takes the
             # velocity's direction (a turn of more than 90°: the reversal above)
+            # A slide's velocity may jump with its direction (quasi-static slides, whose
+            # velocity follows the equilibrium of the friction forces), so that a
+            # direction set at an instant is off the velocity at once. A slide that
+            # turned or reversed (e.g. at a kink of the instrument's path, where the forcing
+            # dominates and the iteration s <- w(s) converges in a few) turns again at
+            # the same instant, up to REAIMS times; a slide that begins keeps the
+            # direction of its stick force (many nodes that start sliding together need
+            # not converge). Then the direction is kept ("aimed"), and the slide turns
+            # next where its velocity turns from its own direction at that instant
+            # (wdir).
             reorient = jnp.zeros_like(turn)
+            disarm = jnp.zeros_like(turn)
+            wdir = pairs.wdir
+            now = past & (jnp.abs(t - pairs.onset) <= 1e-9 * (1.0 + jnp.abs(t)))
             if info["veer"] is not None:
-                reorient = (
-                    info["sliding"] & crossed(info["veer"], info0["veer"]) & (info["along"] > 0) & ~restick & ~release
+                aimed0 = pairs.aimed > 0.5
+                veered = jnp.where(
+                    aimed0, crossed(info["veer_w"], info0["veer_w"]), crossed(info["veer"], info0["veer"])
                 )
+                if info["aim"] is not None:
+                    veered = veered | crossed(info["aim"], info0["aim"])
+                want = info["sliding"] & veered & (info["along"] > 0) & ~restick & ~release
+                again = now & (pairs.reaims >= REAIMS)
+                reorient = want & ~again
+                disarm = want & again
             unit = lambda v, nv: v / jnp.where(nv > 0, nv, 1.0)[:, None]  # noqa: E731
             sdir = jnp.where(to_slip[:, None], -unit(info["lt"], info["lt_norm"]), pairs.sdir)
             sdir = jnp.where((turn | reorient)[:, None], unit(info["w"], info["w_norm"]), sdir)
+            sdamp = pairs.sdamp
+            if self.damped:  # ζ = μ f_n / |w| where the direction is set (|w| at least the floor)
+                zeta = info["mu"] * jnp.maximum(info["fn"], 0.0) / jnp.maximum(info["w_norm"], self.slide_floor())
+                sdamp = jnp.where(to_slip | turn | reorient, zeta, sdamp)
             slip = jnp.where(to_slip, 1.0, slip)
             slip = jnp.where(hold, 2.0, jnp.where((restick & ~fresh) | unhold, 0.0, slip))
-            onset = jnp.where(to_slip | turn, t, pairs.onset)
+            onset = jnp.where(to_slip | turn | reorient, t, pairs.onset)
+            aimed = jnp.where(to_slip | turn | restick | reorient, 0.0, jnp.where(disarm, 1.0, pairs.aimed))
+            wdir = jnp.where(disarm[:, None], unit(info["w"], info["w_norm"]), wdir)
+            # (a slide that begins keeps the direction of its stick force at this
+            # instant; one that turned at its onset may turn again)
+            reaims = jnp.where(reorient, jnp.where(now, pairs.reaims + 1.0, 1.0), pairs.reaims)
+            reaims = jnp.where(to_slip, float(REAIMS), jnp.where(turn, 0.0, reaims))
             turned = jnp.where(turn, 1.0, jnp.where(to_slip, 0.0, pairs.turned))
             restick = restick & ~turn
         else:
-            onset, turned, sdir = pairs.onset, pairs.turned, pairs.sdir
+            onset, turned, sdir, sdamp = pairs.onset, pairs.turned, pairs.sdir, pairs.sdamp
+            aimed, wdir, reaims = pairs.aimed, pairs.wdir, pairs.reaims
         slip = jnp.where(activate | release, 0.0, slip)
         # sticking: remember where the node met the instrument (or stopped sliding on
         # it), relative to the instrument's offset, in every direction (the tangential
@@ -388,7 +455,8 @@ class EventLoop(eqx.Module):
             off, _ = ins.offset(t)
             tb = jnp.where(((activate | restick) & (inst_idx == i))[:, None], ud - off[None, :], tb)
         act = jnp.where(activate, 1.0, jnp.where(release, 0.0, pairs.active))
-        return PairState(act, fc, tb, slip, sdir, onset, turned)
+        aimed = jnp.where(activate | release, 0.0, aimed)
+        return PairState(act, fc, tb, slip, sdir, onset, turned, sdamp, aimed, wdir, reaims)
 
     # -- the scan -------------------------------------------------------------------
     def start_time(self, t):
@@ -417,6 +485,10 @@ class EventLoop(eqx.Module):
             jnp.zeros(self.n_pairs),
             jnp.zeros((self.n_pairs, self.ops.asm.dim)),
             jnp.full(self.n_pairs, -jnp.inf),
+            jnp.zeros(self.n_pairs),
+            jnp.zeros(self.n_pairs),
+            jnp.zeros(self.n_pairs),
+            jnp.zeros((self.n_pairs, self.ops.asm.dim)),
             jnp.zeros(self.n_pairs),
         )
         kappa0 = jnp.asarray(float(st.seg_kappa[0]))

@@ -33,7 +33,7 @@ import numpy as np
 from jax.scipy.linalg import solve_triangular
 from jaxtyping import Array, ArrayLike, Float, Int
 
-__all__ = ["BandedLayout", "BandedCholesky", "BandedLU", "RowMix", "banded_layout"]
+__all__ = ["BandedLayout", "BandedCholesky", "BandedLU", "RowMix", "NodeCoupling", "banded_layout"]
 
 
 class BandedCholesky(eqx.Module):
@@ -240,6 +240,31 @@ class RowMix(eqx.Module):
         pi, ps = pos, pos[self.src]
         eye = jnp.broadcast_to(jnp.eye(layout.b, dtype=self.coef.dtype), (layout.nb, layout.b, layout.b))
         return eye.at[pi // layout.b, pi % layout.b, ps % layout.b].add(self.coef)
+
+
+class NodeCoupling(eqx.Module):
+    """A matrix that couples each dof with at most one other dof of its node:
+    C = diag(``diag``) + Σ_i ``off[i]`` e_i e_{``partner[i]``}ᵀ (``off`` zero where a dof
+    is coupled to nothing). It lies in the diagonal blocks of the band layout. 3D
+    Coulomb friction: the linearised change of a sliding node's friction direction
+    (a damper on its two tangential dofs)."""
+
+    diag: Float[Array, " ndof"]
+    off: Float[Array, " ndof"]
+    partner: Int[Array, " ndof"]
+
+    def apply(self, x: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
+        """C x (x may have trailing dims)."""
+        shape = (-1,) + (1,) * (jnp.ndim(x) - 1)
+        return self.diag.reshape(shape) * x + self.off.reshape(shape) * x[self.partner]
+
+    def blocks(self, layout: BandedLayout) -> Float[Array, "nb b b"]:
+        """C in the band layout: its diagonal blocks (the others are zero)."""
+        pos = jnp.asarray(layout.pos)
+        pi, pp = pos, pos[self.partner]
+        out = jnp.zeros((layout.nb, layout.b, layout.b), self.diag.dtype)
+        out = out.at[pi // layout.b, pi % layout.b, pi % layout.b].add(self.diag)
+        return out.at[pi // layout.b, pi % layout.b, pp % layout.b].add(self.off)
 
 
 class BandedLayout(eqx.Module):

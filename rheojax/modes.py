@@ -34,7 +34,7 @@ from .finite import FiniteDynamicTerm, FiniteQuasiStaticTerm, FiniteState
 from .frames import BlockMap, block_map, rotate_dofs, rotate_values
 from .kinematics import AbstractKinematics, Finite, Small
 from .lifting import lifting, selection
-from .linalg import BandedLayout, RowMix
+from .linalg import BandedLayout, NodeCoupling, RowMix
 from .material import Material
 from .solvers import QuantisedStepSize
 
@@ -129,6 +129,9 @@ class ConstraintView(eqx.Module):
         mix, slide: sliding Coulomb contacts (None: no Coulomb instrument): the row
             operation that puts the friction forces on the sliding dofs, and which of
             ``cdofs`` slide (their contact force is reported like a multiplier).
+        damp: dynamic 3D Coulomb contacts: the damper of the linearised friction
+            direction on the sliding dofs (None: none;
+            :meth:`rheojax.contact.ContactTargets.damper`).
     """
 
     free: Float[Array, " ndof"]
@@ -145,6 +148,7 @@ class ConstraintView(eqx.Module):
     lift_key: Hashable | None = eqx.field(static=True, default=None)
     mix: RowMix | None = None
     slide: Float[Array, " nc"] | None = None
+    damp: NodeCoupling | None = None
 
 
 class DynamicBands(eqx.Module):
@@ -229,6 +233,7 @@ class AbstractMode(eqx.Module):
             sv=ops.sv,
             mix=view.mix,
             slide=view.slide,
+            damp=view.damp,
         )
 
 

@@ -114,6 +114,10 @@ def test_resolvent_of_a_contact_segment(mode, friction):
         jnp.zeros((len(active), 2)),
         jnp.zeros(len(active)),
         jnp.zeros(len(active)),
+        jnp.zeros(len(active)),
+        jnp.zeros(len(active)),
+        jnp.zeros((len(active), 2)),
+        jnp.zeros(len(active)),
     )
     term, frames = loop.term(pairs, jnp.asarray(1.0), 0.0)
     assert (frames is not None) == (friction == "frictionless")
@@ -161,3 +165,43 @@ def test_event_bisection_locates_falling_roots(fn, root):
     sol = optx.root_find(fn, solver, 1.0, options={"lower": 0.0, "upper": 2.0}, throw=True)
     assert abs(float(sol.value) - root) <= 1e-10
     assert int(sol.stats["num_steps"]) <= 40  # halves the bracket each step: log2(2 / 1e-10) = 34.2
+
+
+@pytest.mark.parametrize("mass", ["lumped", "consistent"])
+def test_resolvent_of_a_3d_coulomb_slide_with_its_damper(mass):
+    """A dynamic 3D segment in which the top nodes of a box slide on a Coulomb plate
+    (μ = 0.3, directions at random in the plane): the friction row operation and the
+    damper of the linearised direction (nonsymmetric, coupling each node's two
+    tangential dofs) are in the vector field and in its resolvent alike."""
+    from rheojax.contact import halfspace
+
+    block = rj.mesh.box(0.01, 0.01, 0.005, 2, 2, 1)
+    plate = halfspace("plate", (0.0, 0.0, 0.005), (0.0, 0.0, -1.0), friction=0.3)
+    mode = rj.Dynamic(mass=mass)
+    sc = rj.Scenario.build(
+        block, [rj.fixed("base", block.node_set("bottom"), [0, 1, 2])], 1.0, mode=mode, instruments=[plate]
+    )
+    ops = operators(rj.Material.preset("clay"), sc)
+    loop = EventLoop(ops, mode.prepare(ops), sc, mode.adjoint(), True)
+    st = sc.schedule.contact
+    P = len(st.cand_nodes)
+    top = set(block.node_set("top").tolist())
+    active = np.array([float(int(n) in top) for n in st.cand_nodes])
+    phi = np.asarray(jax.random.uniform(jax.random.PRNGKey(3), (P,), minval=0.0, maxval=2 * np.pi))
+    sdir = np.stack([np.cos(phi), np.sin(phi), np.zeros(P)], axis=1)
+    pairs = PairState(
+        jnp.asarray(active),
+        jnp.zeros(P, int),
+        jnp.zeros((P, 3)),
+        jnp.asarray(active),  # every active pair slides
+        jnp.asarray(sdir),
+        jnp.zeros(P),
+        jnp.zeros(P),
+        jnp.asarray(50.0 * active),  # ζ (N s/m)
+        jnp.zeros(P),
+        jnp.zeros((P, 3)),
+        jnp.zeros(P),
+    )
+    term, _ = loop.term(pairs, jnp.asarray(1.0), 0.0)
+    assert term.damp is not None and float(jnp.abs(term.damp.off).max()) > 0
+    _check_resolvent(term, mode.initial_state(ops), 0.3, 0.05)

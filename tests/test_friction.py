@@ -214,34 +214,63 @@ def test_coulomb_tends_to_frictionless_and_to_stick(mode):
     assert max(cmp(huge, stick)) <= 1e-7
 
 
-def test_a_box_pushed_diagonally_by_a_coulomb_plate_3d():
-    """3D, quasi-static: a 10 x 10 x 5 mm box on a fixed base, pressed 50 µm by a plate
-    with μ = 0.3, which then moves 200 µm along (1, 1)/√2. Every top node ends up
-    sliding, and the plate's tangential force points along the push and is μ times
-    its normal force (≤ 1e-7; 1e-8 measured: the slide directions follow the velocity
-    to within the 1° cone, here exactly the push direction)."""
+@pytest.mark.parametrize("mode", ["quasi-static", "dynamic"])
+def test_a_box_pushed_diagonally_by_a_coulomb_plate_3d(mode):
+    """3D: a 10 x 10 x 5 mm box on a fixed base, pressed 50 µm by a plate with μ = 0.3,
+    which then moves 200 µm along (1, 1)/√2.
+
+    - At every save time and every top node, the contact force lies in the cone:
+      |λ_t| ≤ μ f_n (quasi-static to 1e-9: the friction force is -μ f_n ŝ exactly;
+      dynamic to 2e-4: the damper of the linearised direction adds a force across ŝ
+      of at most tan 1° μ f_n, so |λ_t| ≤ μ f_n / cos 1°).
+    - Pressed, the top nodes slide outwards at |λ_t| = μ f_n (the middle one sticks).
+    - Pushed, every top node ends up sliding, its force along its velocity (within
+      the 1° cone of the push), and the plate's
+      tangential force points along the push at μ times its normal force:
+      quasi-static ≤ 1e-7 (1e-8 measured) from t = 1.5 s; dynamic ≤ 2e-4 (the 1°
+      cone's bound, as for the slope; ~4e-5 measured) from t = 2 s, once the elastic
+      shear has built up. The dynamic run used up 3,000 events before t = 1.0004 s
+      without the damper (the light top nodes' velocity turned within microseconds of
+      each frozen direction); with it, a few hundred.
+    """
     from rheojax.contact import halfspace
 
     block = rj.mesh.box(0.01, 0.01, 0.005, 2, 2, 1)
     d = np.array([1.0, 1.0]) / np.sqrt(2.0) * 2e-4
     traj = Trajectory(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -5e-5], [d[0], d[1], -5e-5]]))
     plate = halfspace("plate", (0.0, 0.0, 0.005), (0.0, 0.0, -1.0), trajectory=traj, friction=0.3)
+    dyn = mode == "dynamic"
     sc = rj.Scenario.build(
         block,
         [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1, 2])],
         3.0,
+        mode=rj.Dynamic() if dyn else rj.QuasiStatic(),
         instruments=[plate],
         ts=31,
         rtol=1e-8,
         atol=1e-10,
     )
     res = rj.simulate(rj.Material.preset("clay"), sc)
+    ts = np.asarray(res.ts)
+    top = block.node_set("top")
+    lam = np.asarray(res.lam)[:, top]  # (T, 9, 3)
+    fn, lt = -lam[..., 2], np.linalg.norm(lam[..., :2], axis=-1)
+    assert np.all(fn[1:] > 0)
+    assert np.all(lt <= 0.3 * fn * (1.0 + (2e-4 if dyn else 1e-9)))
+    pressed = (ts > 0.2) & (ts < 1.0)
+    at_cone = np.abs(lt[pressed] / (0.3 * fn[pressed]) - 1.0) <= (2e-4 if dyn else 1e-9)
+    assert at_cone.sum(axis=1).min() >= 7  # the middle node sticks; a corner may too
     F = np.asarray(res.reaction("plate"))
-    late = np.asarray(res.ts) >= 1.5
+    late = ts >= (2.0 if dyn else 1.5)
     Ft, Fn = F[late, :2], -F[late, 2]
-    assert np.all(Fn > 0)
-    assert np.abs(np.linalg.norm(Ft, axis=1) / Fn - 0.3).max() <= 1e-7
-    assert np.abs(Ft / np.linalg.norm(Ft, axis=1, keepdims=True) - d / np.linalg.norm(d)).max() <= 1e-7
+    tol = 2e-4 if dyn else 1e-7
+    assert np.abs(np.linalg.norm(Ft, axis=1) / Fn - 0.3).max() <= tol * 0.3
+    assert np.abs(Ft / np.linalg.norm(Ft, axis=1, keepdims=True) - d / np.linalg.norm(d)).max() <= tol
+    node_dir = lam[late][..., :2] / lt[late][..., None]
+    # each node's force follows its own sliding velocity (within the 1° cone), which
+    # is the push's up to the body's creep (QS: 5e-5 measured)
+    assert np.abs(node_dir - d / np.linalg.norm(d)).max() <= np.sin(np.deg2rad(1.0))
+    assert int(res.n_events) < 1000
 
 
 def test_coulomb_friction_in_scenario_files_and_refusals(tmp_path):
