@@ -326,7 +326,7 @@ class ContactSetup(eqx.Module):
     s_X: np.ndarray  # reference coordinate of the dof
     s_Xn: np.ndarray  # (n_S, dim) reference position of the dof's node
     cand_nodes: np.ndarray
-    bounds: np.ndarray  # static segment boundaries (0 ... T)
+    bounds: np.ndarray  # static segment boundaries (0 ... T; the forcing's kinks among them)
     seg_kappa: np.ndarray  # κ of each static segment (time switch)
     eps_g: float = eqx.field(static=True)
     max_events: int = eqx.field(static=True)

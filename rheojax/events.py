@@ -94,6 +94,7 @@ class EventCarry(eqx.Module):
         t_switch: when κ switched (NaN: not yet); t_lost: last contact loss of each
             instrument (NaN: none).
         steps, rejected, n_events: counters.
+        maxed: some segment's solve used up ``max_steps``.
     """
 
     t: Float[Array, ""]
@@ -108,6 +109,7 @@ class EventCarry(eqx.Module):
     steps: Int[Array, ""]
     rejected: Int[Array, ""]
     n_events: Int[Array, ""]
+    maxed: Bool[Array, ""]
 
 
 class EventLoop(eqx.Module):
@@ -507,6 +509,7 @@ class EventLoop(eqx.Module):
             steps=jnp.asarray(0),
             rejected=jnp.asarray(0),
             n_events=jnp.asarray(0),
+            maxed=jnp.asarray(False),
         )
 
     def segment(self, c: EventCarry) -> EventCarry:
@@ -527,13 +530,18 @@ class EventLoop(eqx.Module):
         j = jnp.clip(jnp.searchsorted(bounds, t0, side="right", method="compare_all"), 1, len(st.bounds) - 1)
         t1 = bounds[j]
         P = self.n_pairs
-        cond = lambda t, y, args, **kw: jnp.min(self.event_values(term, frames, pairs, t, y)) if P else 1.0  # noqa: E731
+        # the forcing is one linear piece on the segment (its kinks are bounds): values at
+        # its end are taken on that piece (the left limit; the next segment takes the
+        # right one), so that nothing jumps within the segment
+        t_left = jnp.nextafter(t1, -jnp.inf)
+        inside = lambda t: jnp.minimum(t, t_left)  # noqa: E731
+        cond = lambda t, y, args, **kw: jnp.min(self.event_values(term, frames, pairs, inside(t), y)) if P else 1.0  # noqa: E731
         ev = diffrax.Event(cond, root_finder=StepBisection(rtol=0.0, atol=1e-10 * T, flip=True), direction=False)
         ctrl = mode.step_controller(opts.rtol, opts.atol, jnp.asarray(sc.schedule.kinks))
         save_ts = jnp.clip(ts_all, t0, t1)
         saveat = diffrax.SaveAt(
             subs=[
-                diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.saved(term, frames, pairs, t, y)),
+                diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.saved(term, frames, pairs, inside(t), y)),
                 diffrax.SubSaveAt(t1=True),
             ]
         )
@@ -559,7 +567,7 @@ class EventLoop(eqx.Module):
             fired = jnp.asarray(sol.event_mask) if P else jnp.asarray(False)
             y_end = jax.tree_util.tree_map(lambda a: a[-1], y_end)
             stats = (jnp.asarray(sol.stats["num_steps"]), jnp.asarray(sol.stats["num_rejected_steps"]))
-            return out, y_end, sol.ts[1][-1], fired, stats
+            return out, y_end, sol.ts[1][-1], fired, stats, sol.result == diffrax.RESULTS.max_steps_reached
 
         if P:
             # a pair already past its threshold where the segment starts (a value that
@@ -573,15 +581,15 @@ class EventLoop(eqx.Module):
             def skip():
                 out0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
                 zero = jnp.asarray(0, dtype=jnp.result_type(int))
-                return out0, y, t0, jnp.asarray(True), (zero, zero)
+                return out0, y, t0, jnp.asarray(True), (zero, zero), jnp.asarray(False)
 
-            out, y_end, t_end, fired, (n_steps, n_rej) = jax.lax.cond(past, skip, integrate)
+            out, y_end, t_end, fired, (n_steps, n_rej), maxed = jax.lax.cond(past, skip, integrate)
             new_pairs = jax.lax.cond(
-                fired, lambda: self.flip(pairs, t_end, y_end, term, frames, start, past), lambda: pairs
+                fired, lambda: self.flip(pairs, inside(t_end), y_end, term, frames, start, past), lambda: pairs
             )
         else:
             past = jnp.asarray(False)
-            out, y_end, t_end, fired, (n_steps, n_rej) = integrate()
+            out, y_end, t_end, fired, (n_steps, n_rej), maxed = integrate()
             new_pairs = pairs
         last = t_end >= T * (1 - 1e-14)
         keep = (ts_all >= t_prev) & ((ts_all < t_end) | (last & (ts_all <= t_end))) & ~past
@@ -622,6 +630,7 @@ class EventLoop(eqx.Module):
             steps=c.steps + n_steps,
             rejected=c.rejected + n_rej,
             n_events=c.n_events + fired.astype(int),
+            maxed=c.maxed | maxed,
         )
 
     def run(self) -> EventCarry:
@@ -679,4 +688,5 @@ def simulate_events(
         switch_time=fin.t_switch,
         contact_lost=fin.t_lost,
         n_events=fin.n_events,
+        out_of_events=~fin.done & ~fin.maxed,
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .dynamics import Outputs
 from .kinematics import kinematics_from_name
@@ -28,7 +28,9 @@ class Result(eqx.Module):
         kappa: κ at each save time.
         instrument_forces: compressive contact force of each instrument (N), (T, n_inst).
         switch_time: when κ switched (NaN: never); contact_lost: when each instrument
-            last lost contact (NaN: never); n_events: contact events.
+            last lost contact (NaN: never); n_events: contact events;
+            out_of_events: the contact segments (``max_events``) were used up before
+            the end time (the outputs from there on are NaN).
         names: constraint names, then instrument names (the columns of ``reactions``).
         mode: the mode's name (``"quasi-static"`` or ``"dynamic"``).
         min_jacobian: smallest element J = det F at each save time (T,): how much
@@ -53,6 +55,7 @@ class Result(eqx.Module):
     switch_time: Float[Array, ""] | None = None
     contact_lost: Float[Array, " ni"] | None = None
     n_events: Int[Array, ""] | None = None
+    out_of_events: Bool[Array, ""] | None = None
     instruments_ref: Ref | None = eqx.field(static=True, default=None)
     min_jacobian: Float[Array, " T"] | None = None
     peak_strain: Float[Array, " T"] | None = None
@@ -91,6 +94,7 @@ def build_result(
     switch_time: Float[Array, ""] | None = None,
     contact_lost: Float[Array, " ni"] | None = None,
     n_events: Int[Array, ""] | None = None,
+    out_of_events: Bool[Array, ""] | None = None,
 ) -> Result:
     """A :class:`Result` from the outputs saved at ``ts``. ``Result.force`` is the force
     on the scenario's ``force_on``: an instrument's contact force, or a constraint's
@@ -126,6 +130,7 @@ def build_result(
         switch_time=switch_time,
         contact_lost=contact_lost,
         n_events=n_events,
+        out_of_events=out_of_events,
         instruments_ref=Ref(instruments) if instruments else None,
         min_jacobian=out.jmin,
         peak_strain=out.strain,

@@ -438,12 +438,20 @@ class Schedule(eqx.Module):
         if instruments:
             loss_name = switch.instrument or force_on
             loss = inames.index(loss_name) if switch.on_contact and loss_name in inames else -1
+            # contact segments also end at the kinks of the forcing, so that the values
+            # that jump there (quasi-static velocities, slip velocities) are taken up
+            # where the next segment starts, not located as events: an event at a jump
+            # has no derivative, and the root's implicit one is spurious
+            cuts_c = np.array([segments[0].t0] + [s.t1 for s in segments])
+            bounds_c = np.unique(np.r_[cuts_c, kinks_all[(kinks_all > 0) & (kinks_all < T)]])
+            mids = 0.5 * (bounds_c[:-1] + bounds_c[1:])
+            kappa_c = np.array([segments[int(np.searchsorted(cuts_c, m) - 1)].kappa for m in mids])
             contact = contact_setup(
                 mesh,
                 constraints,
                 instruments,
-                np.array([segments[0].t0] + [s.t1 for s in segments]),
-                np.array([s.kappa for s in segments]),
+                bounds_c,
+                kappa_c,
                 contact_nodes=contact_nodes,
                 penetration_tol=penetration_tol,
                 max_events=max_events,

@@ -142,7 +142,7 @@ def simulate(
         if isinstance(scenario.body.kinematics, Finite):
             raise FiniteStrainError(_diagnose_failure(res, material, scenario))
         contact = scenario.schedule.contact
-        if contact is not None and res.n_events is not None and int(res.n_events) >= contact.max_events:
+        if contact is not None and res.out_of_events is not None and bool(res.out_of_events):
             raise EventLimitError(_diagnose_event_limit(res, scenario, contact.max_events))
         raise StepLimitError(_diagnose_step_limit(res, scenario))
     _warn_large_strain(res)

@@ -330,15 +330,23 @@ def test_running_out_of_contact_events_is_an_error_not_zeros():
     sc = _push_scenario(0.3, ts=31, max_events=2)
     with pytest.raises(EventLimitError, match=r"max_events = 2 .* t = [0-9.]+ s of 3 s"):
         rj.simulate(rj.Material.preset("clay"), sc)
+    # a solve that runs out of steps is named as such (its segments run out after it)
+    from rheojax.simulate import StepLimitError
+
+    sc = _push_scenario(0.3, ts=31, mode=rj.Dynamic(damping=0.0), max_steps=16, rtol=1e-10, atol=1e-12)
+    with pytest.raises(StepLimitError, match="max_steps = 16"):
+        rj.simulate(rj.Material.preset("clay"), sc)
 
 
-def test_gradient_through_sliding_coulomb_contact_is_finite():
+def test_gradient_through_sliding_coulomb_contact_equals_central_differences():
     """Reverse mode through a run in which the plate's contacts stick, slide and
     re-stick: the gradient of a force-and-shape loss with respect to the branch moduli
-    is finite and nonzero (the norms of zero tangential forces and velocities had an
-    infinite derivative: NaN). Its agreement with central differences is not asserted
-    here: 1.4e-3 relative is measured against 4e-9 for the sticking plate, a
-    discrepancy whose cause is open (docs/issue-notes.md)."""
+    is finite (the norms of zero tangential forces and velocities had an infinite
+    derivative: NaN) and equals central differences (h = 1e-4) to 1e-5 relative
+    (2e-7 measured). It differed by 1.4e-3 while the slip velocities' jumps at the
+    kinks of the plate's path (1 s, and its end at 3 s) were located as events: the
+    root of a jump has no derivative, and its implicit one was spurious (7 s per unit
+    log-modulus for the event at 3 s). The kinks are segment bounds now."""
     import jax
     import jax.numpy as jnp
 
@@ -350,5 +358,10 @@ def test_gradient_through_sliding_coulomb_contact_is_finite():
         r = rj.simulate(rj.Material(base.poisson, jnp.exp(log_e), base.c, base.alpha), sc)
         return jnp.sum(r.reaction("plate")[:, 0] ** 2) * 1e-2 + 1e8 * jnp.sum(r.u[-1, top, 0] ** 2)
 
-    g = np.asarray(jax.jit(jax.grad(loss))(jnp.log(base.E)))
+    x = jnp.log(base.E)
+    g = np.asarray(jax.jit(jax.grad(loss))(x))
     assert np.all(np.isfinite(g)) and np.all(np.abs(g) > 0.1)
+    f = jax.jit(loss)
+    h = 1e-4
+    fd = np.array([(f(x + h * e) - f(x - h * e)) / (2 * h) for e in np.eye(2)])
+    assert np.abs(fd - g).max() <= 1e-5 * np.abs(g).max()
