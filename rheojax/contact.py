@@ -462,6 +462,9 @@ class ContactTargets(eqx.Module):
     setup: ContactSetup
     pairs: PairState
     static_active: Float[Array, " nS"]
+    # a time inside the segment: the paths are taken on its linear piece wherever no
+    # other ref is given (the forcing's kinks bound the segments; None: the piece at t)
+    ref: Float[Array, ""] | None = None
 
     @property
     def needs_frames(self) -> bool:
@@ -688,6 +691,7 @@ class ContactTargets(eqx.Module):
         instrument's offset o(t). A sliding Coulomb dof is not constrained; its target
         velocity is its instrument's along its axis (for :meth:`damper`)."""
         st = self.setup
+        ref = self.ref if ref is None else ref
         pos, vel = target_vector(self.constraints, range(len(self.constraints)), t, ref)
         d_s, v_s = pos[jnp.asarray(st.s_col)], vel[jnp.asarray(st.s_col)]
         inst, p, normal = self.pair_dofs()
@@ -725,14 +729,16 @@ def pair_geometry(
     nodes: Float[np.ndarray, "n dim"],
     u: Float[Array, " ndof"],
     t: Float[ArrayLike, ""],
+    ref: Float[ArrayLike, ""] | None = None,
 ) -> tuple[Float[Array, " P"], Int[Array, " P"]]:
     """Gap and contacted face of every pair, for displacement u (n_dof,) of a body
-    with reference ``nodes`` (n, dim)."""
+    with reference ``nodes`` (n, dim); the instruments' paths on the piece holding
+    ``ref`` (default t)."""
     d = nodes.shape[1]
     x = jnp.asarray(nodes[setup.cand_nodes]) + u.reshape(-1, d)[jnp.asarray(setup.cand_nodes)]
     gaps, faces = [], []
     for ins in instruments:
-        g, f = ins.gap(x, t)
+        g, f = ins.gap(x, t, ref)
         gaps.append(g)
         faces.append(f)
     return jnp.stack(gaps, axis=1).ravel(), jnp.stack(faces, axis=1).ravel()  # p = k * ni + i

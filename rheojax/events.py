@@ -148,7 +148,7 @@ class EventLoop(eqx.Module):
         st = self.setup
         sc = self.scenario
         tm = t_start + 1e-12 * (1.0 + jnp.abs(t_start))
-        targets = ContactTargets(sc.constraints, sc.instruments, st, pairs, st.static_active(tm))
+        targets = ContactTargets(sc.constraints, sc.instruments, st, pairs, st.static_active(tm), jnp.asarray(tm))
         cact = targets.active_mask()
         n_con = len(sc.constraints)
         mix, slide = targets.row_mix(self.ops.asm.n_dof) if targets.has_coulomb else (None, None)
@@ -216,8 +216,8 @@ class EventLoop(eqx.Module):
         out = self.outputs(term, frames, pairs, t, y)
         return out if self.monitor is None else self.monitor.saving(t, out)
 
-    def geometry(self, u, t):
-        return pair_geometry(self.setup, self.scenario.instruments, self.scenario.mesh.nodes, u, t)
+    def geometry(self, u, t, ref=None):
+        return pair_geometry(self.setup, self.scenario.instruments, self.scenario.mesh.nodes, u, t, ref)
 
     @property
     def has_coulomb(self) -> bool:
@@ -254,7 +254,8 @@ class EventLoop(eqx.Module):
         d = self.ops.asm.dim
         ni = self.n_instruments
         out = self.global_outputs(term, frames, t, y)
-        gap, _ = self.geometry(out.u, t)
+        ref = _segment_ref(term)
+        gap, _ = self.geometry(out.u, t, ref)
         fp = pair_force(st, sc.instruments, pairs, out.lam, d)
         base = jnp.where(pairs.active > 0.5, (fp + self.eps_f) / self.fscale, (gap + st.eps_g) / su)
         if not self.has_coulomb:
@@ -272,7 +273,7 @@ class EventLoop(eqx.Module):
             sel = inst == i
             n = jnp.where(sel[:, None], jnp.asarray(ins.faces_n)[pairs.face], n)
             if ins.coulomb:
-                _, doff = ins.offset(t)
+                _, doff = ins.offset(t, ref)
                 mu = jnp.where(sel, ins.mu, mu)
                 vrel = jnp.where(sel[:, None], v_node - doff[None, :], vrel)
                 coul = coul | sel
@@ -375,7 +376,8 @@ class EventLoop(eqx.Module):
         u = term.displacement(t, y)
         if frames is not None:
             u = rotate_dofs(u, frames, inverse=True)
-        _, face = self.geometry(u, t)
+        ref = _segment_ref(term)
+        _, face = self.geometry(u, t, ref)
         activate = hit & (pairs.active < 0.5)
         release = hit & (pairs.active > 0.5)
         slip = pairs.slip
@@ -454,7 +456,7 @@ class EventLoop(eqx.Module):
         tb = pairs.tbase
         fc = jnp.where(activate, face, pairs.face)
         for i, ins in enumerate(self.scenario.instruments):
-            off, _ = ins.offset(t)
+            off, _ = ins.offset(t, ref)
             tb = jnp.where(((activate | restick) & (inst_idx == i))[:, None], ud - off[None, :], tb)
         act = jnp.where(activate, 1.0, jnp.where(release, 0.0, pairs.active))
         aimed = jnp.where(activate | release, 0.0, aimed)
@@ -530,18 +532,19 @@ class EventLoop(eqx.Module):
         j = jnp.clip(jnp.searchsorted(bounds, t0, side="right", method="compare_all"), 1, len(st.bounds) - 1)
         t1 = bounds[j]
         P = self.n_pairs
-        # the forcing is one linear piece on the segment (its kinks are bounds): values at
-        # its end are taken on that piece (the left limit; the next segment takes the
-        # right one), so that nothing jumps within the segment
-        t_left = jnp.nextafter(t1, -jnp.inf)
-        inside = lambda t: jnp.minimum(t, t_left)  # noqa: E731
-        cond = lambda t, y, args, **kw: jnp.min(self.event_values(term, frames, pairs, inside(t), y)) if P else 1.0  # noqa: E731
+        # the forcing is one linear piece on the segment (its kinks are bounds), and the
+        # segment's targets take it everywhere (ContactTargets.ref), its end included
+        # (the left limit; the next segment takes the right one): nothing jumps within
+        cond = lambda t, y, args, **kw: jnp.min(self.event_values(term, frames, pairs, t, y)) if P else 1.0  # noqa: E731
         ev = diffrax.Event(cond, root_finder=StepBisection(rtol=0.0, atol=1e-10 * T, flip=True), direction=False)
-        ctrl = mode.step_controller(opts.rtol, opts.atol, jnp.asarray(sc.schedule.kinks))
+        # no kink lies inside a contact segment (they are bounds): no jump_ts, whose
+        # clipping at the segment's own end (a kink) cost the solver a dozen rejected
+        # steps there
+        ctrl = mode.step_controller(opts.rtol, opts.atol, np.zeros(0), self.ops.error_norm(sc.mesh.size))
         save_ts = jnp.clip(ts_all, t0, t1)
         saveat = diffrax.SaveAt(
             subs=[
-                diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.saved(term, frames, pairs, inside(t), y)),
+                diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.saved(term, frames, pairs, t, y)),
                 diffrax.SubSaveAt(t1=True),
             ]
         )
@@ -585,7 +588,7 @@ class EventLoop(eqx.Module):
 
             out, y_end, t_end, fired, (n_steps, n_rej), maxed = jax.lax.cond(past, skip, integrate)
             new_pairs = jax.lax.cond(
-                fired, lambda: self.flip(pairs, inside(t_end), y_end, term, frames, start, past), lambda: pairs
+                fired, lambda: self.flip(pairs, t_end, y_end, term, frames, start, past), lambda: pairs
             )
         else:
             past = jnp.asarray(False)
@@ -639,6 +642,13 @@ class EventLoop(eqx.Module):
 
         final, _ = jax.lax.scan(body, self.initial_carry(), None, length=self.setup.max_events)
         return final
+
+
+def _segment_ref(term: SegmentTerm) -> Float[Array, ""] | None:
+    """A time inside the term's segment: the instruments' paths are taken on its piece."""
+    targets = term.targets
+    assert isinstance(targets, ContactTargets)  # the event loop's terms have contact targets
+    return targets.ref
 
 
 def _norm(v: Float[Array, "P d"]) -> Float[Array, " P"]:

@@ -35,6 +35,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
 from . import hyperelastic as hy
@@ -45,7 +46,7 @@ from .kinematics import Finite
 from .linalg import BandedCholesky, BandedLayout, BandedLU, band_matvec
 from .solvers import GuardedTsit5, NewtonESDIRK
 
-__all__ = ["FiniteState", "FiniteQuasiStaticTerm", "FiniteDynamicTerm"]
+__all__ = ["FiniteState", "FiniteNorm", "FiniteQuasiStaticTerm", "FiniteDynamicTerm"]
 
 
 class FiniteState(eqx.Module):
@@ -61,6 +62,21 @@ class FiniteState(eqx.Module):
     xi: Float[Array, "N m c"]
     u: Float[Array, " ndof"]
     v: Float[Array, " ndof"] | None = None
+
+
+class FiniteNorm(eqx.Module):
+    """The step-size controller's norm of a finite-strain state: the RMS norm with ξ
+    (dimensionless) in units of ``strain_unit``, the strain the forcing imposes (the
+    displacement unit over the body's size), as u is in units of su. Without it ξ,
+    ~1e-4 at small strain, was controlled only to the absolute tolerance: a relaxation
+    of 8.5 s took one step of 7.6 s at rtol 1e-6, its force 1.5e-4 off."""
+
+    strain_unit: float = eqx.field(static=True)
+
+    def __call__(self, y: Any) -> Array:
+        if isinstance(y, FiniteState):
+            y = FiniteState(xi=y.xi / self.strain_unit, u=y.u, v=y.v)
+        return optx.rms_norm(y)
 
 
 class _FiniteTerm(SegmentTerm):

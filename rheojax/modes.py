@@ -30,7 +30,7 @@ from jaxtyping import Array, Float, Int
 from . import hyperelastic as hy
 from .assembly import Assembly
 from .dynamics import DynamicTerm, Outputs, QuasiStaticTerm, SegmentTerm, State, dynamic_bands
-from .finite import FiniteDynamicTerm, FiniteQuasiStaticTerm, FiniteState
+from .finite import FiniteDynamicTerm, FiniteNorm, FiniteQuasiStaticTerm, FiniteState
 from .frames import BlockMap, block_map, rotate_dofs, rotate_values
 from .kinematics import AbstractKinematics, Finite, Small
 from .lifting import lifting, selection
@@ -102,6 +102,12 @@ class Operators(eqx.Module):
         jmin = jnp.min(hy.jacobians(self.el, out.u))
         strain = hy.peak_strain(self.el, out.u, self.finite)
         return eqx.tree_at(lambda o: (o.jmin, o.strain), out, (jmin, strain), is_leaf=lambda x: x is None)
+
+    def error_norm(self, length: float) -> Callable:
+        """The step-size controller's norm for this state (``length``: the body's
+        size): the RMS norm, with a finite-strain state's ξ in units of su / length
+        (:class:`rheojax.finite.FiniteNorm`)."""
+        return FiniteNorm(self.su / length) if self.finite else optx.rms_norm
 
     def finite_fields(self) -> dict:
         assert self.el is not None and isinstance(self.kinematics, Finite)

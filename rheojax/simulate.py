@@ -346,7 +346,7 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: Ru
         meter = monitor.meter(seg.t0, seg.t1) if monitor is not None else diffrax.NoProgressMeter()
         term = mode.term(ops, prepared, seg.kappa, seg.view(sched.constraints), cache)
         y = mode.start_segment(term, y, seg.t0)
-        ctrl = mode.step_controller(opts.rtol, opts.atol, np.asarray(seg.kinks))
+        ctrl = mode.step_controller(opts.rtol, opts.atol, np.asarray(seg.kinks), ops.error_norm(scenario.mesh.size))
         save_ts = seg.ts if len(seg.ts) else np.array([seg.t1])
         saveat = diffrax.SaveAt(
             subs=[
