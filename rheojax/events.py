@@ -216,6 +216,20 @@ class EventLoop(eqx.Module):
         out = self.outputs(term, frames, pairs, t, y)
         return out if self.monitor is None else self.monitor.saving(t, out)
 
+    def kept_outputs(self, term: SegmentTerm, frames, pairs: PairState, ts, states, keep, like: Outputs) -> Outputs:
+        """:meth:`saved` at the save times ``ts`` whose ``keep`` is set, from the states
+        stored there (zeros shaped like ``like``'s rows elsewhere)."""
+        zero = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape[1:], a.dtype), like)
+
+        def one(args):
+            t, y, k = args
+            # the states of unreached times are diffrax's fill (inf): zeroed, so that a
+            # batched cond (both branches run) and its derivative stay finite
+            y = jax.tree_util.tree_map(lambda a: jnp.where(k, a, jnp.zeros_like(a)), y)
+            return jax.lax.cond(k, lambda: self.saved(term, frames, pairs, t, y), lambda: zero)
+
+        return jax.lax.map(one, (ts, states, keep))
+
     def geometry(self, u, t, ref=None):
         return pair_geometry(self.setup, self.scenario.instruments, self.scenario.mesh.nodes, u, t, ref)
 
@@ -541,12 +555,13 @@ class EventLoop(eqx.Module):
         # clipping at the segment's own end (a kink) cost the solver a dozen rejected
         # steps there
         ctrl = mode.step_controller(opts.rtol, opts.atol, np.zeros(0), self.ops.error_norm(sc.mesh.size))
+        # Every save time is passed (clipped to the segment), but only those the segment
+        # reaches are kept: the solve stores the state there, and the outputs (contact
+        # forces, strain diagnostics) are computed afterwards for the kept ones only --
+        # computing them at every clipped time cost 2/3 of a 171-event run (321 saves).
         save_ts = jnp.clip(ts_all, t0, t1)
         saveat = diffrax.SaveAt(
-            subs=[
-                diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: self.saved(term, frames, pairs, t, y)),
-                diffrax.SubSaveAt(t1=True),
-            ]
+            subs=[diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: y), diffrax.SubSaveAt(t1=True)]
         )
 
         def integrate():
@@ -596,6 +611,7 @@ class EventLoop(eqx.Module):
             new_pairs = pairs
         last = t_end >= T * (1 - 1e-14)
         keep = (ts_all >= t_prev) & ((ts_all < t_end) | (last & (ts_all <= t_end))) & ~past
+        out = self.kept_outputs(term, frames, pairs, save_ts, out, keep, c.acc)
         acc = jax.tree_util.tree_map(
             lambda a, o: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), o, a), c.acc, out
         )
