@@ -573,6 +573,15 @@ class ContactTargets(eqx.Module):
             normal_pick = jnp.where(cons, normal & (not stick), normal_pick)
         return inst_pick, pair_pick, normal_pick
 
+    def _sliding(
+        self, i: int, k: Int[Array, " nS"], comp: Int[Array, " nS"], fowner: Int[Array, " nS"]
+    ) -> tuple[Int[Array, " nS"], Int[Array, " nS"], Bool[Array, " nS"]]:
+        """For Coulomb instrument i and each superset dof: its pair, the frame axis of
+        that pair's face normal, and whether the dof is a tangential one sliding on i."""
+        p = k * len(self.instruments) + i
+        axis = self.instruments[i].axis_j[self.pairs.face[p]]
+        return p, axis, self._acting(i, k, fowner) & (axis != comp) & (self.pairs.slip[p] == 1)
+
     def slide_dofs(self) -> tuple[Int[Array, " nS"], Float[Array, " nS"], Int[Array, " nS"]]:
         """The sliding Coulomb contacts, per superset dof: the instrument it slides on
         (-1: none), and the row operation that puts the friction force -μ f_n ŝ on a
@@ -593,12 +602,9 @@ class ContactTargets(eqx.Module):
             inst = self.instruments[i]
             if not inst.coulomb:
                 continue
-            p = k * ni + i
-            face = self.pairs.face[p]
-            axis = inst.axis_j[face]
-            n = jnp.asarray(inst.faces_n)[face]
+            p, axis, sliding = self._sliding(i, k, comp, fowner)
+            n = jnp.asarray(inst.faces_n)[self.pairs.face[p]]
             sigma = jnp.sign(jnp.take_along_axis(n, axis[:, None], axis=1)[:, 0])
-            sliding = self._acting(i, k, fowner) & (axis != comp) & (self.pairs.slip[p] == 1)
             inst_pick = jnp.where(sliding, i, inst_pick)
             # the friction force -μ f_n ŝ along this tangential axis t: -μ σ λ_a (t·ŝ)
             along = jnp.sum(axis_s * self.pairs.sdir[p], axis=1)
@@ -633,9 +639,7 @@ class ContactTargets(eqx.Module):
             inst = self.instruments[i]
             if not inst.coulomb:
                 continue
-            p = k * ni + i
-            axis = inst.axis_j[self.pairs.face[p]]
-            sliding = self._acting(i, k, fowner) & (axis != comp) & (self.pairs.slip[p] == 1)
+            p, axis, sliding = self._sliding(i, k, comp, fowner)
             other = jnp.clip(3 - axis - comp, 0, d - 1)  # the node's other tangential axis (d = 3)
             s_k = jnp.sum(axis_s * self.pairs.sdir[p], axis=1)
             axis_o = self.dof_axes_of(other)

@@ -246,12 +246,18 @@ class EventLoop(eqx.Module):
         velocities follow the equilibrium.)"""
         return self.has_coulomb and self.ops.asm.dim == 3 and isinstance(self.scenario.mode, Dynamic)
 
+    def turn_scale(self) -> tuple[float, float]:
+        """The velocity unit of the turn criteria and their margin in it (TURN_FLOOR):
+        s_u / T quasi-static, ψ s_u dynamic (see :meth:`pair_values`)."""
+        dyn = isinstance(self.scenario.mode, Dynamic)
+        v_ref = self.scenario.sv if dyn else self.ops.su / self.scenario.end_time
+        return v_ref, TURN_FLOOR[1] if dyn else TURN_FLOOR[0]
+
     def slide_floor(self) -> float:
         """The speed (m/s) below which a slide's direction is not followed (see
         :meth:`pair_values`), and the least speed of the damper's ζ = μ f_n / |w|."""
-        dyn = isinstance(self.scenario.mode, Dynamic)
-        v_ref = self.scenario.sv if dyn else self.ops.su / self.scenario.end_time
-        return (TURN_FLOOR[1] if dyn else TURN_FLOOR[0]) * v_ref
+        v_ref, floor = self.turn_scale()
+        return floor * v_ref
 
     def pair_values(
         self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState
@@ -311,9 +317,7 @@ class EventLoop(eqx.Module):
         # each degree. Quasi-static: s_u / T; dynamic: ψ s_u, for the elastic
         # vibrations make slow slides wobble (a corner of a resting block)
         cos_turn = np.cos(np.deg2rad(TURN_DEG))
-        dyn = isinstance(sc.mode, Dynamic)
-        v_ref = sc.sv if dyn else su / sc.end_time
-        floor = TURN_FLOOR[1] if dyn else TURN_FLOOR[0]
+        v_ref, floor = self.turn_scale()
         veer = veer_w = None
         if d == 3 and TURN_DEG > 0:
             veer = (along - cos_turn * w_norm) / v_ref + floor
@@ -551,9 +555,7 @@ class EventLoop(eqx.Module):
         # (the left limit; the next segment takes the right one): nothing jumps within
         cond = lambda t, y, args, **kw: jnp.min(self.event_values(term, frames, pairs, t, y)) if P else 1.0  # noqa: E731
         ev = diffrax.Event(cond, root_finder=StepBisection(rtol=0.0, atol=1e-10 * T, flip=True), direction=False)
-        # no kink lies inside a contact segment (they are bounds): no jump_ts, whose
-        # clipping at the segment's own end (a kink) cost the solver a dozen rejected
-        # steps there
+        # no kink lies inside a contact segment (they are bounds): no jump_ts to clip at
         ctrl = mode.step_controller(opts.rtol, opts.atol, np.zeros(0), self.ops.error_norm(sc.mesh.size))
         # Every save time is passed (clipped to the segment), but only those the segment
         # reaches are kept: the solve stores the state there, and the outputs (contact
