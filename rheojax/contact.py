@@ -406,9 +406,10 @@ def contact_setup(
     n_pairs = len(cand) * len(instruments)
     n_segments = len(bounds) - 1
     # 3D Coulomb friction: a slide also ends where its velocity turns (rheojax.events.TURN_DEG),
-    # many times while the block's vibrations die out (a box sliding down a slope: ~30 per pair)
+    # many times while the block's vibrations die out (a box sliding down a slope: ~30 per
+    # pair; pressed, then pushed diagonally: ~41): twice the most measured
     turns = d == 3 and has_coulomb(instruments)
-    per_pair, cap = (40, 5000) if turns else (4, 2000)
+    per_pair, cap = (80, 5000) if turns else (4, 2000)
     bound = int(max_events) if max_events is not None else int(min(per_pair * n_pairs + 2 * n_segments + 8, cap))
     return ContactSetup(
         S,
@@ -613,7 +614,7 @@ class ContactTargets(eqx.Module):
         on = inst_pick >= 0
         return inst_pick, jnp.where(on, coef, 0.0), jnp.where(on, src, jnp.asarray(st.S))
 
-    def damper(self, n_dof: int) -> NodeCoupling:
+    def damper(self) -> NodeCoupling:
         """The linearised direction of the friction force on sliding nodes (3D).
 
         Coulomb's force on a node sliding at w (relative to the instrument, in the
@@ -648,9 +649,7 @@ class ContactTargets(eqx.Module):
             diag = jnp.where(sliding, z * (1.0 - s_k**2), diag)
             off = jnp.where(sliding, -z * s_k * s_l, off)
             partner = jnp.where(sliding, node * d + other, partner)
-        return NodeCoupling(
-            jnp.zeros(n_dof).at[S].set(diag), jnp.zeros(n_dof).at[S].set(off), jnp.arange(n_dof).at[S].set(partner)
-        )
+        return NodeCoupling(S, diag, off, partner)
 
     def dof_axes_of(self, comp: Int[Array, " nS"]) -> Float[Array, "nS dim"]:
         """Axis ``comp`` of each superset dof's node frame, in global coordinates."""
@@ -664,12 +663,11 @@ class ContactTargets(eqx.Module):
         (:meth:`cand_frames`; the coordinate axis where no frame is needed)."""
         return self.dof_axes_of(jnp.asarray(self.setup.s_comp))
 
-    def row_mix(self, n_dof: int) -> tuple[RowMix, Float[Array, " nS"]]:
-        """:meth:`slide_dofs` as the row operation on all ``n_dof`` dofs, and the
+    def row_mix(self) -> tuple[RowMix, Float[Array, " nS"]]:
+        """:meth:`slide_dofs` as the row operation on the superset dofs, and the
         superset dofs that slide (1.0)."""
         inst, coef, src = self.slide_dofs()
-        S = jnp.asarray(self.setup.S)
-        return RowMix(jnp.zeros(n_dof).at[S].set(coef), jnp.arange(n_dof).at[S].set(src)), (inst >= 0).astype(float)
+        return RowMix(jnp.asarray(self.setup.S), coef, src), (inst >= 0).astype(float)
 
     def active_mask(self) -> Float[Array, " nS"]:
         inst, _, _ = self.pair_dofs()

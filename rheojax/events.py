@@ -67,6 +67,11 @@ TURN_DEG = 1.0
 TURN_FLOOR = (1e-6, 1e-4)
 # ... and turns at most this often at one instant (see EventLoop.flip)
 REAIMS = 10
+# A segment stores its states at no more than this many save times: one that would pass
+# more ends after them (a boundary where nothing changes), and the next goes on. Every
+# segment's solve fills a buffer of this many states, and its outputs are computed for
+# as many rows: with all save times, a run of 171 events spent a third of its time there.
+SAVE_WINDOW = 32
 
 
 class StepBisection(optx.Bisection):
@@ -95,6 +100,8 @@ class EventCarry(eqx.Module):
             instrument (NaN: none).
         steps, rejected, n_events: counters.
         maxed: some segment's solve used up ``max_steps``.
+        h: the step size the last segment's controller proposed, where the next
+            segment starts with it (NaN: it starts with the mode's small first step).
     """
 
     t: Float[Array, ""]
@@ -110,6 +117,7 @@ class EventCarry(eqx.Module):
     rejected: Int[Array, ""]
     n_events: Int[Array, ""]
     maxed: Bool[Array, ""]
+    h: Float[Array, ""]  # the step the next segment may start with (NaN: a fresh start)
 
 
 class EventLoop(eqx.Module):
@@ -151,8 +159,8 @@ class EventLoop(eqx.Module):
         targets = ContactTargets(sc.constraints, sc.instruments, st, pairs, st.static_active(tm), jnp.asarray(tm))
         cact = targets.active_mask()
         n_con = len(sc.constraints)
-        mix, slide = targets.row_mix(self.ops.asm.n_dof) if targets.has_coulomb else (None, None)
-        damp = targets.damper(self.ops.asm.n_dof) if self.damped else None
+        mix, slide = targets.row_mix() if targets.has_coulomb else (None, None)
+        damp = targets.damper() if self.damped else None
         return ConstraintView(
             free=1.0 - scatter_dofs(self.ops.asm.n_dof, jnp.asarray(st.S), cact),
             cdofs=st.S,
@@ -530,6 +538,7 @@ class EventLoop(eqx.Module):
             rejected=jnp.asarray(0),
             n_events=jnp.asarray(0),
             maxed=jnp.asarray(False),
+            h=jnp.asarray(jnp.nan),
         )
 
     def segment(self, c: EventCarry) -> EventCarry:
@@ -548,7 +557,15 @@ class EventLoop(eqx.Module):
         term, frames = self.term(pairs, kappa, t0)
         y = mode.start_segment(term, _rotate_state(c.y, frames), t0)
         j = jnp.clip(jnp.searchsorted(bounds, t0, side="right", method="compare_all"), 1, len(st.bounds) - 1)
-        t1 = bounds[j]
+        # the save times this segment may record: the window of SAVE_WINDOW from the
+        # first not yet recorded (at or after t_prev); the segment ends before the next
+        m = min(SAVE_WINDOW, len(ts_all))
+        i0 = jnp.searchsorted(ts_all, t_prev, side="left", method="compare_all")
+        ts_pad = jnp.concatenate([ts_all, jnp.full(m + 1, jnp.inf)])
+        win = jax.lax.dynamic_slice(ts_pad, (i0,), (m,))
+        t_win = ts_pad[i0 + m]
+        windowed = t_win < bounds[j]
+        t1 = jnp.minimum(bounds[j], t_win)
         P = self.n_pairs
         # the forcing is one linear piece on the segment (its kinks are bounds), and the
         # segment's targets take it everywhere (ContactTargets.ref), its end included
@@ -557,14 +574,19 @@ class EventLoop(eqx.Module):
         ev = diffrax.Event(cond, root_finder=StepBisection(rtol=0.0, atol=1e-10 * T, flip=True), direction=False)
         # no kink lies inside a contact segment (they are bounds): no jump_ts to clip at
         ctrl = mode.step_controller(opts.rtol, opts.atol, np.zeros(0), self.ops.error_norm(sc.mesh.size))
-        # Every save time is passed (clipped to the segment), but only those the segment
-        # reaches are kept: the solve stores the state there, and the outputs (contact
-        # forces, strain diagnostics) are computed afterwards for the kept ones only --
-        # computing them at every clipped time cost 2/3 of a 171-event run (321 saves).
-        save_ts = jnp.clip(ts_all, t0, t1)
+        # The window's save times are passed (clipped to the segment), but only those
+        # the segment reaches are kept: the solve stores the state there, and the
+        # outputs (contact forces, strain diagnostics) are computed afterwards for the
+        # kept ones only.
+        save_ts = jnp.clip(win, t0, t1)
         saveat = diffrax.SaveAt(
-            subs=[diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: y), diffrax.SubSaveAt(t1=True)]
+            subs=[diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: y), diffrax.SubSaveAt(t1=True)],
+            controller_state=True,
         )
+        # the step the controller proposed before the event, at most the constraint
+        # stabilisation's time constant 1/ψ (a slide that begins, a released node: the
+        # motion near the node changes on that scale)
+        dt_first = mode.dt0(t0, t1, after_event=True, carried=jnp.minimum(c.h, 1.0 / opts.psi))
 
         def integrate():
             sol = diffrax.diffeqsolve(
@@ -572,7 +594,7 @@ class EventLoop(eqx.Module):
                 term.solver(),
                 t0,
                 t1,
-                mode.dt0(t0, t1, after_event=True),
+                dt_first,
                 y,
                 saveat=saveat,
                 stepsize_controller=ctrl,
@@ -587,7 +609,8 @@ class EventLoop(eqx.Module):
             fired = jnp.asarray(sol.event_mask) if P else jnp.asarray(False)
             y_end = jax.tree_util.tree_map(lambda a: a[-1], y_end)
             stats = (jnp.asarray(sol.stats["num_steps"]), jnp.asarray(sol.stats["num_rejected_steps"]))
-            return out, y_end, sol.ts[1][-1], fired, stats, sol.result == diffrax.RESULTS.max_steps_reached
+            h_next = mode.proposal(sol.controller_state)
+            return out, y_end, sol.ts[1][-1], fired, stats, sol.result == diffrax.RESULTS.max_steps_reached, h_next
 
         if P:
             # a pair already past its threshold where the segment starts (a value that
@@ -601,22 +624,26 @@ class EventLoop(eqx.Module):
             def skip():
                 out0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
                 zero = jnp.asarray(0, dtype=jnp.result_type(int))
-                return out0, y, t0, jnp.asarray(True), (zero, zero), jnp.asarray(False)
+                return out0, y, t0, jnp.asarray(True), (zero, zero), jnp.asarray(False), c.h
 
-            out, y_end, t_end, fired, (n_steps, n_rej), maxed = jax.lax.cond(past, skip, integrate)
+            out, y_end, t_end, fired, (n_steps, n_rej), maxed, h_next = jax.lax.cond(past, skip, integrate)
             new_pairs = jax.lax.cond(
                 fired, lambda: self.flip(pairs, t_end, y_end, term, frames, start, past), lambda: pairs
             )
         else:
             past = jnp.asarray(False)
-            out, y_end, t_end, fired, (n_steps, n_rej), maxed = integrate()
+            out, y_end, t_end, fired, (n_steps, n_rej), maxed, h_next = integrate()
             new_pairs = pairs
         last = t_end >= T * (1 - 1e-14)
-        keep = (ts_all >= t_prev) & ((ts_all < t_end) | (last & (ts_all <= t_end))) & ~past
+        keep = (win >= t_prev) & ((win < t_end) | (last & (win <= t_end))) & ~past
         out = self.kept_outputs(term, frames, pairs, save_ts, out, keep, c.acc)
-        acc = jax.tree_util.tree_map(
-            lambda a, o: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), o, a), c.acc, out
-        )
+        rows = i0 + jnp.arange(m)  # rows past the last save time are dropped
+
+        def record(a, o):
+            k = keep.reshape((-1,) + (1,) * (a.ndim - 1))
+            return a.at[rows].set(jnp.where(k, o, a[jnp.minimum(rows, len(ts_all) - 1)]), mode="drop")
+
+        acc = jax.tree_util.tree_map(record, c.acc, out)
         y_end = _rotate_state(y_end, frames, inverse=True)
         # κ: static schedule at boundaries, contact loss at events
         nxt = jnp.searchsorted(bounds, t_end, side="right", method="compare_all") - 1
@@ -652,13 +679,19 @@ class EventLoop(eqx.Module):
             rejected=c.rejected + n_rej,
             n_events=c.n_events + fired.astype(int),
             maxed=c.maxed | maxed,
+            # start the next segment afresh (with the mode's small first step) at a kink
+            # of the forcing (a static bound) and where a contact began (an impact: the
+            # CSM transient); carry the step across the other events
+            h=jnp.where((~fired & ~windowed) | jnp.any(new_pairs.active > pairs.active), jnp.nan, h_next),
         )
 
     def run(self) -> EventCarry:
         def body(carry, _):
             return jax.lax.cond(carry.done, lambda c: c, lambda c: self.segment(c), carry), None
 
-        final, _ = jax.lax.scan(body, self.initial_carry(), None, length=self.setup.max_events)
+        # the events, and the segments that end after a window of save times
+        n_windows = len(self.save_times) // SAVE_WINDOW + 1
+        final, _ = jax.lax.scan(body, self.initial_carry(), None, length=self.setup.max_events + n_windows)
         return final
 
 

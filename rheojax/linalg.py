@@ -141,16 +141,17 @@ class BandedLU(eqx.Module):
     blocks D_k, sub-diagonal L_k = A[k+1, k] and super-diagonal U_k = A[k, k+1].
 
     S_0 = D_0, S_k = D_k - L_{k-1} S_{k-1}^{-1} U_{k-1}; stored ``Sinv[k] = S_k^{-1}``,
-    ``G[k] = L_k S_k^{-1}`` (forward sweep) and ``U`` (backward sweep).
+    ``G[k] = L_k S_k^{-1}`` (forward sweep) and ``H[k] = S_k^{-1} U_k`` (backward
+    sweep): like :class:`BandedCholesky`, one matrix-vector product per block and sweep.
     """
 
     Sinv: Float[Array, "nb b b"]
     G: Float[Array, "nb1 b b"]
-    U: Float[Array, "nb1 b b"]
+    H: Float[Array, "nb1 b b"]
 
     def solve(self, rhs: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
         """x = A^{-1} rhs in block layout; rhs may have trailing (batch of rhs) dims."""
-        Sinv, G, U = self.Sinv, self.G, self.U
+        Sinv, G, H = self.Sinv, self.G, self.H
         if Sinv.shape[0] == 1:
             return jnp.einsum("kij,kj...->ki...", Sinv, rhs)
 
@@ -160,16 +161,15 @@ class BandedLU(eqx.Module):
             return wk, wk
 
         _, ws = jax.lax.scan(fwd, rhs[0], (rhs[1:], G))
-        w = jnp.concatenate([rhs[:1], ws])
-        x_last = jnp.einsum("ij,j...->i...", Sinv[-1], w[-1])
+        v = jnp.einsum("kij,kj...->ki...", Sinv, jnp.concatenate([rhs[:1], ws]))
 
-        def bwd(x, xs):  # x_k = S_k^{-1} (w_k - U_k x_{k+1})
-            wk, Uk, Sk = xs
-            xk = _mm(Sk, wk - _mm(Uk, x))
+        def bwd(x, xs):  # x_k = S_k^{-1} w_k - H_k x_{k+1}
+            vk, Hk = xs
+            xk = vk - _mm(Hk, x)
             return xk, xk
 
-        _, xs = jax.lax.scan(bwd, x_last, (w[:-1], U, Sinv[:-1]), reverse=True)
-        return jnp.concatenate([xs, x_last[None]])
+        _, xs = jax.lax.scan(bwd, v[-1], (v[:-1], H), reverse=True)
+        return jnp.concatenate([xs, v[-1:]])
 
 
 def factor_block_tridiagonal_lu(
@@ -189,7 +189,8 @@ def factor_block_tridiagonal_lu(
     _, Ss = jax.lax.scan(step, S0inv, (D[1:], L, U))
     Sinv = jnp.concatenate([S0inv[None], Ss])
     G = jnp.einsum("kij,kjl->kil", L, Sinv[:-1])
-    return BandedLU(Sinv, G, U)
+    H = jnp.einsum("kij,kjl->kil", Sinv[:-1], U)
+    return BandedLU(Sinv, G, H)
 
 
 def band_matvec_lu(
@@ -222,46 +223,52 @@ def _band_solve_lu_jvp(primals, tangents):
 
 
 class RowMix(eqx.Module):
-    """The row operation E = I + Σ_i c_i e_i e_{s_i}ᵀ: row i gains ``coef[i]`` times row
-    ``src[i]`` (``coef`` zero where nothing is mixed; ``src[i]`` a dof of the same
-    node as i). Coulomb friction: the sliding dof's equation gains the normal one's."""
+    """The row operation E = I + Σ_k c_k e_{i_k} e_{s_k}ᵀ on a few rows: row
+    ``dofs[k]`` gains ``coef[k]`` times row ``src[k]`` (``coef`` zero where nothing is
+    mixed; ``src[k]`` a dof of the same node). Coulomb friction: the sliding dof's
+    equation gains the normal one's. Applied on those rows only: a gather of the whole
+    vector would make XLA compute a fused producer (a stiffness product) twice."""
 
-    coef: Float[Array, " ndof"]
-    src: Int[Array, " ndof"]
+    dofs: Int[Array, " k"]
+    coef: Float[Array, " k"]
+    src: Int[Array, " k"]
 
     def apply(self, x: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
         """E x (x may have trailing dims)."""
         c = self.coef.reshape((-1,) + (1,) * (jnp.ndim(x) - 1))
-        return x + c * x[self.src]
+        return x.at[self.dofs].add(c * x[self.src])
 
     def blocks(self, layout: BandedLayout) -> Float[Array, "nb b b"]:
         """E in the band layout: one b x b block per block row."""
         pos = jnp.asarray(layout.pos)
-        pi, ps = pos, pos[self.src]
+        pi, ps = pos[self.dofs], pos[self.src]
         eye = jnp.broadcast_to(jnp.eye(layout.b, dtype=self.coef.dtype), (layout.nb, layout.b, layout.b))
         return eye.at[pi // layout.b, pi % layout.b, ps % layout.b].add(self.coef)
 
 
 class NodeCoupling(eqx.Module):
-    """A matrix that couples each dof with at most one other dof of its node:
-    C = diag(``diag``) + Σ_i ``off[i]`` e_i e_{``partner[i]``}ᵀ (``off`` zero where a dof
-    is coupled to nothing). It lies in the diagonal blocks of the band layout. 3D
-    Coulomb friction: the linearised change of a sliding node's friction direction
-    (a damper on its two tangential dofs)."""
+    """A matrix on a few dofs that couples each with at most one other dof of its
+    node: C = Σ_k e_{i_k} (``diag[k]`` e_{i_k} + ``off[k]`` e_{p_k})ᵀ, i_k = ``dofs[k]``
+    (distinct), p_k = ``partner[k]`` (``off`` zero where a dof is coupled to nothing).
+    It lies in the diagonal blocks of the band layout. 3D Coulomb friction: the
+    linearised change of a sliding node's friction direction (a damper on its two
+    tangential dofs)."""
 
-    diag: Float[Array, " ndof"]
-    off: Float[Array, " ndof"]
-    partner: Int[Array, " ndof"]
+    dofs: Int[Array, " k"]
+    diag: Float[Array, " k"]
+    off: Float[Array, " k"]
+    partner: Int[Array, " k"]
 
     def apply(self, x: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
         """C x (x may have trailing dims)."""
         shape = (-1,) + (1,) * (jnp.ndim(x) - 1)
-        return self.diag.reshape(shape) * x + self.off.reshape(shape) * x[self.partner]
+        rows = self.diag.reshape(shape) * x[self.dofs] + self.off.reshape(shape) * x[self.partner]
+        return jnp.zeros_like(x).at[self.dofs].set(rows)
 
     def blocks(self, layout: BandedLayout) -> Float[Array, "nb b b"]:
         """C in the band layout: its diagonal blocks (the others are zero)."""
         pos = jnp.asarray(layout.pos)
-        pi, pp = pos, pos[self.partner]
+        pi, pp = pos[self.dofs], pos[self.partner]
         out = jnp.zeros((layout.nb, layout.b, layout.b), self.diag.dtype)
         out = out.at[pi // layout.b, pi % layout.b, pi % layout.b].add(self.diag)
         return out.at[pi // layout.b, pi % layout.b, pp % layout.b].add(self.off)

@@ -195,8 +195,16 @@ class AbstractMode(eqx.Module):
         one ended."""
 
     @abc.abstractmethod
-    def dt0(self, t0, t1, *, after_event: bool = False):
-        """The first step of a segment [t0, t1]."""
+    def dt0(self, t0, t1, *, after_event: bool = False, carried=None):
+        """The first step of a segment [t0, t1]. ``carried``: a step size the segment
+        may start with instead (finite; NaN: none), where the previous segment ended at
+        an event that leaves the dynamics smooth (see :meth:`proposal`)."""
+
+    def proposal(self, controller_state) -> Float[Array, ""]:
+        """The step size the controller proposed last (from its final state, a
+        ``SaveAt(controller_state=True)``), for the next segment's :meth:`dt0`; NaN
+        where the controller does not tell it."""
+        return jnp.asarray(jnp.nan)
 
     @abc.abstractmethod
     def controller(
@@ -283,8 +291,9 @@ class QuasiStatic(AbstractMode):
     def start_segment(self, term: QuasiStaticTerm | FiniteQuasiStaticTerm, y: Any, t0) -> Any:
         return term.equilibrate(y, t0)
 
-    def dt0(self, t0, t1, *, after_event: bool = False):
-        # a segment that starts at a contact event starts at a kink of the solution
+    def dt0(self, t0, t1, *, after_event: bool = False, carried=None):
+        # a segment that starts at a contact event starts at a kink of the solution; a
+        # quasi-static segment takes a few steps, and restarts from the small step
         return 1e-5 * (t1 - t0) if after_event else (t1 - t0) * 1e-3
 
     def controller(self, rtol: float, atol: float, norm: Callable = optx.rms_norm) -> diffrax.PIDController:
@@ -391,8 +400,16 @@ class Dynamic(AbstractMode):
     def start_segment(self, term: DynamicTerm | FiniteDynamicTerm, y: Any, t0) -> Any:
         return y
 
-    def dt0(self, t0, t1, *, after_event: bool = False):
-        return jnp.minimum(1e-5, 1e-3 * (t1 - t0)) if after_event else min(1e-5, (t1 - t0) * 1e-3)
+    def dt0(self, t0, t1, *, after_event: bool = False, carried=None):
+        if not after_event:
+            return min(1e-5, (t1 - t0) * 1e-3)
+        fresh = jnp.minimum(1e-5, 1e-3 * (t1 - t0))
+        if carried is None:
+            return fresh
+        return jnp.where(jnp.isfinite(carried), jnp.minimum(carried, t1 - t0), fresh)
+
+    def proposal(self, controller_state) -> Float[Array, ""]:
+        return QuantisedStepSize.proposal(controller_state)
 
     def controller(self, rtol: float, atol: float, norm: Callable = optx.rms_norm) -> QuantisedStepSize:
         # the wrapped controller supplies rtol, atol, norm (properties; pyright expects fields)

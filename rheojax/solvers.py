@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 from diffrax import AbstractTerm
+from jaxtyping import Array, Float
 
 __all__ = [
     "AffineTerm",
@@ -309,11 +310,12 @@ class QuantisedStepSize(diffrax.AbstractAdaptiveStepSizeController):
 
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
         t1_, state = self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
-        return t0 + self._q(t1_ - t0), state
+        h = self._q(t1_ - t0)
+        return t0 + h, (state, h)
 
     def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state):
         keep, nt0, nt1, jump, state, result = self.controller.adapt_step_size(
-            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state[0]
         )
         h_new = self._q(nt1 - nt0)
         if self.hold:
@@ -322,7 +324,12 @@ class QuantisedStepSize(diffrax.AbstractAdaptiveStepSizeController):
             h_prev = self._q(t1 - t0)
             stay = keep & (h_new > h_prev) & (h_new <= h_prev * self.ratio**self.hold * (1 + 1e-9))
             h_new = jnp.where(stay, h_prev, h_new)
-        return keep, nt0, nt0 + h_new, jump, state, result
+        return keep, nt0, nt0 + h_new, jump, (state, h_new), result
+
+    @staticmethod
+    def proposal(controller_state) -> Float[Array, ""]:
+        """The step size the controller proposed last (for the step after the last one)."""
+        return controller_state[1]
 
 
 def _reject_nonfinite(y0, y1, y_error):

@@ -472,3 +472,36 @@ y = [0.0, -0.002]
     p.write_text(base.replace("VERTS", wedge).replace("FRICTION", "frictionless") + '[body]\nkinematics = "finite"\n')
     with pytest.raises(rj.ScenarioError, match="slanted faces .* small strain only"):
         load_scenario(p)
+
+
+@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()])
+def test_many_save_times_record_the_same_solution(mode):
+    """A contact run saves at most events.SAVE_WINDOW states per segment and ends the
+    segment after them: with 4x as many save times (three windows and more) the forces
+    and displacements at the common times equal those of the coarse run (one window) to
+    the solver's tolerance, and every row is recorded (finite, not the initial zeros)."""
+    from rheojax.events import SAVE_WINDOW
+
+    mat = rj.Material.preset("clay")
+    traj = rj.Trajectory([0.0, 2.0, 4.0], [[0.0, 0.0], [0.0, -1e-3], [0.0, -5e-4]])
+
+    def run(n):
+        sc = rj.Scenario.build(
+            MESH,
+            [rj.fixed("bottom", MESH.node_set("bottom"))],
+            4.0,
+            body=BODY,
+            mode=mode,
+            instruments=[_plate_instrument(traj, "frictionless")],
+            ts=n,
+            rtol=1e-8,
+        )
+        return rj.simulate(mat, sc)
+
+    coarse, fine = run(25), run(97)
+    assert 97 > 3 * SAVE_WINDOW
+    F = np.asarray(fine.force)
+    assert np.all(np.isfinite(F)) and np.all(np.abs(F[1:]) > 0)
+    assert np.allclose(np.asarray(fine.ts)[::4], np.asarray(coarse.ts))
+    assert rel_err(F[::4], coarse.force) <= 1e-6
+    assert rel_err(np.asarray(fine.u)[::4], coarse.u) <= 1e-6

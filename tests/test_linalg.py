@@ -98,7 +98,9 @@ def _mix(asm, mesh, free, seed=0):
     src = np.arange(asm.n_dof)
     coef[2 * nodes] = rng.uniform(-0.8, 0.8, len(nodes))
     src[2 * nodes] = 2 * nodes + 1
-    return fr, RowMix(jnp.asarray(coef), jnp.asarray(src)), coef, src
+    # on the rows of those nodes and a few unmixed ones (coef 0), as contact supplies it
+    rows = np.concatenate([2 * nodes, 2 * nodes + 1, [0, 1]])
+    return fr, RowMix(jnp.asarray(rows), jnp.asarray(coef[rows]), jnp.asarray(src[rows])), coef, src
 
 
 def test_mixed_rows_solve_matches_dense(setup):
@@ -129,12 +131,12 @@ def test_mixed_rows_solve_derivatives_match_differences(setup):
     mesh, asm, lay, free = setup
     from rheojax.linalg import RowMix
 
-    fr, _, coef, src = _mix(asm, mesh, free, seed=2)
+    fr, mix0, _, _ = _mix(asm, mesh, free, seed=2)
     rhs = jnp.asarray(np.random.default_rng(3).normal(size=asm.n_dof))
 
     def f(p):
         K = asm.stiffness(*lame_factors(p[0]))
-        mix = RowMix(jnp.asarray(coef) * p[1], jnp.asarray(src))
+        mix = RowMix(mix0.dofs, mix0.coef * p[1], mix0.src)
         return lay.solve_values_mixed(K, mix, mix.apply(asm.matvec(K, rhs)), jnp.asarray(fr))
 
     p0 = jnp.array([0.3, 1.0])
