@@ -452,6 +452,21 @@ class PairState(eqx.Module):
     aimed: Float[Array, " P"]
     wdir: Float[Array, "P dim"]
     reaims: Float[Array, " P"]  # how often the direction was set again at the instant `onset`
+    # inactive pairs released while penetrating (by the constraint's integration error,
+    # which may exceed ε_g): the gap then (m, ≤ 0), from which their activation is
+    # measured, so that they are not activated again at the same instant; 0 otherwise
+    gap0: Float[Array, " P"]
+
+    @classmethod
+    def start(
+        cls, active: Float[ArrayLike, " P"] | Bool[ArrayLike, " P"], face: Int[ArrayLike, " P"], dim: int
+    ) -> PairState:
+        """Pairs in contact where ``active`` (sticking or frictionless), touching
+        ``face``, with no slide and no history."""
+        a = jnp.asarray(active, dtype=float)
+        P = a.shape[0]
+        z, zv = jnp.zeros(P), jnp.zeros((P, dim))
+        return cls(a, jnp.asarray(face), zv, z, zv, jnp.full(P, -jnp.inf), z, z, z, zv, z, z)
 
 
 class ContactTargets(eqx.Module):

@@ -285,7 +285,7 @@ class EventLoop(eqx.Module):
         ref = _segment_ref(term)
         gap, _ = self.geometry(out.u, t, ref)
         fp = pair_force(st, sc.instruments, pairs, out.lam, d)
-        base = jnp.where(pairs.active > 0.5, (fp + self.eps_f) / self.fscale, (gap + st.eps_g) / su)
+        base = jnp.where(pairs.active > 0.5, (fp + self.eps_f) / self.fscale, (gap - pairs.gap0 + st.eps_g) / su)
         if not self.has_coulomb:
             return base, None
         inst = st.pair_instrument(ni)
@@ -403,7 +403,7 @@ class EventLoop(eqx.Module):
         if frames is not None:
             u = rotate_dofs(u, frames, inverse=True)
         ref = _segment_ref(term)
-        _, face = self.geometry(u, t, ref)
+        gap, face = self.geometry(u, t, ref)
         activate = hit & (pairs.active < 0.5)
         release = hit & (pairs.active > 0.5)
         slip = pairs.slip
@@ -486,7 +486,11 @@ class EventLoop(eqx.Module):
             tb = jnp.where(((activate | restick) & (inst_idx == i))[:, None], ud - off[None, :], tb)
         act = jnp.where(activate, 1.0, jnp.where(release, 0.0, pairs.active))
         aimed = jnp.where(activate | release, 0.0, aimed)
-        return PairState(act, fc, tb, slip, sdir, onset, turned, sdamp, aimed, wdir, reaims)
+        # a pair released while penetrating (the node lags its constraint by the
+        # integration error) would be past its activation threshold at once, and be
+        # activated and released again at the same instant without end
+        gap0 = jnp.where(release, jnp.minimum(gap, 0.0), jnp.where(activate, 0.0, pairs.gap0))
+        return PairState(act, fc, tb, slip, sdir, onset, turned, sdamp, aimed, wdir, reaims, gap0)
 
     # -- the scan -------------------------------------------------------------------
     def start_time(self, t):
@@ -508,19 +512,7 @@ class EventLoop(eqx.Module):
         ni = self.n_instruments
         y0 = mode.initial_state(self.ops)
         gap0, face0 = self.geometry(jnp.zeros(n), 0.0)
-        pairs0 = PairState(
-            (gap0 <= st.eps_g).astype(float),
-            face0,
-            jnp.zeros((self.n_pairs, self.ops.asm.dim)),
-            jnp.zeros(self.n_pairs),
-            jnp.zeros((self.n_pairs, self.ops.asm.dim)),
-            jnp.full(self.n_pairs, -jnp.inf),
-            jnp.zeros(self.n_pairs),
-            jnp.zeros(self.n_pairs),
-            jnp.zeros(self.n_pairs),
-            jnp.zeros((self.n_pairs, self.ops.asm.dim)),
-            jnp.zeros(self.n_pairs),
-        )
+        pairs0 = PairState.start(gap0 <= st.eps_g, face0, self.ops.asm.dim)
         kappa0 = jnp.asarray(float(st.seg_kappa[0]))
         shapes = jax.eval_shape(lambda: self.outputs(*self.term(pairs0, kappa0, 0.0), pairs0, 0.0, y0))
         acc0 = jax.tree_util.tree_map(lambda s: jnp.zeros((len(self.save_times),) + s.shape, s.dtype), shapes)

@@ -505,3 +505,32 @@ def test_many_save_times_record_the_same_solution(mode):
     assert np.allclose(np.asarray(fine.ts)[::4], np.asarray(coarse.ts))
     assert rel_err(F[::4], coarse.force) <= 1e-6
     assert rel_err(np.asarray(fine.u)[::4], coarse.u) <= 1e-6
+
+
+def test_a_sticking_square_lets_the_semicircle_go_without_chatter():
+    """The semicircle under a sticking square (dynamic): as the square retracts, nodes
+    are released where they pull while the constraint's integration error leaves them
+    penetrating the face by more than ε_g. Such a node must not be activated again at
+    the same instant (it was, and released again, without end: 3,000 events at one
+    instant); its activation is measured from its gap at the release. The run ends with
+    few events and loses contact when the quasi-static run does, up to inertia."""
+    m = rj.mesh.semicircle(0.04, 6)
+    traj = rj.Trajectory([0, 4, 8, 12, 16], [[0, 0], [0, -0.025], [0, -0.025], [0, 0], [0, 0]])
+    inst = square("square", (0.0, 0.0405 + 0.05), 0.1, trajectory=traj, friction="stick")
+    lost = {}
+    for mode in (rj.Dynamic(), rj.QuasiStatic()):
+        sc = rj.Scenario.build(
+            m,
+            [rj.fixed("floor", m.node_set("bottom"))],
+            16.0,
+            body=rj.Body(thickness=0.03, density=1200.0),
+            instruments=[inst],
+            ts=33,
+            mode=mode,
+            rtol=1e-5,
+        )
+        res = rj.simulate(rj.Material.preset("sweets"), sc)
+        assert not bool(res.out_of_events) and int(res.n_events) < 40  # measured: 12 (dynamic)
+        lost[mode.name] = float(res.contact_lost[0])
+    assert 8.0 < lost["dynamic"] < 12.0
+    assert abs(lost["dynamic"] - lost["quasi-static"]) <= 0.05

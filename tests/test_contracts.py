@@ -2,6 +2,8 @@
 Jacobian of its vector field (from jax.jacfwd), the time schedule cuts where it must,
 and the event bisection finds roots to its tolerance."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -106,19 +108,7 @@ def test_resolvent_of_a_contact_segment(mode, friction):
     st = sc.schedule.contact
     bottom = set(MESH.node_set("bottom").tolist())
     active = np.array([float(int(n) in bottom and k % 2 == 0) for k, n in enumerate(st.cand_nodes)])
-    pairs = PairState(
-        jnp.asarray(active),
-        jnp.zeros(len(active), int),
-        jnp.zeros((len(active), 2)),
-        jnp.zeros(len(active)),
-        jnp.zeros((len(active), 2)),
-        jnp.zeros(len(active)),
-        jnp.zeros(len(active)),
-        jnp.zeros(len(active)),
-        jnp.zeros(len(active)),
-        jnp.zeros((len(active), 2)),
-        jnp.zeros(len(active)),
-    )
+    pairs = PairState.start(active, np.zeros(len(active), int), 2)
     term, frames = loop.term(pairs, jnp.asarray(1.0), 0.0)
     assert (frames is not None) == (friction == "frictionless")
     assert 0 < float(jnp.sum(term.cactive)) < len(st.S)
@@ -189,18 +179,11 @@ def test_resolvent_of_a_3d_coulomb_slide_with_its_damper(mass):
     active = np.array([float(int(n) in top) for n in st.cand_nodes])
     phi = np.asarray(jax.random.uniform(jax.random.PRNGKey(3), (P,), minval=0.0, maxval=2 * np.pi))
     sdir = np.stack([np.cos(phi), np.sin(phi), np.zeros(P)], axis=1)
-    pairs = PairState(
-        jnp.asarray(active),
-        jnp.zeros(P, int),
-        jnp.zeros((P, 3)),
-        jnp.asarray(active),  # every active pair slides
-        jnp.asarray(sdir),
-        jnp.zeros(P),
-        jnp.zeros(P),
-        jnp.asarray(50.0 * active),  # ζ (N s/m)
-        jnp.zeros(P),
-        jnp.zeros((P, 3)),
-        jnp.zeros(P),
+    pairs = dataclasses.replace(
+        PairState.start(active, np.zeros(P, int), 3),
+        slip=jnp.asarray(active),  # every active pair slides
+        sdir=jnp.asarray(sdir),
+        sdamp=jnp.asarray(50.0 * active),  # ζ (N s/m)
     )
     term, _ = loop.term(pairs, jnp.asarray(1.0), 0.0)
     assert term.damp is not None and float(jnp.abs(term.damp.off).max()) > 0
