@@ -268,11 +268,28 @@ def peak_strain(el: Elements, u: Float[Array, " ndof"], finite: bool) -> Float[A
     H = _gradient(jnp.asarray(el.G), _nodal(el, u))
     if finite:
         F = jnp.eye(3) + H
-        lam2 = jnp.linalg.eigvalsh(jnp.swapaxes(F, -1, -2) @ F)
+        lam2 = _sym_eigvals(jnp.swapaxes(F, -1, -2) @ F, el.dim)
         e = 0.5 * jnp.log(jnp.where(lam2 > 0, lam2, 1.0))
     else:
-        e = jnp.linalg.eigvalsh(0.5 * (H + jnp.swapaxes(H, -1, -2)))
+        e = _sym_eigvals(0.5 * (H + jnp.swapaxes(H, -1, -2)), el.dim)
     return jnp.max(jnp.abs(e))
+
+
+def _sym_eigvals(A: Float[Array, "... 3 3"], dim: int) -> Float[Array, "... 3"]:
+    """Eigenvalues of symmetric 3 x 3 matrices. In 2D (plane strain: A₁₃ = A₂₃ = 0)
+    in closed form, m ± √(d² + b²) and A₃₃: LAPACK's batched eigvalsh costs ~0.4 µs a
+    matrix plus its call, and this runs at every save time for every element (it was
+    3/4 of a batched 91-node sweep). The root's derivative is taken as zero where
+    d = b = 0 (repeated eigenvalues), like the subgradient of the spectral radius."""
+    if dim == 3:
+        return jnp.linalg.eigvalsh(A)
+    m = 0.5 * (A[..., 0, 0] + A[..., 1, 1])
+    d = 0.5 * (A[..., 0, 0] - A[..., 1, 1])
+    b = 0.5 * (A[..., 0, 1] + A[..., 1, 0])
+    s = d**2 + b**2
+    pos = s > 0
+    r = jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
+    return jnp.stack([m - r, m + r, A[..., 2, 2]], axis=-1)
 
 
 # -- springs -----------------------------------------------------------------------------

@@ -40,6 +40,37 @@ def test_rigid_rotation_is_stress_free(dim):
     assert finite <= 1e-9 * small
 
 
+@pytest.mark.parametrize("finite", [False, True])
+def test_peak_strain_equals_the_eigenvalues_of_the_strain(finite):
+    """The peak principal strain (2D: closed-form eigenvalues) equals the largest
+    |eigenvalue| of the linearised strain / the Hencky strain from LAPACK's eigvalsh,
+    element by element (random displacements up to 30 % strain; a uniaxial stretch,
+    whose eigenvalues are apart; a rigid translation, whose are repeated), and its
+    gradient is finite at u = 0."""
+    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
+    _, _, el = _elements(mesh)
+    rng = np.random.default_rng(4)
+    X = mesh.nodes
+    fields = [
+        rng.normal(scale=0.3 * 0.005 / 2, size=X.shape),
+        np.c_[0.2 * X[:, 0], 0.0 * X[:, 1]],
+        np.tile([1e-3, -2e-3], (len(X), 1)),
+    ]
+    for f in fields:
+        u = jnp.asarray(f.ravel())
+        H = hy._gradient(jnp.asarray(el.G), hy._nodal(el, u))
+        if finite:
+            F = jnp.eye(3) + H
+            e = 0.5 * np.log(np.linalg.eigvalsh(np.asarray(jnp.swapaxes(F, -1, -2) @ F)))
+        else:
+            e = np.linalg.eigvalsh(np.asarray(0.5 * (H + jnp.swapaxes(H, -1, -2))))
+        ref = np.abs(e).max()
+        got = float(hy.peak_strain(el, u, finite))
+        assert abs(got - ref) <= 1e-12 * max(ref, 1e-3)
+    g = jax.grad(lambda u: hy.peak_strain(el, u, finite))(jnp.zeros(2 * mesh.n_nodes))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
 def _random_states(dim, m=200, seed=0):
     rng = np.random.default_rng(seed)
     H = rng.normal(scale=0.4, size=(m, 3, 3))
