@@ -16,8 +16,11 @@ compiled function is cached: no recompilation), the loop, the speedup, the step
 counts (lockstep: the batch's; loop: the members' median and maximum) and the cost per
 member.
 
+With ``--host-devices N`` XLA gets N single-threaded CPU devices (one per core, no
+pinning) and the sweeps shard each batch over them; the loop runs on one.
+
 Usage: python benchmarks/bench_sweep.py [--n 64] [--repeats 3] [--parts qs91,qs1k,dyn91,fits]
-       [--n-fits 256]
+       [--n-fits 256] [--host-devices 2]
 """
 
 from __future__ import annotations
@@ -32,7 +35,27 @@ from pathlib import Path
 
 from _timing import single_threaded
 
-single_threaded()
+
+def _host_devices() -> int:
+    # read before jax starts: --host-devices N gives XLA N CPU devices (one per core,
+    # each single-threaded), over which the sweeps shard their batch; the loop runs
+    # on one of them
+    for i, a in enumerate(sys.argv):
+        if a == "--host-devices" and i + 1 < len(sys.argv):
+            return int(sys.argv[i + 1])
+        if a.startswith("--host-devices="):
+            return int(a.split("=", 1)[1])
+    return 1
+
+
+if _host_devices() > 1:
+    os.environ.setdefault(
+        "XLA_FLAGS",
+        f"--xla_force_host_platform_device_count={_host_devices()} "
+        "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+    )
+else:
+    single_threaded()
 
 import jax  # noqa: E402
 
@@ -132,10 +155,18 @@ def main():
     ap.add_argument("--n-fits", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--parts", default="qs91,qs1k,dyn91,fits")
+    ap.add_argument(
+        "--host-devices", type=int, default=1, help="CPU devices (one per core): the sweeps shard over them"
+    )
     a = ap.parse_args()
     parts = set(a.parts.split(","))
     warnings.simplefilter("ignore")  # the random clays go past small strain; not the point here
-    out: dict = {"benchmark": "sweep", "device": jax.devices()[0].platform, "xla_flags": os.environ["XLA_FLAGS"]}
+    out: dict = {
+        "benchmark": "sweep",
+        "device": jax.devices()[0].platform,
+        "devices": len(jax.devices()),
+        "xla_flags": os.environ["XLA_FLAGS"],
+    }
     exp = load_experiment(ROOT / "examples/experiment_clay/experiment.toml")
     sc91 = exp.scenario
     if "qs91" in parts:
