@@ -4,8 +4,8 @@ Throughput of the public sweep API against a Python loop of the same jitted sing
 runs, in the same process (XLA single-threaded unless XLA_FLAGS is set):
 
 * ``qs91``: 64 quasi-static simulations of the 91-node flat clay example, random
-  materials -- ``sweep_simulate`` (Lockstep, and PerMember = vmap) against a loop of
-  ``jax.jit(simulate)``.
+  materials -- ``sweep_simulate`` (Sequential, the CPU default; Lockstep; and
+  PerMember = vmap) against a loop of ``jax.jit(simulate)``.
 * ``qs1k``: the same on a ~1,000-node flat sample.
 * ``dyn91``: 64 dynamic simulations, 91 nodes.
 * ``fits``: four-step fits (noise realisations of the example experiment) with
@@ -64,7 +64,7 @@ import numpy as np  # noqa: E402
 
 import rheojax as rj  # noqa: E402
 from rheojax.io import load_experiment  # noqa: E402
-from rheojax.sweep import Lockstep, PerMember, stack, sweep_four_step, sweep_simulate  # noqa: E402
+from rheojax.sweep import Lockstep, PerMember, Sequential, stack, sweep_four_step, sweep_simulate  # noqa: E402
 from rheojax.synthetic import random_materials  # noqa: E402
 
 ROOT = Path(__file__).parents[1]
@@ -99,7 +99,7 @@ def sims(name, sc, n, repeats, out):
     del r0
     row = {"nodes": sc.mesh.n_nodes, "n": n, "loop_s": round(t_loop, 4)}
     row["loop_steps_median"], row["loop_steps_max"] = int(np.median(loop_steps)), int(max(loop_steps))
-    for label, strat in (("lockstep", Lockstep()), ("vmap", PerMember())):
+    for label, strat in (("sequential", Sequential()), ("lockstep", Lockstep()), ("vmap", PerMember())):
         res, first, med = timed(
             lambda s=strat: sweep_simulate(batch, sc, outputs=_steps_and_force, strategy=s), repeats
         )

@@ -17,7 +17,10 @@ pulling one releases, a Coulomb pair starts or stops sliding), the contact-loss
 criterion may switch κ, and in the quasi-static mode the springs re-equilibrate with
 the new free set. A pair already past its threshold where a segment starts flips
 there, in a segment of zero length. Segments also end at the static boundaries
-(releases of prescribed constraints, a time switch).
+(releases of prescribed constraints, a time switch, the kinks of the forcing) and after
+``SAVE_WINDOW`` save times (the scan has room for those on top of ``max_events``). A
+dynamic segment that follows an event starts with the step size its predecessor's
+controller proposed (at most 1/ψ), except after an impact or at a static boundary.
 
 The pair state (active, face, sticking offset) lives in the scan carry
 (:class:`EventCarry`), so the event times are differentiable (diffrax's event root

@@ -2,10 +2,12 @@
 compiled once per shape, chunked to fit memory, sharded across devices.
 
 * :func:`sweep_simulate` runs one scenario for a batch of materials. Its ``strategy``
-  says how: :class:`Lockstep` (the default where it applies) advances the whole batch
-  with one shared step sequence (:mod:`rheojax.lockstep`: no batched branch, the loop's
-  overhead paid once); :class:`PerMember` is ``jax.vmap`` of :func:`rheojax.simulate`
-  (each member its own steps; contact and finite strain). A member whose run fails is
+  says how: :class:`Sequential` (the default on CPU) runs the members one after another
+  in one compiled call, each with its own steps, every device its share at once;
+  :class:`Lockstep` (the default on accelerators where it applies) advances the whole
+  batch with one shared step sequence (:mod:`rheojax.lockstep`: no batched branch, the
+  loop's overhead paid once); :class:`PerMember` is ``jax.vmap`` of
+  :func:`rheojax.simulate` (each member its own steps; contact and finite strain). A member whose run fails is
   reported (:class:`SweepWarning`, ``with_status=True``), and never stalls the others.
 * :func:`sweep_analytic` and :func:`sweep_four_step` map the analytic force and the
   four-step estimator over batches; :func:`batch_map` is the mechanism for any function.
@@ -57,6 +59,7 @@ __all__ = [
     "sweep_four_step",
     "Lockstep",
     "PerMember",
+    "Sequential",
     "SweepWarning",
     "deadlock_risk",
 ]
@@ -71,6 +74,14 @@ class Lockstep(eqx.Module):
     """Advance the batch with one shared step sequence (:mod:`rheojax.lockstep`).
     Each member is integrated at least as accurately as its own adaptive run; results
     equal a loop of :func:`rheojax.simulate` to the solver tolerance."""
+
+
+class Sequential(eqx.Module):
+    """Each member alone, one after another inside one compiled call (``jax.lax.map``
+    of :func:`rheojax.simulate`): its own step sequence and contact events, no batched
+    branch and no shared steps, so a member costs what a loop of the jitted run costs
+    per member. Sharded over several devices (on CPU: one per core, README), each
+    device runs its share of the members at the same time (``jax.shard_map``)."""
 
 
 class PerMember(eqx.Module):
@@ -214,9 +225,31 @@ class _PerMemberRun(eqx.Module):
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _sequential_run(materials: Material, scenario: Ref, outputs: Callable, mesh: Mesh | None):
+    run = functools.partial(jax.lax.map, _PerMemberRun(scenario, outputs))
+    if mesh is None:
+        return run(materials)
+    spec = PartitionSpec("batch")
+    return jax.shard_map(run, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(materials)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
 def _lockstep_run(materials: Material, scenario: Ref, outputs: Callable, averaged: bool):
     batch = lockstep_core(materials, scenario, averaged)
     return eqx.filter_vmap(outputs)(batch.result), batch.ok
+
+
+def _default_strategy(scenario: Scenario) -> Lockstep | Sequential | PerMember:
+    """On CPU, :class:`Sequential`: a member costs there what it costs alone (its
+    arithmetic, not the dispatch, dominates a step), so batching buys nothing and the
+    shared steps of :class:`Lockstep` cost more (64 runs of the 91-node example on one
+    core: 1.0x the loop against 0.65x, dynamic 1.0x against 0.74x; on two devices 2.6x
+    against 1.55x and 2.4x against 1.9x). Elsewhere (accelerators, where the members
+    of a batch run in parallel), :class:`Lockstep` where it applies, else
+    :class:`PerMember`."""
+    if jax.default_backend() == "cpu":
+        return Sequential()
+    return Lockstep() if lockstep_supported(scenario) is None else PerMember()
 
 
 def _auto_chunk(scenario: Scenario, B: int) -> int | None:
@@ -234,7 +267,7 @@ def sweep_simulate(
     scenario: Scenario,
     *,
     outputs: Callable | None = None,
-    strategy: Lockstep | PerMember | None = None,
+    strategy: Lockstep | Sequential | PerMember | None = None,
     chunk_size: int | None = None,
     devices: Sequence | None = None,
     progress: bool | None = None,
@@ -248,8 +281,9 @@ def sweep_simulate(
         outputs: what to keep from each member's :class:`rheojax.Result` (default: the
             whole result). Pass the same function object on every call (see the module
             docstring).
-        strategy: :class:`Lockstep` (the default where it applies: no instruments,
-            small strain) or :class:`PerMember`.
+        strategy: :class:`Sequential` (the default on CPU), :class:`Lockstep` (the
+            default elsewhere where it applies: no instruments, small strain) or
+            :class:`PerMember`.
         chunk_size: members per compiled call (default: what fits in memory).
         devices: devices to shard each chunk over (default: all).
         progress: a progress bar over the chunks.
@@ -262,7 +296,7 @@ def sweep_simulate(
         raise ValueError("sweep_simulate takes a batch of materials: rheojax.sweep.stack([...])")
     outputs = _whole if outputs is None else outputs
     if strategy is None:
-        strategy = Lockstep() if lockstep_supported(scenario) is None else PerMember()
+        strategy = _default_strategy(scenario)
     if isinstance(strategy, Lockstep):
         why = lockstep_supported(scenario)
         if why is not None:
@@ -272,8 +306,13 @@ def sweep_simulate(
         run = lambda xs: _lockstep_run(xs, ref, outputs, averaged)  # noqa: E731
     elif isinstance(strategy, PerMember):
         run = functools.partial(_vmapped, _PerMemberRun(Ref(scenario), outputs))
+    elif isinstance(strategy, Sequential):
+        devs = list(jax.devices() if devices is None else devices)
+        mesh = Mesh(np.array(devs), ("batch",)) if len(devs) > 1 else None
+        ref = Ref(scenario)
+        run = lambda xs: _sequential_run(xs, ref, outputs, mesh)  # noqa: E731
     else:
-        raise TypeError(f"strategy must be Lockstep() or PerMember(), got {strategy!r}")
+        raise TypeError(f"strategy must be Lockstep(), Sequential() or PerMember(), got {strategy!r}")
     B = _batch_size(materials)
     if chunk_size is None:
         chunk_size = _auto_chunk(scenario, B)

@@ -17,7 +17,7 @@ import pytest
 import rheojax as rj
 from rheojax import analytic as an
 from rheojax.lockstep import simulate_lockstep
-from rheojax.sweep import Lockstep, PerMember, SweepWarning, stack, sweep_analytic, sweep_simulate
+from rheojax.sweep import Lockstep, PerMember, Sequential, SweepWarning, stack, sweep_analytic, sweep_simulate
 from rheojax.synthetic import random_materials
 
 MESH = rj.mesh.rectangle(0.03, 0.015, 6, 3)
@@ -46,7 +46,9 @@ def loop():
     return [rj.simulate(m, SC) for m in MATS]
 
 
-@pytest.mark.parametrize("strategy", [Lockstep(), PerMember()], ids=["lockstep", "per-member"])
+@pytest.mark.parametrize(
+    "strategy", [Lockstep(), Sequential(), PerMember()], ids=["lockstep", "sequential", "per-member"]
+)
 def test_sweep_simulate_equals_loop_and_chunks(strategy, loop):
     # the batch's steps differ from each member's own (lockstep: shared; per member:
     # rounded differently), so the results agree to the integration error: at rtol
@@ -60,7 +62,9 @@ def test_sweep_simulate_equals_loop_and_chunks(strategy, loop):
     assert isinstance(chunked["force"], np.ndarray)  # gathered on the host
 
 
-@pytest.mark.parametrize("strategy", [Lockstep(), PerMember()], ids=["lockstep", "per-member"])
+@pytest.mark.parametrize(
+    "strategy", [Lockstep(), Sequential(), PerMember()], ids=["lockstep", "sequential", "per-member"]
+)
 def test_a_failing_member_is_reported_and_does_not_stall_the_batch(strategy, loop):
     batch = stack(MATS)
     batch = eqx.tree_at(lambda m: m.E, batch, batch.E.at[2, 0].set(jnp.nan))  # past Material's checks
@@ -136,7 +140,7 @@ def test_sharding_across_two_host_devices(tmp_path):
         jax.config.update("jax_enable_x64", True)
         import rheojax as rj
         from rheojax import analytic as an
-        from rheojax.sweep import batch_map, stack
+        from rheojax.sweep import Sequential, batch_map, stack, sweep_simulate
         mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
         prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
         sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03), rtol=1e-10)
@@ -149,9 +153,12 @@ def test_sharding_across_two_host_devices(tmp_path):
         loop = np.stack([f(m) for m in mats])
         sims = batch_map(lambda m: rj.simulate(m, sc).force, stack(mats[:3]))
         sims_loop = np.stack([rj.simulate(m, sc).force for m in mats[:3]])
+        # each device maps its share of the members (3: padded to 4)
+        seq = sweep_simulate(stack(mats[:3]), sc, outputs=lambda r: r.force, strategy=Sequential())
         print(json.dumps({"devices": len(jax.devices()), "shards": len(out.sharding.device_set),
                           "err": float(np.abs(np.asarray(out) - loop).max()),
-                          "sim_err": float(np.abs(np.asarray(sims) - sims_loop).max())}))
+                          "sim_err": float(np.abs(np.asarray(sims) - sims_loop).max()),
+                          "seq_err": float(np.abs(np.asarray(seq) - sims_loop).max())}))
         """
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
@@ -159,7 +166,7 @@ def test_sharding_across_two_host_devices(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2 and out["shards"] == 2
-    assert out["err"] < 1e-12 and out["sim_err"] < 1e-9
+    assert out["err"] < 1e-12 and out["sim_err"] < 1e-9 and out["seq_err"] < 1e-9
 
 
 def test_deadlock_risk_is_named_where_batched_lapack_kernels_can_deadlock():
