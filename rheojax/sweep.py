@@ -126,13 +126,20 @@ def _installed_jaxlib() -> str:
     return importlib.metadata.version("jaxlib")
 
 
-def deadlock_risk(jaxlib_version: str | None = None, cores: int | None = None) -> str | None:
+def deadlock_risk(
+    jaxlib_version: str | None = None, cores: int | None = None, xla_flags: str | None = None
+) -> str | None:
     """Why a batched run may deadlock here, or None. With jaxlib < 0.11 on CPU, a
     batched LAPACK kernel (the Cholesky, LU or QR of a vmapped batch) splits its batch
     over XLA's CPU thread pool and blocks its pool thread until the parts finish: as
     many such kernels at once as the pool has threads sleep forever. A process limited
-    to one core (its pool has one thread) runs them inline. ``jaxlib_version`` and
-    ``cores`` default to the installed jaxlib and this process's CPU affinity."""
+    to one core, or whose pool has one thread (``intra_op_parallelism_threads=1`` in
+    XLA_FLAGS, as with one device per core: README), runs them inline.
+    ``jaxlib_version``, ``cores`` and ``xla_flags`` default to the installed jaxlib,
+    this process's CPU affinity and the environment's XLA_FLAGS."""
+    flags = os.environ.get("XLA_FLAGS", "") if xla_flags is None else xla_flags
+    if "intra_op_parallelism_threads=1" in flags.replace("--", "").split():
+        return None
     if jaxlib_version is None:
         jaxlib_version = _installed_jaxlib()
     try:
