@@ -514,8 +514,8 @@ class EventLoop(eqx.Module):
         n = self.ops.asm.n_dof
         ni = self.n_instruments
         y0 = mode.initial_state(self.ops)
-        gap0, face0 = self.geometry(jnp.zeros(n), 0.0)
-        pairs0 = PairState.start(gap0 <= st.eps_g, face0, self.ops.asm.dim)
+        gap_init, face0 = self.geometry(jnp.zeros(n), 0.0)
+        pairs0 = PairState.start(gap_init <= st.eps_g, face0, self.ops.asm.dim)
         kappa0 = jnp.asarray(float(st.seg_kappa[0]))
         shapes = jax.eval_shape(lambda: self.outputs(*self.term(pairs0, kappa0, 0.0), pairs0, 0.0, y0))
         acc0 = jax.tree_util.tree_map(lambda s: jnp.zeros((len(self.save_times),) + s.shape, s.dtype), shapes)

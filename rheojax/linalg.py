@@ -52,29 +52,36 @@ class BandedCholesky(eqx.Module):
 
     def solve(self, rhs: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
         """x = A^{-1} rhs in block layout; rhs may have trailing (batch of rhs) dims."""
-        Sinv, F = self.Sinv, self.F
-        if Sinv.shape[0] == 1:
-            return jnp.einsum("kij,kj...->ki...", Sinv, rhs)
-
-        def fwd(w, xs):  # (I + F) w = rhs
-            bk, Fk = xs
-            wk = bk - _mm(Fk, w)
-            return wk, wk
-
-        _, ws = jax.lax.scan(fwd, rhs[0], (rhs[1:], F))
-        v = jnp.einsum("kij,kj...->ki...", Sinv, jnp.concatenate([rhs[:1], ws]))
-
-        def bwd(x, xs):  # (I + F)ᵀ x = diag(S)^{-1} w
-            vk, Fk = xs
-            xk = vk - _mm(Fk.T, x)
-            return xk, xk
-
-        _, xs = jax.lax.scan(bwd, v[-1], (v[:-1], F), reverse=True)
-        return jnp.concatenate([xs, v[-1:]])
+        # (I + F) w = rhs, then (I + F)ᵀ x = diag(S)^{-1} w
+        return _sweeps(self.Sinv, self.F, self.F, rhs, transposed=True)
 
 
 def _mm(H, x):
     return jnp.tensordot(H, x, axes=1)
+
+
+def _sweeps(Sinv, G, H, rhs, *, transposed: bool):
+    """x = (I + H')^{-1} diag(Sinv) (I + G)^{-1} rhs for block-subdiagonal G and
+    block-superdiagonal H' (``H[k]`` its block (k, k+1); with ``transposed``, ``H[k]ᵀ``):
+    a forward and a backward sweep of one matrix-vector product per block."""
+    if Sinv.shape[0] == 1:
+        return jnp.einsum("kij,kj...->ki...", Sinv, rhs)
+
+    def fwd(w, xs):  # w_k = rhs_k - G_k w_{k-1}
+        bk, Gk = xs
+        wk = bk - _mm(Gk, w)
+        return wk, wk
+
+    _, ws = jax.lax.scan(fwd, rhs[0], (rhs[1:], G))
+    v = jnp.einsum("kij,kj...->ki...", Sinv, jnp.concatenate([rhs[:1], ws]))
+
+    def bwd(x, xs):  # x_k = v_k - H_k x_{k+1}
+        vk, Hk = xs
+        xk = vk - _mm(Hk.T if transposed else Hk, x)
+        return xk, xk
+
+    _, xs = jax.lax.scan(bwd, v[-1], (v[:-1], H), reverse=True)
+    return jnp.concatenate([xs, v[-1:]])
 
 
 def factor_block_tridiagonal(D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"]) -> BandedCholesky:
@@ -151,25 +158,8 @@ class BandedLU(eqx.Module):
 
     def solve(self, rhs: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
         """x = A^{-1} rhs in block layout; rhs may have trailing (batch of rhs) dims."""
-        Sinv, G, H = self.Sinv, self.G, self.H
-        if Sinv.shape[0] == 1:
-            return jnp.einsum("kij,kj...->ki...", Sinv, rhs)
-
-        def fwd(w, xs):  # (I + G) w = rhs, G block-subdiagonal
-            bk, Gk = xs
-            wk = bk - _mm(Gk, w)
-            return wk, wk
-
-        _, ws = jax.lax.scan(fwd, rhs[0], (rhs[1:], G))
-        v = jnp.einsum("kij,kj...->ki...", Sinv, jnp.concatenate([rhs[:1], ws]))
-
-        def bwd(x, xs):  # x_k = S_k^{-1} w_k - H_k x_{k+1}
-            vk, Hk = xs
-            xk = vk - _mm(Hk, x)
-            return xk, xk
-
-        _, xs = jax.lax.scan(bwd, v[-1], (v[:-1], H), reverse=True)
-        return jnp.concatenate([xs, v[-1:]])
+        # (I + G) w = rhs, then x_k = S_k^{-1} w_k - H_k x_{k+1}
+        return _sweeps(self.Sinv, self.G, self.H, rhs, transposed=False)
 
 
 def factor_block_tridiagonal_lu(

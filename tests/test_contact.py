@@ -25,6 +25,18 @@ def _plate_instrument(traj2, friction):
     return rectangle_instrument("plate", (0.015, 0.015 + 0.005), 0.06, 0.01, trajectory=traj2, friction=friction)
 
 
+def _plate_scenario(traj2, end, friction="frictionless", **kw):
+    """MESH on a fixed bottom under the wide plate instrument moving along ``traj2``."""
+    return rj.Scenario.build(
+        MESH,
+        [rj.fixed("bottom", MESH.node_set("bottom"))],
+        end,
+        body=BODY,
+        instruments=[_plate_instrument(traj2, friction)],
+        **kw,
+    )
+
+
 @pytest.mark.parametrize(
     "friction, plate, mode",
     [
@@ -45,15 +57,7 @@ def test_wide_instrument_equals_prescribed_plate(friction, plate, mode):
         mat, rj.flat_compression(MESH, prot, body=BODY, plate=plate, switch=rj.Switch("none"), ts=ts, mode=mode)
     )
     traj = rj.Trajectory([0.0, 5.0], [[0.0, 0.0], [0.0, -5e-3]])
-    sc = rj.Scenario.build(
-        MESH,
-        [rj.fixed("bottom", MESH.node_set("bottom"))],
-        10.0,
-        body=BODY,
-        mode=mode,
-        instruments=[_plate_instrument(traj, friction)],
-        ts=ts,
-    )
+    sc = _plate_scenario(traj, 10.0, friction, mode=mode, ts=ts)
     res = rj.simulate(mat, sc)
     t = np.asarray(res.ts)
     sel = t > (0.1 if isinstance(mode, rj.Dynamic) else -1)
@@ -170,16 +174,7 @@ def test_contact_loss_event_located():
     mat = rj.Material(0.3, [3e4, 6e4], [3e5, 1.2e5], [1e5, 2e4])
     d = 2e-3
     traj = rj.Trajectory([0.0, 2.0, 6.0], [[0.0, 0.0], [0.0, -d], [0.0, d]])
-    sc = rj.Scenario.build(
-        MESH,
-        [rj.fixed("bottom", MESH.node_set("bottom"))],
-        6.0,
-        body=BODY,
-        instruments=[_plate_instrument(traj, "frictionless")],
-        ts=61,
-        rtol=1e-8,
-        switch=rj.Switch("contact-loss", instrument="plate"),
-    )
+    sc = _plate_scenario(traj, 6.0, ts=61, rtol=1e-8, switch=rj.Switch("contact-loss", instrument="plate"))
     res = rj.simulate(mat, sc)
     t_loss = float(res.contact_lost[0])
     # the same plate as a prescribed (slip) constraint: the analytic force and its root
@@ -486,17 +481,7 @@ def test_many_save_times_record_the_same_solution(mode):
     traj = rj.Trajectory([0.0, 2.0, 4.0], [[0.0, 0.0], [0.0, -1e-3], [0.0, -5e-4]])
 
     def run(n):
-        sc = rj.Scenario.build(
-            MESH,
-            [rj.fixed("bottom", MESH.node_set("bottom"))],
-            4.0,
-            body=BODY,
-            mode=mode,
-            instruments=[_plate_instrument(traj, "frictionless")],
-            ts=n,
-            rtol=1e-8,
-        )
-        return rj.simulate(mat, sc)
+        return rj.simulate(mat, _plate_scenario(traj, 4.0, mode=mode, ts=n, rtol=1e-8))
 
     coarse, fine = run(25), run(97)
     assert 97 > 3 * SAVE_WINDOW
