@@ -11,7 +11,7 @@ def single_threaded() -> None:
     (XLA_FLAGS, OPENBLAS_NUM_THREADS and OMP_NUM_THREADS only where not set already).
     One core also keeps jaxlib 0.10's batched LAPACK kernels from deadlocking a larger
     thread pool (README, "Batched sweeps on CPU"). Call before importing jax."""
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if hasattr(os, "sched_setaffinity"):

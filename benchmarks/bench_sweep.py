@@ -9,7 +9,10 @@ runs, in the same process (XLA single-threaded unless XLA_FLAGS is set):
 * ``qs1k``: the same on a ~1,000-node flat sample.
 * ``dyn91``: 64 dynamic simulations, 91 nodes.
 * ``fits``: four-step fits (noise realisations of the example experiment) with
-  ``sweep_four_step`` against a loop of the jitted estimator.
+  ``sweep_four_step`` (Sequential, the CPU default, and PerMember = vmap) against a
+  loop of the jitted estimator.
+* ``fits4k``: 4,096 fits in chunks of 256 with the progress bar (not in the default
+  parts: minutes).
 
 For each: the first call (compilation included), the median of repeated calls (the
 compiled function is cached: no recompilation), the loop, the speedup, the step
@@ -19,8 +22,8 @@ member.
 With ``--host-devices N`` XLA gets N single-threaded CPU devices (one per core, no
 pinning) and the sweeps shard each batch over them; the loop runs on one.
 
-Usage: python benchmarks/bench_sweep.py [--n 64] [--repeats 3] [--parts qs91,qs1k,dyn91,fits]
-       [--n-fits 256] [--host-devices 2]
+Usage: python benchmarks/bench_sweep.py [--n 64] [--repeats 3] [--parts qs91,qs1k,dyn91,fits,fits4k]
+       [--n-fits 256] [--n-chunked 4096] [--chunk 256] [--host-devices 2]
 """
 
 from __future__ import annotations
@@ -51,8 +54,7 @@ def _host_devices() -> int:
 if _host_devices() > 1:
     os.environ.setdefault(
         "XLA_FLAGS",
-        f"--xla_force_host_platform_device_count={_host_devices()} "
-        "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+        f"--xla_force_host_platform_device_count={_host_devices()} --xla_cpu_multi_thread_eigen=false",
     )
 else:
     single_threaded()
@@ -64,7 +66,15 @@ import numpy as np  # noqa: E402
 
 import rheojax as rj  # noqa: E402
 from rheojax.io import load_experiment  # noqa: E402
-from rheojax.sweep import Lockstep, PerMember, Sequential, stack, sweep_four_step, sweep_simulate  # noqa: E402
+from rheojax.sweep import (  # noqa: E402
+    Lockstep,
+    PerMember,
+    Sequential,
+    deadlock_risk,
+    stack,
+    sweep_four_step,
+    sweep_simulate,
+)
 from rheojax.synthetic import random_materials  # noqa: E402
 
 ROOT = Path(__file__).parents[1]
@@ -117,12 +127,12 @@ def _steps_and_force(r):
     return r.num_steps, r.force
 
 
-def fits(n, repeats, out):
+def _noisy_fits(n, seed=0):
     from rheojax.estimate import FourStepData, four_step_estimator
 
     exp = load_experiment(ROOT / "examples/experiment_clay/experiment.toml")
     est, data = four_step_estimator(exp)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     scale = 0.002 * float(np.max(np.abs(data.force)))
     datas = [
         FourStepData(
@@ -130,29 +140,60 @@ def fits(n, repeats, out):
         )
         for _ in range(n)
     ]
+    return est, datas
+
+
+def fits(n, repeats, out, strategies=("Sequential", "PerMember")):
+    est, datas = _noisy_fits(n)
     jax.block_until_ready(est(datas[0]))
     t0 = time.perf_counter()
     for d in datas:
         jax.block_until_ready(est(d))
     t_loop = time.perf_counter() - t0
     batch = stack(datas)
-    _, first, med = timed(lambda: sweep_four_step(est, batch), repeats)
-    out["fits"] = {
+    res = {"n": n, "loop_s": round(t_loop, 3), "loop_ms_per_fit": round(1e3 * t_loop / n, 3)}
+    for name in strategies:
+        strat = {"Sequential": Sequential(), "PerMember": PerMember()}[name]
+        if name == "PerMember" and deadlock_risk() is not None:
+            res[name] = {"skipped": "batched LAPACK kernels on a pool of several threads: " + str(deadlock_risk())}
+            continue
+        _, first, med = timed(lambda strat=strat: sweep_four_step(est, batch, strategy=strat), repeats)
+        res[name] = {
+            "first_s": round(first, 2),
+            "s": round(med, 3),
+            "speedup": round(t_loop / med, 2),
+            "ms_per_fit": round(1e3 * med / n, 3),
+        }
+        log("fits", name, res[name])
+    out["fits"] = res
+    log("fits", res)
+
+
+def fits_chunked(n, chunk, out):
+    """n fits in chunks of ``chunk`` with the progress bar (stderr), the default strategy."""
+    est, datas = _noisy_fits(n, seed=1)
+    batch = stack(datas)
+    t0 = time.perf_counter()
+    res = sweep_four_step(est, batch, chunk_size=chunk, progress=True)
+    t = time.perf_counter() - t0
+    finite = bool(all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(res)))
+    out["fits_chunked"] = {
         "n": n,
-        "loop_s": round(t_loop, 3),
-        "sweep_first_s": round(first, 2),
-        "sweep_s": round(med, 3),
-        "speedup": round(t_loop / med, 2),
-        "loop_ms_per_fit": round(1e3 * t_loop / n, 3),
-        "sweep_ms_per_fit": round(1e3 * med / n, 3),
+        "chunk": chunk,
+        "s": round(t, 2),
+        "ms_per_fit": round(1e3 * t / n, 3),
+        "all_finite": finite,
+        "E1_median": float(np.median(np.asarray(res.E)[:, 0])),
     }
-    log("fits", out["fits"])
+    log("fits_chunked", out["fits_chunked"])
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--n-fits", type=int, default=256)
+    ap.add_argument("--n-chunked", type=int, default=4096)
+    ap.add_argument("--chunk", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--parts", default="qs91,qs1k,dyn91,fits")
     ap.add_argument(
@@ -179,6 +220,8 @@ def main():
         sims("dyn91", sc91.replace(mode=rj.Dynamic()), a.n, a.repeats, out)
     if "fits" in parts:
         fits(a.n_fits, a.repeats, out)
+    if "fits4k" in parts:
+        fits_chunked(a.n_chunked, a.chunk, out)
     print(json.dumps(out))
 
 

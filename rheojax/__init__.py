@@ -24,6 +24,7 @@ _WHERE = {
     "Finite": "kinematics",
     "Small": "kinematics",
     "Material": "material",
+    "Heterogeneous": "material",
     "MaterialError": "material",
     "lame_factors": "material",
     "Mesh": "mesh",
@@ -53,7 +54,7 @@ if TYPE_CHECKING:
     from . import mesh
     from .constraints import Constraint, fixed, prescribed
     from .kinematics import Finite, Small
-    from .material import Material, MaterialError, lame_factors
+    from .material import Heterogeneous, Material, MaterialError, lame_factors
     from .mesh import Mesh, MeshError
     from .modes import AbstractMode, Dynamic, QuasiStatic
     from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
@@ -108,6 +109,7 @@ __all__ = [
     "NodalVolume",
     "AutoVolumetric",
     "Material",
+    "Heterogeneous",
     "MaterialError",
     "lame_factors",
     "Constraint",

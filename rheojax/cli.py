@@ -306,18 +306,40 @@ def cmd_demo(args) -> int:
     curves["Eq. 5-6 (analytic)"] = (t, np.asarray(analytic.push_hold_force(mat, G, 1e-3, 5.0, t)))
     plot_force(curves, folder.file("force_vs_analytic.png"), title="clay: FE vs the paper's analytic force")
 
-    # a fit: synthetic experiment (known parameters, stated noise), both routes
+    # a fit: first choose the test (the FE route's Fisher information at a clay prior,
+    # with the noise the data will have), then fit a synthetic experiment of it
     from .compare import compare, format_table, plot_comparison
-    from .synthetic import synthetic_experiment
+    from .design import choose_protocol, predicted_errors
+    from .plot import plot_design
 
-    print("fit: synthetic clay experiment (force noise 0.2 % of peak, markers 5 µm), both routes ...")
-    prot = push_hold_release(1e-3, 5.0, 5.0, 120.0)
-    sc = flat_compression(mesh, prot, body=body, rtol=1e-8)
-    frames = np.r_[0.0, 9.9, 10.0 + np.geomspace(0.2, 110.0, 10)]
-    ft = np.r_[np.linspace(0, 20, 501), np.linspace(20, 120, 51)[1:]]
-    exp = synthetic_experiment(
-        mat, sc.replace(rtol=1e-10), frame_times=frames, force_times=ft, force_noise=0.002, marker_noise=5e-6, seed=1
+    force_noise, marker_noise = 0.002, 5e-6
+    print(
+        "designing the fit's test: which push-hold-recovery test determines every parameter? "
+        "(FE route's Fisher information, clay prior, force noise 0.2 % of peak, markers 5 µm) ..."
     )
+    coarse = rectangle(0.03, 0.015, 6, 3)  # the information hardly depends on the mesh
+    designs = []
+    for hold, end in DEMO_TESTS:
+        test = _demo_test(mat, coarse, body, hold, end)
+        label = f"hold {hold:g} s, record {end:g} s"
+        designs.append(predicted_errors(mat, test, label=label, force_noise=force_noise, marker_noise=marker_noise))
+        name, worst = designs[-1].worst
+        print(f"  {label:>28}: least determined {name} ± {100 * worst:.3g} %")
+    k = choose_protocol(designs, target=DEMO_TARGET)
+    chosen = designs[k]
+    lesson = "\n".join(d.table() for d in designs)
+    folder.file("design.txt").write_text(lesson + "\n")
+    plot_design(designs, folder.file("design.png"), target=DEMO_TARGET, chosen=k)
+    print(f"chosen: {chosen.label} (every parameter within ± {100 * DEMO_TARGET:g} %)")
+    short = designs[0]
+    name, worst = short.worst
+    print(
+        f"lesson: the short test ({short.label}) cannot determine {name} (± {100 * worst:.3g} %): the slow "
+        f"branch relaxes over minutes; see design.txt / design.png"
+    )
+    hold, end = DEMO_TESTS[k]
+    print(f"fit: synthetic clay experiment of the chosen test ({chosen.label}), both routes ...")
+    exp = _demo_test(mat, mesh, body, hold, end, force_noise=force_noise, marker_noise=marker_noise)
     import warnings
 
     with warnings.catch_warnings(record=True) as caught:
@@ -332,6 +354,37 @@ def cmd_demo(args) -> int:
     folder.finish()
     print(f"wrote plots and data to {out}/")
     return 0
+
+
+DEMO_TESTS = ((5.0, 20.0), (5.0, 120.0), (300.0, 900.0))
+"""The demo's candidate tests (hold, record length in s; a 5 s push at 1 mm/s), shortest first."""
+DEMO_TARGET = 0.1
+"""The demo's test must determine every parameter to this relative standard error."""
+
+
+def _demo_test(mat, mesh, body, hold: float, end: float, *, force_noise: float = 0.0, marker_noise: float = 0.0):
+    """A synthetic push (5 s at 1 mm/s) - hold - recovery experiment of the demo: force
+    samples dense while pushed, a held frame and a recovery track of camera frames."""
+    import numpy as np
+
+    from .protocol import push_hold_release
+    from .scenario import flat_compression
+    from .synthetic import synthetic_experiment
+
+    t_r = 5.0 + hold
+    prot = push_hold_release(1e-3, 5.0, hold, end)
+    sc = flat_compression(mesh, prot, body=body)
+    frames = np.r_[0.0, t_r - 0.1, t_r + np.geomspace(0.2, end - t_r, 10)]
+    ft = np.unique(np.r_[np.linspace(0, t_r, 401), np.linspace(t_r, end, 101)])
+    return synthetic_experiment(
+        mat,
+        sc.replace(rtol=1e-10),
+        frame_times=frames,
+        force_times=ft,
+        force_noise=force_noise,
+        marker_noise=marker_noise,
+        seed=1,
+    )
 
 
 def _jsonable(x):
@@ -352,6 +405,7 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
     from .compare import compare, evaluate, format_table, plot_comparison
     from .estimate import estimate_analytic, fit_fe, initial_guess, param_names
     from .io import load_experiment
+    from .material import Material
     from .modes import mode_from_name
     from .runfolder import RunFolder
 
@@ -400,6 +454,7 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
                 verbose=not args.quiet,
             )
             params, mat = fe.to_dict(), fe.material
+            assert isinstance(mat, Material)  # the CLI fits one material
             params["wall_s"] = fe.wall_s
         ev = evaluate(mat, exp)
         params["force_rms_N"], params["shape_rms_m"] = ev["force_rms_N"], ev.get("shape_rms_m")

@@ -112,9 +112,9 @@ class SegmentTerm(AffineTerm):
     n_owner: int = eqx.field(static=True)
     targets: Callable
     f: Float[Array, " ndof"]
-    E: Float[Array, " N"]
-    r: Float[Array, " N"]
-    c3: Float[Array, ""]
+    E: Float[Array, " N *em"]  # (N, m): per element (finite strain, a heterogeneous body)
+    r: Float[Array, " N *em"]
+    c3: Float[Array, " *em"]
     psi: float
     su: float
     sv: float

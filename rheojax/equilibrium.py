@@ -57,8 +57,8 @@ class EquilibriumParams(eqx.Module):
     """
 
     xi: Float[Array, "N m c"]
-    mu: Float[Array, " N"]
-    lam: Float[Array, " N"]
+    mu: Float[Array, " N *em"]
+    lam: Float[Array, " N *em"]
     f: Float[Array, " ndof"]
     d: Float[Array, " nc"]
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import optimistix as optx
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from . import analytic
 from .experiment import Experiment, right_limit_index
@@ -39,7 +39,7 @@ from .fourstep import (
     poisson_from_logit,
 )
 from .kinematics import Finite
-from .material import Material
+from .material import Heterogeneous, Material
 from .modes import AbstractMode, QuasiStatic
 from .optimize import minimize
 from .result import Result
@@ -64,6 +64,8 @@ __all__ = [
     "data_warnings",
     "material_to_theta",
     "theta_to_material",
+    "group_theta",
+    "physical_parameters",
     "param_names",
 ]
 
@@ -102,7 +104,21 @@ def theta_to_material(theta: Float[Array, " p"], N: int, fit_c3: bool, c3_fixed:
     return Material(gamma, E, 0.5 * (ef + ed), 0.5 * (ef - ed), c3)
 
 
-def material_to_theta(m: Material, fit_c3: bool) -> Float[Array, " p"]:
+def group_theta(
+    theta: Float[Array, " p"], N: int, fit_c3: bool, c3_fixed: Float[ArrayLike, " G"], groups: Sequence[int]
+) -> Heterogeneous:
+    """The heterogeneous body of the unconstrained parameters: ``theta`` holds one
+    block of :func:`theta_to_material`'s layout per group, group after group."""
+    G = int(np.shape(c3_fixed)[0])
+    blocks = jnp.reshape(theta, (G, -1))
+    mats = jax.vmap(lambda t, c3: theta_to_material(t, N, fit_c3, c3))(blocks, jnp.asarray(c3_fixed, float))
+    return Heterogeneous(mats, groups)
+
+
+def material_to_theta(m: Material | Heterogeneous, fit_c3: bool) -> Float[Array, " p"]:
+    """The unconstrained parameters of ``m`` (a Heterogeneous body: one block per group)."""
+    if isinstance(m, Heterogeneous):
+        return jnp.concatenate([material_to_theta(m.group(k), fit_c3) for k in range(m.n_groups)])
     parts = [
         jnp.atleast_1d(logit_from_poisson(m.poisson)),
         jnp.log(m.E),
@@ -114,10 +130,26 @@ def material_to_theta(m: Material, fit_c3: bool) -> Float[Array, " p"]:
     return jnp.concatenate(parts)
 
 
-def param_names(N: int, fit_c3: bool) -> list[str]:
+def physical_parameters(m: Material | Heterogeneous, fit_c3: bool) -> Float[Array, " p"]:
+    """The fitted physical parameters in :func:`param_names`' order: (γ, E_i, η_i⁺,
+    η_i⁻[, c3]), group after group for a heterogeneous body."""
+    if isinstance(m, Heterogeneous):
+        return jnp.concatenate([physical_parameters(m.group(k), fit_c3) for k in range(m.n_groups)])
+    parts = [jnp.atleast_1d(m.poisson), m.E, m.force_set, m.deformation_set]
+    if fit_c3:
+        parts.append(jnp.atleast_1d(m.c3))
+    return jnp.concatenate(parts)
+
+
+def param_names(N: int, fit_c3: bool, n_groups: int | None = None) -> list[str]:
+    """Names of the physical parameters; with ``n_groups`` (a heterogeneous body) each
+    group's set, named ``"E1[0]"`` etc."""
     names = ["poisson"] + [f"E{i + 1}" for i in range(N)] + [f"eta_force{i + 1}" for i in range(N)]
     names += [f"eta_deformation{i + 1}" for i in range(N)]
-    return names + (["c3"] if fit_c3 else [])
+    names += ["c3"] if fit_c3 else []
+    if n_groups is None:
+        return names
+    return [f"{n}[{k}]" for k in range(n_groups) for n in names]
 
 
 class FEFit(eqx.Module):
@@ -141,7 +173,7 @@ class FEFit(eqx.Module):
             Levenberg-Marquardt).
     """
 
-    material: Material
+    material: Material | Heterogeneous
     theta: Array
     names: tuple[str, ...] = eqx.field(static=True)
     se: Array | None = None
@@ -188,6 +220,7 @@ class FEResiduals:
         rtol: float | None = None,
         adjoint: diffrax.AbstractAdjoint | None = None,
         poisson: float | None = None,
+        groups: Sequence[int] | None = None,
     ):
         sc = experiment.scenario
         if poisson is not None:  # "auto" volumetric: decided once, from the initial ν
@@ -206,7 +239,12 @@ class FEResiduals:
         self.scenario = sc.replace(**kw)
         all_ts = np.asarray(self.scenario.ts)
         self.fi = right_limit_index(all_ts, experiment.t)
-        self.N, self.fit_c3, self.c3 = int(n_branches), bool(fit_c3), float(c3)
+        self.N, self.fit_c3 = int(n_branches), bool(fit_c3)
+        self.groups_of_elements = None if groups is None else tuple(int(k) for k in np.asarray(groups))
+        if self.groups_of_elements is None:
+            self.c3 = float(c3)
+        else:  # one fixed c3 per group
+            self.c3 = np.broadcast_to(np.asarray(c3, float), (max(self.groups_of_elements) + 1,)).copy()
         self.force = jnp.asarray(experiment.force)
         self.fscale = float(np.max(np.abs(experiment.force)))
         self.groups = ["force"]
@@ -224,8 +262,10 @@ class FEResiduals:
         self.wf = np.sqrt(force_weight / len(experiment.t))
         self.wm = np.sqrt(marker_weight / max(1, 0 if experiment.markers is None else self.udata.size))
 
-    def material(self, theta: Float[Array, " p"]) -> Material:
-        return theta_to_material(theta, self.N, self.fit_c3, self.c3)
+    def material(self, theta: Float[Array, " p"]) -> Material | Heterogeneous:
+        if self.groups_of_elements is not None:
+            return group_theta(theta, self.N, self.fit_c3, self.c3, self.groups_of_elements)
+        return theta_to_material(theta, self.N, self.fit_c3, float(self.c3))
 
     def simulate(self, theta: Float[Array, " p"], throw: bool = True) -> Result:
         return simulate(self.material(theta), self.scenario, adjoint=self.adjoint, throw=throw)
@@ -270,7 +310,7 @@ class JointResiduals:
         else:
             self.groups = [f"{lab}: {g}" for lab, p in zip(labels, parts) for g in p.groups]
 
-    def material(self, theta: Float[Array, " p"]) -> Material:
+    def material(self, theta: Float[Array, " p"]) -> Material | Heterogeneous:
         return self.parts[0].material(theta)
 
     def __call__(self, theta: Float[Array, " p"], args: Any = None) -> Float[Array, " r"]:
@@ -381,7 +421,7 @@ def initial_guess(experiment: Experiment, *, n_branches: int = 2, fit_c3: bool =
 
 def fit_fe(
     experiment: Experiment | Sequence[Experiment],
-    init: Material | None = None,
+    init: Material | Heterogeneous | None = None,
     *,
     mode: AbstractMode | None = None,
     n_branches: int = 2,
@@ -393,6 +433,7 @@ def fit_fe(
     verbose: bool = False,
     optimizer: optax.GradientTransformation | None = None,
     labels: Sequence[str] | None = None,
+    groups: Sequence[int] | None = None,
 ) -> FEFit:
     """Fit (γ, E_i, η_i⁺ = c_i + α_i, η_i⁻ = c_i - α_i[, c3]) by Levenberg-Marquardt on
     the residuals of the full FE simulation (force and all marker frames), with the
@@ -410,27 +451,43 @@ def fit_fe(
     ``optimizer``: an optax optimiser (e.g. ``optax.lbfgs()``) to minimise ½ Σ r² with
     reverse-mode gradients instead of Levenberg-Marquardt (:func:`rheojax.optimize.minimize`,
     at most ``max_steps`` iterations; ``FEFit.history`` holds the loss history).
+
+    A heterogeneous body (one material per element group, finite kinematics): pass
+    ``init`` as a :class:`rheojax.Heterogeneous`, or ``groups`` (the group of each
+    element) to start every group at the four-step estimate. Every group's parameters
+    are fitted (names ``"E1[k]"`` for group k); the marker tracks are what tell the
+    groups apart, as the force alone sees only their combined response.
     """
     t0 = time.perf_counter()
     warns = []
     exps = [experiment] if isinstance(experiment, Experiment) else list(experiment)
     if not exps or not all(isinstance(e, Experiment) for e in exps):
         raise TypeError("fit_fe takes an Experiment or a sequence of Experiments")
+    if isinstance(init, Heterogeneous):
+        if groups is not None and tuple(int(k) for k in np.asarray(groups)) != init.groups:
+            raise ValueError("groups differs from init.groups; give one of them")
+        groups = init.groups
+    n_groups = None if groups is None else int(np.max(np.asarray(groups))) + 1
     for e in exps:
-        e.require_force("fe", len(param_names(n_branches, fit_c3)))
+        e.require_force("fe", len(param_names(n_branches, fit_c3, n_groups)))
     if init is None:
         init = initial_guess(exps[0], n_branches=n_branches, fit_c3=fit_c3)
+    if groups is not None and isinstance(init, Material):
+        assert n_groups is not None
+        init = Heterogeneous([init] * n_groups, groups)
     if init.n_branches != n_branches:
         raise ValueError(f"init has {init.n_branches} branches, n_branches={n_branches}")
+    base = init.materials if isinstance(init, Heterogeneous) else init
     common: dict[str, Any] = dict(
         mode=mode,
         n_branches=n_branches,
         fit_c3=fit_c3,
-        c3=float(init.c3),
+        c3=np.asarray(base.c3) if groups is not None else float(base.c3),
         force_weight=force_weight,
         marker_weight=marker_weight,
         rtol=rtol,
-        poisson=float(init.poisson),
+        poisson=float(np.max(np.asarray(base.poisson))),
+        groups=groups,
     )
     resid = JointResiduals([FEResiduals(e, **common) for e in exps], labels)
     theta0 = material_to_theta(init, fit_c3)
@@ -442,13 +499,14 @@ def fit_fe(
         # the deformation set at the force set (no dual-moduli difference), which is
         # as slow as the loading the data show.
         N = n_branches
-        theta0 = theta0.at[1 + 2 * N : 1 + 3 * N].set(theta0[1 + N : 1 + 2 * N])
+        blocks = jnp.reshape(theta0, (n_groups or 1, -1))
+        theta0 = blocks.at[:, 1 + 2 * N : 1 + 3 * N].set(blocks[:, 1 + N : 1 + 2 * N]).ravel()
         msg = "FE route: the simulation fails from the initial parameters; the deformation set starts at the force set"
         warns.append(msg)
         if np.all(np.asarray(fn(theta0, None)) == FAILED_RESIDUAL):
             raise RuntimeError(
                 "FE route: the simulation fails from the initial parameters (step limit reached or non-finite "
-                f"results: {theta_to_material(theta0, N, fit_c3, float(init.c3)).to_dict()}); pass `init`"
+                f"results: {resid.material(theta0).to_dict()}); pass `init`"
             )
     history = None
     if optimizer is None:
@@ -462,17 +520,13 @@ def fit_fe(
             warns.append(f"FE route ({type(optimizer).__name__}): stopped after {run.steps} iterations ({run.reason})")
     r = np.asarray(fn(theta, None))
     J = jax.jit(jax.jacfwd(lambda th: resid(th)))(theta)  # forward mode: the residuals' own adjoint
-    names = param_names(n_branches, fit_c3)
+    names = param_names(n_branches, fit_c3, n_groups)
 
     def to_phys(th):
-        m = theta_to_material(th, n_branches, fit_c3, float(init.c3))
-        parts = [jnp.atleast_1d(m.poisson), m.E, m.force_set, m.deformation_set]
-        if fit_c3:
-            parts.append(jnp.atleast_1d(m.c3))
-        return jnp.concatenate(parts)
+        return physical_parameters(resid.material(th), fit_c3)
 
-    groups = resid.group_index()
-    cov, se, cond, info = grouped_sandwich(J, r, groups, len(resid.groups), theta, to_phys)
+    data_groups = resid.group_index()
+    cov, se, cond, info = grouped_sandwich(J, r, data_groups, len(resid.groups), theta, to_phys)
     phys = np.asarray(to_phys(theta))
     rel = se / np.maximum(np.abs(phys), 1e-300)
     for n, rr in zip(names, rel):

@@ -80,10 +80,12 @@ class FiniteNorm(eqx.Module):
 
 
 class _FiniteTerm(SegmentTerm):
+    # E and r: (N,), or (N, m) per branch and element for a heterogeneous body
+    # (rheojax.material.Heterogeneous); gl, gm, c3: scalars or per element (m,)
     el: hy.Elements
     layout: BandedLayout
-    gl: Float[Array, ""]
-    gm: Float[Array, ""]
+    gl: Float[Array, " *em"]
+    gm: Float[Array, " *em"]
     kin: Finite = eqx.field(static=True)
 
     @property
@@ -174,7 +176,7 @@ class FiniteDynamicTerm(_FiniteTerm):
     consistent: bool = eqx.field(static=True)
     mass_factor: BandedCholesky | BandedLU | None
     M_band: tuple
-    c_v: Float[Array, ""]
+    c_v: Float[Array, " *em"]
 
     def _mass_mv(self, x):
         return self.asm.matvec(self.mass_values, x) if self.consistent else self.mass_values * x
@@ -231,7 +233,9 @@ class FiniteDynamicTerm(_FiniteTerm):
         def band(B, z):
             return lay.from_blocks(band_matvec(B[0], B[1], lay.to_blocks(z)))
 
-        _, dR = jax.jvp(lambda xi: self.internal(prepared.u0, xi), (prepared.xi0,), (w[:, None, None] * xxi,))
+        _, dR = jax.jvp(
+            lambda xi: self.internal(prepared.u0, xi), (prepared.xi0,), (hy.per_element(w)[..., None] * xxi,)
+        )
         rhs = self._mass_mv(xv - Wc) - th * band(prepared.K, xu + th * Wc) - th * band(prepared.C, Wc) - th * dR
         Wv = lay.solve(prepared.fac, rhs, self.free) + Wc
         du = xu + th * Wv
@@ -239,7 +243,7 @@ class FiniteDynamicTerm(_FiniteTerm):
         zero = jnp.zeros_like(du)
         _, H = jax.jvp(lambda x: hy.modified_gradients(self.el, x), (zero,), (du,))
         eps = hy.to_components(0.5 * (H + jnp.swapaxes(H, -1, -2)), self.el.dim)
-        dxi = w[:, None, None] * (xxi + th * self.r[:, None, None] * eps[None])
+        dxi = hy.per_element(w)[..., None] * (xxi + th * hy.per_element(self.r)[..., None] * eps[None])
         return FiniteState(xi=dxi, u=du / self.su, v=Wv / self.sv)
 
     def outputs(self, t, y: FiniteState, args: Any) -> Outputs:

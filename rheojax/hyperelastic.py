@@ -44,6 +44,7 @@ from .linalg import BandedLayout
 from .mesh import Mesh
 
 __all__ = [
+    "per_element",
     "Elements",
     "elements",
     "n_components",
@@ -307,6 +308,22 @@ def _neo_hookean(F, Cvi, mu, lam):
     return 0.5 * mu * (I1e - 3.0 - 2.0 * lnJ) + 0.5 * lam * lnJ**2
 
 
+def per_element(x: Float[ArrayLike, " N *em"]) -> Float[Array, "N _m"]:
+    """A branch parameter, one per branch (N,) or per branch and element (N, m), as an
+    array that broadcasts against (N, m): (N, 1) or (N, m)."""
+    x = jnp.asarray(x)
+    return x[:, None] if x.ndim == 1 else x
+
+
+def _tensorwise(x: Float[ArrayLike, " *em"]) -> Float[Array, " *em 1 1"]:
+    # a scalar or per-element factor (m,) against (..., m, 3, 3) tensors
+    return jnp.asarray(x)[..., None, None]
+
+
+def _by_element(x: Float[ArrayLike, " *em"], m: int) -> Float[Array, " m"]:
+    return jnp.broadcast_to(jnp.asarray(x), (m,))
+
+
 def _branch_tensors(xi: Float[Array, "N m c"], dim: int) -> Float[Array, "N m 3 3"]:
     return jnp.eye(3) - 2.0 * to_matrix(xi, dim)
 
@@ -316,18 +333,19 @@ def energy(
     el: Elements,
     u: Float[Array, " ndof"],
     xi: Float[Array, "N m c"],
-    mu: Float[Array, " N"],
-    lam: Float[Array, " N"],
+    mu: Float[Array, " N *em"],
+    lam: Float[Array, " N *em"],
 ) -> Float[Array, ""]:
-    """Stored energy Σ_e w_e Σ_i Ψ_i (J per unit depth in 2D)."""
-    return _weighted_energy(el, u, xi, mu, lam, jnp.ones_like(mu))
+    """Stored energy Σ_e w_e Σ_i Ψ_i (J per unit depth in 2D). ``mu``, ``lam``: the
+    branches' Lamé moduli, (N,) or per element (N, m) (a heterogeneous body)."""
+    return _weighted_energy(el, u, xi, mu, lam, jnp.ones(jnp.shape(mu)[:1]))
 
 
 def _weighted_energy(el: Elements, u, xi, mu, lam, weights):
     F = modified_gradients(el, u)
     Cvi = _branch_tensors(xi, el.dim)
-    psi = _neo_hookean(F[None], Cvi, mu[:, None], lam[:, None])
-    return jnp.sum(jnp.asarray(el.w) * jnp.sum(weights[:, None] * psi, axis=0))
+    psi = _neo_hookean(F[None], Cvi, per_element(mu), per_element(lam))
+    return jnp.sum(jnp.asarray(el.w) * jnp.sum(per_element(weights) * psi, axis=0))
 
 
 @eqx.filter_jit
@@ -335,8 +353,8 @@ def internal_force(
     el: Elements,
     u: Float[Array, " ndof"],
     xi: Float[Array, "N m c"],
-    mu: Float[Array, " N"],
-    lam: Float[Array, " N"],
+    mu: Float[Array, " N *em"],
+    lam: Float[Array, " N *em"],
 ) -> Float[Array, " ndof"]:
     """∂(stored energy)/∂u: the springs' nodal forces on the body's dofs (N)."""
     return jax.grad(energy, argnums=1)(el, u, xi, mu, lam)
@@ -357,14 +375,14 @@ def tangent_band(
     layout: BandedLayout,
     u: Float[Array, " ndof"],
     xi: Float[Array, "N m c"],
-    mu: Float[Array, " N"],
-    lam: Float[Array, " N"],
-    weights: Float[ArrayLike, " N"] | None = None,
+    mu: Float[Array, " N *em"],
+    lam: Float[Array, " N *em"],
+    weights: Float[ArrayLike, " N *em"] | None = None,
 ) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
     """The tangent stiffness Σ_i weights_i ∂²Ψ_i/∂u² (element Hessians by autodiff;
     with the averaged nodal volume, Hessian-vector products on the column colouring)
     in band form (:meth:`rheojax.linalg.BandedLayout.band`)."""
-    wts = jnp.ones_like(mu) if weights is None else jnp.asarray(weights)
+    wts = jnp.ones(jnp.shape(mu)[:1]) if weights is None else jnp.asarray(weights)
     if el.averaged:
         assert el.seeds is not None and el.entry_colour is not None and el.entry_row is not None
         assert el.entry_slot is not None
@@ -378,8 +396,10 @@ def tangent_band(
         return layout.band_scatter(vals, el.entry_slot)
     Ue = _nodal(el, u).reshape(el.n_elements, -1)
     Cvi = jnp.swapaxes(_branch_tensors(xi, el.dim), 0, 1)  # (m, N, 3, 3)
-    hess = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, 0, None, None, None))
-    Ke = hess(Ue, jnp.asarray(el.G), jnp.asarray(el.w), Cvi, mu, lam, wts)
+    shape = (xi.shape[0], el.n_elements)
+    mu_e, lam_e, w_e = (jnp.broadcast_to(per_element(x), shape).T for x in (mu, lam, wts))  # (m, N)
+    hess = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, 0, 0, 0, 0))
+    Ke = hess(Ue, jnp.asarray(el.G), jnp.asarray(el.w), Cvi, mu_e, lam_e, w_e)
     return _band(layout, el, Ke)
 
 
@@ -387,9 +407,11 @@ def tangent_band(
 
 
 def _flow_tensors(F, Cvi, gl, gm):
-    """b_e, τ̂ = τ/E and A = D⁻¹:τ̂ of one branch (..., 3, 3)."""
+    """b_e, τ̂ = τ/E and A = D⁻¹:τ̂ of one branch (..., m, 3, 3); gl, gm scalars or
+    per element (m,)."""
     b = F @ Cvi @ jnp.swapaxes(F, -1, -2)
     eye = jnp.eye(3)
+    gl, gm = _tensorwise(gl), _tensorwise(gm)
     tau = gm * (b - eye) + gl * _ln_je(F, Cvi)[..., None, None] * eye
     tr = jnp.trace(tau, axis1=-2, axis2=-1)[..., None, None]
     A = (tau - gl / (3.0 * gl + 2.0 * gm) * tr * eye) / (2.0 * gm)
@@ -401,16 +423,16 @@ def flow(
     el: Elements,
     u: Float[Array, " ndof"],
     xi: Float[Array, "N m c"],
-    rates: Float[Array, " N"],
-    gl: Float[ArrayLike, ""],
-    gm: Float[ArrayLike, ""],
+    rates: Float[Array, " N *em"],
+    gl: Float[ArrayLike, " *em"],
+    gm: Float[ArrayLike, " *em"],
 ) -> Float[Array, "N m c"]:
     """dξ/dt of every branch: ξ̇ = r F⁻¹ (D⁻¹:τ̂) b_e F⁻ᵀ (ξ = (I - C_v⁻¹)/2; F̄ for F
     with the averaged nodal volume)."""
     F = modified_gradients(el, u)
     Finv = _inv3(F, _safe(_det3(F)))
     b, _, A = _flow_tensors(F[None], _branch_tensors(xi, el.dim), gl, gm)
-    rate = rates[:, None, None, None] * (Finv[None] @ (A @ b) @ jnp.swapaxes(Finv, -1, -2)[None])
+    rate = per_element(rates)[..., None, None] * (Finv[None] @ (A @ b) @ jnp.swapaxes(Finv, -1, -2)[None])
     return to_components(rate, el.dim)
 
 
@@ -418,15 +440,15 @@ def dissipation_rate(
     el: Elements,
     u: Float[Array, " ndof"],
     xi: Float[Array, "N m c"],
-    E: Float[Array, " N"],
-    rates: Float[Array, " N"],
-    gl: Float[ArrayLike, ""],
-    gm: Float[ArrayLike, ""],
+    E: Float[Array, " N *em"],
+    rates: Float[Array, " N *em"],
+    gl: Float[ArrayLike, " *em"],
+    gm: Float[ArrayLike, " *em"],
 ) -> Float[Array, ""]:
     """Power dissipated by the branch dashpots, Σ_e w_e Σ_i E_i r_i τ̂_i : D⁻¹ : τ̂_i (W)."""
     F = modified_gradients(el, u)
     _, tau, A = _flow_tensors(F[None], _branch_tensors(xi, el.dim), gl, gm)
-    per = (E * rates)[:, None] * jnp.sum(tau * A, axis=(-2, -1))
+    per = per_element(E * rates) * jnp.sum(tau * A, axis=(-2, -1))
     return jnp.sum(jnp.asarray(el.w) * jnp.sum(per, axis=0))
 
 
@@ -452,9 +474,9 @@ def dashpot_force(
     el: Elements,
     u: Float[Array, " ndof"],
     v: Float[Array, " ndof"],
-    c: Float[ArrayLike, ""],
-    gl: Float[ArrayLike, ""],
-    gm: Float[ArrayLike, ""],
+    c: Float[ArrayLike, " *em"],
+    gl: Float[ArrayLike, " *em"],
+    gm: Float[ArrayLike, " *em"],
 ) -> Float[Array, " ndof"]:
     """Nodal force of a Newtonian dashpot of viscosity c (τ = c D:d); linear in v."""
     return jax.grad(_dissipation_potential, argnums=2)(el, u, v, c, gl, gm)
@@ -470,13 +492,14 @@ def dashpot_band(
     el: Elements,
     layout: BandedLayout,
     u: Float[Array, " ndof"],
-    c: Float[ArrayLike, ""],
-    gl: Float[ArrayLike, ""],
-    gm: Float[ArrayLike, ""],
+    c: Float[ArrayLike, " *em"],
+    gl: Float[ArrayLike, " *em"],
+    gm: Float[ArrayLike, " *em"],
 ) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
     """∂(dashpot force)/∂v at displacement u, in band form."""
     F = deformation_gradients(el, u)
     V0 = jnp.zeros((el.n_elements, el.G.shape[1] * el.dim))
-    hess = jax.vmap(jax.hessian(_element_dashpot), in_axes=(0, 0, 0, 0, None, None, None))
-    Ke = hess(V0, jnp.asarray(el.G), jnp.asarray(el.w), F, c, gl, gm)
+    hess = jax.vmap(jax.hessian(_element_dashpot), in_axes=(0, 0, 0, 0, 0, 0, 0))
+    m = el.n_elements
+    Ke = hess(V0, jnp.asarray(el.G), jnp.asarray(el.w), F, _by_element(c, m), _by_element(gl, m), _by_element(gm, m))
     return _band(layout, el, Ke)

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-__all__ = ["Material", "MaterialError", "lame_factors", "presets", "PARAM_NAMES"]
+__all__ = ["Material", "Heterogeneous", "MaterialError", "lame_factors", "presets", "PARAM_NAMES"]
 
 PARAM_NAMES = ("poisson", "E1", "E2", "c1", "c2", "c3", "alpha1", "alpha2")
 
@@ -231,6 +231,80 @@ class Material(eqx.Module):
         d = self.to_dict()
         d.update(kw)
         return Material.from_dict(d)
+
+
+class Heterogeneous(eqx.Module):
+    """A body made of several materials: one :class:`Material` per element group (a
+    two-layer sample, a stiff inclusion). Every group has the same number of branches;
+    element e obeys ``materials[groups[e]]``.
+
+    Attributes:
+        materials: the groups' parameters, stacked along a leading axis (G,).
+        groups: the group of each element of the mesh (static; e.g. from
+            :func:`rheojax.mesh.element_groups`).
+
+    Runs with finite kinematics (``Body(kinematics="finite")``), whose branch states
+    live per element; at small strain the branch states are nodal and assume one
+    relaxation rate per branch for the whole body. A sweep stacks Heterogeneous
+    materials with the same groups (:func:`rheojax.sweep.stack`), and ``jax.grad``
+    differentiates with respect to every group's parameters.
+    """
+
+    materials: Material
+    groups: tuple[int, ...] = eqx.field(static=True)
+
+    def __init__(self, materials: Material | Sequence[Material], groups: ArrayLike | Sequence[int]):
+        if not isinstance(materials, Material):
+            items = list(materials)
+            if not items or not all(isinstance(m, Material) for m in items):
+                raise MaterialError("Heterogeneous takes a sequence of Materials (one per group)")
+            nb = {m.n_branches for m in items}
+            if len(nb) != 1:
+                raise MaterialError(f"every group needs the same number of branches, got {sorted(nb)}")
+            if any(m.E.ndim != 1 for m in items):
+                raise MaterialError("each group's Material is one parameter set (no batch axes)")
+            materials = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
+        assert isinstance(materials, Material)
+        g = np.asarray(groups)
+        if g.ndim != 1 or g.size == 0 or not np.issubdtype(g.dtype, np.integer):
+            raise MaterialError(f"groups must be a 1-D array of integer group indices, one per element, got {g!r:.80}")
+        n_groups = int(materials.E.shape[-2]) if materials.E.ndim >= 2 else 0
+        if n_groups == 0:
+            raise MaterialError("Heterogeneous needs stacked materials, one per group (leading axis)")
+        if g.min() < 0 or g.max() >= n_groups:
+            raise MaterialError(
+                f"group indices must lie in 0..{n_groups - 1} ({n_groups} materials), got {g.min()}..{g.max()}"
+            )
+        self.materials = materials
+        self.groups = tuple(int(k) for k in g)
+
+    @property
+    def n_groups(self) -> int:
+        return int(self.materials.E.shape[-2])
+
+    @property
+    def n_elements(self) -> int:
+        return len(self.groups)
+
+    @property
+    def n_branches(self) -> int:
+        return self.materials.n_branches
+
+    def group(self, k: int) -> Material:
+        """The material of group ``k``."""
+        return jax.tree_util.tree_map(lambda x: x[k], self.materials)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"groups": [flat keys of each group's material (Material.to_dict)], "element_groups": [...]}``."""
+        return {
+            "groups": [self.group(k).to_dict() for k in range(self.n_groups)],
+            "element_groups": list(self.groups),
+        }
+
+    def per_element(self) -> Material:
+        """The parameters of every element: a Material with batch shape (m,)."""
+        idx = np.asarray(self.groups)
+        return jax.tree_util.tree_map(lambda x: x[idx], self.materials)
 
 
 def presets() -> dict[str, dict[str, float]]:

@@ -39,6 +39,8 @@ __all__ = [
     "hemisphere",
     "read",
     "signed_volumes",
+    "centroids",
+    "element_groups",
 ]
 
 
@@ -216,6 +218,26 @@ class Mesh(eqx.Module):
             mask[idx] = 1
             m.point_data[f"set:{name}"] = mask
         m.write(str(path))
+
+
+def centroids(mesh: Mesh) -> Float[np.ndarray, "m d"]:
+    """The centroid of every element, (m, d)."""
+    return mesh.nodes[mesh.elements].mean(axis=1)
+
+
+def element_groups(mesh: Mesh, *regions: Callable[[np.ndarray], np.ndarray]) -> Int[np.ndarray, " m"]:
+    """Group indices of the elements (for :class:`rheojax.Heterogeneous`): 0 for the
+    elements in none of the ``regions``, k for those whose centroid region k (a
+    function of the centroids (m, d) -> bool (m,)) holds (the last region wins where
+    several do). E.g. a two-layer sample: ``element_groups(mesh, lambda x: x[:, 1] > h / 2)``."""
+    c = centroids(mesh)
+    out = np.zeros(len(c), dtype=int)
+    for k, region in enumerate(regions, start=1):
+        inside = np.asarray(region(c), dtype=bool)
+        if inside.shape != (len(c),):
+            raise MeshError(f"region {k} must return one bool per element ({len(c)}), got shape {inside.shape}")
+        out[inside] = k
+    return out
 
 
 def require_meshio():

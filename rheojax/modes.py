@@ -54,7 +54,7 @@ class Operators(eqx.Module):
         psi: CSM frequency (1/s); su, sv: units of displacement and velocity states.
         gravity: whether ``f`` is nonzero (static).
         el: element data for the finite-strain laws and the strain diagnostics.
-        gl, gm: Lamé factors per unit modulus.
+        gl, gm: Lamé factors per unit modulus (per element for a heterogeneous body).
         kinematics: small or finite strain.
         frames: nodal frames (n_nodes, d, d) the operators are expressed in
             (:mod:`rheojax.frames`; None: global coordinates), see :meth:`rotated`;
@@ -71,8 +71,8 @@ class Operators(eqx.Module):
     sv: float
     gravity: bool = eqx.field(static=True)
     el: hy.Elements | None = None
-    gl: Float[Array, ""] | float = 0.0
-    gm: Float[Array, ""] | float = 0.0
+    gl: Float[Array, " *em"] | float = 0.0
+    gm: Float[Array, " *em"] | float = 0.0
     kinematics: AbstractKinematics = eqx.field(static=True, default=Small())
     frames: Float[Array, "n d d"] | None = None
     blocks: BlockMap | None = None
@@ -229,6 +229,9 @@ class AbstractMode(eqx.Module):
 
     @staticmethod
     def common(ops: Operators, kappa, view: ConstraintView) -> dict:
+        E, r = ops.material.E, ops.material.rates(kappa)
+        if E.ndim == 2:  # per element (m, N) (a heterogeneous body, finite strain): (N, m)
+            E, r = E.T, r.T
         return dict(
             asm=ops.asm,
             K=ops.K,
@@ -239,8 +242,8 @@ class AbstractMode(eqx.Module):
             n_owner=view.n_owner,
             targets=view.targets,
             f=ops.f,
-            E=ops.material.E,
-            r=ops.material.rates(kappa),
+            E=E,
+            r=r,
             c3=ops.material.c3,
             psi=ops.psi,
             su=ops.su,
@@ -374,7 +377,7 @@ class Dynamic(AbstractMode):
                     mfac = ops.layout.factor_mixed(*ops.layout.band(mass), view.mix, view.free)
                 if view.lift_key is not None:
                     cache[key] = mfac
-        c_v = ops.material.c3 + self.damping * jnp.sum(ops.material.E)
+        c_v = ops.material.c3 + self.damping * jnp.sum(ops.material.E, axis=-1)
         if ops.finite:
             return FiniteDynamicTerm(
                 mass_values=mass,

@@ -216,3 +216,26 @@ def plot_snapshots(result, times: Sequence[float], path=None):
     for k, t in enumerate(times):
         draw_snapshot(fig.add_subplot(1, n, k + 1), result, nearest_index(ts, t), lim)
     return save_figure(fig, path)
+
+
+def plot_design(designs: Sequence, path=None, *, target: float | None = None, chosen: int | None = None):
+    """Predicted relative standard errors of every parameter for several planned tests
+    (:class:`rheojax.design.Design`), one group of bars per parameter, log scale."""
+    fig = figure(figsize=(7.5, 4))
+    ax = fig.add_subplot(1, 1, 1)
+    names = designs[0].names
+    x = np.arange(len(names))
+    w = 0.8 / len(designs)
+    for k, d in enumerate(designs):
+        label = d.label + (" (chosen)" if k == chosen else "")
+        ax.bar(x + (k - (len(designs) - 1) / 2) * w, 100 * np.asarray(d.rel_se), w, label=label, color=f"C{k}")
+    if target is not None:
+        ax.axhline(100 * target, color="k", ls="--", lw=1, label=f"target ± {100 * target:g} %")
+    ax.set_yscale("log")
+    ax.set_xticks(x, names, rotation=30, ha="right")
+    ax.set_ylabel("predicted standard error (% of value)")
+    ax.set_title("which test determines which parameter (Fisher information)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, path)

@@ -29,7 +29,7 @@ import numpy as np
 from .events import simulate_events
 from .finite import check_finite_material
 from .kinematics import Finite, kinematics_from_name
-from .material import Material
+from .material import Heterogeneous, Material
 from .modes import Operators, QuasiStatic
 from .monitor import RunMonitor
 from .result import Result, build_result
@@ -75,10 +75,13 @@ def operators(material: Material, scenario: Scenario, averaged: bool | None = No
     disc = scenario.discretisation
     disc = disc.resolve(material.poisson) if averaged is None else disc.select(averaged)
     gl, gm = material.lame(disc.body.plane)
+    # per element (a heterogeneous body, finite strain): the finite-strain terms take
+    # gl, gm per element, and the small-strain M_γ (unused by them) is the mean's
+    K = disc.asm.stiffness(jnp.mean(gl), jnp.mean(gm))
     return Operators(
         asm=disc.asm,
         layout=disc.layout,
-        K=disc.asm.stiffness(gl, gm),
+        K=K,
         f=jnp.asarray(disc.body_force()),
         material=material,
         psi=scenario.options.psi,
@@ -93,7 +96,7 @@ def operators(material: Material, scenario: Scenario, averaged: bool | None = No
 
 
 def simulate(
-    material: Material,
+    material: Material | Heterogeneous,
     scenario: Scenario,
     *,
     adjoint: diffrax.AbstractAdjoint | None = None,
@@ -103,7 +106,9 @@ def simulate(
     """Simulate ``scenario`` with ``material``.
 
     Args:
-        material: the parameters (differentiable; batch with ``jax.vmap``).
+        material: the parameters (differentiable; batch with ``jax.vmap``), or a
+            :class:`rheojax.Heterogeneous` body (one Material per element group;
+            finite kinematics).
         scenario: everything else (mesh, constraints, protocol, mode, tolerances).
         adjoint: diffrax adjoint (default :func:`reverse_adjoint`: ``RecursiveCheckpointAdjoint``,
             the exact gradient of the discrete solve; ``diffrax.ForwardMode()`` for
@@ -118,12 +123,14 @@ def simulate(
         :class:`Result`.
     """
     require_x64()
-    if not isinstance(material, Material):
-        raise TypeError(f"material must be a rheojax.Material, got {type(material).__name__}")
-    if material.E.ndim != 1:
-        raise ValueError("simulate takes one parameter set; for a batch use jax.vmap or rheojax.sweep")
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be a rheojax.Scenario, got {type(scenario).__name__}")
+    if isinstance(material, Heterogeneous):
+        material = _element_material(material, scenario)
+    elif not isinstance(material, Material):
+        raise TypeError(f"material must be a rheojax.Material or Heterogeneous, got {type(material).__name__}")
+    elif material.E.ndim != 1:
+        raise ValueError("simulate takes one parameter set; for a batch use jax.vmap or rheojax.sweep")
     if isinstance(scenario.body.kinematics, Finite) and isinstance(scenario.mode, QuasiStatic):
         check_finite_material(material.c3)
     adjoint = reverse_adjoint(scenario) if adjoint is None else adjoint
@@ -149,6 +156,23 @@ def simulate(
     _warn_constraint_residual(res, scenario)
     _warn_locking(material, scenario)
     return res
+
+
+def _element_material(material: Heterogeneous, scenario: Scenario) -> Material:
+    """The parameters per element (a Material with batch shape (m,)), checked against
+    the scenario."""
+    if material.materials.E.ndim != 2:
+        raise ValueError("simulate takes one Heterogeneous body; for a batch use jax.vmap or rheojax.sweep")
+    m = len(scenario.mesh.elements)
+    if material.n_elements != m:
+        raise ValueError(f"the Heterogeneous material has groups for {material.n_elements} elements; the mesh has {m}")
+    if not isinstance(scenario.body.kinematics, Finite):
+        raise ValueError(
+            'a Heterogeneous body runs with finite kinematics (Body(kinematics="finite")): its branch states '
+            "are per element there, while the small-strain model's nodal branch states assume one relaxation "
+            "rate per branch for the whole body"
+        )
+    return material.per_element()
 
 
 class ConstraintWarning(UserWarning):

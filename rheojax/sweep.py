@@ -126,20 +126,15 @@ def _installed_jaxlib() -> str:
     return importlib.metadata.version("jaxlib")
 
 
-def deadlock_risk(
-    jaxlib_version: str | None = None, cores: int | None = None, xla_flags: str | None = None
-) -> str | None:
+def deadlock_risk(jaxlib_version: str | None = None, cores: int | None = None) -> str | None:
     """Why a batched run may deadlock here, or None. With jaxlib < 0.11 on CPU, a
     batched LAPACK kernel (the Cholesky, LU or QR of a vmapped batch) splits its batch
     over XLA's CPU thread pool and blocks its pool thread until the parts finish: as
-    many such kernels at once as the pool has threads sleep forever. A process limited
-    to one core, or whose pool has one thread (``intra_op_parallelism_threads=1`` in
-    XLA_FLAGS, as with one device per core: README), runs them inline.
-    ``jaxlib_version``, ``cores`` and ``xla_flags`` default to the installed jaxlib,
-    this process's CPU affinity and the environment's XLA_FLAGS."""
-    flags = os.environ.get("XLA_FLAGS", "") if xla_flags is None else xla_flags
-    if "intra_op_parallelism_threads=1" in flags.replace("--", "").split():
-        return None
+    many such kernels at once as the pool has threads sleep forever. The pool has a
+    thread per core of the process (also with one device per core: seen with two host
+    devices on two cores), so a process limited to one core runs them inline.
+    :class:`Sequential` runs no batched kernels. ``jaxlib_version`` and ``cores``
+    default to the installed jaxlib and this process's CPU affinity."""
     if jaxlib_version is None:
         jaxlib_version = _installed_jaxlib()
     try:
@@ -154,8 +149,9 @@ def deadlock_risk(
         return None
     return (
         f"jaxlib {jaxlib_version} on CPU with {cores} cores: batched LAPACK kernels can deadlock XLA's "
-        "thread pool (0 % CPU, forever). Limit JAX to one core before it starts (taskset -c 0, or "
-        "os.sched_setaffinity(0, {0}) before importing jax), or use jaxlib >= 0.11"
+        "thread pool (0 % CPU, forever). Use strategy=Sequential() (no batched kernels), limit JAX to one "
+        "core before it starts (taskset -c 0, or os.sched_setaffinity(0, {0}) before importing jax), or "
+        "use jaxlib >= 0.11"
     )
 
 
@@ -166,14 +162,17 @@ def _run_chunks(
     chunk_size: int | None,
     devices: Sequence | None,
     progress: bool | None,
+    batched: bool = True,
 ) -> PyTree:
-    """``run`` (a batch -> batched outputs) over ``xs`` in chunks, sharded over devices."""
+    """``run`` (a batch -> batched outputs) over ``xs`` in chunks, sharded over devices.
+    ``batched``: whether ``run`` vmaps (and so may hit :func:`deadlock_risk`)."""
     B = _batch_size(xs)
     if B == 0:
         raise ValueError("the batch is empty")
-    risk = deadlock_risk()
-    if risk is not None:
-        warnings.warn(risk, SweepWarning, stacklevel=3)
+    if batched:  # only a vmapped batch runs batched LAPACK kernels
+        risk = deadlock_risk()
+        if risk is not None:
+            warnings.warn(risk, SweepWarning, stacklevel=3)
     devices = list(jax.devices() if devices is None else devices)
     nd = len(devices)
     mesh = Mesh(np.array(devices), ("batch",)) if nd > 1 else None
@@ -204,18 +203,67 @@ def _run_chunks(
     return jax.tree_util.tree_map(lambda *ys: np.concatenate(ys), *outs)
 
 
+@eqx.filter_jit
+def _mapped(fn: Callable, xs: PyTree, mesh: Mesh | None) -> PyTree:
+    # jax.lax.map: one member after another, each with its own loops; with a device
+    # mesh, every device maps its share of the batch at the same time
+    run = functools.partial(jax.lax.map, fn)
+    if mesh is None:
+        return run(xs)
+    spec = PartitionSpec("batch")
+    return jax.shard_map(run, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(xs)
+
+
+def _mapped_per_device(fn: Callable, xs: PyTree, mesh: Mesh) -> PyTree:
+    """``jax.lax.map(fn)`` of each device's shard of ``xs``, dispatched to every device
+    at once (asynchronously), the results gathered on the host. (One compilation per
+    device. Not ``jax.shard_map``: inside it a traced value's shape carries the manual
+    mesh and a constant's does not, and lineax's structure checks in optimistix's
+    solvers then fail, "pytree does not match out_structure".)"""
+    leaves, tree = jax.tree_util.tree_flatten(xs)
+    outs = []
+    for dev in mesh.devices.ravel():
+        part = [next(sh.data for sh in leaf.addressable_shards if sh.device == dev) for leaf in leaves]
+        outs.append(_mapped(fn, jax.tree_util.tree_unflatten(tree, part), None))
+    return jax.tree_util.tree_map(lambda *ys: np.concatenate([np.asarray(y) for y in ys]), *outs)
+
+
+def _device_mesh(devices: Sequence | None) -> Mesh | None:
+    devs = list(jax.devices() if devices is None else devices)
+    return Mesh(np.array(devs), ("batch",)) if len(devs) > 1 else None
+
+
 def batch_map(
     fn: Callable,
     xs: PyTree,
     *,
+    strategy: Sequential | PerMember | None = None,
     chunk_size: int | None = None,
     devices: Sequence | None = None,
     progress: bool | None = None,
 ) -> PyTree:
-    """``vmap(fn)(xs)`` over the leading axis of the pytree ``xs``, optionally in
-    chunks and sharded over devices (see the module docstring). Returns stacked results
-    (numpy arrays on the host when chunked). Compiled once per ``fn`` and shape."""
-    return _run_chunks(functools.partial(_vmapped, fn), xs, chunk_size=chunk_size, devices=devices, progress=progress)
+    """``fn`` over the leading axis of the pytree ``xs``, optionally in chunks and
+    sharded over devices (see the module docstring). Returns stacked results (numpy
+    arrays on the host when chunked). Compiled once per ``fn`` and shape.
+
+    ``strategy``: :class:`PerMember` (the default) is ``jax.vmap(fn)``, right for
+    arithmetic without data-dependent loops; :class:`Sequential` maps ``fn`` over the
+    members one after another (``jax.lax.map``, each device its share), right for
+    iterative solvers whose members converge at different iterations (a vmapped
+    while loop runs every member until the slowest is done, both sides of every
+    batched branch)."""
+    if strategy is None or isinstance(strategy, PerMember):
+        return _run_chunks(
+            functools.partial(_vmapped, fn), xs, chunk_size=chunk_size, devices=devices, progress=progress
+        )
+    if isinstance(strategy, Sequential):
+        mesh = _device_mesh(devices)
+        if mesh is None:
+            run = lambda c: _mapped(fn, c, None)  # noqa: E731
+        else:
+            run = lambda c: _mapped_per_device(fn, c, mesh)  # noqa: E731
+        return _run_chunks(run, xs, chunk_size=chunk_size, devices=devices, progress=progress, batched=False)
+    raise TypeError(f"strategy must be Sequential() or PerMember(), got {strategy!r}")
 
 
 def _whole(result):
@@ -229,15 +277,6 @@ class _PerMemberRun(eqx.Module):
     def __call__(self, m: Material):
         res = simulate(m, self.scenario.obj, throw=False)
         return self.outputs(res), jnp.all(jnp.isfinite(res.u))
-
-
-@functools.partial(jax.jit, static_argnums=(1, 2, 3))
-def _sequential_run(materials: Material, scenario: Ref, outputs: Callable, mesh: Mesh | None):
-    run = functools.partial(jax.lax.map, _PerMemberRun(scenario, outputs))
-    if mesh is None:
-        return run(materials)
-    spec = PartitionSpec("batch")
-    return jax.shard_map(run, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(materials)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3))
@@ -314,16 +353,16 @@ def sweep_simulate(
     elif isinstance(strategy, PerMember):
         run = functools.partial(_vmapped, _PerMemberRun(Ref(scenario), outputs))
     elif isinstance(strategy, Sequential):
-        devs = list(jax.devices() if devices is None else devices)
-        mesh = Mesh(np.array(devs), ("batch",)) if len(devs) > 1 else None
+        mesh = _device_mesh(devices)
         ref = Ref(scenario)
-        run = lambda xs: _sequential_run(xs, ref, outputs, mesh)  # noqa: E731
+        run = lambda xs: _mapped(_PerMemberRun(ref, outputs), xs, mesh)  # noqa: E731
     else:
         raise TypeError(f"strategy must be Lockstep(), Sequential() or PerMember(), got {strategy!r}")
     B = _batch_size(materials)
     if chunk_size is None:
         chunk_size = _auto_chunk(scenario, B)
-    out, ok = _run_chunks(run, materials, chunk_size=chunk_size, devices=devices, progress=progress)
+    batched = not isinstance(strategy, Sequential)
+    out, ok = _run_chunks(run, materials, chunk_size=chunk_size, devices=devices, progress=progress, batched=batched)
     ok = np.asarray(ok)
     if not ok.all():
         bad = np.flatnonzero(~ok)
@@ -366,7 +405,17 @@ class _AnalyticForce(eqx.Module):
         )
 
 
-def sweep_four_step(estimator: Callable, data: PyTree, **kw: Any) -> PyTree:
+def sweep_four_step(
+    estimator: Callable, data: PyTree, *, strategy: Sequential | PerMember | None = None, **kw: Any
+) -> PyTree:
     """The four-step estimator (:func:`rheojax.estimate.four_step_estimator`) over a
-    batch of data sets (e.g. noise realisations), chunked like every sweep."""
-    return batch_map(estimator, data, **kw)
+    batch of data sets (e.g. noise realisations), chunked like every sweep (keywords of
+    :func:`batch_map`).
+
+    ``strategy`` defaults to :class:`Sequential` on CPU: each fit's Levenberg-Marquardt
+    loops stop when that fit has converged, where under ``vmap`` (:class:`PerMember`,
+    the default elsewhere) every loop of the batch runs until its slowest member is
+    done (on the example record: 372 iterations against a mean of 112)."""
+    if strategy is None:
+        strategy = Sequential() if jax.default_backend() == "cpu" else PerMember()
+    return batch_map(estimator, data, strategy=strategy, **kw)

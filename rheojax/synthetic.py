@@ -12,7 +12,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from .experiment import Experiment, Markers, locate, marker_values, right_limit_index
-from .material import Material
+from .material import Heterogeneous, Material
 from .scenario import Scenario
 from .simulate import simulate
 
@@ -49,7 +49,7 @@ def default_frames(scenario: Scenario, n_track: int = 6) -> np.ndarray:
 
 
 def synthetic_experiment(
-    material: Material,
+    material: Material | Heterogeneous,
     scenario: Scenario,
     *,
     markers: Float[ArrayLike, "M d"] | Sequence[Sequence[float]] | None = None,

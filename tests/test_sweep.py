@@ -174,13 +174,10 @@ def test_deadlock_risk_is_named_where_batched_lapack_kernels_can_deadlock():
     one core (as in this suite) or a newer jaxlib: none."""
     from rheojax.sweep import deadlock_risk
 
-    msg = deadlock_risk("0.10.2", cores=2, xla_flags="")
+    msg = deadlock_risk("0.10.2", cores=2)
     assert msg is not None and "0.10.2" in msg and "2 cores" in msg and "sched_setaffinity" in msg
-    assert deadlock_risk("0.10.2", cores=1, xla_flags="") is None
-    # a pool of one thread (one single-threaded device per core) runs the kernels inline
-    flags = "--xla_force_host_platform_device_count=2 intra_op_parallelism_threads=1"
-    assert deadlock_risk("0.10.2", cores=2, xla_flags=flags) is None
-    assert deadlock_risk("0.10.2", cores=2, xla_flags="intra_op_parallelism_threads=2") is not None
+    assert "Sequential" in msg
+    assert deadlock_risk("0.10.2", cores=1) is None
     assert deadlock_risk("0.11.2", cores=2) is None
     assert deadlock_risk("1.0.0", cores=16) is None
     assert deadlock_risk() is None  # this suite runs each worker on one core (conftest)

@@ -1,0 +1,143 @@
+"""Writes identification_pipeline.ipynb (kept as code so the notebook stays reviewable)."""
+
+import nbformat as nbf
+
+cells = []
+md = lambda s: cells.append(nbf.v4.new_markdown_cell(s))  # noqa: E731
+code = lambda s: cells.append(nbf.v4.new_code_cell(s))  # noqa: E731
+
+md("""# Identification pipelines: a joint fit driven by optax, and a two-layer body
+
+Two fits on **synthetic data** (rheojax simulations of known materials, with noise added):
+
+1. a **joint fit** of two compression tests (a 5 s and a 2 s push) that share one material, driven by an
+   optax optimiser (L-BFGS on ½ Σ r², reverse-mode gradients through every simulation), against
+   Levenberg–Marquardt on the same residuals;
+2. a **heterogeneous body**: a two-layer sample (soft top, stiff bottom), one material per layer,
+   identified from the force *and* the marker tracks: the force alone sees only the layers' combined
+   response, the markers see where the body gives.
+
+The meshes are small so that the notebook runs in a few minutes; the API is the same for real meshes.""")
+code("""import warnings
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import matplotlib.pyplot as plt
+import optax
+import rheojax as rj
+from rheojax.estimate import fit_fe
+from rheojax.plot import draw_mesh
+from rheojax.synthetic import synthetic_experiment
+
+
+def table(rows, header):
+    print("".join(f"{h:>16}" for h in header))
+    for r in rows:
+        print("".join(f"{x:>16.5g}" if isinstance(x, float) else f"{x:>16}" for x in r))""")
+md("""## 1. Two push speeds, one material, optax
+
+One Maxwell branch (E1, η⁺ = c1 + α1 while pushed, η⁻ = c1 − α1 after the release) and Poisson's ratio:
+four parameters. The two tests differ only in the push time; each records the plate force (0.2 % noise)
+and a marker grid.""")
+code("""mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
+truth = rj.Material(0.3, [3e4], [3e5], [1e5])  # relaxation time 10 s while pushed
+
+
+def experiment(push_time, seed):
+    T = push_time + 5.0 + 30.0
+    prot = rj.push_hold_release(1e-3, push_time, 5.0, T)
+    sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03), switch=rj.Switch("time"), rtol=1e-9)
+    t_r = push_time + 5.0
+    frames = np.r_[0.0, push_time, t_r - 0.1, np.linspace(t_r + 1, T, 6)]
+    return synthetic_experiment(truth, sc, frame_times=frames, force_times=np.linspace(0, T, 121),
+                                force_noise=0.002, marker_noise=2e-7, seed=seed)
+
+
+tests = [experiment(5.0, 1), experiment(2.0, 2)]
+start = rj.Material(0.25, [2e4], [5e5], [2e5])
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    lbfgs = fit_fe(tests, init=start, n_branches=1, optimizer=optax.lbfgs(), max_steps=150,
+                   labels=["5 s push", "2 s push"])
+    lm = fit_fe(tests, init=start, n_branches=1, labels=["5 s push", "2 s push"])
+print(f"L-BFGS: {lbfgs.steps} iterations, {lbfgs.wall_s:.0f} s (compilation included); "
+      f"Levenberg-Marquardt: {lm.steps} iterations, {lm.wall_s:.0f} s")
+phys = lambda m: [float(m.poisson), float(m.E[0]), float(m.force_set[0]), float(m.deformation_set[0])]
+rows = [(n, t, a, b, float(s)) for n, t, a, b, s in zip(lm.names, phys(truth), phys(lbfgs.material),
+                                                         phys(lm.material), np.asarray(lm.se))]
+table(rows, ["parameter", "truth", "L-BFGS", "LM", "std. error"])""")
+code("""fig, ax = plt.subplots(1, 2, figsize=(11, 3.6))
+ax[0].semilogy(lbfgs.history / lbfgs.history[0])
+ax[0].set(xlabel="L-BFGS iteration", ylabel="loss / initial loss", title="loss history (optax L-BFGS)")
+for exp, label in zip(tests, ["5 s push", "2 s push"]):
+    r = rj.simulate(lm.material, exp.scenario.replace(ts=exp.t))
+    ax[1].plot(exp.t, exp.force, ".", ms=2, color="0.5")
+    ax[1].plot(np.asarray(r.ts), np.asarray(r.force), label=f"fit, {label}")
+ax[1].set(xlabel="time (s)", ylabel="plate force (N)", title="both tests (data: grey)")
+ax[1].legend();""")
+md("""Both optimisers reach the same minimum; the standard errors come from the Gauss–Newton covariance with
+the noise level estimated per data group, and the estimates lie within a few of them of the truth.
+
+## 2. A two-layer sample
+
+The top half of the sample is softer and less compressible than the bottom half.
+`rheojax.mesh.element_groups` labels the elements by their centroids, and `rheojax.Heterogeneous`
+assigns one material per group. Heterogeneous bodies run with finite kinematics, whose viscous states
+live per element.""")
+code("""mesh2 = rj.mesh.rectangle(0.02, 0.01, 6, 4)
+groups = rj.mesh.element_groups(mesh2, lambda x: x[:, 1] > 0.005)  # 1: the top layer
+layers = [rj.Material(0.3, [4e4], [1.6e5], [4e4]), rj.Material(0.4, [1.5e4], [4.5e4], [1.5e4])]
+body = rj.Heterogeneous(layers, groups)
+prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
+sc2 = rj.flat_compression(mesh2, prot, body=rj.Body(thickness=0.02, kinematics="finite", volumetric="element"),
+                          switch=rj.Switch("time"), rtol=1e-9)
+layered = synthetic_experiment(body, sc2, frame_times=[0, 5, 9.9, 10.5, 12, 15, 20],
+                               force_times=np.linspace(0, 20, 81), force_noise=0.002, marker_noise=2e-7, seed=3)
+init = rj.Heterogeneous([rj.Material(0.33, [2.5e4], [1e5], [2e4])] * 2, groups)
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    two = fit_fe(layered, init, n_branches=1)
+print(f"Levenberg-Marquardt: {two.steps} iterations, {two.wall_s:.0f} s (compilation included)")
+rows = []
+se = dict(zip(two.names, np.asarray(two.se)))
+names = ["poisson", "E1", "eta_force1", "eta_deformation1"]
+for k, name in enumerate(["bottom", "top"]):
+    for n, t, f in zip(names, phys(layers[k]), phys(two.material.group(k))):
+        rows.append((f"{n}[{k}] {name}", t, f, float(se[f"{n}[{k}]"])))
+table(rows, ["parameter", "truth", "fit", "std. error"])""")
+md("""### The recovered field
+
+E1 per element: the truth, the fit, and the fit's standard error relative to the estimate.""")
+code("""from matplotlib.tri import Triangulation
+
+tri = Triangulation(*(1e3 * mesh2.nodes.T), mesh2.elements)
+E_true = np.asarray(body.per_element().E[:, 0])
+E_fit = np.asarray(two.material.per_element().E[:, 0])
+rel_se = np.array([se["E1[0]"], se["E1[1]"]])[groups] / E_fit
+fig, ax = plt.subplots(1, 3, figsize=(13, 3))
+for a, field, title in [(ax[0], E_true / 1e3, "E1 truth (kPa)"), (ax[1], E_fit / 1e3, "E1 fitted (kPa)"),
+                        (ax[2], rel_se, "std. error / E1")]:
+    pc = a.tripcolor(tri, facecolors=field, edgecolors="w", linewidth=0.3)
+    fig.colorbar(pc, ax=a)
+    a.set(title=title, aspect="equal", xlabel="x (mm)")
+ax[0].set(ylabel="y (mm)");""")
+code("""r = rj.simulate(two.material, sc2.replace(ts=layered.markers.times))
+u = np.asarray(r.u)
+mk = layered.markers
+fig, ax = plt.subplots(figsize=(6, 3.5))
+for k, t in enumerate(mk.times):
+    if t in (0.0, 9.9, 20.0):
+        ax.plot(*(1e3 * mk.positions[k]).T, "o", ms=4, mfc="none", label=f"markers, t = {t:g} s")
+        draw_mesh(ax, sc2.mesh.nodes * 1e3, sc2.mesh.elements, u[k] * 1e3, color="0.6", ref=False)
+ax.set(aspect="equal", xlabel="x (mm)", ylabel="y (mm)", title="fitted body (grey) and the marker data")
+ax.legend(fontsize=7, loc="upper right");""")
+md("""The force alone cannot tell a soft top from a soft bottom; the marker tracks can, which is why every
+parameter of both layers is determined here (`two.information` holds each parameter's share of Fisher
+information per data group). A layer the markers do not sample would be flagged with a large standard
+error and an `IdentifiabilityWarning`.""")
+
+nb = nbf.v4.new_notebook(
+    cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}}
+)
+nbf.write(nb, "identification_pipeline.ipynb")
+print("wrote identification_pipeline.ipynb")
