@@ -36,16 +36,22 @@ def table(rows, header):
         print("".join(f"{x:>16.5g}" if isinstance(x, float) else f"{x:>16}" for x in r))""")
 md("""## 1. Two push speeds, one material, optax
 
-One Maxwell branch (E1, η⁺ = c1 + α1 while pushed, η⁻ = c1 − α1 after the release) and Poisson's ratio:
-four parameters. The two tests differ only in the push time; each records the plate force (0.2 % noise)
-and a marker grid.""")
+Two Maxwell branches (E_i; η_i⁺ = c_i + α_i while pushed, η_i⁻ = c_i − α_i after the release) and
+Poisson's ratio: seven parameters. The two tests differ only in the push time; each records the plate
+force (0.2 % noise) and a marker grid through the hold and the recovery. (With a single branch and no
+parallel dashpot the recovery would not depend on η⁻ at all: a free body's only spring unloads at once on
+release. The fit would report η⁻ with an infinite standard error.)
+
+`fit_fe` with `optimizer=optax.lbfgs()` minimises ½ Σ r² over both tests; the gradients come in forward
+mode, one tangent per parameter (for a few parameters through a long simulation that compiles several times
+faster than reverse mode). The test suite checks that it reaches the Levenberg–Marquardt estimate.""")
 code("""mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
-truth = rj.Material(0.3, [3e4], [3e5], [1e5])  # relaxation time 10 s while pushed
+truth = rj.Material(0.3, [3e4, 1e4], [3e5, 2e4], [1e5, 5e3])  # relaxation times 10 s and 2 s while pushed
 
 
 def experiment(push_time, seed):
     T = push_time + 5.0 + 30.0
-    prot = rj.push_hold_release(1e-3, push_time, 5.0, T)
+    prot = rj.push_hold_release(2e-4, push_time, 5.0, T)  # 1 mm at most: small strain
     sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03), switch=rj.Switch("time"), rtol=1e-9)
     t_r = push_time + 5.0
     frames = np.r_[0.0, push_time, t_r - 0.1, np.linspace(t_r + 1, T, 6)]
@@ -54,29 +60,34 @@ def experiment(push_time, seed):
 
 
 tests = [experiment(5.0, 1), experiment(2.0, 2)]
-start = rj.Material(0.25, [2e4], [5e5], [2e5])
+start = rj.Material(0.25, [2.5e4, 1.3e4], [4e5, 1.5e4], [0.8e5, 6e3])
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
-    lbfgs = fit_fe(tests, init=start, n_branches=1, optimizer=optax.lbfgs(), max_steps=150,
+    # the simulations inside the fit at rtol 1e-7 (the data were made at 1e-9): ~1e-7 of
+    # the force, far below the noise, and half the steps
+    joint = fit_fe(tests, init=start, optimizer=optax.lbfgs(), max_steps=200, rtol=1e-7,
                    labels=["5 s push", "2 s push"])
-    lm = fit_fe(tests, init=start, n_branches=1, labels=["5 s push", "2 s push"])
-print(f"L-BFGS: {lbfgs.steps} iterations, {lbfgs.wall_s:.0f} s (compilation included); "
-      f"Levenberg-Marquardt: {lm.steps} iterations, {lm.wall_s:.0f} s")
-phys = lambda m: [float(m.poisson), float(m.E[0]), float(m.force_set[0]), float(m.deformation_set[0])]
-rows = [(n, t, a, b, float(s)) for n, t, a, b, s in zip(lm.names, phys(truth), phys(lbfgs.material),
-                                                         phys(lm.material), np.asarray(lm.se))]
-table(rows, ["parameter", "truth", "L-BFGS", "LM", "std. error"])""")
+print(f"L-BFGS: {joint.steps} iterations, {joint.wall_s:.0f} s (compilation included)")
+
+
+def phys(m):
+    return np.r_[m.poisson, m.E, m.force_set, m.deformation_set]
+
+
+rows = [(n, float(t), float(f), float(s), float((f - t) / s))
+        for n, t, f, s in zip(joint.names, phys(truth), phys(joint.material), np.asarray(joint.se))]
+table(rows, ["parameter", "truth", "fit", "std. error", "error / s.e."])""")
 code("""fig, ax = plt.subplots(1, 2, figsize=(11, 3.6))
-ax[0].semilogy(lbfgs.history / lbfgs.history[0])
+ax[0].semilogy(joint.history / joint.history[0])
 ax[0].set(xlabel="L-BFGS iteration", ylabel="loss / initial loss", title="loss history (optax L-BFGS)")
 for exp, label in zip(tests, ["5 s push", "2 s push"]):
-    r = rj.simulate(lm.material, exp.scenario.replace(ts=exp.t))
+    r = rj.simulate(joint.material, exp.scenario)
     ax[1].plot(exp.t, exp.force, ".", ms=2, color="0.5")
     ax[1].plot(np.asarray(r.ts), np.asarray(r.force), label=f"fit, {label}")
 ax[1].set(xlabel="time (s)", ylabel="plate force (N)", title="both tests (data: grey)")
 ax[1].legend();""")
-md("""Both optimisers reach the same minimum; the standard errors come from the Gauss–Newton covariance with
-the noise level estimated per data group, and the estimates lie within a few of them of the truth.
+md("""The standard errors come from the Gauss–Newton covariance with the noise level estimated per data group;
+the estimates lie within a few of them of the truth.
 
 ## 2. A two-layer sample
 
@@ -96,8 +107,10 @@ layered = synthetic_experiment(body, sc2, frame_times=[0, 5, 9.9, 10.5, 12, 15, 
 init = rj.Heterogeneous([rj.Material(0.33, [2.5e4], [1e5], [2e4])] * 2, groups)
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
-    two = fit_fe(layered, init, n_branches=1)
+    two = fit_fe(layered, init, n_branches=1, rtol=1e-7, max_steps=25)
 print(f"Levenberg-Marquardt: {two.steps} iterations, {two.wall_s:.0f} s (compilation included)")
+for w in two.warnings:
+    print("note:", w)
 rows = []
 se = dict(zip(two.names, np.asarray(two.se)))
 names = ["poisson", "E1", "eta_force1", "eta_deformation1"]
@@ -131,10 +144,13 @@ for k, t in enumerate(mk.times):
         draw_mesh(ax, sc2.mesh.nodes * 1e3, sc2.mesh.elements, u[k] * 1e3, color="0.6", ref=False)
 ax.set(aspect="equal", xlabel="x (mm)", ylabel="y (mm)", title="fitted body (grey) and the marker data")
 ax.legend(fontsize=7, loc="upper right");""")
-md("""The force alone cannot tell a soft top from a soft bottom; the marker tracks can, which is why every
-parameter of both layers is determined here (`two.information` holds each parameter's share of Fisher
-information per data group). A layer the markers do not sample would be flagged with a large standard
-error and an `IdentifiabilityWarning`.""")
+md("""The force alone cannot tell a soft top from a soft bottom; the marker tracks can. Poisson's ratio,
+E1 and the force set of each layer come out within a fraction of a percent; the deformation sets, seen
+only through the slow exchange of load between the layers after the release, are the least determined
+(standard errors of 20-25 %), and the fit stops at its iteration budget with them still moving along that
+flat direction (the note above) — their errors stay inside about 1.5 standard errors. `two.information`
+holds each parameter's share of Fisher information per data group; a layer the markers did not sample
+would be flagged with a large standard error and an `IdentifiabilityWarning`.""")
 
 nb = nbf.v4.new_notebook(
     cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}}

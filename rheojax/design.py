@@ -31,7 +31,7 @@ from .estimate import FEResiduals, material_to_theta, param_names, physical_para
 from .experiment import Experiment
 from .material import Material
 from .modes import AbstractMode
-from .uncertainty import inv_information
+from .uncertainty import sandwich_errors
 
 __all__ = ["Design", "predicted_errors", "choose_protocol"]
 
@@ -107,13 +107,11 @@ def predicted_errors(
         sd[n_f:] = max(marker_noise, 1e-300) / resid.uscale * resid.wm
     # the FE route minimises the unweighted |r|^2: its covariance is the sandwich
     # B^-1 (J^T S J) B^-1 with B = J^T J and S the residuals' noise variances
-    Binv = inv_information(J.T @ J, np)
-    cov = Binv @ (J.T @ (sd[:, None] ** 2 * J)) @ Binv
+    jac = np.asarray(jax.jacfwd(lambda th: physical_parameters(resid.material(th), fit_c3))(theta))
+    _, se = sandwich_errors(J, sd**2, jac)
+    value = np.asarray(physical_parameters(material, fit_c3))
     Jw = J / sd[:, None]
     H = Jw.T @ Jw
-    jac = np.asarray(jax.jacfwd(lambda th: physical_parameters(resid.material(th), fit_c3))(theta))
-    value = np.asarray(physical_parameters(material, fit_c3))
-    se = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", jac, cov, jac), 0, None))
     d = np.sqrt(np.clip(np.diag(H), 1e-300, None))
     ev = np.linalg.eigvalsh(H / np.outer(d, d))
     cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")

@@ -361,9 +361,11 @@ def fe_loss(
 ) -> FELoss:
     """The FE route's loss over one or several experiments sharing one material, as a
     function ``theta -> scalar`` (:func:`material_to_theta` maps a Material to theta);
-    ``jax.grad`` of it differentiates through every simulation (reverse mode).
-    ``kw`` as for :class:`FEResiduals` (mode, weights, rtol)."""
+    ``jax.grad`` of it differentiates through every simulation (reverse mode; with
+    ``adjoint=diffrax.ForwardMode()`` wrap it in :func:`rheojax.optimize.forward_gradient`).
+    ``kw`` as for :class:`FEResiduals` (mode, weights, rtol, groups)."""
     exps = [experiments] if isinstance(experiments, Experiment) else list(experiments)
+    adjoint = kw.pop("adjoint", None)
     parts = [
         FEResiduals(
             e,
@@ -371,7 +373,7 @@ def fe_loss(
             fit_c3=fit_c3,
             c3=c3,
             poisson=poisson,
-            adjoint=reverse_adjoint(e.scenario),
+            adjoint=reverse_adjoint(e.scenario) if adjoint is None else adjoint,
             **kw,
         )
         for e in exps
@@ -434,6 +436,7 @@ def fit_fe(
     optimizer: optax.GradientTransformation | None = None,
     labels: Sequence[str] | None = None,
     groups: Sequence[int] | None = None,
+    forward_mode: bool = True,
 ) -> FEFit:
     """Fit (γ, E_i, η_i⁺ = c_i + α_i, η_i⁻ = c_i - α_i[, c3]) by Levenberg-Marquardt on
     the residuals of the full FE simulation (force and all marker frames), with the
@@ -449,8 +452,11 @@ def fit_fe(
     defaults to the first one's four-step estimate.
 
     ``optimizer``: an optax optimiser (e.g. ``optax.lbfgs()``) to minimise ½ Σ r² with
-    reverse-mode gradients instead of Levenberg-Marquardt (:func:`rheojax.optimize.minimize`,
-    at most ``max_steps`` iterations; ``FEFit.history`` holds the loss history).
+    gradients instead of Levenberg-Marquardt (:func:`rheojax.optimize.minimize`, at most
+    ``max_steps`` iterations; ``FEFit.history`` holds the loss history). The gradients
+    are taken in forward mode (``forward_mode=True``: one tangent per parameter, like
+    the Levenberg-Marquardt Jacobian; for these few parameters it compiles several
+    times faster than reverse mode) or in reverse mode through every simulation.
 
     A heterogeneous body (one material per element group, finite kinematics): pass
     ``init`` as a :class:`rheojax.Heterogeneous`, or ``groups`` (the group of each
@@ -512,9 +518,14 @@ def fit_fe(
     if optimizer is None:
         sol = optx.least_squares(fn, solver, theta0, max_steps=max_steps, throw=False)
         theta, n_iter = sol.value, int(sol.stats["num_steps"])
+        if sol.result != optx.RESULTS.successful:
+            warns.append(f"FE route (Levenberg-Marquardt): stopped after {n_iter} iterations without converging")
     else:
-        loss = FELoss(JointResiduals([FEResiduals(e, adjoint=reverse_adjoint(e.scenario), **common) for e in exps]))
-        run = minimize(loss, theta0, optimizer, steps=max_steps, progress=verbose or None)
+        if forward_mode:  # the residuals' own (forward-mode) adjoint
+            loss = FELoss(resid)
+        else:
+            loss = FELoss(JointResiduals([FEResiduals(e, adjoint=reverse_adjoint(e.scenario), **common) for e in exps]))
+        run = minimize(loss, theta0, optimizer, steps=max_steps, progress=verbose or None, forward_mode=forward_mode)
         theta, n_iter, history = run.theta, run.steps, run.history
         if not run.converged:
             warns.append(f"FE route ({type(optimizer).__name__}): stopped after {run.steps} iterations ({run.reason})")

@@ -24,7 +24,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-__all__ = ["Minimized", "minimize"]
+__all__ = ["Minimized", "minimize", "forward_gradient"]
 
 
 class Minimized(eqx.Module):
@@ -53,6 +53,27 @@ class Minimized(eqx.Module):
         return self.reason in ("gtol", "ftol")
 
 
+def forward_gradient(loss: Callable[[Float[Array, " p"]], Float[Array, ""]]) -> Callable:
+    """``loss`` whose reverse-mode derivative is computed in forward mode
+    (``jax.jacfwd``: one tangent per parameter), for ``jax.grad`` and every optax line
+    search alike: for a few parameters through a long simulation it compiles and runs
+    faster than reverse mode, and needs only forward-mode derivatives of the loss."""
+
+    @jax.custom_vjp
+    def f(theta):
+        return loss(theta)
+
+    def fwd(theta):
+        grad, value = jax.jacfwd(lambda x: (loss(x), loss(x)), has_aux=True)(theta)
+        return value, grad
+
+    def bwd(grad, ct):
+        return (ct * grad,)
+
+    f.defvjp(fwd, bwd)
+    return f
+
+
 def _keeps_value(state) -> bool:
     try:
         return optax.tree.get(state, "value") is not None
@@ -71,16 +92,24 @@ def minimize(
     patience: int = 5,
     progress: bool | None = None,
     callback: Callable[[int, Float[Array, " p"], float], None] | None = None,
+    forward_mode: bool = False,
 ) -> Minimized:
     """Minimise ``loss`` from ``theta0`` with an optax ``optimizer`` (see the module
     docstring for the stopping rules). ``callback(step, theta, loss)`` is called on the
-    host after every iteration."""
+    host after every iteration.
+
+    ``forward_mode``: the gradient by forward mode (:func:`forward_gradient`) instead
+    of reverse mode; for a loss of a few parameters through a long simulation it
+    compiles and runs faster (the loss's simulations must then be differentiable in
+    forward mode, e.g. with ``diffrax.ForwardMode()``)."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     t_start = time.perf_counter()
     opt = optax.with_extra_args_support(optimizer)
     theta = jnp.asarray(theta0, float)
     state = opt.init(theta)
+    if forward_mode:
+        loss = forward_gradient(loss)
     if _keeps_value(state):  # a line search (optax.lbfgs): reuse the value it computed
         value_and_grad = optax.value_and_grad_from_state(loss)
     else:

@@ -16,7 +16,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-__all__ = ["IdentifiabilityWarning", "inv_information", "gauss_newton_covariance", "grouped_sandwich"]
+__all__ = [
+    "IdentifiabilityWarning",
+    "inv_information",
+    "gauss_newton_covariance",
+    "grouped_sandwich",
+    "sandwich_errors",
+]
 
 
 class IdentifiabilityWarning(UserWarning):
@@ -46,6 +52,31 @@ def gauss_newton_covariance(
     return sigma2 * inv_information(JtJ), cond
 
 
+def sandwich_errors(
+    J: Float[np.ndarray, "n p"], S: Float[np.ndarray, " n"], jac_phys: Float[np.ndarray, "q p"]
+) -> tuple[Float[np.ndarray, "p p"], Float[np.ndarray, " q"]]:
+    """The covariance B⁻¹ (Jᵀ S J) B⁻¹ (B = JᵀJ; S: the residuals' noise variances) of
+    an unweighted least-squares estimate, and the standard errors of the physical
+    parameters (``jac_phys``: their derivatives in the fitted ones; delta method).
+
+    A direction B does not determine (eigenvalue ≤ 1e-16 of the largest: the data do
+    not depend on it) has infinite variance: every physical parameter that moves along
+    it gets an infinite standard error. (Flooring the eigenvalue instead, as for an
+    information matrix, would shrink that variance to nothing here: the sandwich
+    multiplies the floored inverse by Jᵀ S J, which vanishes in that direction too.)
+    The returned covariance is that of the determined directions."""
+    ev, V = np.linalg.eigh(J.T @ J)
+    det = ev > ev[-1] * 1e-16 + 1e-300
+    Binv = (V[:, det] / ev[det]) @ V[:, det].T
+    cov = Binv @ (J.T @ (S[:, None] * J)) @ Binv
+    se = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", jac_phys, cov, jac_phys), 0, None))
+    if not np.all(det):
+        along = np.abs(jac_phys @ V[:, ~det]).max(axis=1)
+        scale = np.linalg.norm(jac_phys, axis=1)
+        se = np.where(along > 1e-8 * np.maximum(scale, 1e-300), np.inf, se)
+    return cov, se
+
+
 def grouped_sandwich(
     J: Float[ArrayLike, "n p"],
     r: Float[ArrayLike, " n"],
@@ -61,8 +92,9 @@ def grouped_sandwich(
     covariance of that estimator is the sandwich B⁻¹ (Jᵀ S J) B⁻¹ with B = JᵀJ and S the
     per-residual noise variance (estimated per group from the residuals).
 
-    Returns (covariance of ``theta``, standard errors of ``to_phys(theta)`` by the delta
-    method, condition number of the normalised information, share of each parameter's
+    Returns (covariance of ``theta`` (:func:`sandwich_errors`), standard errors of
+    ``to_phys(theta)`` by the delta method (infinite where the data do not determine
+    it), condition number of the normalised information, share of each parameter's
     information from each group (p, n_groups)).
     """
     J, r = np.asarray(J), np.asarray(r)
@@ -73,8 +105,8 @@ def grouped_sandwich(
         S[sel] = max(np.sum(r[sel] ** 2) / max(sel.sum() - p * sel.sum() / len(r), 1.0), 1e-300)
     W = 1.0 / S
     H = J.T @ (W[:, None] * J)
-    Binv = inv_information(J.T @ J, np)
-    cov = Binv @ (J.T @ (S[:, None] * J)) @ Binv
+    jac_phys = np.asarray(jax.jacfwd(to_phys)(theta))  # d phys / d theta (diagonal here)
+    cov, se = sandwich_errors(J, S, jac_phys)
     # identifiability: condition number of the diagonally normalised information matrix
     # (= that of the parameters' correlation matrix; scale-free)
     dh = np.sqrt(np.clip(np.diag(H), 1e-300, None))
@@ -85,6 +117,4 @@ def grouped_sandwich(
         sel = groups == g
         info[:, g] = np.sum((J[sel] ** 2) * W[sel, None], axis=0)
     info = info / np.maximum(info.sum(axis=1, keepdims=True), 1e-300)
-    jac_phys = np.asarray(jax.jacfwd(to_phys)(theta))  # d phys / d theta (diagonal here)
-    se = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", jac_phys, cov, jac_phys), 0, None))
     return np.asarray(cov), se, cond, info

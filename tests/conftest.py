@@ -93,6 +93,18 @@ def protocol():
     return rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
 
 
+def execute_notebook(path: Path) -> str:
+    """Run a notebook top to bottom (in its folder); the text of its outputs."""
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(
+        nb, timeout=1200, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}
+    )
+    client.execute()
+    return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+
+
 def rel_err(a, b, ref=None):
     a, b = np.asarray(a), np.asarray(b)
     ref = np.max(np.abs(b)) if ref is None else ref
@@ -104,6 +116,7 @@ def rel_err(a, b, ref=None):
 # --no-loadscope-reorder), finish together instead of one running the notebook alone at
 # the end (xdist's default order is by the number of tests in a file).
 _FIRST = (
+    "test_notebook_identification",  # new 2026-12-20: ~6 min alone
     "test_estimate",
     "test_contact",
     "test_notebook",

@@ -290,3 +290,22 @@ def test_finite_strain_fit_recovers_parameters_where_the_analytic_route_is_biase
     assert abs(fs["rel_err"]["E1"]) > 0.5
     assert res["kinematics"] == "finite" and res["peak_strain"] > 0.3
     assert "small-strain model" in res["strain_statement"]
+
+
+def test_sandwich_errors_give_an_undetermined_parameter_an_infinite_error():
+    """Full rank: the sandwich equals σ² (JᵀJ)⁻¹ for equal noise variances. A parameter
+    the data do not depend on (a zero column, as the deformation set of a single branch
+    without c3: a free body's spring unloads at once on release) gets an infinite
+    standard error, where flooring JᵀJ would have given it a tiny one."""
+    from rheojax.uncertainty import sandwich_errors
+
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(40, 3))
+    S = np.full(40, 0.01)
+    cov, se = sandwich_errors(J, S, np.eye(3))
+    assert np.allclose(cov, 0.01 * np.linalg.inv(J.T @ J), rtol=1e-10)
+    assert np.allclose(se, np.sqrt(np.diag(cov)))
+    J0 = np.c_[J, 1e-17 * rng.normal(size=40)]
+    _, se0 = sandwich_errors(J0, S, np.eye(4))
+    assert np.all(np.isfinite(se0[:3])) and np.isinf(se0[3])
+    assert np.allclose(se0[:3], se, rtol=1e-8)

@@ -9,7 +9,7 @@ import pytest
 
 import rheojax as rj
 from rheojax.estimate import fe_loss, fit_fe, material_to_theta
-from rheojax.optimize import minimize
+from rheojax.optimize import forward_gradient, minimize
 from rheojax.synthetic import synthetic_experiment
 
 MESH = rj.mesh.rectangle(0.03, 0.015, 6, 3)
@@ -46,6 +46,19 @@ def test_minimize_finds_the_rosenbrock_minimum_and_stops_early():
     assert bad.reason == "non-finite" and np.isfinite(bad.loss)  # the last finite iterate is kept
 
 
+def test_forward_gradient_equals_the_reverse_one_and_drives_lbfgs():
+    f = lambda x: (1 - x[0]) ** 2 + 100 * (x[1] - x[0] ** 2) ** 2 + jnp.sin(x[2]) * x[0]  # noqa: E731
+    x = jnp.array([-1.2, 1.0, 0.3])
+    g = forward_gradient(f)
+    assert np.allclose(jax.grad(g)(x), jax.grad(f)(x), rtol=1e-12)
+    v, dg = jax.value_and_grad(g)(x)
+    assert float(v) == pytest.approx(float(f(x)), rel=1e-15)
+    run = minimize(f, jnp.array([-1.2, 1.0, 0.0]), optax.lbfgs(), steps=500, gtol=1e-10, forward_mode=True)
+    ref = minimize(f, jnp.array([-1.2, 1.0, 0.0]), optax.lbfgs(), steps=500, gtol=1e-10)
+    assert run.converged and np.allclose(run.theta, ref.theta, atol=1e-7)
+    assert run.steps == ref.steps  # the same iterates: the gradients agree to rounding
+
+
 @pytest.mark.slow  # ~2-8 min: reverse-mode compilation of the FE loss (and its line search)
 def test_fe_loss_gradient_matches_finite_differences():
     exp = _experiment(5.0)
@@ -79,6 +92,7 @@ def test_optax_lbfgs_agrees_with_levenberg_marquardt(two_speeds):
     assert np.max(_rel(lb.material)) < 1e-4
 
 
+@pytest.mark.slow  # ~5 min on one worker; the default tier's identification notebook runs a joint fit
 def test_joint_fit_of_two_push_speeds_recovers_the_shared_material(two_speeds):
     fit = fit_fe(list(two_speeds), init=START, labels=["5 s push", "2 s push"])
     assert np.max(_rel(fit.material)) < 1e-4

@@ -155,10 +155,22 @@ def test_sharding_across_two_host_devices(tmp_path):
         sims_loop = np.stack([rj.simulate(m, sc).force for m in mats[:3]])
         # each device maps its share of the members (3: padded to 4)
         seq = sweep_simulate(stack(mats[:3]), sc, outputs=lambda r: r.force, strategy=Sequential())
+        # four-step fits: each device's shard dispatched to it (lineax under shard_map fails)
+        from rheojax.estimate import FourStepData, four_step_estimator
+        from rheojax.sweep import sweep_four_step
+        from rheojax.synthetic import synthetic_experiment
+        exp = synthetic_experiment(mats[0], sc.replace(ts=np.linspace(0, 20, 41)), force_times=np.linspace(0, 20, 41))
+        est, data = four_step_estimator(exp)
+        datas = [FourStepData(data.t, data.force * (1 + 0.01 * k), data.weight, data.u_held, data.u_rec)
+                 for k in range(3)]
+        fits = sweep_four_step(est, stack(datas))
+        fit_err = max(float(np.abs(np.asarray(fits.E[k]) / np.asarray(est(d).E) - 1).max())
+                      for k, d in enumerate(datas))
         print(json.dumps({"devices": len(jax.devices()), "shards": len(out.sharding.device_set),
                           "err": float(np.abs(np.asarray(out) - loop).max()),
                           "sim_err": float(np.abs(np.asarray(sims) - sims_loop).max()),
-                          "seq_err": float(np.abs(np.asarray(seq) - sims_loop).max())}))
+                          "seq_err": float(np.abs(np.asarray(seq) - sims_loop).max()),
+                          "fit_err": fit_err}))
         """
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
@@ -167,6 +179,7 @@ def test_sharding_across_two_host_devices(tmp_path):
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2 and out["shards"] == 2
     assert out["err"] < 1e-12 and out["sim_err"] < 1e-9 and out["seq_err"] < 1e-9
+    assert out["fit_err"] < 1e-9
 
 
 def test_deadlock_risk_is_named_where_batched_lapack_kernels_can_deadlock():
