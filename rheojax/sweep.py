@@ -45,7 +45,7 @@ from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from .analytic import GeometryFactor, plate_force
 from .lockstep import batch_discretisation, lockstep_core, lockstep_supported
-from .material import Material
+from .material import Heterogeneous, Material
 from .protocol import Trajectory
 from .resources import available_memory
 from .scenario import Ref, Scenario
@@ -274,7 +274,7 @@ class _PerMemberRun(eqx.Module):
     scenario: Ref = eqx.field(static=True)
     outputs: Callable = eqx.field(static=True)
 
-    def __call__(self, m: Material):
+    def __call__(self, m: Material | Heterogeneous):
         res = simulate(m, self.scenario.obj, throw=False)
         return self.outputs(res), jnp.all(jnp.isfinite(res.u))
 
@@ -309,7 +309,7 @@ def _auto_chunk(scenario: Scenario, B: int) -> int | None:
 
 
 def sweep_simulate(
-    materials: Material,
+    materials: Material | Heterogeneous,
     scenario: Scenario,
     *,
     outputs: Callable | None = None,
@@ -322,7 +322,8 @@ def sweep_simulate(
     """Simulate one scenario for a batch of materials (leading axis).
 
     Args:
-        materials: a batch (:func:`stack` of Materials).
+        materials: a batch (:func:`stack` of Materials, or of Heterogeneous bodies
+            with the same groups).
         scenario: the scenario every member runs.
         outputs: what to keep from each member's :class:`rheojax.Result` (default: the
             whole result). Pass the same function object on every call (see the module
@@ -338,7 +339,10 @@ def sweep_simulate(
     Failed members (a run that stops being finite or uses up ``max_steps``) have NaN
     outputs and are named in a :class:`SweepWarning`.
     """
-    if not isinstance(materials, Material) or materials.E.ndim != 2:
+    batched = (isinstance(materials, Material) and materials.E.ndim == 2) or (
+        isinstance(materials, Heterogeneous) and materials.materials.E.ndim == 3
+    )
+    if not batched:
         raise ValueError("sweep_simulate takes a batch of materials: rheojax.sweep.stack([...])")
     outputs = _whole if outputs is None else outputs
     if strategy is None:
@@ -347,6 +351,8 @@ def sweep_simulate(
         why = lockstep_supported(scenario)
         if why is not None:
             raise ValueError(f"strategy Lockstep() cannot run this scenario: {why}; use PerMember()")
+        if not isinstance(materials, Material):
+            raise ValueError("strategy Lockstep() runs one material per member (small strain); use Sequential()")
         ref = Ref(scenario)  # hashed by the scenario's identity: the same scenario compiles once
         averaged = batch_discretisation(materials, scenario)
         run = lambda xs: _lockstep_run(xs, ref, outputs, averaged)  # noqa: E731

@@ -98,6 +98,20 @@ def test_gradient_with_respect_to_one_groups_modulus_matches_finite_differences(
     assert abs(grad - fd) <= 1e-6 * abs(fd)
 
 
+def test_a_sweep_of_heterogeneous_bodies_equals_a_loop():
+    from rheojax.sweep import stack, sweep_simulate
+
+    g = rj.mesh.element_groups(MESH, _left_third)
+    bodies = [rj.Heterogeneous([CLAY.replace(E1=e), CLAY], g) for e in (2e4, 5e4, 8e4)]
+    out = sweep_simulate(stack(bodies), SLIDING, outputs=_force)
+    for k, b in enumerate(bodies):
+        assert rel_err(out[k], rj.simulate(b, SLIDING).force) <= 1e-12
+
+
+def _force(r):
+    return r.force
+
+
 def test_bad_heterogeneous_bodies_are_refused():
     g = rj.mesh.element_groups(MESH, _left_third)
     with pytest.raises(MaterialError, match="same number of branches"):
