@@ -116,7 +116,7 @@ def rel_err(a, b, ref=None):
 # --no-loadscope-reorder), finish together instead of one running the notebook alone at
 # the end (xdist's default order is by the number of tests in a file).
 _FIRST = (
-    "test_notebook_identification",  # new 2026-12-20: ~6 min alone
+    "test_notebook_identification",  # slow tier (.ci/run runs it after the fast tier): ~10 min alone
     "test_estimate",
     "test_contact",
     "test_notebook",

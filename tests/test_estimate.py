@@ -97,7 +97,7 @@ def test_four_step_vmap_equals_loop(unswitched):
 def test_a_sweep_of_256_four_step_fits_finishes_in_chunks_and_equals_a_loop():
     """256 noise realisations of a small record: the chunked sweep finishes, every member
     is finite, and members equal their own fits (the default strategy on CPU maps the
-    estimator over the members; the vmapped one agrees). (Batches of 128 and more hung in
+    estimator over the members; the vmapped one is batch_map's default, tested there). (Batches of 128 and more hung in
     jaxlib 0.10's batched LAPACK kernels on a pool of several threads; the workers here
     run on one core each, see conftest.) The material's relaxation times (4 s, 0.45 s)
     lie inside the 10 s push and hold, so every fit is well determined; on a record that leaves a branch undetermined
@@ -106,7 +106,7 @@ def test_a_sweep_of_256_four_step_fits_finishes_in_chunks_and_equals_a_loop():
     2e-7 relative on E where its standard error is 60 %), as two loops over differently
     ordered sums would."""
     from rheojax.estimate import FourStepData
-    from rheojax.sweep import PerMember, sweep_four_step
+    from rheojax.sweep import sweep_four_step
 
     T = 20.0
     truth = rj.Material(0.33, [4e4, 1e5], [1.6e5, 4.5e4], [4e4, 5e3])
@@ -124,10 +124,6 @@ def test_a_sweep_of_256_four_step_fits_finishes_in_chunks_and_equals_a_loop():
         one = est(datas[k])
         for a, b in [(out.E[k], one.E), (out.eta_force[k], one.eta_force), (out.sum_c[k], one.sum_c)]:
             assert np.allclose(a, b, rtol=1e-8), (k, a, b)
-    # the vmapped strategy (every LM loop of the batch until its slowest member) agrees
-    few = sweep_four_step(est, stack(datas[:4]), strategy=PerMember(), progress=False)
-    for leaf, ref in zip(jax.tree_util.tree_leaves(few), jax.tree_util.tree_leaves(out), strict=True):
-        assert np.allclose(np.asarray(leaf), np.asarray(ref)[:4], rtol=1e-8)
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ errors, and a fit that recovers both layers of a two-layer sample."""
 
 import warnings
 
+import diffrax
 import jax
 import numpy as np
 import pytest
@@ -55,7 +56,11 @@ def test_element_groups_label_by_centroid():
         rj.mesh.element_groups(MESH, lambda x: x[:3, 0] > 0)
 
 
-@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
+@pytest.mark.parametrize(
+    "mode",
+    [rj.QuasiStatic(), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)],  # dyn: ~1 min of compilation
+    ids=["qs", "dyn"],
+)
 def test_identical_groups_equal_the_homogeneous_body(mode):
     sc = SLIDING if isinstance(mode, rj.QuasiStatic) else _sliding_plates(mode)
     g = rj.mesh.element_groups(MESH, _left_third)
@@ -83,15 +88,18 @@ def test_side_by_side_layers_add_their_forces():
 
 
 def test_gradient_with_respect_to_one_groups_modulus_matches_finite_differences():
+    """Forward mode (as the FE route's Jacobian is taken; reverse mode goes through the
+    same per-element laws and compiles several times longer)."""
     g = rj.mesh.element_groups(MESH, _left_third)
     soft = CLAY.replace(E1=0.5 * float(CLAY.E[0]))
 
     def peak(E1_left):
         left = rj.Material(CLAY.poisson, CLAY.E.at[0].set(E1_left), CLAY.c, CLAY.alpha, 0.0)
-        return rj.simulate(rj.Heterogeneous([left, soft], g), SLIDING).force[20]
+        body = rj.Heterogeneous([left, soft], g)
+        return rj.simulate(body, SLIDING, adjoint=diffrax.ForwardMode()).force[20]
 
     E1 = float(CLAY.E[0])
-    grad = jax.grad(peak)(E1)
+    grad = jax.jacfwd(peak)(E1)
     h = 1e-4 * E1
     fd = (peak(E1 + h) - peak(E1 - h)) / (2 * h)
     assert grad > 0
