@@ -28,6 +28,7 @@ bar over the chunks (default: when there are several chunks and stderr is a term
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import importlib.metadata
 import os
@@ -215,16 +216,22 @@ def _mapped(fn: Callable, xs: PyTree, mesh: Mesh | None) -> PyTree:
 
 
 def _mapped_per_device(fn: Callable, xs: PyTree, mesh: Mesh) -> PyTree:
-    """``jax.lax.map(fn)`` of each device's shard of ``xs``, dispatched to every device
-    at once (asynchronously), the results gathered on the host. (One compilation per
+    """``jax.lax.map(fn)`` of each device's shard of ``xs``, run on every device at once
+    (a host thread each), the results gathered on the host. (One compilation per
     device. Not ``jax.shard_map``: inside it a traced value's shape carries the manual
     mesh and a constant's does not, and lineax's structure checks in optimistix's
     solvers then fail, "pytree does not match out_structure".)"""
     leaves, tree = jax.tree_util.tree_flatten(xs)
-    outs = []
-    for dev in mesh.devices.ravel():
+
+    def run(dev):
         part = [next(sh.data for sh in leaf.addressable_shards if sh.device == dev) for leaf in leaves]
-        outs.append(_mapped(fn, jax.tree_util.tree_unflatten(tree, part), None))
+        return jax.block_until_ready(_mapped(fn, jax.tree_util.tree_unflatten(tree, part), None))
+
+    # one host thread per device: a CPU device runs its executable on the calling
+    # thread (measured: dispatched one after the other, two devices gave 1.0x one)
+    devices = list(mesh.devices.ravel())
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(devices)) as pool:
+        outs = list(pool.map(run, devices))
     return jax.tree_util.tree_map(lambda *ys: np.concatenate([np.asarray(y) for y in ys]), *outs)
 
 
