@@ -31,7 +31,7 @@ from .estimate import FEResiduals, material_to_theta, param_names, physical_para
 from .experiment import Experiment
 from .material import Material
 from .modes import AbstractMode
-from .uncertainty import sandwich_errors
+from .uncertainty import normalised_condition, sandwich_errors
 
 __all__ = ["Design", "predicted_errors", "choose_protocol"]
 
@@ -111,10 +111,7 @@ def predicted_errors(
     _, se = sandwich_errors(J, sd**2, jac)
     value = np.asarray(physical_parameters(material, fit_c3))
     Jw = J / sd[:, None]
-    H = Jw.T @ Jw
-    d = np.sqrt(np.clip(np.diag(H), 1e-300, None))
-    ev = np.linalg.eigvalsh(H / np.outer(d, d))
-    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    cond = normalised_condition(Jw.T @ Jw)
     return Design(
         label=label,
         names=tuple(param_names(N, fit_c3)),

@@ -346,10 +346,10 @@ def sweep_simulate(
     Failed members (a run that stops being finite or uses up ``max_steps``) have NaN
     outputs and are named in a :class:`SweepWarning`.
     """
-    batched = (isinstance(materials, Material) and materials.E.ndim == 2) or (
+    is_batch = (isinstance(materials, Material) and materials.E.ndim == 2) or (
         isinstance(materials, Heterogeneous) and materials.materials.E.ndim == 3
     )
-    if not batched:
+    if not is_batch:
         raise ValueError("sweep_simulate takes a batch of materials: rheojax.sweep.stack([...])")
     outputs = _whole if outputs is None else outputs
     if strategy is None:
@@ -374,8 +374,8 @@ def sweep_simulate(
     B = _batch_size(materials)
     if chunk_size is None:
         chunk_size = _auto_chunk(scenario, B)
-    batched = not isinstance(strategy, Sequential)
-    out, ok = _run_chunks(run, materials, chunk_size=chunk_size, devices=devices, progress=progress, batched=batched)
+    vmapped = not isinstance(strategy, Sequential)
+    out, ok = _run_chunks(run, materials, chunk_size=chunk_size, devices=devices, progress=progress, batched=vmapped)
     ok = np.asarray(ok)
     if not ok.all():
         bad = np.flatnonzero(~ok)

@@ -22,6 +22,7 @@ __all__ = [
     "gauss_newton_covariance",
     "grouped_sandwich",
     "sandwich_errors",
+    "normalised_condition",
 ]
 
 
@@ -50,6 +51,15 @@ def gauss_newton_covariance(
     ev = jnp.linalg.eigvalsh(JtJ / jnp.outer(d, d))
     cond = ev[-1] / jnp.maximum(ev[0], ev[-1] * 1e-300)
     return sigma2 * inv_information(JtJ), cond
+
+
+def normalised_condition(H: Float[np.ndarray, "p p"]) -> float:
+    """Identifiability: the condition number of the diagonally normalised information
+    matrix ``H`` (= that of the parameters' correlation matrix; scale-free); infinite
+    where a direction is not determined at all."""
+    d = np.sqrt(np.clip(np.diag(H), 1e-300, None))
+    ev = np.linalg.eigvalsh(H / np.outer(d, d))
+    return float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
 
 
 def sandwich_errors(
@@ -107,11 +117,7 @@ def grouped_sandwich(
     H = J.T @ (W[:, None] * J)
     jac_phys = np.asarray(jax.jacfwd(to_phys)(theta))  # d phys / d theta (diagonal here)
     cov, se = sandwich_errors(J, S, jac_phys)
-    # identifiability: condition number of the diagonally normalised information matrix
-    # (= that of the parameters' correlation matrix; scale-free)
-    dh = np.sqrt(np.clip(np.diag(H), 1e-300, None))
-    ev = np.linalg.eigvalsh(H / np.outer(dh, dh))
-    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    cond = normalised_condition(H)
     info = np.zeros((p, n_groups))
     for g in range(n_groups):
         sel = groups == g
