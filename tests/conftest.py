@@ -111,22 +111,24 @@ def rel_err(a, b, ref=None):
     return float(np.max(np.abs(a - b)) / ref)
 
 
-# The longest files first (sums of test durations in the last full run, 2026-12-18), so that
+# The longest files first (sums of test durations in the last full run, 2026-12-20), so that
 # the two workers, which take whole files (--dist loadfile, in collection order with
-# --no-loadscope-reorder), finish together instead of one running the notebook alone at
-# the end (xdist's default order is by the number of tests in a file).
+# --no-loadscope-reorder), finish together instead of one running a long file alone at
+# the end (xdist's default order is by the number of tests in a file). The two notebooks
+# lead the extended tier, the contact and estimation files the default one.
 _FIRST = (
-    "test_notebook_identification",  # slow tier (.ci/run runs it after the fast tier): ~10 min alone
-    "test_estimate",
+    "test_notebook_identification",  # extended tier: ~10 min alone
+    "test_notebook",  # extended tier: ~3 min
     "test_contact",
-    "test_notebook",
-    "test_finite",
+    "test_estimate",
     "test_bad_inputs",
+    "test_friction",
     "test_sweep",
-    "test_identify",
-    "test_finite_gradients",
     "test_3d",
-    "test_friction",  # ~120 s (2026-12-18, alone)
+    "test_finite",
+    "test_simulate",
+    "test_finite_gradients",
+    "test_heterogeneous",
 )
 
 

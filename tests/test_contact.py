@@ -469,8 +469,8 @@ y = [0.0, -0.002]
         load_scenario(p)
 
 
-@pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()])
-def test_many_save_times_record_the_same_solution(mode):
+@pytest.mark.parametrize("mode", [rj.QuasiStatic(), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)])
+def test_many_save_times_record_the_same_solution(mode):  # the saving is mode-free: [dyn] slow
     """A contact run saves at most events.SAVE_WINDOW states per segment and ends the
     segment after them: with 4x as many save times (three windows and more) the forces
     and displacements at the common times equal those of the coarse run (one window) to

@@ -188,6 +188,7 @@ def test_fe_gradients_match_finite_differences(mode):
         assert abs(fd - g[i]) <= 1e-4 * np.abs(g).max(), (i, fd, g[i])
 
 
+@pytest.mark.extended  # ~2 min: both routes fit noisy data
 def test_uncertainty_covers_truth_with_one_percent_force_noise():
     """1 % force noise (markers 2 µm): the truth lies within ±3σ of both routes'
     estimates, on an experiment whose relaxation times (5 s, 0.5 s) the record resolves."""

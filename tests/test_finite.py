@@ -191,7 +191,7 @@ def _limit_difference(mesh, mode, push):
     return rel_err(fin.force[sel], small.force[sel]), rel_err(fin.u, small.u, ref=push * 1e-3)
 
 
-@pytest.mark.slow  # the fast tier checks the limit with a contact plate
+@pytest.mark.slow  # the extended tier checks the limit with a contact plate
 @pytest.mark.parametrize("mode", [rj.QuasiStatic(), rj.Dynamic()], ids=["qs", "dyn"])
 def test_small_strain_limit_with_the_switch(flat, mode):
     """Pushed by 1e-4 of the height (1.5 µm; switching at the release): finite equals
@@ -210,6 +210,7 @@ def test_small_strain_difference_is_of_the_order_of_the_strain(flat):
     assert 2.0 < d4 / d1 < 8.0
 
 
+@pytest.mark.extended  # ~1 min (finite strain with a contact instrument)
 def test_small_strain_limit_with_contact(flat):
     """The same limit with the plate as a contact instrument (frictionless)."""
     mat = rj.Material.preset("clay")

@@ -11,10 +11,13 @@ from conftest import rel_err
 import rheojax as rj
 
 
-# dyn in the fast tier: the finite dynamic solve by test_finite's energy balance, forward-mode
-# Jacobians by the FE-route tests, gradients through the Newton solves by [qs]
+# [qs] is in the extended tier (~2 min of compilation, reverse mode through the Newton
+# solves); [dyn] is slow: the finite dynamic solve is covered by test_finite's energy
+# balance, forward-mode Jacobians at finite strain by the heterogeneous gradient and fits
 @pytest.mark.parametrize(
-    "mode", [rj.QuasiStatic(), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)], ids=["qs", "dyn"]
+    "mode",
+    [pytest.param(rj.QuasiStatic(), marks=pytest.mark.extended), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)],
+    ids=["qs", "dyn"],
 )
 def test_gradients_match_finite_differences(mode):
     """d(Σ force²)/d(E1, c2) through a 30 % finite-strain push-hold-release against
@@ -46,6 +49,7 @@ def test_gradients_match_finite_differences(mode):
         assert float(g[i]) == pytest.approx(float(fd), rel=1e-4)
 
 
+@pytest.mark.slow  # default tier: test_heterogeneous's sweep (PerMember is this vmap) at finite strain
 def test_vmap_equals_a_loop():
     mesh = rj.mesh.rectangle(0.03, 0.015, 4, 2)
     prot = rj.push_hold_release(1e-3, 4.5, 1.0, 8.0)

@@ -338,6 +338,7 @@ def test_running_out_of_contact_events_is_an_error_not_zeros():
         rj.simulate(rj.Material.preset("clay"), sc)
 
 
+@pytest.mark.extended  # ~2 min of compilation (reverse mode through stick, slide and release)
 def test_gradient_through_sliding_coulomb_contact_equals_central_differences():
     """Reverse mode through a run in which the plate's contacts stick, slide and
     re-stick: the gradient of a force-and-shape loss with respect to the branch moduli

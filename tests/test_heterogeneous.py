@@ -87,6 +87,7 @@ def test_side_by_side_layers_add_their_forces():
     assert np.abs(np.asarray(het.u) - np.asarray(hom.u)).max() <= 1e-9 * np.abs(np.asarray(hom.u)).max()
 
 
+@pytest.mark.extended  # ~1 min of compilation
 def test_gradient_with_respect_to_one_groups_modulus_matches_finite_differences():
     """Forward mode (as the FE route's Jacobian is taken; reverse mode goes through the
     same per-element laws and compiles several times longer)."""

@@ -10,7 +10,7 @@ from conftest import execute_notebook
 NB = Path(__file__).parents[1] / "notebooks" / "identification_pipeline.ipynb"
 
 
-@pytest.mark.slow  # ~10 min alone (two FE fits through many simulations); .ci/run runs it after the fast tier
+@pytest.mark.extended  # ~10 min alone (two FE fits through many simulations)
 def test_identification_notebook_executes():
     outputs = execute_notebook(NB)
     for text in ("L-BFGS:", "Levenberg-Marquardt:", "E1[1] top", "error / s.e."):

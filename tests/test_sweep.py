@@ -133,6 +133,7 @@ def test_sweep_analytic_equals_loop():
     assert F.shape == (7, 50)
 
 
+@pytest.mark.extended  # ~2.5 min: a subprocess on two host devices compiles every sweep per device
 def test_sharding_across_two_host_devices(tmp_path):
     script = textwrap.dedent(
         """
