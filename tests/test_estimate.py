@@ -153,11 +153,10 @@ def test_fe_route_recovers_every_parameter_and_shows_the_four_step_bias(switched
     assert (tmp_path / "cmp.png").stat().st_size > 10000
 
 
-# the dynamic mode's reverse-mode gradient is checked in the fast tier through contact
-# (test_contact.py::test_gradient_through_contact_switched_simulation) and its forward-mode
-# Jacobian by the finite-strain gradient test; here it repeats the quasi-static check (119 s)
-# fast tier for FE gradients against differences: test_contact's switched-simulation gradient,
-# test_finite_gradients (both modes), test_solver's
+# FE gradients against differences in the fast tier: test_contact's switched-simulation
+# gradient (reverse mode, dynamic), test_solver's; forward-mode Jacobians through every
+# FE-route fit; at finite strain the extended tier's test_finite_gradients and the
+# heterogeneous gradient
 @pytest.mark.parametrize(
     "mode", [pytest.param(rj.QuasiStatic(), marks=pytest.mark.slow), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)]
 )

@@ -92,7 +92,7 @@ def test_optax_lbfgs_agrees_with_levenberg_marquardt(two_speeds):
     assert np.max(_rel(lb.material)) < 1e-4
 
 
-@pytest.mark.slow  # ~5 min on one worker; the default tier's identification notebook runs a joint fit
+@pytest.mark.slow  # ~5 min on one worker; the extended tier's identification notebook runs a joint fit
 def test_joint_fit_of_two_push_speeds_recovers_the_shared_material(two_speeds):
     fit = fit_fe(list(two_speeds), init=START, labels=["5 s push", "2 s push"])
     assert np.max(_rel(fit.material)) < 1e-4
