@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, ArrayLike, Float, PyTree
+from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
 
 from . import analytic
 from .experiment import DataError, Experiment, marker_values
@@ -119,7 +119,10 @@ class FourStepResult(eqx.Module):
     ``losses``: RMS residual of each step -- (1) held shape (m), (2) force with the force
     set (N), (3) recovered shape (m), (4) force with the deformation set (N).
     ``se``: standard errors of γ, E_i, η_i⁺ (and c3) from the Gauss-Newton Hessians
-    of steps 1-2; ``cond``: condition number of step 2's JᵀJ.
+    of steps 1-2; ``cond``: condition number of step 2's JᵀJ; ``unresolved``: the
+    branches whose fitted rate lies outside step 2's rate grid (a relaxation time beyond
+    100 t_release or below t_push / 50 with the default grid: the record does not
+    resolve it, and the rate stopped near step 2's bound).
     """
 
     poisson: Float[Array, ""]
@@ -136,6 +139,7 @@ class FourStepResult(eqx.Module):
     se_eta_force: Float[Array, " N"]
     se_c3: Float[Array, ""]
     cond: Float[Array, ""]
+    unresolved: Bool[Array, " N"]
 
     @property
     def c(self) -> Float[Array, " N"]:
@@ -197,6 +201,8 @@ class FourStepSetup(eqx.Module):
         d_held, d_release: plate displacement at the held frame and at release (m).
         dv: plate velocity at the force samples (for c3's term).
         grid: relaxation-rate grid of step 2's start (1/s); combos: its N-subsets.
+        rate_margin: step 2 holds its rates within the grid's range widened by this
+            factor at both ends.
         n_branches, fit_c3: the model.
     """
 
@@ -210,6 +216,7 @@ class FourStepSetup(eqx.Module):
     combos: np.ndarray
     n_branches: int = eqx.field(static=True)
     fit_c3: bool = eqx.field(static=True)
+    rate_margin: float = eqx.field(static=True, default=10.0)
 
     def basis(
         self, data: FourStepData, G: Float[ArrayLike, ""], sign: float, rates: Float[ArrayLike, " R"]
@@ -245,7 +252,7 @@ def step1_poisson(
 
 class ForceSet(eqx.Module):
     """Step 2's result: E_i, η_i⁺ = E_i / r_i, c3, the RMS force residual (N), standard
-    errors and the condition number of JᵀJ."""
+    errors, the condition number of JᵀJ, and which rates lie outside the grid."""
 
     rates: Float[Array, " N"]
     E: Float[Array, " N"]
@@ -256,6 +263,7 @@ class ForceSet(eqx.Module):
     se_eta: Float[Array, " N"]
     se_c3: Float[Array, ""]
     cond: Float[Array, ""]
+    unresolved: Bool[Array, " N"]
 
 
 def _from_phys(ph, N):
@@ -263,12 +271,36 @@ def _from_phys(ph, N):
     return jnp.concatenate([ph[:N] - ph[N : 2 * N], ph[N:]])
 
 
+WALL_SHARPNESS = 20.0
+"""Sharpness of step 2's smooth wall at its rate bounds (per unit of log-rate)."""
+
+
 def step2_force_set(setup: FourStepSetup, data: FourStepData, G: Float[ArrayLike, ""], sign: float) -> ForceSet:
-    """Step 2: the force set by variable projection on a rate grid, then LM."""
+    """Step 2: the force set by variable projection on a rate grid, then LM.
+
+    Both Levenberg-Marquardt solves add a smooth one-sided wall on each log-rate beyond
+    the grid's range widened by ``setup.rate_margin`` (a residual of about ``max(lo -
+    log r, 0) + max(log r - hi, 0)`` per branch; with the default grid and margin the
+    relaxation times stay between t_push / 500 and 1000 t_release). A branch that the
+    record does not resolve (a relaxation time far beyond it lies in a valley where the
+    cost hardly changes) stops near that bound instead of wandering along the valley
+    until the step limit. Inside the grid's range the wall's rows are below e⁻⁴⁶
+    (:data:`WALL_SHARPNESS` times the log of the margin): the fit is unchanged, even on
+    noise-free data. (A logistic map onto the range does not do this: Gauss-Newton's
+    steps in the mapped variable grow as the map saturates; a kinked wall makes them
+    zigzag across it.)
+    """
     N, fit_c3, dv = setup.n_branches, setup.fit_c3, setup.dv
     w = data.weight
     fscale = jnp.max(jnp.abs(data.force * w))
     grid, combos = setup.grid, setup.combos
+    lo = float(np.log(np.min(grid) / setup.rate_margin))
+    hi = float(np.log(np.max(grid) * setup.rate_margin))
+
+    def wall(log_r):
+        return (jax.nn.softplus(WALL_SHARPNESS * (lo - log_r)) + jax.nn.softplus(WALL_SHARPNESS * (log_r - hi))) / (
+            WALL_SHARPNESS
+        )
 
     def basis(rates):
         return setup.basis(data, G, sign, rates)
@@ -318,11 +350,15 @@ def step2_force_set(setup: FourStepSetup, data: FourStepData, G: Float[ArrayLike
         coef = jnp.linalg.solve(X.T @ X + 1e-300 * jnp.eye(X.shape[1]), X.T @ yw)
         return coef, X @ coef - yw
 
-    rates_vp = least_squares(lambda lr, _: projected(lr)[1] / fscale, theta0[:N], max_steps=200)
+    rates_vp = least_squares(
+        lambda lr, _: jnp.concatenate([projected(lr)[1] / fscale, wall(lr)]), theta0[:N], max_steps=200
+    )
     coef_vp, _ = projected(rates_vp)
     ok = jnp.all(coef_vp > 0)
     theta_vp = jnp.concatenate([rates_vp, jnp.log(jnp.abs(coef_vp) + 1e-300)])
-    theta2 = least_squares(res2, jnp.where(ok, theta_vp, theta0), max_steps=200)
+    theta2 = least_squares(
+        lambda th, _: jnp.concatenate([res2(th, None), wall(th[:N])]), jnp.where(ok, theta_vp, theta0), max_steps=200
+    )
     r_f, eta_f = jnp.exp(theta2[:N]), jnp.exp(theta2[N : 2 * N])
     E = r_f * eta_f
     _, c3 = model2(theta2)
@@ -334,7 +370,8 @@ def step2_force_set(setup: FourStepSetup, data: FourStepData, G: Float[ArrayLike
     cov2, cond2 = gauss_newton_covariance(J2 * keep[:, None], res2(theta2, None) * keep)
     se_log = jnp.sqrt(jnp.clip(jnp.diag(cov2), 0.0))
     se_c3 = c3 * se_log[2 * N] if fit_c3 else jnp.zeros(())
-    return ForceSet(r_f, E, eta_f, c3, loss2, E * se_log[:N], eta_f * se_log[N : 2 * N], se_c3, cond2)
+    unresolved = (r_f < np.min(grid)) | (r_f > np.max(grid))
+    return ForceSet(r_f, E, eta_f, c3, loss2, E * se_log[:N], eta_f * se_log[N : 2 * N], se_c3, cond2, unresolved)
 
 
 def step3_sum_c(
@@ -409,6 +446,7 @@ def four_step(setup: FourStepSetup, data: FourStepData) -> FourStepResult:
         se_eta_force=fset.se_eta,
         se_c3=fset.se_c3,
         cond=fset.cond,
+        unresolved=fset.unresolved,
     )
 
 
@@ -418,13 +456,18 @@ def four_step_estimator(
     n_branches: int = 2,
     fit_c3: bool = False,
     rate_grid: int = 24,
+    rate_margin: float = 10.0,
 ):
     """Build the jitted four-step estimator for an experiment's setup.
 
     Returns ``(estimate, data)``: ``estimate(data) -> FourStepResult`` is a pure,
     jitted function of :class:`FourStepData` (vmap it over batches of data sets), and
-    ``data`` is the experiment's own data.
+    ``data`` is the experiment's own data. Step 2 starts from the best of ``rate_grid``
+    relaxation rates (geometric, from 0.01 / t_release to 50 / t_push) and holds its rates
+    within that range widened by ``rate_margin`` at both ends (:func:`step2_force_set`).
     """
+    if not rate_margin > 1.0:
+        raise ValueError(f"rate_margin must be > 1 (a factor beyond the rate grid's ends), got {rate_margin!r}")
     sc = experiment.scenario
     prot = sc.protocol
     if prot is None or not np.isfinite(prot.release_time):
@@ -467,6 +510,7 @@ def four_step_estimator(
         combos=np.array(list(itertools.combinations(range(rate_grid), int(n_branches)))),
         n_branches=int(n_branches),
         fit_c3=bool(fit_c3),
+        rate_margin=float(rate_margin),
     )
     return jax.jit(functools.partial(four_step, setup)), data
 
@@ -492,6 +536,13 @@ def four_step_warnings(res: FourStepResult) -> list[str]:
         out.append(
             f"four-step route, step 2: the force set is poorly conditioned (correlation condition number "
             f"{float(res.cond):.3g}): relaxation times much longer than the record are not resolved"
+        )
+    for i in np.flatnonzero(np.asarray(res.unresolved)):
+        tau = float(res.eta_force[i] / res.E[i])
+        out.append(
+            f"four-step route, step 2: branch {i + 1}'s relaxation time ({tau:.3g} s) lies beyond what the record "
+            f"resolves; its rate stopped near the fit's bound, so eta_force{i + 1} is not determined (E{i + 1} "
+            f"acts as a spring over a long relaxation, a dashpot over a fast one)"
         )
     for name, v, se in (
         [("poisson", res.poisson, res.se_poisson)]

@@ -3,6 +3,7 @@ identifiability, and the four-step route's bias on switched data."""
 
 import warnings
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,6 +21,7 @@ from rheojax.estimate import (
     four_step_estimator,
     material_to_theta,
 )
+from rheojax.fourstep import four_step_warnings
 from rheojax.sweep import stack
 from rheojax.synthetic import synthetic_experiment
 
@@ -82,6 +84,38 @@ def test_four_step_recovers_parameters_noise_free(unswitched):
         assert rel_err(res.eta_force / truth.force_set, 1.0, ref=1.0) < 1e-3, name
         assert abs(float(res.sum_c) / float(jnp.sum(truth.force_set)) - 1) < 1e-3, name
         assert float(res.losses[1]) < 1e-4 * float(np.max(exp.force))
+
+
+def test_step2_holds_a_branch_the_record_does_not_resolve_at_its_rate_bound(unswitched):
+    """A branch relaxing in 7.5e5 s seen through a 10 s push-hold: the cost hardly changes
+    along its relaxation time, and step 2's Levenberg-Marquardt used to follow that valley
+    until its step limit (tens of thousands of seconds after 200 steps). With the bound it
+    stops near 1000 t_release, the resolved branch is recovered, the force is fitted, and
+    the route says the slow branch is undetermined. A record whose branches it resolves
+    gives the same fit with the bound as without it (a margin of 1e6: no bound)."""
+    exp = unswitched["clay"]
+    est, data = four_step_estimator(exp)
+    clay = MATERIALS["clay"]
+    truth = rj.Material(clay.poisson, [1e5, 3e4], [4e5, 1.5e10], [1e5, 0.5e10])  # τ = 5 s and 7.5e5 s
+    sc = exp.scenario
+    geo = an.geometry_factor(sc, truth.poisson)
+    force = an.plate_force(truth, geo, sc.plate_trajectory(), data.t, 10.0, None)
+    res = est(eqx.tree_at(lambda d: d.force, data, force))
+    tau = np.asarray(res.eta_force / res.E)
+    slow, fast = int(np.argmax(tau)), int(np.argmin(tau))
+    assert 100 * 10.0 < tau[slow] <= 1000 * 10.0
+    assert abs(tau[fast] / 5.0 - 1) < 1e-2 and abs(float(res.E[fast]) / 1e5 - 1) < 1e-2
+    assert abs(float(res.E[slow]) / 3e4 - 1) < 1e-2  # over 10 s it acts as a spring
+    assert float(res.losses[1]) < 1e-3 * float(jnp.max(force))
+    assert bool(res.unresolved[slow]) and not bool(res.unresolved[fast])
+    assert any(f"branch {slow + 1}'s relaxation time" in m for m in four_step_warnings(res))
+    # inside the range: the bound changes nothing
+    unbounded, _ = four_step_estimator(exp, rate_margin=1e6)
+    a, b = est(data), unbounded(data)
+    for x, y in ((a.E, b.E), (a.eta_force, b.eta_force), (a.eta_deformation, b.eta_deformation)):
+        assert rel_err(x, y) <= 1e-9
+    with pytest.raises(ValueError, match="rate_margin must be > 1"):
+        four_step_estimator(exp, rate_margin=1.0)
 
 
 @pytest.mark.slow  # fast tier: test_a_sweep_of_256_four_step_fits_... (sweep members = single fits)

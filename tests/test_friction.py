@@ -214,7 +214,8 @@ def test_coulomb_tends_to_frictionless_and_to_stick(mode):
     assert max(cmp(huge, stick)) <= 1e-7
 
 
-@pytest.mark.parametrize("mode", ["quasi-static", "dynamic"])
+# [dynamic] is slow: dynamic friction is covered by the 2D slope test, 3D sliding directions by [quasi-static]
+@pytest.mark.parametrize("mode", ["quasi-static", pytest.param("dynamic", marks=pytest.mark.slow)])
 def test_a_box_pushed_diagonally_by_a_coulomb_plate_3d(mode):
     """3D: a 10 x 10 x 5 mm box on a fixed base, pressed 50 µm by a plate with μ = 0.3,
     which then moves 200 µm along (1, 1)/√2.
