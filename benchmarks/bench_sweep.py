@@ -110,6 +110,11 @@ def sims(name, sc, n, repeats, out):
     row = {"nodes": sc.mesh.n_nodes, "n": n, "loop_s": round(t_loop, 4)}
     row["loop_steps_median"], row["loop_steps_max"] = int(np.median(loop_steps)), int(max(loop_steps))
     for label, strat in (("sequential", Sequential()), ("lockstep", Lockstep()), ("vmap", PerMember())):
+        if label != "sequential" and deadlock_risk() is not None:
+            # seen: 64 vmapped 1,035-node runs on two host devices hung at 0 % CPU, both
+            # XLA pool threads in lapack_dpotrf_ffi -> ParallelBatchMap (README)
+            row[label] = {"skipped": "batched LAPACK kernels on a pool of several threads: " + str(deadlock_risk())}
+            continue
         res, first, med = timed(
             lambda s=strat: sweep_simulate(batch, sc, outputs=_steps_and_force, strategy=s), repeats
         )
