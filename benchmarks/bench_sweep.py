@@ -113,7 +113,7 @@ def sims(name, sc, n, repeats, out):
         if label != "sequential" and deadlock_risk() is not None:
             # seen: 64 vmapped 1,035-node runs on two host devices hung at 0 % CPU, both
             # XLA pool threads in lapack_dpotrf_ffi -> ParallelBatchMap (README)
-            row[label] = {"skipped": "batched LAPACK kernels on a pool of several threads: " + str(deadlock_risk())}
+            row[label] = _skipped()
             continue
         res, first, med = timed(
             lambda s=strat: sweep_simulate(batch, sc, outputs=_steps_and_force, strategy=s), repeats
@@ -126,6 +126,10 @@ def sims(name, sc, n, repeats, out):
     row["loop_ms_per_member"] = round(1e3 * t_loop / n, 3)
     out[name] = row
     log(name, row)
+
+
+def _skipped():
+    return {"skipped": "batched LAPACK kernels on a pool of several threads: " + str(deadlock_risk())}
 
 
 def _steps_and_force(r):
@@ -160,7 +164,7 @@ def fits(n, repeats, out, strategies=("Sequential", "PerMember")):
     for name in strategies:
         strat = {"Sequential": Sequential(), "PerMember": PerMember()}[name]
         if name == "PerMember" and deadlock_risk() is not None:
-            res[name] = {"skipped": "batched LAPACK kernels on a pool of several threads: " + str(deadlock_risk())}
+            res[name] = _skipped()
             continue
         _, first, med = timed(lambda strat=strat: sweep_four_step(est, batch, strategy=strat), repeats)
         res[name] = {

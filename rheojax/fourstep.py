@@ -122,7 +122,7 @@ class FourStepResult(eqx.Module):
     of steps 1-2; ``cond``: condition number of step 2's JᵀJ; ``unresolved``: the
     branches whose fitted rate lies outside step 2's rate grid (a relaxation time beyond
     100 t_release or below t_push / 50 with the default grid: the record does not
-    resolve it, and the rate stopped near step 2's bound).
+    resolve it; its rate may have stopped at step 2's bound).
     """
 
     poisson: Float[Array, ""]
@@ -191,6 +191,10 @@ class MarkerGeometry(eqx.Module):
         return self.at_markers(geo.w)
 
 
+RATE_MARGIN = 10.0
+"""Default factor by which step 2's rate bounds lie beyond its start grid's ends."""
+
+
 class FourStepSetup(eqx.Module):
     """What the four steps need from the experiment's setup (not its data).
 
@@ -216,7 +220,7 @@ class FourStepSetup(eqx.Module):
     combos: np.ndarray
     n_branches: int = eqx.field(static=True)
     fit_c3: bool = eqx.field(static=True)
-    rate_margin: float = eqx.field(static=True, default=10.0)
+    rate_margin: float = eqx.field(static=True, default=RATE_MARGIN)
 
     def basis(
         self, data: FourStepData, G: Float[ArrayLike, ""], sign: float, rates: Float[ArrayLike, " R"]
@@ -456,7 +460,7 @@ def four_step_estimator(
     n_branches: int = 2,
     fit_c3: bool = False,
     rate_grid: int = 24,
-    rate_margin: float = 10.0,
+    rate_margin: float = RATE_MARGIN,
 ):
     """Build the jitted four-step estimator for an experiment's setup.
 
@@ -541,7 +545,7 @@ def four_step_warnings(res: FourStepResult) -> list[str]:
         tau = float(res.eta_force[i] / res.E[i])
         out.append(
             f"four-step route, step 2: branch {i + 1}'s relaxation time ({tau:.3g} s) lies beyond what the record "
-            f"resolves; its rate stopped near the fit's bound, so eta_force{i + 1} is not determined (E{i + 1} "
+            f"resolves (its rate may have stopped at the fit's bound), so eta_force{i + 1} is not determined (E{i + 1} "
             f"acts as a spring over a long relaxation, a dashpot over a fast one)"
         )
     for name, v, se in (
