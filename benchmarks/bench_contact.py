@@ -51,7 +51,7 @@ def rotated(sc, degrees: float):
     import numpy as np
 
     import rheojax as rj
-    from rheojax.contact import polygon_instrument
+    from rheojax.sim import polygon_instrument
 
     c, s = np.cos(np.deg2rad(degrees)), np.sin(np.deg2rad(degrees))
     R = np.array([[c, -s], [s, c]])

@@ -38,10 +38,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import rheojax as rj  # noqa: E402
-from rheojax.estimate import FEResiduals, four_step_estimator, material_to_theta  # noqa: E402
+from rheojax.estimate import (  # noqa: E402
+    FEResiduals,
+    four_step_estimator,
+    material_to_theta,
+    synthetic_experiment,  # noqa: E402
+)
 from rheojax.io import load_experiment  # noqa: E402
 from rheojax.sweep import stack  # noqa: E402
-from rheojax.synthetic import synthetic_experiment  # noqa: E402
 
 ROOT = Path(__file__).parents[1]
 
@@ -131,7 +135,7 @@ def main():
 
 def fe_gradient(a, out, truth):
     """2. FE gradient vs forward, ~1000 nodes, quasi-static."""
-    from rheojax.simulate import reverse_adjoint
+    from rheojax.sim._simulate import reverse_adjoint
 
     mesh = rj.mesh.rectangle(0.03, 0.015, a.nx, a.nx // 2)
     prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)

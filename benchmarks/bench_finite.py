@@ -33,7 +33,10 @@ def _scenario(nx, mode, kin):
     mesh = rj.mesh.rectangle(0.03, 0.015, nx, nx // 2)
     prot = rj.push_hold_release(1e-3, 6.0, 5.0, 20.0)
     return rj.flat_compression(
-        mesh, prot, body=rj.Body(thickness=0.03, kinematics=kin), mode=rj.modes.mode_from_name(mode)
+        mesh,
+        prot,
+        body=rj.Body(thickness=0.03, kinematics=kin),
+        mode=rj.QuasiStatic() if mode == "quasi-static" else rj.Dynamic(),
     )
 
 
@@ -43,7 +46,7 @@ def _newton_counts(mat, sc):
     import numpy as np
 
     import rheojax as rj
-    import rheojax.finite as fin
+    from rheojax.sim import _finite as fin
 
     counts = []
     inner = fin.solve_equilibrium

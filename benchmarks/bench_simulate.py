@@ -39,7 +39,11 @@ def _setup(nx: int, mode: str, rtol: float = 1e-6):
     mesh = rj.mesh.rectangle(0.03, 0.015, nx, nx // 2)
     prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
     sc = rj.flat_compression(
-        mesh, prot, body=rj.Body(thickness=0.03, density=1000.0), mode=rj.modes.mode_from_name(mode), rtol=rtol
+        mesh,
+        prot,
+        body=rj.Body(thickness=0.03, density=1000.0),
+        mode=rj.QuasiStatic() if mode == "quasi-static" else rj.Dynamic(),
+        rtol=rtol,
     )
     return rj.Material.preset("clay"), sc
 

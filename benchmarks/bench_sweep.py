@@ -65,6 +65,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import rheojax as rj  # noqa: E402
+from rheojax.estimate import random_materials  # noqa: E402
 from rheojax.io import load_experiment  # noqa: E402
 from rheojax.sweep import (  # noqa: E402
     Lockstep,
@@ -75,7 +76,6 @@ from rheojax.sweep import (  # noqa: E402
     sweep_four_step,
     sweep_simulate,
 )
-from rheojax.synthetic import random_materials  # noqa: E402
 
 ROOT = Path(__file__).parents[1]
 

@@ -27,7 +27,7 @@ import optax
 import rheojax as rj
 from rheojax.estimate import fit_fe
 from rheojax.plot import draw_mesh
-from rheojax.synthetic import synthetic_experiment
+from rheojax.estimate import synthetic_experiment
 
 
 def table(rows, header):

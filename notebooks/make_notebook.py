@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt
 import rheojax as rj
 from rheojax.io import load_experiment
 from rheojax.estimate import estimate_analytic, fit_fe, initial_guess
-from rheojax.compare import compare, format_table, plot_comparison, evaluate
+from rheojax.estimate import compare, format_table, plot_comparison, evaluate
 
 HERE = os.path.abspath("")
 EXP = os.path.join(HERE, "..", "examples", "experiment_clay", "experiment.toml")

@@ -135,7 +135,7 @@ def _partial_result(monitor, sc):
     import jax.numpy as jnp
     import numpy as np
 
-    from .result import build_result
+    from .sim._result import build_result
 
     got = monitor.saved()
     if got is None:
@@ -153,12 +153,12 @@ def cmd_simulate(args) -> int:
     import numpy as np
 
     from .io import load_scenario, write_force_csv, write_result_npz
-    from .material import Material
-    from .modes import mode_from_name
-    from .monitor import RunMonitor
+    from .io._runfolder import RunFolder
     from .plot import animate, plot_snapshots
-    from .runfolder import RunFolder
-    from .simulate import simulate
+    from .sim._material import Material
+    from .sim._modes import mode_from_name
+    from .sim._monitor import RunMonitor
+    from .sim._simulate import simulate
 
     sf = _heartbeat(
         lambda: load_scenario(args.scenario), f"building the mesh and matrices of {args.scenario}", args.quiet
@@ -273,16 +273,16 @@ def cmd_demo(args) -> int:
     import jax
     import numpy as np
 
-    from . import analytic
+    from .estimate import geometry_factor, push_hold_force
     from .io import write_force_csv, write_result_npz
-    from .material import Material
-    from .mesh import rectangle
-    from .modes import mode_from_name
+    from .io._runfolder import RunFolder
+    from .mesh._mesh import rectangle
     from .plot import plot_force
-    from .protocol import push_hold_release
-    from .runfolder import RunFolder
-    from .scenario import Body, flat_compression
-    from .simulate import simulate
+    from .sim._material import Material
+    from .sim._modes import mode_from_name
+    from .sim._protocol import push_hold_release
+    from .sim._scenario import Body, flat_compression
+    from .sim._simulate import simulate
 
     folder = RunFolder(args.out, "rheojax demo", overwrite=args.overwrite)
     out = folder.path
@@ -301,15 +301,15 @@ def cmd_demo(args) -> int:
         write_result_npz(folder.file(f"result_{tag}.npz"), res)
         res.plot(folder.file(f"simulation_{tag}.png"), times=[0.0, 5.0, 10.0, 20.0], title=f"clay, {mode}")
         curves[f"FE {mode}"] = (np.asarray(res.ts), np.asarray(res.force))
-    G = analytic.geometry_factor(sc, mat.poisson).G
+    G = geometry_factor(sc, mat.poisson).G
     t = np.linspace(0, 10, 201)[:-1]
-    curves["Eq. 5-6 (analytic)"] = (t, np.asarray(analytic.push_hold_force(mat, G, 1e-3, 5.0, t)))
+    curves["Eq. 5-6 (analytic)"] = (t, np.asarray(push_hold_force(mat, G, 1e-3, 5.0, t)))
     plot_force(curves, folder.file("force_vs_analytic.png"), title="clay: FE vs the paper's analytic force")
 
     # a fit: first choose the test (the FE route's Fisher information at a clay prior,
     # with the noise the data will have), then fit a synthetic experiment of it
-    from .compare import compare, format_table, plot_comparison
-    from .design import choose_protocol, predicted_errors
+    from .estimate._compare import compare, format_table, plot_comparison
+    from .estimate._design import choose_protocol, predicted_errors
     from .plot import plot_design
 
     force_noise, marker_noise = 0.002, 5e-6
@@ -367,9 +367,9 @@ def _demo_test(mat, mesh, body, hold: float, end: float, *, force_noise: float =
     samples dense while pushed, a held frame and a recovery track of camera frames."""
     import numpy as np
 
-    from .protocol import push_hold_release
-    from .scenario import flat_compression
-    from .synthetic import synthetic_experiment
+    from .estimate._synthetic import synthetic_experiment
+    from .sim._protocol import push_hold_release
+    from .sim._scenario import flat_compression
 
     t_r = 5.0 + hold
     prot = push_hold_release(1e-3, 5.0, hold, end)
@@ -402,12 +402,12 @@ def _jsonable(x):
 
 
 def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
-    from .compare import compare, evaluate, format_table, plot_comparison
-    from .estimate import estimate_analytic, fit_fe, initial_guess, param_names
+    from .estimate._compare import compare, evaluate, format_table, plot_comparison
+    from .estimate._fe_route import estimate_analytic, fit_fe, initial_guess, param_names
     from .io import load_experiment
-    from .material import Material
-    from .modes import mode_from_name
-    from .runfolder import RunFolder
+    from .io._runfolder import RunFolder
+    from .sim._material import Material
+    from .sim._modes import mode_from_name
 
     exp = _heartbeat(lambda: load_experiment(args.experiment), f"reading {args.experiment}", args.quiet)
     mode = mode_from_name(args.mode) if args.mode else None
@@ -477,9 +477,9 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
 
 
 def _read_truth(path: str):
-    from .files import read_text
     from .io import DataError
-    from .material import Material, MaterialError
+    from .io._files import read_text
+    from .sim._material import Material, MaterialError
 
     p = Path(path)
     try:
@@ -578,13 +578,13 @@ def main(argv=None) -> int:
 def _main(args) -> int:
     import warnings
 
+    from ._resources import ResourceError
     from .io import DataError
-    from .material import MaterialError
-    from .mesh import MeshError
-    from .resources import ResourceError
-    from .runfolder import OutputFolderError
-    from .scenario import ScenarioError
-    from .simulate import SimulationError
+    from .io._runfolder import OutputFolderError
+    from .mesh._mesh import MeshError
+    from .sim._material import MaterialError
+    from .sim._scenario import ScenarioError
+    from .sim._simulate import SimulationError
 
     warnings.formatwarning = lambda message, category, *a, **k: f"warning: {message}\n"
     _enable_x64()

@@ -6,9 +6,9 @@ import pytest
 from conftest import rel_err
 
 import rheojax as rj
-from rheojax import analytic as an
-from rheojax.assembly import assemble, element_matrices
-from rheojax.material import lame_factors
+from rheojax.estimate import _analytic as an
+from rheojax.fe._assembly import assemble, element_matrices
+from rheojax.sim import lame_factors
 
 
 def rigid_modes_3d(nodes):
@@ -169,8 +169,7 @@ def test_3d_four_step_recovers_parameters():
     force set."""
     import warnings
 
-    from rheojax.estimate import IdentifiabilityWarning, estimate_analytic
-    from rheojax.synthetic import synthetic_experiment
+    from rheojax.estimate import IdentifiabilityWarning, estimate_analytic, synthetic_experiment
 
     truth = TRUTH3
     sc = rj.flat_compression(MESH3, rj.push_hold_release(1e-3, 5.0, 5.0, 20.0), rtol=1e-10, switch=rj.Switch("none"))
@@ -187,8 +186,7 @@ def test_3d_four_step_recovers_parameters():
 def test_3d_fe_route_recovers_parameters():
     import warnings
 
-    from rheojax.estimate import IdentifiabilityWarning, fit_fe
-    from rheojax.synthetic import synthetic_experiment
+    from rheojax.estimate import IdentifiabilityWarning, fit_fe, synthetic_experiment
 
     truth, markers, frames = TRUTH3, MARKERS3, FRAMES3
     sc_sw = rj.flat_compression(MESH3, rj.push_hold_release(1e-3, 5.0, 5.0, 20.0), rtol=1e-10, switch=rj.Switch("time"))
@@ -219,7 +217,7 @@ BOX = rj.mesh.box(0.02, 0.02, 0.01, 3, 3, 2)
 def test_3d_wide_box_instrument_equals_prescribed_plate(friction, plate, shape):
     """3D contact: a box wider than the sample (or a half-space), touching its top from
     t = 0, pushes and holds; same force and shape as the prescribed plate (≤ 1e-3)."""
-    from rheojax.contact import box_instrument, halfspace
+    from rheojax.sim import box_instrument, halfspace
 
     mat = rj.Material.preset("clay")
     prot = rj.push_hold_release(1e-3, 2.0, 2.0, 4.0, release=False)
@@ -245,7 +243,7 @@ def test_3d_contact_events_and_contact_loss_switch():
     no penetration beyond the tolerance, no pulling; the force equals the prescribed
     plate's; κ switches when contact is lost on the way back (the runs agree before).
     """
-    from rheojax.contact import box_instrument
+    from rheojax.sim import box_instrument
 
     mat = rj.Material.preset("clay")
     traj = rj.Trajectory([0.0, 2.5, 4.5, 6.5, 8.0], [[0, 0, 0], [0, 0, -2.5e-3], [0, 0, -2.5e-3], [0, 0, 0], [0, 0, 0]])
@@ -339,7 +337,7 @@ def test_3d_sticking_contact_made_during_the_run_holds_both_tangential_direction
     top nodes keep the x and y positions they had when they touched (zero lateral
     displacement, the body was unloaded), and the force equals that of a sticking plate
     prescribed from the start with the same delayed push."""
-    from rheojax.contact import box_instrument
+    from rheojax.sim import box_instrument
 
     mat = rj.Material.preset("clay")
     traj = rj.Trajectory([0.0, 2.5], [[0, 0, 0], [0, 0, -2.5e-3]])  # touches at t = 0.5 s
@@ -367,7 +365,7 @@ def test_3d_block_on_a_frictionless_tilted_half_space_slides_along_the_plane():
     elastic settling, ≤ 1e-4 of the slide), and the floor carries the
     weight's normal part; the same problem rotated so that the floor is z = 0 (gravity
     tilted instead, no nodal frames) gives the same motion rotated back (≤ 1e-6)."""
-    from rheojax.contact import halfspace
+    from rheojax.sim import halfspace
 
     th, g, T = np.deg2rad(20.0), 9.81, 0.1
     k = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)

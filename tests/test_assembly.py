@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 import rheojax as rj
-from rheojax.assembly import assemble, element_matrices
-from rheojax.material import lame_factors
+from rheojax.fe._assembly import assemble, element_matrices
+from rheojax.sim import lame_factors
 
 
 def rigid_modes(nodes):

@@ -47,11 +47,11 @@ import numpy as np
 import pytest
 
 import rheojax as rj
-from rheojax import monitor as monitor_mod
-from rheojax import resources
+from rheojax import _resources as resources
 from rheojax.cli import fit_problems, main
 from rheojax.io import load_experiment, read_force_csv
-from rheojax.simulate import ConstraintWarning, LockingWarning, constraint_residual
+from rheojax.sim import ConstraintWarning, LockingWarning, constraint_residual
+from rheojax.sim import _monitor as monitor_mod
 
 ROOT = Path(__file__).parents[1]
 EX = ROOT / "examples"
@@ -237,7 +237,7 @@ def test_output_folder_problems_are_found_before_the_run(tmp_path, capsys, monke
 
     monkeypatch.setattr(Path, "write_text", deny)
     started = []
-    monkeypatch.setattr(sys.modules["rheojax.simulate"], "simulate", lambda *a, **k: started.append(1))
+    monkeypatch.setattr(sys.modules["rheojax.sim._simulate"], "simulate", lambda *a, **k: started.append(1))
     rc, err = run(["simulate", EX / "clay_flat.toml", "--out", tmp_path / "ro"], capsys)
     assert rc == 2 and "is not writable: Permission denied" in one_line_error(err) and not started
 
@@ -334,7 +334,7 @@ def test_progress_true_shows_the_status_and_does_not_recompile(flat_mesh, body, 
     import importlib
 
     sc = rj.flat_compression(flat_mesh, protocol, body=body, mode=rj.Dynamic())
-    sim = importlib.import_module("rheojax.simulate")
+    sim = importlib.import_module("rheojax.sim._simulate")
     plain = rj.simulate(rj.Material.preset("clay"), sc)
     n0 = sim._simulate._cache_size()
     for _ in range(2):

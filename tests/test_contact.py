@@ -12,8 +12,8 @@ import pytest
 from conftest import rel_err
 
 import rheojax as rj
-from rheojax import analytic as an
-from rheojax.contact import halfplane, rectangle_instrument, square
+from rheojax.estimate import _analytic as an
+from rheojax.sim import halfplane, rectangle_instrument, square
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -297,7 +297,7 @@ def test_contact_on_slanted_faces_is_rotation_invariant(friction):
     measured); no penetration beyond ε_g, no pulling. Sticking holds every component,
     so it needs nothing special; frictionless contact on the slanted face runs in
     rotated nodal frames (rheojax.frames), the unrotated run in the global frame."""
-    from rheojax.contact import polygon_instrument
+    from rheojax.sim import polygon_instrument
 
     mat = rj.Material.preset("clay")
     R = _rotated(np.deg2rad(30.0))
@@ -337,7 +337,7 @@ def test_gradient_through_a_slanted_frictionless_contact_matches_differences():
     """d(Σ force²)/dE1 through a QS run whose plate, turned by 0.5 rad, touches the body
     mid-run on a slanted frictionless face (nodal frames) against central differences
     (≤ 1e-6 relative; 1.8e-9 measured)."""
-    from rheojax.contact import polygon_instrument
+    from rheojax.sim import polygon_instrument
 
     R = _rotated(0.5)
     m0 = rj.mesh.rectangle(0.03, 0.015, 4, 2)
@@ -475,7 +475,7 @@ def test_many_save_times_record_the_same_solution(mode):  # the saving is mode-f
     segment after them: with 4x as many save times (three windows and more) the forces
     and displacements at the common times equal those of the coarse run (one window) to
     the solver's tolerance, and every row is recorded (finite, not the initial zeros)."""
-    from rheojax.events import SAVE_WINDOW
+    from rheojax.sim._events import SAVE_WINDOW
 
     mat = rj.Material.preset("clay")
     traj = rj.Trajectory([0.0, 2.0, 4.0], [[0.0, 0.0], [0.0, -1e-3], [0.0, -5e-4]])

@@ -12,9 +12,9 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 import rheojax as rj
-from rheojax.contact import PairState, halfplane
-from rheojax.events import EventLoop, StepBisection
-from rheojax.simulate import operators
+from rheojax.sim._contact import PairState, halfplane
+from rheojax.sim._events import EventLoop, StepBisection
+from rheojax.sim._simulate import operators
 
 MESH = rj.mesh.rectangle(0.02, 0.01, 4, 2)
 PROT = rj.push_hold_release(1e-3, 2.0, 1.0, 5.0)
@@ -163,7 +163,7 @@ def test_resolvent_of_a_3d_coulomb_slide_with_its_damper(mass):
     (μ = 0.3, directions at random in the plane): the friction row operation and the
     damper of the linearised direction (nonsymmetric, coupling each node's two
     tangential dofs) are in the vector field and in its resolvent alike."""
-    from rheojax.contact import halfspace
+    from rheojax.sim import halfspace
 
     block = rj.mesh.box(0.01, 0.01, 0.005, 2, 2, 1)
     plate = halfspace("plate", (0.0, 0.0, 0.005), (0.0, 0.0, -1.0), friction=0.3)

@@ -8,9 +8,7 @@ import numpy as np
 import pytest
 
 import rheojax as rj
-from rheojax.design import Design, choose_protocol, predicted_errors
-from rheojax.estimate import fit_fe
-from rheojax.synthetic import synthetic_experiment
+from rheojax.estimate import Design, choose_protocol, fit_fe, predicted_errors, synthetic_experiment
 
 MESH = rj.mesh.rectangle(0.03, 0.015, 6, 3)
 BODY = rj.Body(thickness=0.03)

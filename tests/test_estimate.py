@@ -11,19 +11,21 @@ import pytest
 from conftest import rel_err
 
 import rheojax as rj
-from rheojax import analytic as an
-from rheojax.compare import compare, format_table, plot_comparison
 from rheojax.estimate import (
     FEResiduals,
     IdentifiabilityWarning,
+    compare,
     data_warnings,
     estimate_analytic,
+    format_table,
     four_step_estimator,
+    four_step_warnings,
     material_to_theta,
+    plot_comparison,
+    synthetic_experiment,
 )
-from rheojax.fourstep import four_step_warnings
+from rheojax.estimate import _analytic as an
 from rheojax.sweep import stack
-from rheojax.synthetic import synthetic_experiment
 
 MESH = rj.mesh.rectangle(0.03, 0.015, 12, 6)
 BODY = rj.Body(thickness=0.03, density=1000.0)
@@ -195,7 +197,7 @@ def test_fe_route_recovers_every_parameter_and_shows_the_four_step_bias(switched
     "mode", [pytest.param(rj.QuasiStatic(), marks=pytest.mark.slow), pytest.param(rj.Dynamic(), marks=pytest.mark.slow)]
 )
 def test_fe_gradients_match_finite_differences(mode):
-    from rheojax.simulate import reverse_adjoint
+    from rheojax.sim._simulate import reverse_adjoint
 
     mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
     prot = rj.push_hold_release(1e-3, 2.0, 3.0, 8.0)
@@ -265,7 +267,7 @@ def test_the_information_matrix_says_which_data_determine_which_parameter():
     theta = material_to_theta(MATERIALS["sweets"], False)
     J = np.asarray(jax.jit(jax.jacfwd(lambda th: R(th)))(theta))
     from rheojax.estimate import param_names
-    from rheojax.uncertainty import grouped_sandwich
+    from rheojax.estimate._uncertainty import grouped_sandwich
 
     r = np.asarray(R(theta)) + 1e-6  # unit noise level per group
     _, _, _, info = grouped_sandwich(J, r, R.group_index(), len(R.groups), theta, lambda t: t)
@@ -278,7 +280,7 @@ def test_the_information_matrix_says_which_data_determine_which_parameter():
 
 
 def test_strain_statement_names_the_small_strain_limit_of_the_analytic_route():
-    from rheojax.compare import strain_statement
+    from rheojax.estimate import strain_statement
 
     small = strain_statement(0.05, "finite")
     large = strain_statement(0.4, "finite")
@@ -327,7 +329,7 @@ def test_sandwich_errors_give_an_undetermined_parameter_an_infinite_error():
     the data do not depend on (a zero column, as the deformation set of a single branch
     without c3: a free body's spring unloads at once on release) gets an infinite
     standard error, where flooring JᵀJ would have given it a tiny one."""
-    from rheojax.uncertainty import sandwich_errors
+    from rheojax.estimate import sandwich_errors
 
     rng = np.random.default_rng(0)
     J = rng.normal(size=(40, 3))

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 import rheojax as rj
+from rheojax.estimate import synthetic_experiment
 from rheojax.io import DataError, load_experiment, read_force_csv, read_markers_csv, write_experiment
-from rheojax.synthetic import synthetic_experiment
 
 SCENARIO = """
 [mesh]

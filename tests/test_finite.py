@@ -10,9 +10,9 @@ from conftest import rel_err
 from scipy.optimize import brentq
 
 import rheojax as rj
-from rheojax import hyperelastic as hy
-from rheojax.kinematics import Finite, Small
-from rheojax.scenario import Discretisation
+from rheojax.fe import Finite, Small
+from rheojax.fe import _hyperelastic as hy
+from rheojax.sim import Discretisation
 
 FROZEN = dict(E=[3e4, 7e4], c=[1e15, 1e15])  # viscous branches frozen: elastic limit
 
@@ -217,7 +217,7 @@ def test_small_strain_limit_with_contact(flat):
     out = {}
     for kin in ("small", "finite"):
         traj = rj.Trajectory([0.0, 1.5, 10.0], [[0.0, 0.0], [0.0, -1.5e-6], [0.0, -1.5e-6]])
-        inst = rj.contact.rectangle_instrument(
+        inst = rj.rectangle_instrument(
             "plate", (0.015, 0.015 + 0.005), 0.06, 0.01, trajectory=traj, friction="frictionless"
         )
         sc = rj.Scenario.build(
@@ -272,7 +272,7 @@ def test_release_of_a_prestressed_body_with_an_indefinite_tangent():
     the tangent is indefinite (compression beyond the Euler load), so plain Newton has
     no descent direction and the Cholesky factorisation fails. The shifted Newton must
     still reach the stress-free equilibrium u = 0 of the bar clamped at x = 0."""
-    from rheojax.equilibrium import EquilibriumParams, EquilibriumProblem, solve_equilibrium
+    from rheojax.fe._equilibrium import EquilibriumParams, EquilibriumProblem, solve_equilibrium
 
     mesh = rj.mesh.rectangle(0.1, 0.01, 20, 2)
     asm, layout, el = _elements(mesh)
@@ -310,14 +310,14 @@ def test_dynamic_energy_balance_and_dissipation():
     10,001, 30,001 points.)"""
     from scipy.integrate import cumulative_trapezoid
 
-    from rheojax.simulate import operators
+    from rheojax.sim._simulate import operators
 
     mat = rj.Material.preset("clay", c3=2e3)
     sc = rj.flat_compression(
         rj.mesh.rectangle(0.02, 0.01, 6, 3),
         rj.push_hold_release(1e-3, 2.0, 1.0, 4.0),
         body=rj.Body(thickness=0.03, kinematics="finite"),
-        mode=rj.modes.Dynamic(mass="lumped"),
+        mode=rj.Dynamic(mass="lumped"),
         rtol=1e-9,
     )
     ops = operators(mat, sc)
@@ -372,7 +372,7 @@ def test_semicircle_plate_force_converges_under_mesh_refinement():
     for rings in (4, 8, 16):
         mesh = rj.mesh.semicircle(0.04, rings)
         traj = rj.Trajectory([0.0, 4.0], [[0.0, 0.0], [0.0, -0.0155]])
-        square = rj.contact.square("square", (0.0, 0.0905), 0.1, trajectory=traj, friction="frictionless")
+        square = rj.square("square", (0.0, 0.0905), 0.1, trajectory=traj, friction="frictionless")
         sc = rj.Scenario.build(
             mesh,
             [rj.fixed("bottom", mesh.node_set("bottom"), (0, 1))],

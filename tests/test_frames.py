@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import rheojax as rj
-from rheojax.frames import block_map, face_frame, is_axis_aligned, rotate_dofs, rotate_values
+from rheojax.fe._frames import block_map, face_frame, is_axis_aligned, rotate_dofs, rotate_values
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -7,10 +7,9 @@ import pytest
 from conftest import rel_err
 
 import rheojax as rj
-from rheojax.contact import halfplane
-from rheojax.modes import mode_from_name
-from rheojax.protocol import Trajectory
-from rheojax.schema import ScenarioError
+from rheojax.io import ScenarioError
+from rheojax.sim import Trajectory, halfplane
+from rheojax.sim._modes import mode_from_name
 
 G = 9.81
 THETA = np.deg2rad(20.0)  # tan θ = 0.364
@@ -84,7 +83,7 @@ def test_a_coulomb_slope_equals_a_floor_under_tilted_gravity():
 def _slope_run_3d(mu):
     """3D: a 10 x 10 x 5 mm clay box resting on a half-space tilted by θ about the axis
     (1, 1, 0)/√2 (every normal component nonzero: nodal frames), gravity -z."""
-    from rheojax.contact import halfspace
+    from rheojax.sim import halfspace
 
     k = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
     Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
@@ -147,7 +146,7 @@ def _push_scenario(friction, **options):
     traj = Trajectory(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [0.0, -5e-5], [2e-4, -5e-5]]))
     plate = halfplane("plate", (0.0, H), (0.0, -1.0), trajectory=traj, friction=friction)
     return rj.Scenario.build(
-        block, [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1])], 3.0, instruments=[plate], **options
+        block, [rj.fixed("base", block.node_set("bottom"), [0, 1])], 3.0, instruments=[plate], **options
     )
 
 
@@ -234,7 +233,7 @@ def test_a_box_pushed_diagonally_by_a_coulomb_plate_3d(mode):
       without the damper (the light top nodes' velocity turned within microseconds of
       each frozen direction); with it, a few hundred.
     """
-    from rheojax.contact import halfspace
+    from rheojax.sim import halfspace
 
     block = rj.mesh.box(0.01, 0.01, 0.005, 2, 2, 1)
     d = np.array([1.0, 1.0]) / np.sqrt(2.0) * 2e-4
@@ -243,7 +242,7 @@ def test_a_box_pushed_diagonally_by_a_coulomb_plate_3d(mode):
     dyn = mode == "dynamic"
     sc = rj.Scenario.build(
         block,
-        [rj.constraints.fixed("base", block.node_set("bottom"), [0, 1, 2])],
+        [rj.fixed("base", block.node_set("bottom"), [0, 1, 2])],
         3.0,
         mode=rj.Dynamic() if dyn else rj.QuasiStatic(),
         instruments=[plate],
@@ -277,8 +276,8 @@ def test_a_box_pushed_diagonally_by_a_coulomb_plate_3d(mode):
 def test_coulomb_friction_in_scenario_files_and_refusals(tmp_path):
     """``friction = 0.3`` in a scenario file is a Coulomb coefficient; a negative or
     non-number one and finite kinematics are refused with clear errors."""
-    from rheojax.contact import box_instrument
     from rheojax.io import load_scenario
+    from rheojax.sim import box_instrument
 
     text = """
 [mesh]
@@ -326,13 +325,13 @@ def test_running_out_of_contact_events_is_an_error_not_zeros():
     """A contact run whose event budget (``max_events``) ends before the end time raises
     EventLimitError naming the time reached; the save times it never reached would
     otherwise be silent zeros."""
-    from rheojax.simulate import EventLimitError
+    from rheojax.sim import EventLimitError
 
     sc = _push_scenario(0.3, ts=31, max_events=2)
     with pytest.raises(EventLimitError, match=r"max_events = 2 .* t = [0-9.]+ s of 3 s"):
         rj.simulate(rj.Material.preset("clay"), sc)
     # a solve that runs out of steps is named as such (its segments run out after it)
-    from rheojax.simulate import StepLimitError
+    from rheojax.sim import StepLimitError
 
     sc = _push_scenario(0.3, ts=31, mode=rj.Dynamic(damping=0.0), max_steps=16, rtol=1e-10, atol=1e-12)
     with pytest.raises(StepLimitError, match="max_steps = 16"):

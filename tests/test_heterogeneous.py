@@ -12,10 +12,8 @@ import pytest
 from conftest import rel_err
 
 import rheojax as rj
-from rheojax.constraints import fixed, prescribed
-from rheojax.estimate import fit_fe
-from rheojax.material import MaterialError
-from rheojax.synthetic import synthetic_experiment
+from rheojax.estimate import fit_fe, synthetic_experiment
+from rheojax.sim import MaterialError, fixed, prescribed
 
 W, H = 0.02, 0.01
 MESH = rj.mesh.rectangle(W, H, 6, 3)

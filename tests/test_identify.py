@@ -8,9 +8,7 @@ import optax
 import pytest
 
 import rheojax as rj
-from rheojax.estimate import fe_loss, fit_fe, material_to_theta
-from rheojax.optimize import forward_gradient, minimize
-from rheojax.synthetic import synthetic_experiment
+from rheojax.estimate import fe_loss, fit_fe, forward_gradient, material_to_theta, minimize, synthetic_experiment
 
 MESH = rj.mesh.rectangle(0.03, 0.015, 6, 3)
 BODY = rj.Body(thickness=0.03)

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import rheojax as rj
-from rheojax.assembly import assemble
-from rheojax.linalg import banded_layout
-from rheojax.material import lame_factors
+from rheojax.fe._assembly import assemble
+from rheojax.fe._linalg import banded_layout
+from rheojax.sim import lame_factors
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +88,7 @@ def _mix(asm, mesh, free, seed=0):
     """The free mask and RowMix of Coulomb friction: a few nodes off the bottom have
     their y dof constrained (a normal contact) and x free (sliding); the x row gains c
     times the (constrained) y row of the same node."""
-    from rheojax.linalg import RowMix
+    from rheojax.fe._linalg import RowMix
 
     rng = np.random.default_rng(seed)
     nodes = rng.choice(np.setdiff1d(np.arange(mesh.n_nodes), mesh.node_set("bottom")), 5, replace=False)
@@ -129,7 +129,7 @@ def test_mixed_rows_solve_derivatives_match_differences(setup):
     ratio) and the mixing coefficients, against central differences; reverse mode
     equals forward mode."""
     mesh, asm, lay, free = setup
-    from rheojax.linalg import RowMix
+    from rheojax.fe._linalg import RowMix
 
     fr, mix0, _, _ = _mix(asm, mesh, free, seed=2)
     rhs = jnp.asarray(np.random.default_rng(3).normal(size=asm.n_dof))

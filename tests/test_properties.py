@@ -20,12 +20,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import rheojax as rj
-from rheojax import analytic as an
-from rheojax.assembly import assemble
+from rheojax._resources import ResourceError
+from rheojax.estimate import _analytic as an
+from rheojax.fe._assembly import assemble
 from rheojax.io import DataError, parse_scenario
-from rheojax.material import MaterialError, lame_factors
 from rheojax.mesh import MeshError
-from rheojax.resources import ResourceError
+from rheojax.sim import MaterialError, lame_factors
 
 EX = Path(__file__).parents[1] / "examples"
 SIM = settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)

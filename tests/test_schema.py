@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 import rheojax as rj
-from rheojax import schema
+from rheojax.io import _schema as schema
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -9,7 +9,7 @@ import pytest
 from conftest import rel_err
 
 import rheojax as rj
-from rheojax import analytic as an
+from rheojax.estimate import _analytic as an
 
 _CACHE = {}
 

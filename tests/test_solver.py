@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from rheojax.solvers import AffineTerm, LinearESDIRK
+from rheojax.sim._solvers import AffineTerm, LinearESDIRK
 
 
 class DenseAffine(AffineTerm):
@@ -134,7 +134,7 @@ def test_gradient_through_solver_matches_finite_differences(problem):
 def test_reuse_or_compute_matches_cond_in_value_and_both_derivative_modes():
     """The copy-free select behind the factorisation cache: same values, forward- and
     reverse-mode derivatives as ``lax.cond``, for either branch and under vmap."""
-    from rheojax.solvers import reuse_or_compute
+    from rheojax.sim._solvers import reuse_or_compute
 
     def heavy(a, x):
         return {"m": jnp.outer(x, x) * a, "s": jnp.sin(a) * x}
@@ -175,7 +175,7 @@ def test_reuse_or_compute_matches_cond_in_value_and_both_derivative_modes():
 def test_both_derivative_modes_through_quantised_steps(problem):
     """With QuantisedStepSize the solver reuses its prepared resolvent across steps
     (the copy-free select); reverse and forward mode still match finite differences."""
-    from rheojax.solvers import QuantisedStepSize
+    from rheojax.sim._solvers import QuantisedStepSize
 
     J, b, c, y0 = problem
     prepared = []

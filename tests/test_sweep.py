@@ -15,10 +15,18 @@ import numpy as np
 import pytest
 
 import rheojax as rj
-from rheojax import analytic as an
-from rheojax.lockstep import simulate_lockstep
-from rheojax.sweep import Lockstep, PerMember, Sequential, SweepWarning, stack, sweep_analytic, sweep_simulate
-from rheojax.synthetic import random_materials
+from rheojax.estimate import _analytic as an
+from rheojax.estimate import random_materials
+from rheojax.sweep import (
+    Lockstep,
+    PerMember,
+    Sequential,
+    SweepWarning,
+    simulate_lockstep,
+    stack,
+    sweep_analytic,
+    sweep_simulate,
+)
 
 MESH = rj.mesh.rectangle(0.03, 0.015, 6, 3)
 BODY = rj.Body(thickness=0.03, density=1000.0)
@@ -140,7 +148,7 @@ def test_sharding_across_two_host_devices(tmp_path):
         import json, jax, numpy as np
         jax.config.update("jax_enable_x64", True)
         import rheojax as rj
-        from rheojax import analytic as an
+        from rheojax.estimate import _analytic as an
         from rheojax.sweep import Sequential, batch_map, stack, sweep_simulate
         mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
         prot = rj.push_hold_release(1e-3, 5.0, 5.0, 20.0)
@@ -159,7 +167,7 @@ def test_sharding_across_two_host_devices(tmp_path):
         # four-step fits: each device's shard dispatched to it (lineax under shard_map fails)
         from rheojax.estimate import FourStepData, four_step_estimator
         from rheojax.sweep import sweep_four_step
-        from rheojax.synthetic import synthetic_experiment
+        from rheojax.estimate import synthetic_experiment
         exp = synthetic_experiment(mats[0], sc.replace(ts=np.linspace(0, 20, 41)), force_times=np.linspace(0, 20, 41))
         est, data = four_step_estimator(exp)
         datas = [FourStepData(data.t, data.force * (1 + 0.01 * k), data.weight, data.u_held, data.u_rec)

@@ -9,9 +9,9 @@ import pytest
 from conftest import rel_err
 
 import rheojax as rj
-from rheojax import hyperelastic as hy
-from rheojax.scenario import Discretisation
-from rheojax.volumetric import AutoVolumetric, ElementVolume, NodalVolume
+from rheojax.fe import AutoVolumetric, ElementVolume, NodalVolume
+from rheojax.fe import _hyperelastic as hy
+from rheojax.sim import Discretisation
 
 
 def _flat(nx, volumetric, kinematics="small", push=0.3):

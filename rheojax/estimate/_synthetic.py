@@ -11,10 +11,10 @@ import jax
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from .experiment import Experiment, Markers, locate, marker_values, right_limit_index
-from .material import Heterogeneous, Material
-from .scenario import Scenario
-from .simulate import simulate
+from ..io._experiment import Experiment, Markers, locate, marker_values, right_limit_index
+from ..sim._material import Heterogeneous, Material
+from ..sim._scenario import Scenario
+from ..sim._simulate import simulate
 
 __all__ = ["default_markers", "default_frames", "synthetic_experiment", "random_materials"]
 

@@ -42,8 +42,9 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from .assembly import scatter_dofs
-from .contact import (
+from ..fe._assembly import scatter_dofs
+from ..fe._frames import rotate_dofs
+from ._contact import (
     ContactSetup,
     ContactTargets,
     PairState,
@@ -52,13 +53,12 @@ from .contact import (
     pair_force,
     pair_geometry,
 )
-from .dynamics import Outputs, SegmentTerm, State
-from .finite import FiniteState
-from .frames import rotate_dofs
-from .modes import ConstraintView, Dynamic, Operators
-from .monitor import RunMonitor
-from .result import Result, build_result
-from .scenario import Scenario
+from ._dynamics import Outputs, SegmentTerm, State
+from ._finite import FiniteState
+from ._modes import ConstraintView, Dynamic, Operators
+from ._monitor import RunMonitor
+from ._result import Result, build_result
+from ._scenario import Scenario
 
 __all__ = ["StepBisection", "EventCarry", "EventLoop", "simulate_events"]
 

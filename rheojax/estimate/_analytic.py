@@ -42,10 +42,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .lifting import lift_pattern
-from .material import Material, lame_factors
-from .protocol import Trajectory
-from .scenario import Scenario, ScenarioError
+from ..fe._lifting import lift_pattern
+from ..sim._material import Material, lame_factors
+from ..sim._protocol import Trajectory
+from ..sim._scenario import Scenario, ScenarioError
 
 __all__ = [
     "GeometryFactor",

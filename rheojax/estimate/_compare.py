@@ -15,12 +15,12 @@ import time
 import jax
 import numpy as np
 
-from .estimate import estimate_analytic, fit_fe, initial_guess
-from .experiment import Experiment, right_limit_index
-from .kinematics import kinematics_from_name
-from .material import PARAM_NAMES, Material
-from .modes import AbstractMode
-from .simulate import simulate
+from ..fe._kinematics import kinematics_from_name
+from ..io._experiment import Experiment, right_limit_index
+from ..sim._material import PARAM_NAMES, Material
+from ..sim._modes import AbstractMode
+from ..sim._simulate import simulate
+from ._fe_route import estimate_analytic, fit_fe, initial_guess
 
 __all__ = ["compare", "evaluate", "format_table", "plot_comparison", "strain_statement"]
 
@@ -166,7 +166,7 @@ def format_table(result: dict) -> str:
 
 def plot_comparison(result: dict, experiment: Experiment, path=None):
     """Force (data and both fits) and a marker displacement track over time."""
-    from .plot import figure, save_figure
+    from ..plot import figure, save_figure
 
     fig = figure(figsize=(11, 4))
     ax = fig.add_subplot(1, 2, 1)

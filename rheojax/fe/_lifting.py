@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .assembly import Assembly
-from .linalg import BandedLayout, RowMix
+from ._assembly import Assembly
+from ._linalg import BandedLayout, RowMix
 
 __all__ = ["selection", "lifting", "lift_pattern"]
 

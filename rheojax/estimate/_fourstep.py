@@ -41,12 +41,12 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
 
-from . import analytic
-from .experiment import DataError, Experiment, marker_values
-from .material import Material
-from .protocol import Trajectory
-from .scenario import Scenario
-from .uncertainty import IdentifiabilityWarning, gauss_newton_covariance
+from ..io._experiment import DataError, Experiment, marker_values
+from ..sim._material import Material
+from ..sim._protocol import Trajectory
+from ..sim._scenario import Scenario
+from . import _analytic as analytic
+from ._uncertainty import IdentifiabilityWarning, gauss_newton_covariance
 
 __all__ = [
     "FourStepData",

@@ -27,11 +27,11 @@ import jax
 import numpy as np
 from jaxtyping import Float
 
-from .estimate import FEResiduals, material_to_theta, param_names, physical_parameters
-from .experiment import Experiment
-from .material import Material
-from .modes import AbstractMode
-from .uncertainty import normalised_condition, sandwich_errors
+from ..io._experiment import Experiment
+from ..sim._material import Material
+from ..sim._modes import AbstractMode
+from ._fe_route import FEResiduals, material_to_theta, param_names, physical_parameters
+from ._uncertainty import normalised_condition, sandwich_errors
 
 __all__ = ["Design", "predicted_errors", "choose_protocol"]
 

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .protocol import Trajectory
+from ._protocol import Trajectory
 
 __all__ = [
     "Constraint",

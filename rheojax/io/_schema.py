@@ -17,8 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from . import mesh as meshlib
-from .experiment import (
+from ..mesh import _mesh as meshlib
+from ..sim._material import Material, MaterialError
+from ..sim._modes import mode_from_name
+from ..sim._protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
+from ..sim._scenario import CRITERIA, Body, Scenario, ScenarioError, Switch, flat_compression
+from ._experiment import (
     FORCE_UNITS,
     LENGTH_UNITS,
     TIME_UNITS,
@@ -28,11 +32,7 @@ from .experiment import (
     read_force_csv,
     read_markers_csv,
 )
-from .files import read_text
-from .material import Material, MaterialError
-from .modes import mode_from_name
-from .protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
-from .scenario import CRITERIA, Body, Scenario, ScenarioError, Switch, flat_compression
+from ._files import read_text
 
 __all__ = [
     "KEYS",
@@ -473,7 +473,7 @@ def _tables(items, name: str, where: str) -> list:
 
 
 def _fixed(items, mesh, where):
-    from .constraints import fixed
+    from ..sim._constraints import fixed
 
     items = _tables(items, "fixed", where)
     out = []
@@ -493,7 +493,7 @@ def _fixed(items, mesh, where):
 
 
 def _instruments(items, where, dim=2):
-    from .contact import box_instrument, halfplane, polygon_instrument, rectangle_instrument, square
+    from ..sim._contact import box_instrument, halfplane, polygon_instrument, rectangle_instrument, square
 
     items = _tables(items, "instrument", where)
     shapes = ("square", "rectangle", "polygon", "halfplane") if dim == 2 else ("box", "halfspace")

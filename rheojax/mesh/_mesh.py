@@ -25,7 +25,7 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import ArrayLike, Float, Int
 
-from .resources import check_mesh
+from .._resources import check_mesh
 
 __all__ = [
     "Mesh",

@@ -44,13 +44,13 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
-from .analytic import GeometryFactor, plate_force
-from .lockstep import batch_discretisation, lockstep_core, lockstep_supported
-from .material import Heterogeneous, Material
-from .protocol import Trajectory
-from .resources import available_memory
-from .scenario import Ref, Scenario
-from .simulate import simulate
+from .._resources import available_memory
+from ..estimate._analytic import GeometryFactor, plate_force
+from ..sim._material import Heterogeneous, Material
+from ..sim._protocol import Trajectory
+from ..sim._scenario import Ref, Scenario
+from ..sim._simulate import simulate
+from ._lockstep import batch_discretisation, lockstep_core, lockstep_supported
 
 __all__ = [
     "batch_map",

@@ -26,15 +26,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .events import simulate_events
-from .finite import check_finite_material
-from .kinematics import Finite, kinematics_from_name
-from .material import Heterogeneous, Material
-from .modes import Operators, QuasiStatic
-from .monitor import RunMonitor
-from .result import Result, build_result
-from .scenario import Ref, Scenario
-from .volumetric import LOCKING_POISSON
+from ..fe._kinematics import Finite, kinematics_from_name
+from ..fe._volumetric import LOCKING_POISSON
+from ._events import simulate_events
+from ._finite import check_finite_material
+from ._material import Heterogeneous, Material
+from ._modes import Operators, QuasiStatic
+from ._monitor import RunMonitor
+from ._result import Result, build_result
+from ._scenario import Ref, Scenario
 
 __all__ = [
     "simulate",
@@ -293,7 +293,7 @@ def _diagnose_step_limit(res: Result, scenario: Scenario) -> str:
 def _diagnose_failure(res: Result, material: Material, scenario: Scenario) -> str:
     """Where a failed finite-strain run stopped: the last save time it reached, and the
     element with the smallest J there."""
-    from .hyperelastic import jacobians
+    from ..fe._hyperelastic import jacobians
 
     k = _last_reached(res)
     u, ts = np.asarray(res.u), np.asarray(res.ts)

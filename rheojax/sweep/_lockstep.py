@@ -41,14 +41,14 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, PyTree
 
-from .dynamics import SegmentTerm
-from .kinematics import Finite
-from .material import Material
-from .modes import AbstractMode
-from .result import Result, build_result
-from .scenario import Ref, Scenario
-from .simulate import operators, require_x64
-from .solvers import AffineTerm, LinearESDIRK
+from ..fe._kinematics import Finite
+from ..sim._dynamics import SegmentTerm
+from ..sim._material import Material
+from ..sim._modes import AbstractMode
+from ..sim._result import Result, build_result
+from ..sim._scenario import Ref, Scenario
+from ..sim._simulate import operators, require_x64
+from ..sim._solvers import AffineTerm, LinearESDIRK
 
 __all__ = [
     "BatchResult",

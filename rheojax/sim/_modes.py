@@ -27,16 +27,16 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from . import hyperelastic as hy
-from .assembly import Assembly
-from .dynamics import DynamicTerm, Outputs, QuasiStaticTerm, SegmentTerm, State, dynamic_bands
-from .finite import FiniteDynamicTerm, FiniteNorm, FiniteQuasiStaticTerm, FiniteState
-from .frames import BlockMap, block_map, rotate_dofs, rotate_values
-from .kinematics import AbstractKinematics, Finite, Small
-from .lifting import lifting, selection
-from .linalg import BandedLayout, NodeCoupling, RowMix
-from .material import Material
-from .solvers import QuantisedStepSize
+from ..fe import _hyperelastic as hy
+from ..fe._assembly import Assembly
+from ..fe._frames import BlockMap, block_map, rotate_dofs, rotate_values
+from ..fe._kinematics import AbstractKinematics, Finite, Small
+from ..fe._lifting import lifting, selection
+from ..fe._linalg import BandedLayout, NodeCoupling, RowMix
+from ._dynamics import DynamicTerm, Outputs, QuasiStaticTerm, SegmentTerm, State, dynamic_bands
+from ._finite import FiniteDynamicTerm, FiniteNorm, FiniteQuasiStaticTerm, FiniteState
+from ._material import Material
+from ._solvers import QuantisedStepSize
 
 __all__ = ["AbstractMode", "QuasiStatic", "Dynamic", "Operators", "ConstraintView", "mode_from_name"]
 

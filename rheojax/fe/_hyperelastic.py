@@ -39,9 +39,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .assembly import Assembly, element_gradients
-from .linalg import BandedLayout
-from .mesh import Mesh
+from ..mesh._mesh import Mesh
+from ._assembly import Assembly, element_gradients
+from ._linalg import BandedLayout
 
 __all__ = [
     "per_element",

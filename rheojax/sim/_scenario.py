@@ -33,17 +33,17 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from .assembly import Assembly, assemble
-from .constraints import Constraint, ConstraintSet, StaticTargets, constraint_set, fixed, prescribed
-from .contact import ContactSetup, Instrument, contact_setup
-from .hyperelastic import Elements, elements
-from .kinematics import AbstractKinematics, Finite, Small, kinematics_from_name
-from .linalg import BandedLayout, banded_layout
-from .mesh import Mesh
-from .modes import AbstractMode, ConstraintView, QuasiStatic
-from .protocol import Protocol, Trajectory, displacement_scale
-from .resources import check_memory, check_mesh, estimate_bytes
-from .volumetric import AbstractVolumetric, AutoVolumetric, ElementVolume, NodalVolume, volumetric_from_name
+from .._resources import check_memory, check_mesh, estimate_bytes
+from ..fe._assembly import Assembly, assemble
+from ..fe._hyperelastic import Elements, elements
+from ..fe._kinematics import AbstractKinematics, Finite, Small, kinematics_from_name
+from ..fe._linalg import BandedLayout, banded_layout
+from ..fe._volumetric import AbstractVolumetric, AutoVolumetric, ElementVolume, NodalVolume, volumetric_from_name
+from ..mesh._mesh import Mesh
+from ._constraints import Constraint, ConstraintSet, StaticTargets, constraint_set, fixed, prescribed
+from ._contact import ContactSetup, Instrument, contact_setup
+from ._modes import AbstractMode, ConstraintView, QuasiStatic
+from ._protocol import Protocol, Trajectory, displacement_scale
 
 __all__ = [
     "Body",

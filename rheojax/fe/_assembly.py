@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from .mesh import Mesh
+from ..mesh._mesh import Mesh
 
 __all__ = ["Assembly", "assemble", "element_gradients", "strain_matrices", "element_matrices"]
 
@@ -229,7 +229,7 @@ def _nodal_volume_matrices(mesh: Mesh, thickness: float, edofs: np.ndarray, n_do
     """Global Jλ = Σ_e w_e b̄_e b̄_eᵀ and Jμ = Σ_e w_e B̄_eᵀ D_μ B̄_e (scipy sparse)."""
     import scipy.sparse as sp
 
-    from .volumetric import averaged_strain_matrices, averaging_matrix
+    from ._volumetric import averaged_strain_matrices, averaging_matrix
 
     G, vol = element_gradients(mesh.nodes, mesh.elements)
     d = mesh.dim

@@ -38,13 +38,13 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from . import hyperelastic as hy
-from .assembly import scatter_dofs
-from .dynamics import Outputs, SegmentTerm
-from .equilibrium import EquilibriumParams, EquilibriumProblem, equilibrium_tangent, solve_equilibrium
-from .kinematics import Finite
-from .linalg import BandedCholesky, BandedLayout, BandedLU, band_matvec
-from .solvers import GuardedTsit5, NewtonESDIRK
+from ..fe import _hyperelastic as hy
+from ..fe._assembly import scatter_dofs
+from ..fe._equilibrium import EquilibriumParams, EquilibriumProblem, equilibrium_tangent, solve_equilibrium
+from ..fe._kinematics import Finite
+from ..fe._linalg import BandedCholesky, BandedLayout, BandedLU, band_matvec
+from ._dynamics import Outputs, SegmentTerm
+from ._solvers import GuardedTsit5, NewtonESDIRK
 
 __all__ = ["FiniteState", "FiniteNorm", "FiniteQuasiStaticTerm", "FiniteDynamicTerm"]
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from .mesh import require_meshio
+from ..mesh._mesh import require_meshio
 
 __all__ = ["write_result_npz", "write_vtu_series"]
 

@@ -20,10 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .files import read_text
-from .mesh import Mesh
-from .protocol import Protocol
-from .scenario import Scenario
+from ..mesh._mesh import Mesh
+from ..sim._protocol import Protocol
+from ..sim._scenario import Scenario
+from ._files import read_text
 
 __all__ = [
     "DataError",

@@ -25,9 +25,14 @@ import optax
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from . import analytic
-from .experiment import Experiment, right_limit_index
-from .fourstep import (
+from ..fe._kinematics import Finite
+from ..io._experiment import Experiment, right_limit_index
+from ..sim._material import Heterogeneous, Material
+from ..sim._modes import AbstractMode, QuasiStatic
+from ..sim._result import Result
+from ..sim._simulate import reverse_adjoint, simulate
+from . import _analytic as analytic
+from ._fourstep import (
     FourStepData,
     FourStepResult,
     MarkerGeometry,
@@ -38,13 +43,8 @@ from .fourstep import (
     logit_from_poisson,
     poisson_from_logit,
 )
-from .kinematics import Finite
-from .material import Heterogeneous, Material
-from .modes import AbstractMode, QuasiStatic
-from .optimize import minimize
-from .result import Result
-from .simulate import reverse_adjoint, simulate
-from .uncertainty import IdentifiabilityWarning, gauss_newton_covariance, grouped_sandwich
+from ._optimize import minimize
+from ._uncertainty import IdentifiabilityWarning, gauss_newton_covariance, grouped_sandwich
 
 __all__ = [
     "FourStepData",

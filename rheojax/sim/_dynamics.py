@@ -47,9 +47,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .assembly import Assembly, scatter_dofs
-from .linalg import BandedCholesky, BandedLayout, BandedLU, NodeCoupling, RowMix
-from .solvers import AffineTerm, LinearESDIRK
+from ..fe._assembly import Assembly, scatter_dofs
+from ..fe._linalg import BandedCholesky, BandedLayout, BandedLU, NodeCoupling, RowMix
+from ._solvers import AffineTerm, LinearESDIRK
 
 __all__ = ["State", "Outputs", "SegmentTerm", "QuasiStaticTerm", "DynamicTerm", "dynamic_bands"]
 

@@ -34,8 +34,8 @@ import jax.tree_util as jtu
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from . import hyperelastic as hy
-from .linalg import BandedCholesky, BandedLayout
+from . import _hyperelastic as hy
+from ._linalg import BandedCholesky, BandedLayout
 
 __all__ = ["EquilibriumProblem", "EquilibriumParams", "solve_equilibrium", "equilibrium_tangent"]
 

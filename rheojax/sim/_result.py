@@ -6,9 +6,9 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from .dynamics import Outputs
-from .kinematics import kinematics_from_name
-from .scenario import Ref, Scenario
+from ..fe._kinematics import kinematics_from_name
+from ._dynamics import Outputs
+from ._scenario import Ref, Scenario
 
 __all__ = ["Result", "build_result"]
 
@@ -78,7 +78,7 @@ class Result(eqx.Module):
 
     def plot(self, path=None, *, times=None, title=None):
         """Force curve and deformed-mesh snapshots (matplotlib); saved if ``path``."""
-        from .plot import plot_result
+        from ..plot import plot_result
 
         return plot_result(self, path, times=times, title=title)
 

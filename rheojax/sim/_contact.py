@@ -47,11 +47,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from .constraints import Constraint, target_vector
-from .frames import face_frame, is_axis_aligned
-from .linalg import NodeCoupling, RowMix
-from .mesh import Mesh
-from .protocol import Trajectory, displacement_scale
+from ..fe._frames import face_frame, is_axis_aligned
+from ..fe._linalg import NodeCoupling, RowMix
+from ..mesh._mesh import Mesh
+from ._constraints import Constraint, target_vector
+from ._protocol import Trajectory, displacement_scale
 
 __all__ = [
     "Instrument",

@@ -1,0 +1,22 @@
+"""The discretisation: kinematics and volumetric formulations as types, assembly of the
+Jλ, Jμ and mass matrices, the banded linear algebra, nodal frames, the static lifting,
+the finite-strain element laws and the equilibrium Newton solve.
+
+The public names are the choices a user makes (re-exported by :mod:`rheojax`); the rest
+is what the simulation layer (:mod:`rheojax.sim`) builds on.
+"""
+
+from __future__ import annotations
+
+from ._kinematics import AbstractKinematics, Finite, Small
+from ._volumetric import AbstractVolumetric, AutoVolumetric, ElementVolume, NodalVolume
+
+__all__ = [
+    "AbstractKinematics",
+    "Small",
+    "Finite",
+    "AbstractVolumetric",
+    "ElementVolume",
+    "NodalVolume",
+    "AutoVolumetric",
+]
