@@ -26,184 +26,40 @@ from typing import TYPE_CHECKING
 # Names are imported on first use (PEP 562), so that ``rheojax.cli`` can set up its
 # process (equinox's error mode, JAX's cache) before JAX and equinox are imported.
 _SUBPACKAGES = ("mesh", "fe", "sim", "io", "estimate", "sweep", "plot")
-_WHERE = {
-    "Mesh": "mesh",
-    "MeshError": "mesh",
-    "AbstractKinematics": "fe",
-    "Small": "fe",
-    "Finite": "fe",
-    "AbstractVolumetric": "fe",
-    "ElementVolume": "fe",
-    "NodalVolume": "fe",
-    "AutoVolumetric": "fe",
-    "ResourceError": "_resources",
-    **{
-        name: "sim"
-        for name in (
-            "Material",
-            "Heterogeneous",
-            "MaterialError",
-            "lame_factors",
-            "Protocol",
-            "Trajectory",
-            "piecewise_linear",
-            "push_hold_release",
-            "Constraint",
-            "fixed",
-            "prescribed",
-            "Instrument",
-            "polygon_instrument",
-            "rectangle_instrument",
-            "square",
-            "box_instrument",
-            "halfplane",
-            "halfspace",
-            "AbstractMode",
-            "QuasiStatic",
-            "Dynamic",
-            "Body",
-            "Switch",
-            "Scenario",
-            "SolverOptions",
-            "ScenarioError",
-            "flat_compression",
-            "Result",
-            "RunMonitor",
-            "simulate",
-            "SimulationError",
-            "FiniteStrainError",
-            "StepLimitError",
-            "EventLimitError",
-            "LargeStrainWarning",
-            "ConstraintWarning",
-            "LockingWarning",
-        )
-    },
-}
+_REEXPORTED = ("sim", "fe")  # every public name of these is a name of the package
+_NAMES = {"Mesh": "mesh", "MeshError": "mesh", "ResourceError": "_resources"}
 
 if TYPE_CHECKING:
-    from . import estimate, fe, io, mesh, plot, sim, sweep
-    from ._resources import ResourceError
-    from .fe import (
-        AbstractKinematics,
-        AbstractVolumetric,
-        AutoVolumetric,
-        ElementVolume,
-        Finite,
-        NodalVolume,
-        Small,
-    )
-    from .mesh import Mesh, MeshError
-    from .sim import (
-        AbstractMode,
-        Body,
-        Constraint,
-        ConstraintWarning,
-        Dynamic,
-        EventLimitError,
-        FiniteStrainError,
-        Heterogeneous,
-        Instrument,
-        LargeStrainWarning,
-        LockingWarning,
-        Material,
-        MaterialError,
-        Protocol,
-        QuasiStatic,
-        Result,
-        RunMonitor,
-        Scenario,
-        ScenarioError,
-        SimulationError,
-        SolverOptions,
-        StepLimitError,
-        Switch,
-        Trajectory,
-        box_instrument,
-        fixed,
-        flat_compression,
-        halfplane,
-        halfspace,
-        lame_factors,
-        piecewise_linear,
-        polygon_instrument,
-        prescribed,
-        push_hold_release,
-        rectangle_instrument,
-        simulate,
-        square,
-    )
+    from . import estimate, fe, io, mesh, plot, sim, sweep  # noqa: F401
+    from ._resources import ResourceError  # noqa: F401
+    from .fe import *  # noqa: F403
+    from .mesh import Mesh, MeshError  # noqa: F401
+    from .sim import *  # noqa: F403
+
+
+def _where(name: str) -> str | None:
+    if name in _NAMES:
+        return _NAMES[name]
+    for sub in _REEXPORTED:
+        if name in importlib.import_module(f".{sub}", __name__).__all__:
+            return sub
+    return None
 
 
 def __getattr__(name: str):
     if name in _SUBPACKAGES:
         return importlib.import_module(f".{name}", __name__)
-    if name not in _WHERE:
+    where = None if name.startswith("__") else _where(name)
+    if where is None:
         raise AttributeError(f"module 'rheojax' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    value = getattr(importlib.import_module(f".{where}", __name__), name)
     globals()[name] = value
     return value
 
 
 def __dir__():
-    return sorted(set(globals()) | set(_WHERE) | set(_SUBPACKAGES))
+    names = {n for sub in _REEXPORTED for n in importlib.import_module(f".{sub}", __name__).__all__}
+    return sorted(set(globals()) | set(_SUBPACKAGES) | set(_NAMES) | names)
 
 
 __version__ = "0.1.0"
-
-__all__ = [
-    "mesh",
-    "fe",
-    "sim",
-    "io",
-    "estimate",
-    "sweep",
-    "plot",
-    "Mesh",
-    "MeshError",
-    "AbstractKinematics",
-    "Small",
-    "Finite",
-    "AbstractVolumetric",
-    "ElementVolume",
-    "NodalVolume",
-    "AutoVolumetric",
-    "ResourceError",
-    "Material",
-    "Heterogeneous",
-    "MaterialError",
-    "lame_factors",
-    "Protocol",
-    "Trajectory",
-    "piecewise_linear",
-    "push_hold_release",
-    "Constraint",
-    "fixed",
-    "prescribed",
-    "Instrument",
-    "polygon_instrument",
-    "rectangle_instrument",
-    "square",
-    "box_instrument",
-    "halfplane",
-    "halfspace",
-    "AbstractMode",
-    "QuasiStatic",
-    "Dynamic",
-    "Body",
-    "Switch",
-    "Scenario",
-    "SolverOptions",
-    "ScenarioError",
-    "flat_compression",
-    "Result",
-    "RunMonitor",
-    "simulate",
-    "SimulationError",
-    "FiniteStrainError",
-    "StepLimitError",
-    "EventLimitError",
-    "LargeStrainWarning",
-    "ConstraintWarning",
-    "LockingWarning",
-]

@@ -494,7 +494,7 @@ def test_no_cache_leaves_the_cache_alone(tmp_path, monkeypatch):
 
     monkeypatch.setenv("RHEOJAX_CACHE_DIR", str(tmp_path / "c"))
     assert cli.cache_dir() == tmp_path / "c"
-    cli._enable_cache(argparse.Namespace(no_cache=True))
+    cli._process.enable_cache(argparse.Namespace(no_cache=True))
     assert not (tmp_path / "c").exists()
 
 

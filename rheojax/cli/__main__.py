@@ -1,0 +1,5 @@
+"""``python -m rheojax.cli``: the ``rheojax`` command."""
+
+from . import entry
+
+entry()
