@@ -45,7 +45,7 @@ def test_every_example_scenario_loads_and_says_how_to_run_it():
         assert sf.material is not None
         assert f"rheojax simulate examples/{f.name} " in f.read_text(), f"{f.name}: its Run line names another file"
     sw, no = (load_scenario(EX / f"semicircle_square{s}.toml").scenario for s in ("", "_noswitch"))
-    assert (sw.switch.criterion, no.switch.criterion) == ("separation-onset", "none")
+    assert (sw.switch.name, no.switch.name) == ("separation-onset", "none")
     assert load_scenario(EX / "box_clay_3d.toml").scenario.mesh.dim == 3
 
 

@@ -12,8 +12,9 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 import rheojax as rj
-from rheojax.sim._contact import PairState, halfplane
+from rheojax.sim import halfplane
 from rheojax.sim._events import EventLoop, StepBisection
+from rheojax.sim._pairs import PairState, Slip
 from rheojax.sim._simulate import operators
 
 MESH = rj.mesh.rectangle(0.02, 0.01, 4, 2)
@@ -107,7 +108,7 @@ def test_resolvent_of_a_contact_segment(mode, friction):
     loop = EventLoop(ops, mode.prepare(ops), sc, mode.adjoint(), True)
     st = sc.schedule.contact
     bottom = set(MESH.node_set("bottom").tolist())
-    active = np.array([float(int(n) in bottom and k % 2 == 0) for k, n in enumerate(st.cand_nodes)])
+    active = np.array([int(n) in bottom and k % 2 == 0 for k, n in enumerate(st.cand_nodes)])
     pairs = PairState.start(active, np.zeros(len(active), int), 2)
     term, frames = loop.term(pairs, jnp.asarray(1.0), 0.0)
     assert (frames is not None) == (friction == "frictionless")
@@ -176,14 +177,14 @@ def test_resolvent_of_a_3d_coulomb_slide_with_its_damper(mass):
     st = sc.schedule.contact
     P = len(st.cand_nodes)
     top = set(block.node_set("top").tolist())
-    active = np.array([float(int(n) in top) for n in st.cand_nodes])
+    active = np.array([int(n) in top for n in st.cand_nodes])
     phi = np.asarray(jax.random.uniform(jax.random.PRNGKey(3), (P,), minval=0.0, maxval=2 * np.pi))
     sdir = np.stack([np.cos(phi), np.sin(phi), np.zeros(P)], axis=1)
     pairs = dataclasses.replace(
         PairState.start(active, np.zeros(P, int), 3),
-        slip=jnp.asarray(active),  # every active pair slides
+        slip=jnp.where(active, Slip.SLIDE, Slip.STICK),  # every active pair slides
         sdir=jnp.asarray(sdir),
-        sdamp=jnp.asarray(50.0 * active),  # ζ (N s/m)
+        sdamp=jnp.where(active, 50.0, 0.0),  # ζ (N s/m)
     )
     term, _ = loop.term(pairs, jnp.asarray(1.0), 0.0)
     assert term.damp is not None and float(jnp.abs(term.damp.off).max()) > 0

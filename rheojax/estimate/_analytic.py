@@ -43,9 +43,10 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ..fe._lifting import lift_pattern
+from ..sim._errors import ScenarioError
 from ..sim._material import Material, lame_factors
 from ..sim._protocol import Trajectory
-from ..sim._scenario import Scenario, ScenarioError
+from ..sim._scenario import Scenario
 
 __all__ = [
     "GeometryFactor",

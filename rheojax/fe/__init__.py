@@ -9,10 +9,14 @@ is what the simulation layer (:mod:`rheojax.sim`) builds on.
 from __future__ import annotations
 
 from ._kinematics import AbstractKinematics, Finite, Small
+from ._plane import AbstractPlane, PlaneStrain, PlaneStress
 from ._volumetric import AbstractVolumetric, AutoVolumetric, ElementVolume, NodalVolume
 
 __all__ = [
     "AbstractKinematics",
+    "AbstractPlane",
+    "PlaneStrain",
+    "PlaneStress",
     "Small",
     "Finite",
     "AbstractVolumetric",

@@ -9,7 +9,7 @@
 
 from __future__ import annotations
 
-from ..sim._scenario import ScenarioError
+from ..sim._errors import ScenarioError
 from ._experiment import (
     DataError,
     Experiment,

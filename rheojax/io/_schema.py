@@ -18,10 +18,12 @@ from typing import Any
 import numpy as np
 
 from ..mesh import _mesh as meshlib
+from ..sim import Body, Scenario, ScenarioError, Switch, flat_compression
 from ..sim._material import Material, MaterialError
 from ..sim._modes import mode_from_name
 from ..sim._protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
-from ..sim._scenario import CRITERIA, Body, Scenario, ScenarioError, Switch, flat_compression
+from ..sim._scenario import PLATES
+from ..sim._switch import CRITERIA
 from ._experiment import (
     FORCE_UNITS,
     LENGTH_UNITS,
@@ -400,7 +402,7 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
         for k in ("fixed", "instrument"):
             if k in doc:
                 raise ScenarioError(f"{where}[[{k}]] needs protocol.kind = 'instruments'")
-        plate = pr.get("plate", str, "stick", choices=("stick", "slip"))
+        plate = pr.get("plate", str, "stick", choices=tuple(PLATES))
         top = pr.get("top", str, "top")
         bottom = pr.get("bottom", str, "bottom")
         for key, name in (("top", top), ("bottom", bottom)):
@@ -411,7 +413,7 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
         "criterion",
         str,
         "time" if np.isfinite(protocol.release_time) else "none",
-        choices=CRITERIA,
+        choices=tuple(CRITERIA),
     )
     switch = Switch(
         crit, sw.get("time", float, None), sw.get("instrument", str, None), sw.get("after", float, 0.0, nonneg=True)
@@ -493,7 +495,7 @@ def _fixed(items, mesh, where):
 
 
 def _instruments(items, where, dim=2):
-    from ..sim._contact import box_instrument, halfplane, polygon_instrument, rectangle_instrument, square
+    from ..sim import box_instrument, halfplane, polygon_instrument, rectangle_instrument, square
 
     items = _tables(items, "instrument", where)
     shapes = ("square", "rectangle", "polygon", "halfplane") if dim == 2 else ("box", "halfspace")

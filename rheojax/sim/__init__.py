@@ -1,5 +1,6 @@
-"""Simulation: materials, protocols, constraints, instruments, scenarios, the two modes,
-and ``simulate(material, scenario) -> Result``.
+"""Simulation: materials, protocols, constraints, instruments and their friction, the
+body, the κ switch, scenarios, the two modes, and ``simulate(material, scenario) ->
+Result``.
 
 Everything here is re-exported by :mod:`rheojax`; the underscored modules are the
 machinery (vector fields, solvers, the contact event loop).
@@ -7,8 +8,22 @@ machinery (vector fields, solvers, the contact event loop).
 
 from __future__ import annotations
 
+from ._body import Body
+from ._checks import constraint_residual
 from ._constraints import Constraint, fixed, prescribed
-from ._contact import (
+from ._discretisation import Discretisation
+from ._errors import (
+    ConstraintWarning,
+    EventLimitError,
+    FiniteStrainError,
+    LargeStrainWarning,
+    LockingWarning,
+    ScenarioError,
+    SimulationError,
+    StepLimitError,
+)
+from ._friction import AbstractFriction, Coulomb, Frictionless, Stick
+from ._instruments import (
     Instrument,
     box_instrument,
     halfplane,
@@ -22,18 +37,10 @@ from ._modes import AbstractMode, Dynamic, QuasiStatic
 from ._monitor import RunMonitor, StopRequested
 from ._protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
 from ._result import Result
-from ._scenario import Body, Discretisation, Scenario, ScenarioError, Schedule, SolverOptions, Switch, flat_compression
-from ._simulate import (
-    ConstraintWarning,
-    EventLimitError,
-    FiniteStrainError,
-    LargeStrainWarning,
-    LockingWarning,
-    SimulationError,
-    StepLimitError,
-    constraint_residual,
-    simulate,
-)
+from ._scenario import Scenario, SolverOptions, flat_compression
+from ._schedule import Schedule
+from ._simulate import simulate
+from ._switch import AbstractCriterion, AtTime, ContactLoss, Never, SeparationOnset, Switch
 
 __all__ = [
     "Material",
@@ -54,22 +61,31 @@ __all__ = [
     "box_instrument",
     "halfplane",
     "halfspace",
+    "AbstractFriction",
+    "Frictionless",
+    "Stick",
+    "Coulomb",
+    "Body",
+    "Switch",
+    "AbstractCriterion",
+    "AtTime",
+    "Never",
+    "ContactLoss",
+    "SeparationOnset",
     "AbstractMode",
     "QuasiStatic",
     "Dynamic",
-    "Body",
-    "Switch",
     "Scenario",
     "Discretisation",
     "Schedule",
     "SolverOptions",
-    "ScenarioError",
     "flat_compression",
     "Result",
     "RunMonitor",
     "StopRequested",
     "simulate",
     "constraint_residual",
+    "ScenarioError",
     "SimulationError",
     "FiniteStrainError",
     "StepLimitError",

@@ -47,260 +47,22 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ..fe._frames import face_frame, is_axis_aligned
+from ..fe._frames import face_frame
 from ..fe._linalg import NodeCoupling, RowMix
 from ..mesh._mesh import Mesh
 from ._constraints import Constraint, target_vector
-from ._protocol import Trajectory, displacement_scale
+from ._instruments import Instrument, has_coulomb
+from ._pairs import PairState, Slip
+from ._protocol import displacement_scale
 
 __all__ = [
-    "Instrument",
-    "polygon_instrument",
-    "square",
-    "rectangle_instrument",
-    "box_instrument",
-    "halfplane",
-    "halfspace",
-    "has_coulomb",
     "ContactSetup",
     "contact_setup",
-    "PairState",
     "ContactTargets",
     "pair_geometry",
     "pair_force",
     "instrument_totals",
 ]
-
-
-class Instrument(eqx.Module):
-    """A rigid convex polygon (``vertices``, counter-clockwise, reference position), an
-    axis-aligned box (3D), or a half-plane / half-space (``normal`` pointing out of the
-    instrument, ``point`` on its surface), translated by ``trajectory`` (values
-    (K, dim), metres; None: fixed).
-
-    Attributes:
-        name: label (forces are reported under it).
-        friction: ``"frictionless"``, ``"stick"`` or ``"coulomb"`` (constructors take
-            the coefficient μ, a number, for Coulomb friction).
-        mu: the Coulomb friction coefficient (``"coulomb"`` only).
-        faces_n: outward unit normals of the faces, (F, 2).
-        faces_c: face offsets: a point x is on the outer side of face f if
-            n_f · x > c_f, (F,).
-    """
-
-    name: str = eqx.field(static=True)
-    friction: str = eqx.field(static=True)
-    faces_n: np.ndarray
-    faces_c: np.ndarray
-    vertices: np.ndarray | None
-    trajectory: Trajectory | None
-    # whether each face normal is a coordinate axis (static: known where faces_n is traced)
-    aligned: tuple[bool, ...] = eqx.field(static=True, default=())
-    mu: float = eqx.field(static=True, default=0.0)
-
-    def __post_init__(self):
-        if not self.aligned:
-            self.aligned = tuple(bool(a) for a in is_axis_aligned(self.faces_n))
-
-    def __check_init__(self):
-        if self.friction not in ("frictionless", "stick", "coulomb"):
-            raise ValueError(
-                f"instrument {self.name!r}: friction must be frictionless | stick | a Coulomb coefficient (a "
-                f"number >= 0), got {self.friction!r}"
-            )
-        n = np.asarray(self.faces_n)
-        d = n.shape[1]
-        if self.coulomb:
-            if not (np.isfinite(self.mu) and self.mu >= 0):
-                raise ValueError(
-                    f"instrument {self.name!r}: the friction coefficient must be finite and >= 0, got {self.mu}"
-                )
-
-        if (
-            self.trajectory is not None
-            and np.asarray(self.trajectory.values).reshape(len(self.trajectory.times), -1).shape[1] != d
-        ):
-            raise ValueError(
-                f"instrument {self.name!r}: the trajectory needs (K, {d}) values (a displacement per axis)"
-            )
-
-    @property
-    def dim(self) -> int:
-        return int(jnp.shape(self.faces_n)[1])  # a shape: fine under tracing too
-
-    @property
-    def kinks(self) -> np.ndarray:
-        return np.zeros(0) if self.trajectory is None else self.trajectory.kinks
-
-    @property
-    def axis(self) -> np.ndarray:
-        """Constrained component (0 = x, 1 = y) of each face."""
-        return np.argmax(np.abs(np.asarray(self.faces_n)), axis=1)
-
-    @property
-    def axis_j(self) -> Int[Array, " F"]:
-        """Constrained component of each face (traceable)."""
-        return jnp.argmax(jnp.abs(jnp.asarray(self.faces_n)), axis=1)
-
-    @property
-    def coulomb(self) -> bool:
-        """Coulomb friction (stick inside the cone, slide outside)."""
-        return self.friction == "coulomb"
-
-    @property
-    def needs_frames(self) -> bool:
-        """Frictionless or Coulomb with a face whose normal is not an axis: its contacts
-        rotate the nodes they press (:mod:`rheojax.frames`)."""
-        return self.friction in ("frictionless", "coulomb") and not all(self.aligned)
-
-    @property
-    def moving(self) -> bool:
-        return self.trajectory is not None and bool(np.any(self.trajectory.values != 0))
-
-    def offset(
-        self, t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None = None
-    ) -> tuple[Float[Array, " dim"], Float[Array, " dim"]]:
-        """Translation (dim,) and velocity (dim,) at time t."""
-        if self.trajectory is None:
-            z = jnp.zeros(self.dim)
-            return z, z
-        return jnp.ravel(self.trajectory.position(t, ref)), jnp.ravel(self.trajectory.velocity(t, ref))
-
-    def offset_np(self, t: Float[ArrayLike, ...]) -> Float[np.ndarray, "... dim"]:
-        if self.trajectory is None:
-            return np.zeros(np.shape(t) + (self.dim,))
-        return self.trajectory.position_np(t).reshape(np.shape(t) + (self.dim,))
-
-    def face_distances(
-        self, x: Float[Array, "*n dim"], t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None = None
-    ) -> Float[Array, "*n F"]:
-        """Signed distance of points x (..., dim) to every face's plane, (..., F)."""
-        off, _ = self.offset(t, ref)
-        n = jnp.asarray(self.faces_n)
-        c = jnp.asarray(self.faces_c) + n @ off
-        return jnp.einsum("...d,fd->...f", x, n) - c
-
-    def gap(
-        self, x: Float[Array, "*n dim"], t: Float[ArrayLike, ""], ref: Float[ArrayLike, ""] | None = None
-    ) -> tuple[Float[Array, "*n"], Int[Array, "*n"]]:
-        """Signed distance from the instrument (positive outside; for a convex
-        polygon: the largest face distance) and the index of that face."""
-        d = self.face_distances(x, t, ref)
-        return jnp.max(d, axis=-1), jnp.argmax(d, axis=-1)
-
-    def outline(self, t: float | Float[ArrayLike, ""]) -> np.ndarray | None:
-        """Polygon vertices at time t (for plots), None for a half-plane (and in 3D)."""
-        if self.vertices is None or self.dim != 2:
-            return None
-        return np.asarray(self.vertices) + self.offset_np(np.asarray(t, dtype=float))
-
-
-def _friction(friction: str | float) -> dict:
-    """The friction arguments of :class:`Instrument`: a number is a Coulomb coefficient."""
-    if isinstance(friction, str):
-        return dict(friction=friction)
-    if isinstance(friction, bool) or not isinstance(friction, (int, float, np.number)):
-        return dict(friction=repr(friction))  # refused by Instrument's check
-    return dict(friction="coulomb", mu=float(friction))
-
-
-def _polygon(name, vertices, trajectory, friction) -> Instrument:
-    v = np.asarray(vertices, dtype=float)
-    area = 0.5 * np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1])
-    if area < 0:
-        v = v[::-1]
-    e = np.roll(v, -1, axis=0) - v
-    if abs(area) <= 1e-12 * max(np.abs(v).max(), 1e-300) ** 2 or np.any(np.linalg.norm(e, axis=1) == 0):
-        raise ValueError(f"instrument {name!r}: the polygon is degenerate (zero area or repeated vertices)")
-    n = np.c_[e[:, 1], -e[:, 0]]
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    c = np.einsum("fd,fd->f", n, v)
-    # convexity: every vertex inside every face's half-plane
-    if np.any(v @ n.T - c[None] > 1e-12 * np.abs(v).max()):
-        raise ValueError(f"instrument {name!r}: the polygon must be convex")
-    return Instrument(name, faces_n=n, faces_c=c, vertices=v, trajectory=trajectory, **_friction(friction))
-
-
-def polygon_instrument(
-    name: str,
-    vertices: ArrayLike | Sequence[Sequence[float]],
-    *,
-    trajectory: Trajectory | None = None,
-    friction: str | float = "frictionless",
-) -> Instrument:
-    """A rigid convex polygon (2D) with the given vertices (either orientation), at its
-    reference position (frictionless or sticking, edges of any orientation)."""
-    v = np.asarray(vertices, dtype=float)
-    if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3:
-        raise ValueError(f"instrument {name!r}: vertices must be at least three [x, y] points, got shape {v.shape}")
-    return _polygon(name, v, trajectory, friction)
-
-
-def rectangle_instrument(
-    name: str,
-    center: ArrayLike | Sequence[float],
-    width: float,
-    height: float,
-    *,
-    trajectory: Trajectory | None = None,
-    friction: str | float = "frictionless",
-) -> Instrument:
-    """An axis-aligned rectangle centred at ``center``."""
-    if not (width > 0 and height > 0):
-        raise ValueError(f"instrument {name!r}: width and height must be > 0")
-    cx, cy = (float(v) for v in np.asarray(center, dtype=float))
-    w, h = width / 2, height / 2
-    return _polygon(
-        name, [(cx - w, cy - h), (cx + w, cy - h), (cx + w, cy + h), (cx - w, cy + h)], trajectory, friction
-    )
-
-
-def square(name: str, center: ArrayLike | Sequence[float], side: float, **kw) -> Instrument:
-    """An axis-aligned square of the given side centred at ``center``."""
-    return rectangle_instrument(name, center, side, side, **kw)
-
-
-def box_instrument(
-    name: str,
-    center: ArrayLike | Sequence[float],
-    size: ArrayLike | Sequence[float],
-    *,
-    trajectory: Trajectory | None = None,
-    friction: str | float = "frictionless",
-) -> Instrument:
-    """An axis-aligned box (3D) centred at ``center`` with edge lengths ``size`` (x, y, z)."""
-    c, s = np.asarray(center, float), np.asarray(size, float)
-    if c.shape != (3,) or s.shape != (3,):
-        raise ValueError(f"instrument {name!r}: a box needs a 3D center and three edge lengths")
-    if not np.all(s > 0):
-        raise ValueError(f"instrument {name!r}: the box's edge lengths must be > 0, got {s.tolist()}")
-    n = np.concatenate([np.eye(3), -np.eye(3)])
-    off = np.einsum("fd,d->f", n, c) + np.r_[s, s] / 2
-    return Instrument(name, faces_n=n, faces_c=off, vertices=None, trajectory=trajectory, **_friction(friction))
-
-
-def halfplane(
-    name: str,
-    point: ArrayLike | Sequence[float],
-    normal: ArrayLike | Sequence[float],
-    *,
-    trajectory: Trajectory | None = None,
-    friction: str | float = "frictionless",
-) -> Instrument:
-    """The half-plane (2D) or half-space (3D) behind ``point`` with outward ``normal``
-    (e.g. a floor: point (0, 0), normal (0, 1))."""
-    n = np.asarray(normal, dtype=float)
-    n = n / np.linalg.norm(n)
-    c = np.array([float(n @ np.asarray(point, float))])
-    return Instrument(name, faces_n=n[None], faces_c=c, vertices=None, trajectory=trajectory, **_friction(friction))
-
-
-halfspace = halfplane
-
-
-def has_coulomb(instruments: Sequence[Instrument]) -> bool:
-    """Whether some instrument has Coulomb friction."""
-    return any(ins.coulomb for ins in instruments)
 
 
 # ---------------------------------------------------------------------------------------
@@ -405,7 +167,7 @@ def contact_setup(
         eps = float(penetration_tol)
     n_pairs = len(cand) * len(instruments)
     n_segments = len(bounds) - 1
-    # 3D Coulomb friction: a slide also ends where its velocity turns (rheojax.events.TURN_DEG),
+    # 3D Coulomb friction: a slide also ends where its velocity turns (rheojax.sim._friction.TURN_DEG),
     # many times while the block's vibrations die out (a box sliding down a slope: ~30 per
     # pair; pressed, then pushed diagonally: ~41): twice the most measured
     turns = d == 3 and has_coulomb(instruments)
@@ -429,44 +191,6 @@ def contact_setup(
         float(loss_after),
         bool(loss_onset),
     )
-
-
-class PairState(eqx.Module):
-    """Contact state of every pair (node, instrument), changed only at events."""
-
-    active: Float[Array, " P"]  # 0/1
-    face: Int[Array, " P"]  # the instrument face the node touches
-    tbase: Float[Array, "P dim"]  # where a sticking node met the instrument, relative to its offset
-    # Coulomb pairs: 0 sticking, 1 sliding, 2 held (sticking without the cone: see
-    # rheojax.events, EventLoop.flip)
-    slip: Float[Array, " P"]
-    sdir: Float[Array, "P dim"]  # the sliding direction (unit, tangent to the face, global)
-    onset: Float[Array, " P"]  # when the pair's current slide began
-    turned: Float[Array, " P"]  # 1.0: that slide's direction was reversed at its onset
-    # dynamic 3D slides: the damping ζ = μ f_n / |w| (N s/m) of the linearised friction
-    # direction, set with sdir (0: none; see ContactTargets.damper)
-    sdamp: Float[Array, " P"]
-    # 3D slides: 1.0 where the velocity was still off the direction set again and again
-    # at the same instant (events.REAIMS times); the slide then keeps its direction until the velocity turns from its
-    # own direction at that instant, wdir (unit, global; see EventLoop.flip)
-    aimed: Float[Array, " P"]
-    wdir: Float[Array, "P dim"]
-    reaims: Float[Array, " P"]  # how often the direction was set again at the instant `onset`
-    # inactive pairs released while penetrating (by the constraint's integration error,
-    # which may exceed ε_g): the gap then (m, ≤ 0), from which their activation is
-    # measured, so that they are not activated again at the same instant; 0 otherwise
-    gap0: Float[Array, " P"]
-
-    @classmethod
-    def start(
-        cls, active: Float[ArrayLike, " P"] | Bool[ArrayLike, " P"], face: Int[ArrayLike, " P"], dim: int
-    ) -> PairState:
-        """Pairs in contact where ``active`` (sticking or frictionless), touching
-        ``face``, with no slide and no history."""
-        a = jnp.asarray(active, dtype=float)
-        P = a.shape[0]
-        z, zv = jnp.zeros(P), jnp.zeros((P, dim))
-        return cls(a, jnp.asarray(face), zv, z, zv, jnp.full(P, -jnp.inf), z, z, z, zv, z, z)
 
 
 class ContactTargets(eqx.Module):
@@ -512,7 +236,7 @@ class ContactTargets(eqx.Module):
             p = jnp.arange(nc) * ni + i
             face = self.pairs.face[p]
             slanted = ~jnp.asarray(inst.aligned)[face]
-            owner = jnp.where((self.pairs.active[p] > 0.5) & slanted & free, i, owner)
+            owner = jnp.where(self.pairs.active[p] & slanted & free, i, owner)
         return owner
 
     def node_frames(self, n_nodes: int) -> Float[Array, "n dim dim"]:
@@ -550,7 +274,7 @@ class ContactTargets(eqx.Module):
         st = self.setup
         inst = self.instruments[i]
         p = k * len(self.instruments) + i
-        act = (self.pairs.active[p] > 0.5) & (jnp.asarray(st.s_cand) >= 0)
+        act = self.pairs.active[p] & (jnp.asarray(st.s_cand) >= 0)
         if inst.needs_frames:
             act = act & ((fowner == i) | jnp.asarray(inst.aligned)[self.pairs.face[p]])
         return act & ((fowner < 0) | (fowner == i))
@@ -577,16 +301,13 @@ class ContactTargets(eqx.Module):
             p = k * ni + i
             act = self._acting(i, k, fowner)
             axis = inst.axis_j[self.pairs.face[p]]
-            stick = inst.friction == "stick"
             normal = axis == comp
-            # a Coulomb pair holds its tangential dof while it sticks
-            held = (self.pairs.slip[p] != 1) if inst.coulomb else stick
-            cons = act & (normal | held)
+            cons = act & (normal | inst.friction.holds_tangent(self.pairs.slip[p]))
             inst_pick = jnp.where(cons, i, inst_pick)
             pair_pick = jnp.where(cons, p, pair_pick)
             # a sticking node keeps where it touched in every direction (any face);
             # a frictionless or Coulomb one follows the face along its normal
-            normal_pick = jnp.where(cons, normal & (not stick), normal_pick)
+            normal_pick = jnp.where(cons, normal & (not inst.friction.keeps_contact_point), normal_pick)
         return inst_pick, pair_pick, normal_pick
 
     def _sliding(
@@ -596,7 +317,7 @@ class ContactTargets(eqx.Module):
         that pair's face normal, and whether the dof is a tangential one sliding on i."""
         p = k * len(self.instruments) + i
         axis = self.instruments[i].axis_j[self.pairs.face[p]]
-        return p, axis, self._acting(i, k, fowner) & (axis != comp) & (self.pairs.slip[p] == 1)
+        return p, axis, self._acting(i, k, fowner) & (axis != comp) & (self.pairs.slip[p] == Slip.SLIDE)
 
     def slide_dofs(self) -> tuple[Int[Array, " nS"], Float[Array, " nS"], Int[Array, " nS"]]:
         """The sliding Coulomb contacts, per superset dof: the instrument it slides on
@@ -773,7 +494,7 @@ def pair_force(
         n = jnp.asarray(ins.faces_n)[pairs.face]  # outward normal of the face touched
         f = jnp.sum(n * lam_node, axis=1)
         out = jnp.where(inst == i, f, out)
-    return out * pairs.active
+    return jnp.where(pairs.active, out, 0.0)
 
 
 def instrument_totals(setup: ContactSetup, values: Float[Array, " P"], n_instruments: int) -> Float[Array, " ni"]:

@@ -34,6 +34,8 @@ functions are always in global coordinates.
 
 from __future__ import annotations
 
+import dataclasses
+
 import diffrax
 import equinox as eqx
 import jax
@@ -44,32 +46,20 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ..fe._assembly import scatter_dofs
 from ..fe._frames import rotate_dofs
-from ._contact import (
-    ContactSetup,
-    ContactTargets,
-    PairState,
-    has_coulomb,
-    instrument_totals,
-    pair_force,
-    pair_geometry,
-)
+from ._contact import ContactSetup, ContactTargets, instrument_totals, pair_force, pair_geometry
+from ._driver import SegmentSolve, solve_segment
 from ._dynamics import Outputs, SegmentTerm, State
 from ._finite import FiniteState
+from ._friction import TURN_FLOOR, CoulombEvents, CoulombValues
+from ._instruments import has_coulomb
 from ._modes import ConstraintView, Dynamic, Operators
 from ._monitor import RunMonitor
+from ._pairs import PairState, Slip
 from ._result import Result, build_result
 from ._scenario import Scenario
 
 __all__ = ["StepBisection", "EventCarry", "EventLoop", "simulate_events"]
 
-# 3D Coulomb friction: a slide keeps its direction until its velocity leaves a cone of
-# this half-angle (degrees) about it; the friction force's direction errs by less
-TURN_DEG = 1.0
-# ... once it is faster than ~TURN_FLOOR / (1 - cos TURN_DEG) velocity units (quasi-static,
-# dynamic; see EventLoop.pair_values)
-TURN_FLOOR = (1e-6, 1e-4)
-# ... and turns at most this often at one instant (see EventLoop.flip)
-REAIMS = 10
 # A segment stores its states at no more than this many save times: one that would pass
 # more ends after them (a boundary where nothing changes), and the next goes on. Every
 # segment's solve fills a buffer of this many states, and its outputs are computed for
@@ -121,6 +111,40 @@ class EventCarry(eqx.Module):
     n_events: Int[Array, ""]
     maxed: Bool[Array, ""]
     h: Float[Array, ""]  # the step the next segment may start with (NaN: a fresh start)
+
+
+class SaveWindow(eqx.Module):
+    """The save times one contact segment may record (see :meth:`EventLoop.window`).
+
+    Attributes:
+        ts: ``SAVE_WINDOW`` save times from the first not yet recorded (inf past the last).
+        first: the index of ``ts[0]`` among all save times.
+        end: where the segment ends at the latest: the next static bound, or the save
+            time after the window.
+        windowed: the segment ends after the window, not at a bound.
+    """
+
+    ts: Float[Array, " m"]
+    first: Int[Array, ""]
+    end: Float[Array, ""]
+    windowed: Bool[Array, ""]
+
+
+class PairValues(eqx.Module):
+    """Per pair, the values whose zero ends a contact segment (see the module docstring).
+
+    Attributes:
+        base: the scaled gap + ε_g of an inactive pair, the compressive force + ε_λ of
+            an active one.
+        coulomb: the friction values (None without Coulomb instruments).
+    """
+
+    base: Float[Array, " P"]
+    coulomb: CoulombValues | None
+
+    def smallest(self, pairs: PairState) -> Float[Array, " P"]:
+        """Per pair, the smallest of its values."""
+        return self.base if self.coulomb is None else self.coulomb.smallest(self.base, pairs)
 
 
 class EventLoop(eqx.Module):
@@ -257,29 +281,24 @@ class EventLoop(eqx.Module):
         velocities follow the equilibrium.)"""
         return self.has_coulomb and self.ops.asm.dim == 3 and isinstance(self.scenario.mode, Dynamic)
 
-    def turn_scale(self) -> tuple[float, float]:
-        """The velocity unit of the turn criteria and their margin in it (TURN_FLOOR):
-        s_u / T quasi-static, ψ s_u dynamic (see :meth:`pair_values`)."""
+    @property
+    def coulomb_events(self) -> CoulombEvents:
+        """The constants of the Coulomb events (:mod:`rheojax.sim._friction`): the turn
+        criteria's velocity unit is s_u / T quasi-static and ψ s_u dynamic."""
         dyn = isinstance(self.scenario.mode, Dynamic)
-        v_ref = self.scenario.sv if dyn else self.ops.su / self.scenario.end_time
-        return v_ref, TURN_FLOOR[1] if dyn else TURN_FLOOR[0]
+        return CoulombEvents(
+            eps_f=self.eps_f,
+            fscale=self.fscale,
+            sv=self.scenario.sv,
+            v_ref=self.scenario.sv if dyn else self.ops.su / self.scenario.end_time,
+            floor=TURN_FLOOR[1] if dyn else TURN_FLOOR[0],
+            dim=self.ops.asm.dim,
+            damped=self.damped,
+        )
 
-    def slide_floor(self) -> float:
-        """The speed (m/s) below which a slide's direction is not followed (see
-        :meth:`pair_values`), and the least speed of the damper's ζ = μ f_n / |w|."""
-        v_ref, floor = self.turn_scale()
-        return floor * v_ref
-
-    def pair_values(
-        self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState
-    ) -> tuple[Float[Array, " P"], dict | None]:
+    def pair_values(self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState) -> PairValues:
         """Per pair: scaled gap + ε_g (inactive) or compressive force + ε_λ (active),
-        and for Coulomb pairs (None without any) the cone margin of a sticking pair,
-        (μ f_n - |λ_t| + ε_λ) / s_F (λ_t: the tangential force), the sliding velocity of
-        a sliding one along its direction, ŝ·w / s_v + 1e-9 (w: the node's velocity
-        relative to the instrument, in the face's plane), in 3D its turn (see below),
-        with what :meth:`flip` needs."""
-        su = self.ops.su
+        and for Coulomb pairs their friction values (:class:`CoulombValues`)."""
         st = self.setup
         sc = self.scenario
         d = self.ops.asm.dim
@@ -288,9 +307,9 @@ class EventLoop(eqx.Module):
         ref = _segment_ref(term)
         gap, _ = self.geometry(out.u, t, ref)
         fp = pair_force(st, sc.instruments, pairs, out.lam, d)
-        base = jnp.where(pairs.active > 0.5, (fp + self.eps_f) / self.fscale, (gap - pairs.gap0 + st.eps_g) / su)
+        base = jnp.where(pairs.active, (fp + self.eps_f) / self.fscale, (gap - pairs.gap0 + st.eps_g) / self.ops.su)
         if not self.has_coulomb:
-            return base, None
+            return PairValues(base, None)
         inst = st.pair_instrument(ni)
         n = jnp.zeros((self.n_pairs, d))
         mu = jnp.zeros(self.n_pairs)
@@ -308,84 +327,21 @@ class EventLoop(eqx.Module):
                 mu = jnp.where(sel, ins.mu, mu)
                 vrel = jnp.where(sel[:, None], v_node - doff[None, :], vrel)
                 coul = coul | sel
-        n_out = n / jnp.linalg.norm(n, axis=1, keepdims=True)
-        proj = jnp.eye(d)[None] - n_out[:, :, None] * n_out[:, None, :]  # onto the face's tangent plane
         lam_node = out.lam.reshape(-1, d)[st.pair_nodes(ni)]
-        lt = jnp.einsum("pij,pj->pi", proj, lam_node)  # tangential force on the body (P, d)
-        w = jnp.einsum("pij,pj->pi", proj, vrel)  # sliding velocity relative to the instrument
-        lt_norm = _norm(lt)
-        w_norm = _norm(w)
-        along = jnp.sum(pairs.sdir * w, axis=1)
-        on = coul & (pairs.active > 0.5)
-        stick = on & (pairs.slip == 0)
-        sliding = on & (pairs.slip == 1)
-        cone = (mu * fp - lt_norm + self.eps_f) / self.fscale
-        vel = along / self.scenario.sv + 1e-9
-        # in 3D a slide keeps its direction between events: a new segment where the
-        # velocity leaves a cone of TURN_DEG about it, with a margin (TURN_FLOOR) in a
-        # velocity unit: a slide slower than ~margin / (1 - cos TURN_DEG) keeps its
-        # direction, so that a node whose direction wanders does not end a segment
-        # each degree. Quasi-static: s_u / T; dynamic: ψ s_u, for the elastic
-        # vibrations make slow slides wobble (a corner of a resting block)
-        cos_turn = np.cos(np.deg2rad(TURN_DEG))
-        v_ref, floor = self.turn_scale()
-        veer = veer_w = None
-        if d == 3 and TURN_DEG > 0:
-            veer = (along - cos_turn * w_norm) / v_ref + floor
-            # a slide whose velocity was off its direction where that was set (aimed):
-            # where the velocity turns from its own direction at that instant
-            veer_w = (jnp.sum(pairs.wdir * w, axis=1) - cos_turn * w_norm) / v_ref + floor
-        # with the damper, also where the force it adds across ŝ leaves that cone:
-        # ζ |w_⊥| > tan(TURN_DEG) μ f_n (ζ frozen when ŝ was set; a new segment
-        # sets both afresh)
-        aim = None
-        if self.damped and TURN_DEG > 0:
-            w_perp = _norm(w - along[:, None] * pairs.sdir)
-            aim = (np.tan(np.deg2rad(TURN_DEG)) * mu * fp - pairs.sdamp * w_perp + self.eps_f) / self.fscale
-        info = dict(
-            stick=stick,
-            sliding=sliding,
-            cone=cone,
-            vel=vel,
-            veer=veer,
-            veer_w=veer_w,
-            aim=aim,
-            lt=lt,
-            lt_norm=lt_norm,
-            w=w,
-            w_norm=w_norm,
-            along=along,
-            fn=fp,
-            mu=mu,
-        )
-        return base, info
-
-    @staticmethod
-    def combined(values: tuple, pairs: PairState) -> Float[Array, " P"]:
-        """Per pair, the smallest of its :meth:`pair_values`."""
-        base, info = values
-        if info is None:
-            return base
-        slide = jnp.minimum(base, info["vel"])
-        if info["veer"] is not None:
-            slide = jnp.minimum(slide, jnp.where(pairs.aimed < 0.5, info["veer"], info["veer_w"]))
-        if info["aim"] is not None:
-            slide = jnp.minimum(slide, info["aim"])
-        return jnp.where(info["stick"], jnp.minimum(base, info["cone"]), jnp.where(info["sliding"], slide, base))
+        return PairValues(base, self.coulomb_events.values(pairs, coul, mu, n, fp, lam_node, vrel))
 
     def event_values(
         self, term: SegmentTerm, frames, pairs: PairState, t, y: State | FiniteState
     ) -> Float[Array, " P"]:
         """Per pair, the smallest of its :meth:`pair_values`; the segment ends where
         the smallest over the pairs reaches zero."""
-        return self.combined(self.pair_values(term, frames, pairs, t, y), pairs)
+        return self.pair_values(term, frames, pairs, t, y).smallest(pairs)
 
     def flip(
-        self, pairs: PairState, t, y: State | FiniteState, term: SegmentTerm, frames, start: tuple, past
+        self, pairs: PairState, t, y: State | FiniteState, term: SegmentTerm, frames, start: PairValues, past
     ) -> PairState:
-        """Activate the pairs that reached a face, release those that pull; a sticking
-        Coulomb pair that left the cone slides (against its stick force, so the
-        friction force is continuous), a sliding one whose velocity reversed sticks.
+        """Activate the pairs that reached a face, release those that pull, and let the
+        Coulomb pairs stick, slide or turn (:meth:`rheojax.sim._friction.CoulombEvents.flip`).
 
         A pair flips where its value is at the threshold (≤ 1e-7) *and* fell during the
         segment (``start``: :meth:`pair_values` at its start): a pair that was loaded
@@ -395,105 +351,55 @@ class EventLoop(eqx.Module):
         st = self.setup
         d = self.ops.asm.dim
         ni = self.n_instruments
-        base, info = self.pair_values(term, frames, pairs, t, y)
-        base0, info0 = start
+        now = self.pair_values(term, frames, pairs, t, y)
 
         def crossed(v, v0):
             return jnp.where(past, v <= 0.0, (v <= 1e-7) & (v < v0))
 
-        hit = crossed(base, base0)
+        hit = crossed(now.base, start.base)
         u = term.displacement(t, y)
         if frames is not None:
             u = rotate_dofs(u, frames, inverse=True)
         ref = _segment_ref(term)
         gap, face = self.geometry(u, t, ref)
-        activate = hit & (pairs.active < 0.5)
-        release = hit & (pairs.active > 0.5)
-        slip = pairs.slip
-        restick = jnp.zeros_like(activate)
-        if info is not None:
-            assert info0 is not None
-            left = crossed(info["cone"], info0["cone"])
-            to_slip = info["stick"] & left & (info["lt_norm"] > info["mu"] * info["fn"]) & ~release
-            reversed_ = crossed(info["vel"], info0["vel"])
-            restick = info["sliding"] & reversed_ & (info["along"] < 0) & ~release
-            # A slide that reverses the moment it begins moves against its friction
-            # force: it slides the way it moves instead (Coulomb's law, the friction
-            # force jumping by up to 2 μ f_n; e.g. a tangential force of ~0 whose sign
-            # is noise). If that reverses at once too, no Coulomb state is consistent
-            # (the cone is left, yet either slide runs against its friction: a normal
-            # force that vanishes under a large μ), and the pair is held as a sticking
-            # contact (slip = 2, no cone) until the next event that is not such a flip.
-            fresh = restick & past & (jnp.abs(t - pairs.onset) <= 1e-9 * (1.0 + jnp.abs(t)))
-            turn = fresh & (pairs.turned < 0.5)
-            hold = fresh & (pairs.turned > 0.5)
-            unhold = ~past & (slip == 2)
-            # 3D: a slide whose velocity left the cone about its direction takes the
-            # velocity's direction (a turn of more than 90°: the reversal above)
-            # A slide's velocity may jump with its direction (quasi-static slides, whose
-            # velocity follows the equilibrium of the friction forces), so that a
-            # direction set at an instant is off the velocity at once. A slide that
-            # turned or reversed (e.g. at a kink of the instrument's path, where the forcing
-            # dominates and the iteration s <- w(s) converges in a few) turns again at
-            # the same instant, up to REAIMS times; a slide that begins keeps the
-            # direction of its stick force (many nodes that start sliding together need
-            # not converge). Then the direction is kept ("aimed"), and the slide turns
-            # next where its velocity turns from its own direction at that instant
-            # (wdir).
-            reorient = jnp.zeros_like(turn)
-            disarm = jnp.zeros_like(turn)
-            wdir = pairs.wdir
-            now = past & (jnp.abs(t - pairs.onset) <= 1e-9 * (1.0 + jnp.abs(t)))
-            if info["veer"] is not None:
-                aimed0 = pairs.aimed > 0.5
-                veered = jnp.where(
-                    aimed0, crossed(info["veer_w"], info0["veer_w"]), crossed(info["veer"], info0["veer"])
-                )
-                if info["aim"] is not None:
-                    veered = veered | crossed(info["aim"], info0["aim"])
-                want = info["sliding"] & veered & (info["along"] > 0) & ~restick & ~release
-                again = now & (pairs.reaims >= REAIMS)
-                reorient = want & ~again
-                disarm = want & again
-            unit = lambda v, nv: v / jnp.where(nv > 0, nv, 1.0)[:, None]  # noqa: E731
-            sdir = jnp.where(to_slip[:, None], -unit(info["lt"], info["lt_norm"]), pairs.sdir)
-            sdir = jnp.where((turn | reorient)[:, None], unit(info["w"], info["w_norm"]), sdir)
-            sdamp = pairs.sdamp
-            if self.damped:  # ζ = μ f_n / |w| where the direction is set (|w| at least the floor)
-                zeta = info["mu"] * jnp.maximum(info["fn"], 0.0) / jnp.maximum(info["w_norm"], self.slide_floor())
-                sdamp = jnp.where(to_slip | turn | reorient, zeta, sdamp)
-            slip = jnp.where(to_slip, 1.0, slip)
-            slip = jnp.where(hold, 2.0, jnp.where((restick & ~fresh) | unhold, 0.0, slip))
-            onset = jnp.where(to_slip | turn | reorient, t, pairs.onset)
-            aimed = jnp.where(to_slip | turn | restick | reorient, 0.0, jnp.where(disarm, 1.0, pairs.aimed))
-            wdir = jnp.where(disarm[:, None], unit(info["w"], info["w_norm"]), wdir)
-            # (a slide that begins keeps the direction of its stick force at this
-            # instant; one that turned at its onset may turn again)
-            reaims = jnp.where(reorient, jnp.where(now, pairs.reaims + 1.0, 1.0), pairs.reaims)
-            reaims = jnp.where(to_slip, float(REAIMS), jnp.where(turn, 0.0, reaims))
-            turned = jnp.where(turn, 1.0, jnp.where(to_slip, 0.0, pairs.turned))
-            restick = restick & ~turn
+        activate = hit & ~pairs.active
+        release = hit & pairs.active
+        if now.coulomb is not None:
+            assert start.coulomb is not None
+            upd = self.coulomb_events.flip(pairs, now.coulomb, start.coulomb, crossed, release, past, t)
+            pairs = eqx.tree_at(
+                lambda p: (p.slip, p.sdir, p.onset, p.turned, p.sdamp, p.aimed, p.wdir, p.reaims),
+                pairs,
+                (upd.slip, upd.sdir, upd.onset, upd.turned, upd.sdamp, upd.aimed, upd.wdir, upd.reaims),
+            )
+            restick = upd.restick
         else:
-            onset, turned, sdir, sdamp = pairs.onset, pairs.turned, pairs.sdir, pairs.sdamp
-            aimed, wdir, reaims = pairs.aimed, pairs.wdir, pairs.reaims
-        slip = jnp.where(activate | release, 0.0, slip)
+            restick = jnp.zeros_like(activate)
         # sticking: remember where the node met the instrument (or stopped sliding on
         # it), relative to the instrument's offset, in every direction (the tangential
         # ones are used)
         ud = u.reshape(-1, d)[st.pair_nodes(ni)]
         inst_idx = st.pair_instrument(ni)
         tb = pairs.tbase
-        fc = jnp.where(activate, face, pairs.face)
         for i, ins in enumerate(self.scenario.instruments):
             off, _ = ins.offset(t, ref)
             tb = jnp.where(((activate | restick) & (inst_idx == i))[:, None], ud - off[None, :], tb)
-        act = jnp.where(activate, 1.0, jnp.where(release, 0.0, pairs.active))
-        aimed = jnp.where(activate | release, 0.0, aimed)
-        # a pair released while penetrating (the node lags its constraint by the
-        # integration error) would be past its activation threshold at once, and be
-        # activated and released again at the same instant without end
-        gap0 = jnp.where(release, jnp.minimum(gap, 0.0), jnp.where(activate, 0.0, pairs.gap0))
-        return PairState(act, fc, tb, slip, sdir, onset, turned, sdamp, aimed, wdir, reaims, gap0)
+        return eqx.tree_at(
+            lambda p: (p.active, p.face, p.tbase, p.slip, p.aimed, p.gap0),
+            pairs,
+            (
+                (pairs.active & ~release) | activate,
+                jnp.where(activate, face, pairs.face),
+                tb,
+                jnp.where(activate | release, Slip.STICK, pairs.slip),
+                jnp.where(activate | release, False, pairs.aimed),
+                # a pair released while penetrating (the node lags its constraint by
+                # the integration error) would be past its activation threshold at
+                # once, and be activated and released again at the same instant
+                # without end
+                jnp.where(release, jnp.minimum(gap, 0.0), jnp.where(activate, 0.0, pairs.gap0)),
+            ),
+        )
 
     # -- the scan -------------------------------------------------------------------
     def start_time(self, t):
@@ -526,7 +432,7 @@ class EventLoop(eqx.Module):
             kappa=kappa0,
             done=jnp.asarray(False),
             acc=acc0,
-            had=instrument_totals(st, pairs0.active, ni) > 0,
+            had=instrument_totals(st, pairs0.active.astype(float), ni) > 0,
             t_switch=jnp.asarray(jnp.nan),
             t_lost=jnp.full(ni, jnp.nan),
             steps=jnp.asarray(0),
@@ -536,133 +442,157 @@ class EventLoop(eqx.Module):
             h=jnp.asarray(jnp.nan),
         )
 
-    def segment(self, c: EventCarry) -> EventCarry:
-        """Integrate from ``c.t`` to the next event or static boundary, record the
-        save times passed, flip the pairs and update κ."""
-        sc = self.scenario
-        st = self.setup
-        mode, opts = sc.mode, sc.options
-        ni = self.n_instruments
-        T = sc.end_time
-        bounds = jnp.asarray(st.bounds)
+    def window(self, t_prev, t0) -> SaveWindow:
+        """The save times a segment starting at ``t0`` may record: the ``SAVE_WINDOW``
+        from the first not yet recorded (at or after ``t_prev``); the segment ends
+        before the next, or at the next static bound."""
+        bounds = jnp.asarray(self.setup.bounds)
         ts_all = self.save_times
-        t_prev = c.t
-        t0 = self.start_time(c.t)
-        pairs, kappa = c.pairs, c.kappa
-        term, frames = self.term(pairs, kappa, t0)
-        y = mode.start_segment(term, _rotate_state(c.y, frames), t0)
-        j = jnp.clip(jnp.searchsorted(bounds, t0, side="right", method="compare_all"), 1, len(st.bounds) - 1)
-        # the save times this segment may record: the window of SAVE_WINDOW from the
-        # first not yet recorded (at or after t_prev); the segment ends before the next
+        j = jnp.clip(jnp.searchsorted(bounds, t0, side="right", method="compare_all"), 1, len(bounds) - 1)
         m = min(SAVE_WINDOW, len(ts_all))
         i0 = jnp.searchsorted(ts_all, t_prev, side="left", method="compare_all")
         ts_pad = jnp.concatenate([ts_all, jnp.full(m + 1, jnp.inf)])
-        win = jax.lax.dynamic_slice(ts_pad, (i0,), (m,))
         t_win = ts_pad[i0 + m]
-        windowed = t_win < bounds[j]
-        t1 = jnp.minimum(bounds[j], t_win)
-        P = self.n_pairs
+        return SaveWindow(
+            ts=jax.lax.dynamic_slice(ts_pad, (i0,), (m,)),
+            first=i0,
+            end=jnp.minimum(bounds[j], t_win),
+            windowed=t_win < bounds[j],
+        )
+
+    def integrate(self, term: SegmentTerm, frames, pairs: PairState, t0, y, win: SaveWindow, h) -> SegmentSolve:
+        """Solve the segment from ``t0`` to the window's end or the first event,
+        storing the states at the window's save times (clipped to the segment); the
+        first step is ``h``, the step the previous segment's controller proposed (at
+        most the constraint stabilisation's time constant 1/ψ: a slide that begins, a
+        released node: the motion near the node changes on that scale)."""
+        sc = self.scenario
+        mode, opts = sc.mode, sc.options
+        t1 = win.end
         # the forcing is one linear piece on the segment (its kinks are bounds), and the
         # segment's targets take it everywhere (ContactTargets.ref), its end included
         # (the left limit; the next segment takes the right one): nothing jumps within
-        cond = lambda t, y, args, **kw: jnp.min(self.event_values(term, frames, pairs, t, y)) if P else 1.0  # noqa: E731
-        ev = diffrax.Event(cond, root_finder=StepBisection(rtol=0.0, atol=1e-10 * T, flip=True), direction=False)
-        # no kink lies inside a contact segment (they are bounds): no jump_ts to clip at
-        ctrl = mode.step_controller(opts.rtol, opts.atol, np.zeros(0), self.ops.error_norm(sc.mesh.size))
-        # The window's save times are passed (clipped to the segment), but only those
-        # the segment reaches are kept: the solve stores the state there, and the
-        # outputs (contact forces, strain diagnostics) are computed afterwards for the
-        # kept ones only.
-        save_ts = jnp.clip(win, t0, t1)
-        saveat = diffrax.SaveAt(
-            subs=[diffrax.SubSaveAt(ts=save_ts, fn=lambda t, y, args: y), diffrax.SubSaveAt(t1=True)],
-            controller_state=True,
+        cond = lambda t, y, args, **kw: jnp.min(self.event_values(term, frames, pairs, t, y))  # noqa: E731
+        bisect = StepBisection(rtol=0.0, atol=1e-10 * sc.end_time, flip=True)
+        sol = solve_segment(
+            term,
+            term.solver(),
+            t0,
+            t1,
+            mode.dt0(t0, t1, after_event=True, carried=jnp.minimum(h, 1.0 / opts.psi)),
+            y,
+            save_ts=jnp.clip(win.ts, t0, t1),
+            save_fn=lambda t, y: y,
+            # no kink lies inside a contact segment (they are bounds): no jump_ts to clip at
+            controller=mode.step_controller(opts.rtol, opts.atol, np.zeros(0), self.ops.error_norm(sc.mesh.size)),
+            max_steps=opts.max_steps,
+            adjoint=self.adjoint,
+            throw=self.throw,
+            meter=None if self.monitor is None else self.monitor.meter(t0, t1),
+            event=diffrax.Event(cond, root_finder=bisect, direction=False) if self.n_pairs else None,
+            keep_controller_state=True,
         )
-        # the step the controller proposed before the event, at most the constraint
-        # stabilisation's time constant 1/ψ (a slide that begins, a released node: the
-        # motion near the node changes on that scale)
-        dt_first = mode.dt0(t0, t1, after_event=True, carried=jnp.minimum(c.h, 1.0 / opts.psi))
+        return dataclasses.replace(sol, controller_state=mode.proposal(sol.controller_state))
 
-        def integrate():
-            sol = diffrax.diffeqsolve(
-                term,
-                term.solver(),
-                t0,
-                t1,
-                dt_first,
-                y,
-                saveat=saveat,
-                stepsize_controller=ctrl,
-                max_steps=opts.max_steps,
-                adjoint=self.adjoint,
-                event=ev if P else None,
-                throw=self.throw,
-                progress_meter=diffrax.NoProgressMeter() if self.monitor is None else self.monitor.meter(t0, t1),
+    def passage(self, c: EventCarry, term: SegmentTerm, frames, t0, y, win: SaveWindow):
+        """(solve, new pairs, skipped): the segment's solve and the pairs' state after its
+        event. A pair already past its threshold where the segment starts (a value that
+        jumped: a QS force or velocity at a kink of the forcing, the springs' jump at a
+        release) would never cross zero and would hide every later event: it flips at
+        once, in a segment of zero length (``skipped``). The solve's
+        ``controller_state`` is the step the next segment may start with."""
+        pairs = c.pairs
+        if not self.n_pairs:
+            return self.integrate(term, frames, pairs, t0, y, win, c.h), pairs, jnp.asarray(False)
+        start = self.pair_values(term, frames, pairs, t0, y)
+        past = jnp.any(start.smallest(pairs) <= 0.0)
+        shape = jax.eval_shape(lambda: self.integrate(term, frames, pairs, t0, y, win, c.h))
+
+        def skip() -> SegmentSolve:
+            zero = jnp.asarray(0, dtype=jnp.result_type(int))
+            return SegmentSolve(
+                saved=jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape.saved),
+                y1=y,
+                t1=jnp.asarray(t0, shape.t1.dtype),
+                event=jnp.asarray(True),
+                steps=zero,
+                rejected=zero,
+                maxed=jnp.asarray(False),
+                ok=jnp.asarray(True),
+                controller_state=c.h,
             )
-            assert sol.ys is not None and sol.ts is not None
-            out, y_end = sol.ys
-            fired = jnp.asarray(sol.event_mask) if P else jnp.asarray(False)
-            y_end = jax.tree_util.tree_map(lambda a: a[-1], y_end)
-            stats = (jnp.asarray(sol.stats["num_steps"]), jnp.asarray(sol.stats["num_rejected_steps"]))
-            h_next = mode.proposal(sol.controller_state)
-            return out, y_end, sol.ts[1][-1], fired, stats, sol.result == diffrax.RESULTS.max_steps_reached, h_next
 
-        if P:
-            # a pair already past its threshold where the segment starts (a value that
-            # jumped: a QS force or velocity at a kink of the forcing, the springs'
-            # jump at a release) would never cross zero and would hide every later
-            # event: flip it now, in a segment of zero length
-            start = self.pair_values(term, frames, pairs, t0, y)
-            past = jnp.any(self.combined(start, pairs) <= 0.0)
-            out_shape = jax.eval_shape(integrate)[0]
+        sol = jax.lax.cond(past, skip, lambda: self.integrate(term, frames, pairs, t0, y, win, c.h))
+        new_pairs = jax.lax.cond(
+            sol.event, lambda: self.flip(pairs, sol.t1, sol.y1, term, frames, start, past), lambda: pairs
+        )
+        return sol, new_pairs, past
 
-            def skip():
-                out0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
-                zero = jnp.asarray(0, dtype=jnp.result_type(int))
-                return out0, y, t0, jnp.asarray(True), (zero, zero), jnp.asarray(False), c.h
+    def record(
+        self, acc: Outputs, term: SegmentTerm, frames, pairs, win: SaveWindow, sol: SegmentSolve, t_prev, t0, keep_mask
+    ) -> Outputs:
+        """``acc`` with the outputs at the window's save times the segment reached."""
+        ts_all = self.save_times
+        out = self.kept_outputs(term, frames, pairs, jnp.clip(win.ts, t0, win.end), sol.saved, keep_mask, acc)
+        rows = win.first + jnp.arange(len(win.ts))  # rows past the last save time are dropped
 
-            out, y_end, t_end, fired, (n_steps, n_rej), maxed, h_next = jax.lax.cond(past, skip, integrate)
-            new_pairs = jax.lax.cond(
-                fired, lambda: self.flip(pairs, t_end, y_end, term, frames, start, past), lambda: pairs
-            )
-        else:
-            past = jnp.asarray(False)
-            out, y_end, t_end, fired, (n_steps, n_rej), maxed, h_next = integrate()
-            new_pairs = pairs
-        last = t_end >= T * (1 - 1e-14)
-        keep = (win >= t_prev) & ((win < t_end) | (last & (win <= t_end))) & ~past
-        out = self.kept_outputs(term, frames, pairs, save_ts, out, keep, c.acc)
-        rows = i0 + jnp.arange(m)  # rows past the last save time are dropped
-
-        def record(a, o):
-            k = keep.reshape((-1,) + (1,) * (a.ndim - 1))
+        def put(a, o):
+            k = keep_mask.reshape((-1,) + (1,) * (a.ndim - 1))
             return a.at[rows].set(jnp.where(k, o, a[jnp.minimum(rows, len(ts_all) - 1)]), mode="drop")
 
-        acc = jax.tree_util.tree_map(record, c.acc, out)
-        y_end = _rotate_state(y_end, frames, inverse=True)
-        # κ: static schedule at boundaries, contact loss at events
-        nxt = jnp.searchsorted(bounds, t_end, side="right", method="compare_all") - 1
-        nxt = jnp.clip(nxt, 0, len(st.seg_kappa) - 1)
-        kap = jnp.minimum(kappa, jnp.asarray(st.seg_kappa)[nxt])
-        count = instrument_totals(st, new_pairs.active, ni)
-        lost = c.had & (count == 0) & (instrument_totals(st, pairs.active, ni) > 0)
+        return jax.tree_util.tree_map(put, acc, out)
+
+    def switch(self, c: EventCarry, pairs: PairState, new_pairs: PairState, t_end):
+        """(κ, switch time, contact-loss times): the static schedule's κ at bounds, a
+        contact criterion's switch at events."""
+        st = self.setup
+        ni = self.n_instruments
+        bounds = jnp.asarray(st.bounds)
+        nxt = jnp.clip(
+            jnp.searchsorted(bounds, t_end, side="right", method="compare_all") - 1, 0, len(st.seg_kappa) - 1
+        )
+        kap = jnp.minimum(c.kappa, jnp.asarray(st.seg_kappa)[nxt])
+        count = instrument_totals(st, new_pairs.active.astype(float), ni)
+        lost = c.had & (count == 0) & (instrument_totals(st, pairs.active.astype(float), ni) > 0)
         t_lost = jnp.where(lost, t_end, c.t_lost)
         t_sw = c.t_switch
         if st.loss_instrument >= 0:
             if st.loss_onset:
                 # a node in contact with the instrument let go (the active set shrinks),
                 # after the instrument had touched the body
-                released = ((pairs.active > 0.5) & (new_pairs.active < 0.5)).astype(float)
+                released = (pairs.active & ~new_pairs.active).astype(float)
                 separated = c.had & (instrument_totals(st, released, ni) > 0)
             else:
                 separated = lost
             sw = separated[st.loss_instrument] & (kap > 0) & (t_end >= st.loss_after)
             t_sw = jnp.where(sw, t_end, t_sw)
             kap = jnp.where(sw, -1.0, kap)
-        t_sw = jnp.where((kap < kappa) & jnp.isnan(t_sw), t_end, t_sw)
+        t_sw = jnp.where((kap < c.kappa) & jnp.isnan(t_sw), t_end, t_sw)
+        return kap, t_sw, t_lost
+
+    def segment(self, c: EventCarry) -> EventCarry:
+        """Integrate from ``c.t`` to the next event or static boundary, record the
+        save times passed, flip the pairs and update κ."""
+        sc = self.scenario
+        t_prev = c.t
+        t0 = self.start_time(c.t)
+        pairs = c.pairs
+        term, frames = self.term(pairs, c.kappa, t0)
+        y = sc.mode.start_segment(term, _rotate_state(c.y, frames), t0)
+        win = self.window(t_prev, t0)
+        sol, new_pairs, past = self.passage(c, term, frames, t0, y, win)
+        last = sol.t1 >= sc.end_time * (1 - 1e-14)
+        # The window's save times are passed (clipped to the segment), but only those
+        # the segment reaches are kept: the solve stores the state there, and the
+        # outputs (contact forces, strain diagnostics) are computed afterwards for the
+        # kept ones only.
+        keep = (win.ts >= t_prev) & ((win.ts < sol.t1) | (last & (win.ts <= sol.t1))) & ~past
+        acc = self.record(c.acc, term, frames, pairs, win, sol, t_prev, t0, keep)
+        kap, t_sw, t_lost = self.switch(c, pairs, new_pairs, sol.t1)
+        count = instrument_totals(self.setup, new_pairs.active.astype(float), self.n_instruments)
         return EventCarry(
-            t=jnp.where(past, t_prev, t_end),  # a skipped segment: save times from t_prev on stay to record
-            y=y_end,
+            t=jnp.where(past, t_prev, sol.t1),  # a skipped segment: save times from t_prev on stay to record
+            y=_rotate_state(sol.y1, frames, inverse=True),
             pairs=new_pairs,
             kappa=kap,
             done=last,
@@ -670,14 +600,16 @@ class EventLoop(eqx.Module):
             had=c.had | (count > 0),
             t_switch=t_sw,
             t_lost=t_lost,
-            steps=c.steps + n_steps,
-            rejected=c.rejected + n_rej,
-            n_events=c.n_events + fired.astype(int),
-            maxed=c.maxed | maxed,
+            steps=c.steps + sol.steps,
+            rejected=c.rejected + sol.rejected,
+            n_events=c.n_events + sol.event.astype(int),
+            maxed=c.maxed | sol.maxed,
             # start the next segment afresh (with the mode's small first step) at a kink
             # of the forcing (a static bound) and where a contact began (an impact: the
             # CSM transient); carry the step across the other events
-            h=jnp.where((~fired & ~windowed) | jnp.any(new_pairs.active > pairs.active), jnp.nan, h_next),
+            h=jnp.where(
+                (~sol.event & ~win.windowed) | jnp.any(new_pairs.active & ~pairs.active), jnp.nan, sol.controller_state
+            ),
         )
 
     def run(self) -> EventCarry:
@@ -695,14 +627,6 @@ def _segment_ref(term: SegmentTerm) -> Float[Array, ""] | None:
     targets = term.targets
     assert isinstance(targets, ContactTargets)  # the event loop's terms have contact targets
     return targets.ref
-
-
-def _norm(v: Float[Array, "P d"]) -> Float[Array, " P"]:
-    """Row norms with a finite derivative at zero (sqrt's is infinite there, and zero
-    tangential forces and velocities are common: every pair not in Coulomb contact)."""
-    s = jnp.sum(v**2, axis=1)
-    pos = s > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
 
 
 def _rotate_state(y: State | FiniteState, frames, *, inverse: bool = False) -> State | FiniteState:

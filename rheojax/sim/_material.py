@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ..fe._plane import AbstractPlane, plane_from_name
+
 __all__ = ["Material", "Heterogeneous", "MaterialError", "lame_factors", "presets", "PARAM_NAMES"]
 
 PARAM_NAMES = ("poisson", "E1", "E2", "c1", "c2", "c3", "alpha1", "alpha2")
@@ -39,17 +41,9 @@ class MaterialError(ValueError):
     """Invalid material parameters."""
 
 
-def lame_factors(poisson: Float[ArrayLike, "*batch"], plane: str = "strain") -> tuple[Any, Any]:
-    """(γλ, γμ): Lamé factors per unit Young's modulus."""
-    nu = poisson
-    gm = 1.0 / (2.0 * (1.0 + nu))
-    if plane == "stress":
-        gl = nu / (1.0 - nu * nu)
-    elif plane == "strain":
-        gl = nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
-    else:
-        raise ValueError(f"plane must be 'strain' or 'stress', got {plane!r}")
-    return gl, gm
+def lame_factors(poisson: Float[ArrayLike, "*batch"], plane: AbstractPlane | str = "strain") -> tuple[Any, Any]:
+    """(γλ, γμ): Lamé factors per unit Young's modulus (:mod:`rheojax.fe._plane`)."""
+    return plane_from_name(plane).lame_factors(poisson)
 
 
 def _concrete(x) -> np.ndarray | None:
@@ -166,7 +160,7 @@ class Material(eqx.Module):
     def deformation_set(self) -> Float[Array, "*batch N"]:
         return self.c - self.alpha
 
-    def lame(self, plane: str = "strain") -> tuple[Any, Any]:
+    def lame(self, plane: AbstractPlane | str = "strain") -> tuple[Any, Any]:
         return lame_factors(self.poisson, plane)
 
     # -- conversions ----------------------------------------------------------------

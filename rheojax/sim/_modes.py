@@ -195,7 +195,7 @@ class AbstractMode(eqx.Module):
         one ended."""
 
     @abc.abstractmethod
-    def dt0(self, t0, t1, *, after_event: bool = False, carried=None):
+    def dt0(self, t0, t1, *, after_event: bool = False, carried=None) -> float | Float[Array, ""]:
         """The first step of a segment [t0, t1]. ``carried``: a step size the segment
         may start with instead (finite; NaN: none), where the previous segment ended at
         an event that leaves the dynamics smooth (see :meth:`proposal`)."""
@@ -294,7 +294,7 @@ class QuasiStatic(AbstractMode):
     def start_segment(self, term: QuasiStaticTerm | FiniteQuasiStaticTerm, y: Any, t0) -> Any:
         return term.equilibrate(y, t0)
 
-    def dt0(self, t0, t1, *, after_event: bool = False, carried=None):
+    def dt0(self, t0, t1, *, after_event: bool = False, carried=None) -> float | Float[Array, ""]:
         # a segment that starts at a contact event starts at a kink of the solution; a
         # quasi-static segment takes a few steps, and restarts from the small step
         return 1e-5 * (t1 - t0) if after_event else (t1 - t0) * 1e-3
@@ -403,7 +403,7 @@ class Dynamic(AbstractMode):
     def start_segment(self, term: DynamicTerm | FiniteDynamicTerm, y: Any, t0) -> Any:
         return y
 
-    def dt0(self, t0, t1, *, after_event: bool = False, carried=None):
+    def dt0(self, t0, t1, *, after_event: bool = False, carried=None) -> float | Float[Array, ""]:
         if not after_event:
             return min(1e-5, (t1 - t0) * 1e-3)
         fresh = jnp.minimum(1e-5, 1e-3 * (t1 - t0))

@@ -8,7 +8,8 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ..fe._kinematics import kinematics_from_name
 from ._dynamics import Outputs
-from ._scenario import Ref, Scenario
+from ._scenario import Scenario
+from ._static import Ref
 
 __all__ = ["Result", "build_result"]
 

@@ -32,7 +32,6 @@ import functools
 from collections.abc import Callable
 from typing import Any
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -42,13 +41,15 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, PyTree
 
 from ..fe._kinematics import Finite
+from ..sim._driver import solve_segment
 from ..sim._dynamics import SegmentTerm
 from ..sim._material import Material
 from ..sim._modes import AbstractMode
 from ..sim._result import Result, build_result
-from ..sim._scenario import Ref, Scenario
+from ..sim._scenario import Scenario
 from ..sim._simulate import operators, require_x64
 from ..sim._solvers import AffineTerm, LinearESDIRK
+from ..sim._static import Ref
 
 __all__ = [
     "BatchResult",
@@ -190,38 +191,33 @@ def lockstep_core(materials: Material, scenario_ref: Ref, averaged: bool) -> Bat
 
         term = BatchedTerm(materials, extras, build)
         y = term.member_map(lambda tm, yy, t0=seg.t0: mode.start_segment(tm, yy, t0), y)
-        ctrl = mode.step_controller(opts.rtol, opts.atol, np.asarray(seg.kinks), norm=batch_norm)
-        save_ts = seg.ts if len(seg.ts) else np.array([seg.t1])
 
-        def save(t, yy, args, term=term, ops_of=ops_of):
+        def save(t, yy, term=term, ops_of=ops_of):
             return jax.vmap(lambda m, e, y1: ops_of(m).diagnose(term.build(m, e).outputs(t, y1, None)))(
                 term.materials, term.extras, yy
             )
 
-        saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=jnp.asarray(save_ts), fn=save), diffrax.SubSaveAt(t1=True)])
-        sol = diffrax.diffeqsolve(
+        sol = solve_segment(
             term,
             LinearESDIRK(),
             seg.t0,
             seg.t1,
             mode.dt0(seg.t0, seg.t1),
             y,
-            saveat=saveat,
-            stepsize_controller=ctrl,
+            save_ts=seg.ts if len(seg.ts) else np.array([seg.t1]),
+            save_fn=save,
+            controller=mode.step_controller(opts.rtol, opts.atol, np.asarray(seg.kinks), norm=batch_norm),
             max_steps=opts.max_steps,
             adjoint=mode.adjoint(),
             throw=False,
         )
-        assert sol.ys is not None
-        out, y_end = sol.ys
-        # saved outputs are (T, B, ...): members first
-        y = jtu.tree_map(lambda a: a[-1], y_end)
-        if len(seg.ts):
-            outs.append(jtu.tree_map(lambda a: jnp.swapaxes(a, 0, 1), out))
+        y = sol.y1
+        if len(seg.ts):  # saved outputs are (T, B, ...): members first
+            outs.append(jtu.tree_map(lambda a: jnp.swapaxes(a, 0, 1), sol.saved))
             kappas.append(np.full(len(seg.ts), seg.kappa))
-        solved.append(sol.result == diffrax.RESULTS.successful)
-        steps.append(sol.stats["num_steps"])
-        rejected.append(sol.stats["num_rejected_steps"])
+        solved.append(sol.ok)
+        steps.append(sol.steps)
+        rejected.append(sol.rejected)
     cat = jtu.tree_map(lambda *a: jnp.concatenate(a, axis=1), *outs)
     n_steps = jnp.sum(jnp.stack(steps))
     n_rej = jnp.sum(jnp.stack(rejected))

@@ -48,8 +48,9 @@ from .._resources import available_memory
 from ..estimate._analytic import GeometryFactor, plate_force
 from ..sim._material import Heterogeneous, Material
 from ..sim._protocol import Trajectory
-from ..sim._scenario import Ref, Scenario
+from ..sim._scenario import Scenario
 from ..sim._simulate import simulate
+from ..sim._static import Ref
 from ._lockstep import batch_discretisation, lockstep_core, lockstep_supported
 
 __all__ = [
