@@ -14,8 +14,7 @@ nav:
   - Architecture: architecture.md
   - API reference: api.md
   - Contributing: contributing.md
-exclude_docs: |
-  issue-notes.md
+
 markdown_extensions:
   - admonition
   - tables

@@ -4,9 +4,9 @@ The memory of a simulation is dominated by the block-banded matrices (each
 ``2 · n_blocks · b² · 8`` bytes: the stiffness, its factorisation, the dynamic
 matrices, the finite-strain tangent) and by the saved outputs (displacements and
 multipliers at every save time, held twice: while the solve fills them and as the
-result). Measured with XLA's ``memory_analysis`` on the flat benchmark meshes, a
-quasi-static run holds the saves twice plus ~1.5 bands, a dynamic one plus ~5
-bands; the estimate takes 8 bands (12 at finite strain), so it errs high.
+result). A quasi-static run holds the saves twice plus about two bands, a dynamic one
+plus about five (XLA's ``memory_analysis`` tells); the estimate takes 8 bands (12 at
+finite strain), so that it errs high.
 
 Before the mesh is assembled the band width is not known; :func:`check_mesh` guesses
 it from the node count (a front of ``d · n^((d-1)/d)`` dofs, what a reverse

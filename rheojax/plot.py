@@ -220,7 +220,7 @@ def plot_snapshots(result, times: Sequence[float], path=None):
 
 def plot_design(designs: Sequence, path=None, *, target: float | None = None, chosen: int | None = None):
     """Predicted relative standard errors of every parameter for several planned tests
-    (:class:`rheojax.design.Design`), one group of bars per parameter, log scale."""
+    (:class:`rheojax.estimate.Design`), one group of bars per parameter, log scale."""
     fig = figure(figsize=(7.5, 4))
     ax = fig.add_subplot(1, 1, 1)
     names = designs[0].names

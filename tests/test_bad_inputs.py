@@ -1,7 +1,7 @@
 """Bad and edge-case inputs: each gives a clear one-line error, a warning, or a partial
 result marked as such -- never wrong numbers with exit 0, never a traceback.
 
-The table (item numbers of the issue that collected them):
+The table (the item numbers group the inputs by what they exercise):
 
 ==  ==============================================  =====================================
  #  input                                           outcome
@@ -114,7 +114,6 @@ def test_nearly_incompressible_on_plain_elements_warns_and_auto_does_not_lock(fl
         assert len(locking) == (vol == "element")
         if locking:
             assert 'volumetric="nodal"' in str(locking[0].message)
-    # measured 1,863 N against 5.9 N (24 x 12: 483 N against 5.4 N)
     assert peaks["element"] > 100 * peaks["auto"]
 
 

@@ -105,7 +105,7 @@ def test_switching_leaves_more_residual_deformation(semicircle):
     m, _, out = semicircle
     top = m.node_set("top")[0]
     sag = {k: -float(np.asarray(r.u)[-1, top, 1]) for k, (_, r) in out.items()}
-    assert sag["contact-loss"] > 1.5 * sag["none"] > 0  # measured: 15.6 mm vs 5.7 mm
+    assert sag["contact-loss"] > 1.5 * sag["none"] > 0
     sw, _ = out["contact-loss"]
     r_sw = out["contact-loss"][1]
     assert float(r_sw.switch_time) == pytest.approx(float(r_sw.contact_lost[0]))
@@ -291,12 +291,12 @@ def _rotated(phi):
 # (any face: every component held) and test_polygon_instrument_in_scenario_files
 @pytest.mark.parametrize("friction", [pytest.param("stick", marks=pytest.mark.slow), "frictionless"])
 def test_contact_on_slanted_faces_is_rotation_invariant(friction):
-    """The flat sample pressed by a plate that touches it mid-run (and lifts off
-    again), with mesh, instrument and stroke all rotated by 30°, gives the unrotated
-    run's displacements rotated by 30° and the same normal force (≤ 1e-6; ~1e-10
-    measured); no penetration beyond ε_g, no pulling. Sticking holds every component,
-    so it needs nothing special; frictionless contact on the slanted face runs in
-    rotated nodal frames (rheojax.frames), the unrotated run in the global frame."""
+    """The flat sample pressed by a plate that touches it mid-run (and lifts off again),
+    with mesh, instrument and stroke all rotated by 30°, gives the unrotated run's
+    displacements rotated by 30° and the same normal force (≤ 1e-6); no penetration
+    beyond ε_g, no pulling. Sticking holds every component, so it needs nothing special;
+    frictionless contact on the slanted face runs in rotated nodal frames
+    (rheojax.fe._frames), the unrotated run in the global frame."""
     from rheojax.sim import polygon_instrument
 
     mat = rj.Material.preset("clay")
@@ -336,7 +336,7 @@ def test_contact_on_slanted_faces_is_rotation_invariant(friction):
 def test_gradient_through_a_slanted_frictionless_contact_matches_differences():
     """d(Σ force²)/dE1 through a QS run whose plate, turned by 0.5 rad, touches the body
     mid-run on a slanted frictionless face (nodal frames) against central differences
-    (≤ 1e-6 relative; 1.8e-9 measured)."""
+    (≤ 1e-6 relative)."""
     from rheojax.sim import polygon_instrument
 
     R = _rotated(0.5)
@@ -366,12 +366,11 @@ def test_gradient_through_a_slanted_frictionless_contact_matches_differences():
 @pytest.mark.parametrize("mass", ["lumped", pytest.param("consistent", marks=pytest.mark.slow)])
 def test_a_block_on_a_frictionless_slope_slides_at_g_sin_theta(mass):
     """Dynamic mode: a block resting on a frictionless floor tilted by θ = 20° under
-    gravity. The contact force is normal to the floor, so the centre of mass slides
-    down the slope at exactly g sin θ, -½ g sin θ t² (≤ 1e-6 relative; 6e-12
-    measured), stays on it (normal motion: the elastic settling, ~1e-6 of the slide),
-    and the floor carries W cos θ. The same problem rotated so that the floor is
-    horizontal (gravity tilted instead, no nodal frames) gives the same motion rotated
-    back (≤ 1e-6) and the same floor force."""
+    gravity. The contact force is normal to the floor, so the centre of mass slides down
+    the slope at exactly g sin θ, -½ g sin θ t² (≤ 1e-6 relative), stays on it (normal
+    motion: the elastic settling, ~1e-6 of the slide), and the floor carries W cos θ.
+    The same problem rotated so that the floor is horizontal (gravity tilted instead, no
+    nodal frames) gives the same motion rotated back (≤ 1e-6) and the same floor force."""
     th, g, T = np.deg2rad(20.0), 9.81, 0.2
     R = _rotated(th)
     block = rj.mesh.rectangle(0.01, 0.005, 4, 2)
@@ -496,8 +495,8 @@ def test_a_sticking_square_lets_the_semicircle_go_without_chatter():
     """The semicircle under a sticking square (dynamic): as the square retracts, nodes
     are released where they pull while the constraint's integration error leaves them
     penetrating the face by more than ε_g. Such a node must not be activated again at
-    the same instant (it was, and released again, without end: 3,000 events at one
-    instant); its activation is measured from its gap at the release. The run ends with
+    the same instant (and released again, without end); its activation is measured
+    from its gap at the release. The run ends with
     few events and loses contact when the quasi-static run does, up to inertia."""
     m = rj.mesh.semicircle(0.04, 6)
     traj = rj.Trajectory([0, 4, 8, 12, 16], [[0, 0], [0, -0.025], [0, -0.025], [0, 0], [0, 0]])
@@ -515,7 +514,7 @@ def test_a_sticking_square_lets_the_semicircle_go_without_chatter():
             rtol=1e-5,
         )
         res = rj.simulate(rj.Material.preset("sweets"), sc)
-        assert not bool(res.out_of_events) and int(res.n_events) < 40  # measured: 12 (dynamic)
+        assert not bool(res.out_of_events) and int(res.n_events) < 40
         lost[mode.name] = float(res.contact_lost[0])
     assert 8.0 < lost["dynamic"] < 12.0
     assert abs(lost["dynamic"] - lost["quasi-static"]) <= 0.05

@@ -138,9 +138,8 @@ def test_a_sweep_of_256_four_step_fits_finishes_in_chunks_and_equals_a_loop():
     run on one core each, see conftest.) The material's relaxation times (4 s, 0.45 s)
     lie inside the 10 s push and hold, so every fit is well determined; on a record that leaves a branch undetermined
     (clay's 300 s branch in 10 s), batched and single fits of the same noisy data differ
-    by the rounding of the batched arithmetic times the condition number (measured:
-    2e-7 relative on E where its standard error is 60 %), as two loops over differently
-    ordered sums would."""
+    by the rounding of the batched arithmetic times the condition number, as two loops
+    over differently ordered sums would."""
     from rheojax.estimate import FourStepData
     from rheojax.sweep import sweep_four_step
 
@@ -171,7 +170,7 @@ def switched_clay():
 def test_fe_route_recovers_every_parameter_and_shows_the_four_step_bias(switched_clay, tmp_path):
     """FE route on switched data (force + frames with a recovery track): every
     parameter within 1e-2. The four-step route, whose step 3 assumes no switch and a
-    relaxed last frame, is biased on the same data: measured here, reported by compare."""
+    relaxed last frame, is biased on the same data, and compare reports it."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", IdentifiabilityWarning)
         out = compare(switched_clay, truth=MATERIALS["clay"])
@@ -294,8 +293,7 @@ def test_finite_strain_fit_recovers_parameters_where_the_analytic_route_is_biase
     """The shipped synthetic experiment at 40 % compression (finite kinematics, force noise
     0.2 % of the peak, markers 5 µm): the FE route with finite kinematics recovers γ, E_i
     and the fast branch's viscosities to a few percent and fits the data to the noise;
-    the four-step route (a small-strain model) is far off (measured: E1 +191 %, force
-    RMS 22.9 N against 0.15 N). The slow branch (η₁, relaxation time ~300 s against a
+    the four-step route (a small-strain model) is far off. The slow branch (η₁, relaxation time ~300 s against a
     120 s record) is only loosely determined, and its standard error says so."""
     import json
     from pathlib import Path

@@ -306,8 +306,7 @@ def test_dynamic_energy_balance_and_dissipation():
     stored + kinetic energy + the energy dissipated by the branches and the dashpots,
     at every one of 30,001 save times; both dissipation rates are >= 0 throughout.
     (The balance is an identity of the ODE; what remains is the trapezoidal quadrature
-    of the powers, O(h²): measured 3.1e-4, 3.5e-5, 3.5e-6 of the work with 3,001,
-    10,001, 30,001 points.)"""
+    of the powers, O(h²).)"""
     from scipy.integrate import cumulative_trapezoid
 
     from rheojax.sim._simulate import operators
@@ -365,9 +364,8 @@ def test_dynamic_energy_balance_and_dissipation():
 def test_semicircle_plate_force_converges_under_mesh_refinement():
     """The paper's semicircle (radius 40 mm) pushed 15 mm (37 % of the radius) by a
     frictionless square, finite kinematics: the force converges as the mesh is refined
-    (4, 8, 16 rings): the differences shrink (measured 0.164 N, then 0.099 N: about
-    O(h^0.7), what node-on-face contact on a curved surface allows) and the 8-ring force
-    is within 2 % of the 16-ring one."""
+    (4, 8, 16 rings): the differences shrink (slowly: node-on-face contact on a curved
+    surface allows no better) and the 8-ring force is within 2 % of the 16-ring one."""
     peaks = []
     for rings in (4, 8, 16):
         mesh = rj.mesh.semicircle(0.04, rings)

@@ -1,4 +1,4 @@
-"""Nodal frames (rheojax.frames): the face frame, rotated dof vectors and rotated
+"""Nodal frames (rheojax.fe._frames): the face frame, rotated dof vectors and rotated
 matrices on the assembly's pattern, against dense linear algebra."""
 
 import jax.numpy as jnp

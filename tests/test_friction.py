@@ -48,8 +48,7 @@ def _slope_run(mu, slanted=True):
 @pytest.mark.parametrize("mu", [0.2, 0.6])
 def test_a_block_on_a_coulomb_slope(mu):
     """θ = 20°. With μ < tan θ the block slides and its centre of mass accelerates at
-    g (sin θ - μ cos θ) once sliding (fit over the second half: ≤ 1e-6 relative,
-    1.8e-10 measured; the issue asks ≤ 1e-3), the floor's tangential force being μ
+    g (sin θ - μ cos θ) once sliding (fit over the second half: ≤ 1e-6 relative), the floor's tangential force being μ
     times its normal force W cos θ. With μ > tan θ it stays: the centre moves by the
     elastic settling only (< 1 µm against 30 mm of sliding at μ = 0.2), and the floor
     carries the weight, tangentially W sin θ."""
@@ -119,8 +118,8 @@ def test_a_box_on_a_coulomb_tilted_half_space(mu):
     accelerating at g (sin θ - μ cos θ). A slide keeps its direction between events and
     turns where its velocity leaves a 1° cone, so the friction force errs in direction
     by < 1°: the bound on the acceleration's error is μ g cos θ (1 - cos 1°) / a = 1.8e-4
-    (asserted ≤ 2e-4; 1.6e-5 measured), on the sideways drift μ g cos θ sin 1° / a = 2e-2
-    of the slide (asserted; 5e-5 measured), and friction = μ·normal to 2e-4 (1.3e-5).
+    (asserted ≤ 2e-4), on the sideways drift μ g cos θ sin 1° / a = 2e-2 of the slide
+    (asserted), and friction = μ·normal to 2e-4.
     μ = 0.6: it stays (< 1 µm), the floor carrying the weight."""
     res, x, F = _slope_run_3d(mu)
     ts = np.asarray(res.ts)
@@ -191,11 +190,10 @@ def test_a_pushed_block_plateaus_in_dynamic_mode():
 @pytest.mark.slow  # fast tier: the plateau test (QS) and the slope test (dynamic)
 @pytest.mark.parametrize("mode", ["quasi-static", "dynamic"])
 def test_coulomb_tends_to_frictionless_and_to_stick(mode):
-    """μ = 0 equals the frictionless plate, μ = 1e-6 differs from it by O(μ), and
-    μ = 1000 equals the sticking plate (to the solver tolerance: ≤ 1e-7; measured
-    1e-11 / 3e-6 / 5e-9). Near μ = ∞ a top corner whose normal force vanishes leaves
-    the cone with both slides running against their friction (no consistent Coulomb
-    state) and is held, as the sticking plate holds it."""
+    """μ = 0 equals the frictionless plate, μ = 1e-6 differs from it by O(μ), and μ = 1000
+    equals the sticking plate (to the solver tolerance: ≤ 1e-7). Near μ = ∞ a top corner
+    whose normal force vanishes leaves the cone with both slides running against their
+    friction (no consistent Coulomb state) and is held, as the sticking plate holds it."""
     md = mode_from_name(mode)
 
     def cmp(a, b):
@@ -227,11 +225,10 @@ def test_a_box_pushed_diagonally_by_a_coulomb_plate_3d(mode):
     - Pushed, every top node ends up sliding, its force along its velocity (within
       the 1° cone of the push), and the plate's
       tangential force points along the push at μ times its normal force:
-      quasi-static ≤ 1e-7 (1e-8 measured) from t = 1.5 s; dynamic ≤ 2e-4 (the 1°
-      cone's bound, as for the slope; ~4e-5 measured) from t = 2 s, once the elastic
-      shear has built up. The dynamic run used up 3,000 events before t = 1.0004 s
-      without the damper (the light top nodes' velocity turned within microseconds of
-      each frozen direction); with it, a few hundred.
+      quasi-static ≤ 1e-7 from t = 1.5 s; dynamic ≤ 2e-4 (the 1° cone's bound, as for
+      the slope) from t = 2 s, once the elastic shear has built up. The dynamic run
+      needs the damper of the linearised friction direction: the light top nodes'
+      velocity turns within microseconds of each frozen direction.
     """
     from rheojax.sim import halfspace
 
@@ -268,7 +265,7 @@ def test_a_box_pushed_diagonally_by_a_coulomb_plate_3d(mode):
     assert np.abs(Ft / np.linalg.norm(Ft, axis=1, keepdims=True) - d / np.linalg.norm(d)).max() <= tol
     node_dir = lam[late][..., :2] / lt[late][..., None]
     # each node's force follows its own sliding velocity (within the 1° cone), which
-    # is the push's up to the body's creep (QS: 5e-5 measured)
+    # is the push's up to the body's creep
     assert np.abs(node_dir - d / np.linalg.norm(d)).max() <= np.sin(np.deg2rad(1.0))
     assert int(res.n_events) < 1000
 
@@ -343,11 +340,10 @@ def test_gradient_through_sliding_coulomb_contact_equals_central_differences():
     """Reverse mode through a run in which the plate's contacts stick, slide and
     re-stick: the gradient of a force-and-shape loss with respect to the branch moduli
     is finite (the norms of zero tangential forces and velocities had an infinite
-    derivative: NaN) and equals central differences (h = 1e-4) to 1e-5 relative
-    (2e-7 measured). It differed by 1.4e-3 while the slip velocities' jumps at the
-    kinks of the plate's path (1 s, and its end at 3 s) were located as events: the
-    root of a jump has no derivative, and its implicit one was spurious (7 s per unit
-    log-modulus for the event at 3 s). The kinks are segment bounds now."""
+    derivative: NaN) and equals central differences (h = 1e-4) to 1e-5 relative. The
+    slip velocities jump at the kinks of the plate's path (1 s, and its end at 3 s),
+    which are segment bounds: located as events, a jump's root has no derivative and
+    its implicit one is spurious."""
     import jax
     import jax.numpy as jnp
 

@@ -97,7 +97,7 @@ def test_switching_leaves_more_residual_deformation(flat_mesh, body):
     for sw in ("none", "time"):
         res = rj.simulate(mat, _scenario(flat_mesh, prot, body, switch=rj.Switch(sw)))
         h[sw] = -float(np.mean(np.asarray(res.u)[-1, top, 1]))
-    assert h["time"] > 2 * h["none"] > 0  # measured: 3.66 mm vs 0.81 mm at t = 20 s
+    assert h["time"] > 2 * h["none"] > 0
 
 
 @pytest.mark.parametrize("mode", [rj.Dynamic(), rj.QuasiStatic()])

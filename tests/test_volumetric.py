@@ -29,7 +29,7 @@ def _peak(nu, sc):
 
 def test_nodal_volume_does_not_lock_and_plain_p1_does():
     """ν = 0.499: the nodal formulation's plate force on 24 × 12 is within 2 % of its
-    48 × 24 value; plain P1 is > 20 % off (measured 28 %) and far stiffer."""
+    48 × 24 value; plain P1 is > 20 % off and far stiffer."""
     nodal = [_peak(0.499, _flat(n, "nodal")) for n in (24, 48)]
     plain = [_peak(0.499, _flat(n, "element")) for n in (24, 48)]
     assert abs(nodal[0] / nodal[1] - 1) <= 0.02

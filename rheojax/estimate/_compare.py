@@ -20,7 +20,8 @@ from ..io._experiment import Experiment, right_limit_index
 from ..sim._material import PARAM_NAMES, Material
 from ..sim._modes import AbstractMode
 from ..sim._simulate import simulate
-from ._fe_route import estimate_analytic, fit_fe, initial_guess
+from ._fe_fit import fit_fe, initial_guess
+from ._fourstep import estimate_analytic
 
 __all__ = ["compare", "evaluate", "format_table", "plot_comparison", "strain_statement"]
 

@@ -5,10 +5,10 @@ material, :func:`predicted_errors` simulates the test without noise and takes th
 route's Jacobian J of its residuals (:class:`rheojax.estimate.FEResiduals`: the force
 curve and every marker frame) at the prior. With the stated noise (independent,
 Gaussian: force noise as a fraction of the peak force, marker noise in metres, as
-:func:`rheojax.synthetic.synthetic_experiment` adds it) the covariance of the FE
+:func:`rheojax.estimate.synthetic_experiment` adds it) the covariance of the FE
 route's estimate is, to first order, the sandwich B⁻¹ (Jᵀ S J) B⁻¹ with B = JᵀJ and S
 the residuals' noise variances: the route minimises the unweighted sum of squares of
-its group-normalised residuals (:func:`rheojax.uncertainty.grouped_sandwich` is the same
+its group-normalised residuals (:func:`rheojax.estimate._uncertainty.grouped_sandwich` is the same
 formula with S estimated from a fit's residuals). The delta method maps it to the
 physical parameters. :func:`choose_protocol` takes the first of several planned
 tests (shortest first, say) whose every relative standard error is below a target.
@@ -30,7 +30,8 @@ from jaxtyping import Float
 from ..io._experiment import Experiment
 from ..sim._material import Material
 from ..sim._modes import AbstractMode
-from ._fe_route import FEResiduals, material_to_theta, param_names, physical_parameters
+from ._fe_residuals import FEResiduals
+from ._parameters import material_to_theta, param_names, physical_parameters
 from ._uncertainty import normalised_condition, sandwich_errors
 
 __all__ = ["Design", "predicted_errors", "choose_protocol"]

@@ -21,7 +21,7 @@ Positivity is by reparametrisation (logs, softmax, a logistic map for γ), never
 clipping. Standard errors come from the Gauss-Newton Hessian of each step.
 
 The route is an approximation: step 3 uses the *unswitched* identity and takes the last
-recorded frame for u(∞). :func:`rheojax.compare.compare` measures its bias beside the
+recorded frame for u(∞). :func:`rheojax.estimate.compare` measures its bias beside the
 FE route.
 """
 
@@ -170,7 +170,7 @@ class FourStepResult(eqx.Module):
 
 
 class MarkerGeometry(eqx.Module):
-    """The analytic patterns of a scenario (:func:`rheojax.analytic.geometry_factor`)
+    """The analytic patterns of a scenario (:func:`rheojax.estimate.geometry_factor`)
     at the markers."""
 
     scenario: Scenario

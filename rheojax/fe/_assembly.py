@@ -95,7 +95,7 @@ class Assembly(eqx.Module):
         mass_consistent: consistent mass on the pattern (kg).
         ell_slot, ell_cols: the same pattern row by row, padded to the widest row
             (ELLPACK): slot ``nnz`` is padding. A product in this form is a gather
-            and a row sum, no scatter -- 2-3x faster on CPU inside the time loop.
+            and a row sum, no scatter: cheaper on CPU inside the time loop.
         n_dof, dim: sizes (static).
     """
 
@@ -126,8 +126,9 @@ class Assembly(eqx.Module):
         """y = A x with A in the row form of :meth:`ell` (same result as :meth:`matvec`).
 
         The sum over a row's w slots is written out term by term: XLA fuses the w
-        gathers, products and additions into one loop, ~5x faster on CPU than the
-        gather-then-reduce ``jnp.sum(vals * x[cols], axis=1)`` (measured, 2D P1: w = 14)."""
+        gathers, products and additions into one loop on CPU, where the
+        gather-then-reduce ``jnp.sum(vals * x[cols], axis=1)`` materialises the gathered
+        (ndof, w) array first."""
         trail = (1,) * (x.ndim - 1)
         y = None
         for j in range(vals_ell.shape[1]):
@@ -155,7 +156,7 @@ def scatter_dofs(n: int, idx, vals: Float[Array, "k ..."]) -> Float[Array, "n ..
 def assemble(mesh: Mesh, thickness: float = 1.0, density: float = 1.0, nodal_volume: bool = False) -> Assembly:
     """Assemble Jλ, Jμ and both mass matrices of ``mesh`` (vectorised, numpy).
 
-    ``nodal_volume``: Jλ and Jμ of the averaged nodal volume (:mod:`rheojax.volumetric`,
+    ``nodal_volume``: Jλ and Jμ of the averaged nodal volume (:mod:`rheojax.fe._volumetric`,
     B̄ = B with θ replaced by its nodal average), on the wider two-ring pattern."""
     if mesh.dim == 2 and not thickness > 0:
         raise ValueError(f"thickness must be > 0, got {thickness}")

@@ -6,8 +6,8 @@ values d on the constrained dofs, the free dofs solve
 
 .. math:: R_f(u) = \big(∂_u W(u, ξ) - f\big)_f = 0, \qquad u_c = d .
 
-Newton: K_ff δ = -R_f with K the tangent (:func:`rheojax.hyperelastic.tangent_band`,
-factorised by :mod:`rheojax.linalg`); the factorisation is kept while the corrections
+Newton: K_ff δ = -R_f with K the tangent (:func:`rheojax.fe._hyperelastic.tangent_band`,
+factorised by :mod:`rheojax.fe._linalg`); the factorisation is kept while the corrections
 contract fast (ratio < 1/4) and refreshed otherwise. Where the tangent is not positive
 definite (a compressed body just released, compressive prestress) it is shifted,
 K_ff + σ s I with the smallest σ that factorises (Levenberg–Marquardt), so that δ is a
@@ -251,8 +251,8 @@ def solve_equilibrium(p: EquilibriumParams, guess: Float[Array, " ndof"], *, pro
 @eqx.filter_jit
 def _newton(problem: EquilibriumProblem, p: EquilibriumParams, guess: Float[Array, " ndof"]):
     # one trace per problem structure: a vector field calls this at every stage, save
-    # and output, each of which diffrax traces separately (the trace is cached here
-    # instead of repeated: finite-strain compiles took minutes before)
+    # and output, each of which diffrax traces separately; the trace is cached here
+    # instead of repeated
     return problem.newton(p, guess)
 
 

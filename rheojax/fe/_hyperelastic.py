@@ -26,7 +26,7 @@ linearises to the paper's model (``docs/finite.md`` has the derivation and tests
 
 Forces are gradients of the energies (``jax.grad``), tangents their element Hessians
 (``jax.hessian`` vmapped over elements) scattered straight into the band layout of
-:mod:`rheojax.linalg`, so the pattern and the factorisation are those of the linear
+:mod:`rheojax.fe._linalg`, so the pattern and the factorisation are those of the linear
 model. Where J ≤ 0 the logarithms use a placeholder (1) so that no NaN reaches a
 value or a gradient; :func:`jacobians` tells the callers, who reject such states.
 """
@@ -94,9 +94,9 @@ class Elements(eqx.Module):
         w: element measure times thickness (m² or m³ per unit depth), (m,).
         conn: element connectivity, (m, k).
         band_index: for each entry of each element matrix, its slot in the flat band
-            storage of the layout (:meth:`rheojax.linalg.BandedLayout.band_scatter`).
+            storage of the layout (:meth:`rheojax.fe._linalg.BandedLayout.band_scatter`).
         node_volume: Σ w_e over the elements around each node, (n,) (averaged nodal
-            volume only, else None; :mod:`rheojax.volumetric`).
+            volume only, else None; :mod:`rheojax.fe._volumetric`).
         seeds: with the averaged nodal volume, a colouring of the tangent's columns
             (no two columns of one colour share a row): one 0/1 seed vector per
             colour, (n_colours, ndof); ``entry_colour``, ``entry_row`` and
@@ -128,7 +128,7 @@ class Elements(eqx.Module):
 def elements(mesh: Mesh, thickness: float, asm: Assembly, layout: BandedLayout, averaged: bool = False) -> Elements:
     """:class:`Elements` of ``mesh`` on the assembly's pattern and band layout
     (``averaged``: F̄ of the averaged nodal volume; the pattern must be its two-ring one,
-    :func:`rheojax.assembly.assemble` with ``nodal_volume=True``)."""
+    :func:`rheojax.fe._assembly.assemble` with ``nodal_volume=True``)."""
     G, vol = element_gradients(mesh.nodes, mesh.elements)
     d = mesh.dim
     w = (thickness if d == 2 else 1.0) * vol
@@ -235,7 +235,7 @@ def _safe(J):
 
 
 def _averaged(el: Elements, F: Float[Array, "m 3 3"]) -> Float[Array, "m 3 3"]:
-    """F̄ = (J̄/J)^{1/d} F with J̄ the averaged nodal volume (:mod:`rheojax.volumetric`);
+    """F̄ = (J̄/J)^{1/d} F with J̄ the averaged nodal volume (:mod:`rheojax.fe._volumetric`);
     F itself for the element formulation."""
     if not el.averaged:
         return F
@@ -381,7 +381,7 @@ def tangent_band(
 ) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
     """The tangent stiffness Σ_i weights_i ∂²Ψ_i/∂u² (element Hessians by autodiff;
     with the averaged nodal volume, Hessian-vector products on the column colouring)
-    in band form (:meth:`rheojax.linalg.BandedLayout.band`)."""
+    in band form (:meth:`rheojax.fe._linalg.BandedLayout.band`)."""
     wts = jnp.ones(jnp.shape(mu)[:1]) if weights is None else jnp.asarray(weights)
     if el.averaged:
         assert el.seeds is not None and el.entry_colour is not None and el.entry_row is not None

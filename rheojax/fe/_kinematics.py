@@ -5,7 +5,7 @@ r"""Kinematics as a choice: small strain (the paper's model) or finite strain.
 - :class:`Finite`: total Lagrangian finite strain on the same P1 elements. Every
   spring is compressible neo-Hookean, every Maxwell branch has a viscous internal
   variable per element, c3 is a Newtonian dashpot on the rate of deformation
-  (:mod:`rheojax.hyperelastic` has the equations; ``docs/finite.md`` derives them).
+  (:mod:`rheojax.fe._hyperelastic` has the equations; ``docs/finite.md`` derives them).
 
 A body's kinematics is ``Body(kinematics=Finite())`` (or the strings ``"small"``,
 ``"finite"``, as in ``[body] kinematics = "finite"`` of a scenario file).

@@ -6,7 +6,7 @@ free dofs to values x_c on the constrained ones and to a body force f is
 .. math:: u_f = H x_c + g, \qquad H = -K_{ff}^{-1} K_{fc}, \qquad g = K_{ff}^{-1} f_f .
 
 The quasi-static vector field needs only products with H (see
-:mod:`rheojax.dynamics`), so H is formed once per constraint set, for the columns a
+:mod:`rheojax.sim._dynamics`), so H is formed once per constraint set, for the columns a
 *selection* P (n_dof × k) picks: one column per group of constrained dofs that provably
 share a value (static constraint sets), or one per dof of a superset (contact, where the
 active set is only known at run time). The analytic model's geometry factor is the
@@ -50,7 +50,7 @@ def lifting(
     """(H P, g) = (-K_ff^{-1} K_fc P, K_ff^{-1} f_f), zero on constrained rows.
 
     With sliding Coulomb contacts (``mix``: the row operation E of their friction
-    forces, :class:`rheojax.linalg.RowMix`) the free equations are those of E K:
+    forces, :class:`rheojax.fe._linalg.RowMix`) the free equations are those of E K:
     H = -(EK)_ff^{-1} (EK)_fc and g = (EK)_ff^{-1} (Ef)_f."""
     rhs = jnp.concatenate([asm.matvec(K, P), f[:, None]], axis=1)
     if mix is None:

@@ -110,37 +110,46 @@ def factor_block_tridiagonal(D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b
     return BandedCholesky(Sinv, F)
 
 
-def band_matvec(
-    D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], x: Float[Array, "nb b ..."]
-) -> Float[Array, "nb b ..."]:
-    """y = A x for the block-tridiagonal A (blocks D, L) in block layout."""
+def band_matvec(blocks: tuple[Float[Array, "nb b b"], ...], x: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
+    """y = A x in block layout for the block-tridiagonal A with ``blocks`` (D, L)
+    (symmetric: the super-diagonal blocks are Lᵀ) or (D, L, U): diagonal blocks D_k,
+    sub-diagonal L_k = A[k+1, k], super-diagonal U_k = A[k, k+1]."""
+    D, L = blocks[0], blocks[1]
     y = jnp.einsum("kij,kj...->ki...", D, x)
     if D.shape[0] > 1:
         y = y.at[1:].add(jnp.einsum("kij,kj...->ki...", L, x[:-1]))
-        y = y.at[:-1].add(jnp.einsum("kji,kj...->ki...", L, x[1:]))
+        if len(blocks) == 2:
+            y = y.at[:-1].add(jnp.einsum("kji,kj...->ki...", L, x[1:]))
+        else:
+            y = y.at[:-1].add(jnp.einsum("kij,kj...->ki...", blocks[2], x[1:]))
     return y
 
 
+def factor_blocks(blocks: tuple[Float[Array, "nb b b"], ...]) -> BandedCholesky | BandedLU:
+    """The factor of the block-tridiagonal matrix with ``blocks`` (see
+    :func:`band_matvec`): LDLᵀ for (D, L), SPD; block LU for (D, L, U)."""
+    return factor_block_tridiagonal(*blocks) if len(blocks) == 2 else factor_block_tridiagonal_lu(*blocks)
+
+
 @jax.custom_jvp
-def band_solve(
-    D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], rhs: Float[Array, "nb b ..."]
-) -> Float[Array, "nb b ..."]:
-    """A^{-1} rhs for the SPD block-tridiagonal A (blocks D, L), block layout.
+def band_solve(blocks: tuple[Float[Array, "nb b b"], ...], rhs: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
+    """A^{-1} rhs for the block-tridiagonal A with ``blocks`` (see :func:`band_matvec`),
+    block layout.
 
     Differentiated implicitly -- dx = A^{-1}(d rhs - dA x) -- so that neither forward
     nor reverse mode differentiates through the factorisation's scan: reverse mode
     costs one more solve and outer products on the band.
     """
-    return factor_block_tridiagonal(D, L).solve(rhs)
+    return factor_blocks(blocks).solve(rhs)
 
 
 @band_solve.defjvp
 def _band_solve_jvp(primals, tangents):
-    D, L, rhs = primals
-    dD, dL, drhs = tangents
-    fac = factor_block_tridiagonal(D, L)
+    blocks, rhs = primals
+    dblocks, drhs = tangents
+    fac = factor_blocks(blocks)
     x = fac.solve(rhs)
-    return x, fac.solve(drhs - band_matvec(dD, dL, x))
+    return x, fac.solve(drhs - band_matvec(dblocks, x))
 
 
 class BandedLU(eqx.Module):
@@ -181,35 +190,6 @@ def factor_block_tridiagonal_lu(
     G = jnp.einsum("kij,kjl->kil", L, Sinv[:-1])
     H = jnp.einsum("kij,kjl->kil", Sinv[:-1], U)
     return BandedLU(Sinv, G, H)
-
-
-def band_matvec_lu(
-    D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], U: Float[Array, "nb1 b b"], x: Float[Array, "nb b ..."]
-) -> Float[Array, "nb b ..."]:
-    """y = A x for the block-tridiagonal A (blocks D, L, U) in block layout."""
-    y = jnp.einsum("kij,kj...->ki...", D, x)
-    if D.shape[0] > 1:
-        y = y.at[1:].add(jnp.einsum("kij,kj...->ki...", L, x[:-1]))
-        y = y.at[:-1].add(jnp.einsum("kij,kj...->ki...", U, x[1:]))
-    return y
-
-
-@jax.custom_jvp
-def band_solve_lu(
-    D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b"], U: Float[Array, "nb1 b b"], rhs: Float[Array, "nb b ..."]
-) -> Float[Array, "nb b ..."]:
-    """A^{-1} rhs for the block-tridiagonal A (blocks D, L, U), block layout;
-    differentiated implicitly like :func:`band_solve`."""
-    return factor_block_tridiagonal_lu(D, L, U).solve(rhs)
-
-
-@band_solve_lu.defjvp
-def _band_solve_lu_jvp(primals, tangents):
-    D, L, U, rhs = primals
-    dD, dL, dU, drhs = tangents
-    fac = factor_block_tridiagonal_lu(D, L, U)
-    x = fac.solve(rhs)
-    return x, fac.solve(drhs - band_matvec_lu(dD, dL, dU, x))
 
 
 class RowMix(eqx.Module):
@@ -307,8 +287,8 @@ class BandedLayout(eqx.Module):
         nb, b = self.nb, self.b
         size = (2 * nb - 1) * b * b
         # a scatter-add: its transpose (reverse mode) is a cheap gather; the other way
-        # round costs reverse mode a scatter per factorisation (measured: +35 % on the
-        # FE gradient). Inside loops, keep bands of constant matrices (factor_band).
+        # round costs reverse mode a scatter per factorisation. Inside loops, keep
+        # bands of constant matrices (factor_band).
         flat = jax.ops.segment_sum(jnp.asarray(values), jnp.asarray(index), num_segments=size + 1)[:size]
         D = flat[: nb * b * b].reshape(nb, b, b)
         L = flat[nb * b * b :].reshape(nb - 1, b, b)
@@ -367,10 +347,10 @@ class BandedLayout(eqx.Module):
         free: Float[ArrayLike, " ndof"],
     ) -> Float[Array, "ndof ..."]:
         """x_f = (E A)_ff^{-1} rhs_f (rhs already premultiplied by E), differentiated
-        implicitly (:func:`band_solve_lu`)."""
+        implicitly (:func:`band_solve`)."""
         D, L, U = self.mixed_band(*self.band(values), mix, free)
         f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
-        return self.from_blocks(band_solve_lu(D, L, U, self.to_blocks(rhs * f))) * f
+        return self.from_blocks(band_solve((D, L, U), self.to_blocks(rhs * f))) * f
 
     def solve_values(
         self, values: Float[Array, " nnz"], rhs: Float[Array, "ndof ..."], free: Float[ArrayLike, " ndof"]
@@ -379,7 +359,7 @@ class BandedLayout(eqx.Module):
         call, differentiated implicitly (:func:`band_solve`)."""
         D, L = self.masked_band(values, free)
         f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
-        return self.from_blocks(band_solve(D, L, self.to_blocks(rhs * f))) * f
+        return self.from_blocks(band_solve((D, L), self.to_blocks(rhs * f))) * f
 
     def solve(
         self, fac: BandedCholesky | BandedLU, rhs: Float[Array, "ndof ..."], free: Float[ArrayLike, " ndof"]

@@ -77,10 +77,9 @@ class AutoVolumetric(AbstractVolumetric):
     """:class:`NodalVolume` where ν ≥ ``threshold``, else :class:`ElementVolume`.
 
     Attributes:
-        threshold: Poisson's ratio from which plain P1 locks noticeably (measured,
-            flat clay with a sliding plate at ν = 0.45: the 12 × 6 mesh's plate force is
-            4.3 % above the 48 × 24 one, 1.5 % with the nodal average; at ν = 0.3,
-            0.6 % and 0.3 %).
+        threshold: Poisson's ratio from which plain P1 locks noticeably: on a coarse
+            mesh its forces then exceed the converged ones by several per cent, where
+            the nodal average stays within about one.
     """
 
     threshold: float = eqx.field(static=True, default=LOCKING_POISSON)

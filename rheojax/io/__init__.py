@@ -20,9 +20,10 @@ from ._experiment import (
     write_experiment,
     write_force_csv,
 )
+from ._keys import toml_reference
 from ._output import write_result_npz, write_vtu_series
 from ._runfolder import OutputFolderError, RunFolder
-from ._schema import ScenarioFile, load_experiment, load_scenario, parse_scenario, toml_reference
+from ._schema import ScenarioFile, load_experiment, load_scenario, parse_scenario
 
 __all__ = [
     "ScenarioFile",

@@ -5,7 +5,7 @@ material -- that is what is estimated) with a force record and, optionally, mark
 frames: material points tracked by a camera. This module reads and writes the two CSV
 formats (force: ``t, force``; markers: ``t, id, x, y[, z]``), with errors that name the
 file and the line, and locates markers in the mesh. The experiment *file* (TOML) is
-read by :mod:`rheojax.schema`.
+read by :mod:`rheojax.io._schema`.
 """
 
 from __future__ import annotations

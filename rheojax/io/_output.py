@@ -1,5 +1,5 @@
 """Writing simulation results: arrays (``.npz``) and ParaView time series (``.vtu`` +
-``.pvd``). The force CSV is written by :func:`rheojax.experiment.write_force_csv`, which
+``.pvd``). The force CSV is written by :func:`rheojax.io.write_force_csv`, which
 reads the same format."""
 
 from __future__ import annotations

@@ -1,15 +1,13 @@
 """The TOML reader: scenario files and experiment files (one reader for both).
 
-Every section and key a file may hold is declared in :data:`KEYS` with its meaning
-(SI units throughout); the reader reads only declared keys (reading an undeclared one is
-a bug the test suite catches), reports unknown ones by file, section and name, and
-checks every value's type and range. :func:`toml_reference` renders :data:`KEYS` as the
-reference page of the documentation (a test keeps the page and the reader in step).
+Every section and key a file may hold is declared in :mod:`rheojax.io._keys` with its
+meaning (SI units throughout); the reader reads only declared keys (reading an
+undeclared one is a bug the test suite catches), reports unknown ones by file, section
+and name, and checks every value's type and range.
 """
 
 from __future__ import annotations
 
-import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ..mesh import _mesh as meshlib
+from .. import mesh as meshlib
 from ..sim import Body, Scenario, ScenarioError, Switch, flat_compression
 from ..sim._material import Material, MaterialError
 from ..sim._modes import mode_from_name
@@ -35,160 +33,17 @@ from ._experiment import (
     read_markers_csv,
 )
 from ._files import read_text
+from ._keys import KEYS, declared_key
 
 __all__ = [
-    "KEYS",
-    "declared_key",
     "ScenarioFile",
     "read_toml",
     "parse_scenario",
     "load_scenario",
     "load_experiment",
-    "toml_reference",
 ]
 
 _NUM = (int, float)
-
-
-# section -> key -> meaning. "fixed" and "instrument" are arrays of tables
-# ([[fixed]], [[instrument]]); "data" belongs to experiment files only.
-KEYS: dict[str, dict[str, str]] = {
-    "mesh": {
-        "shape": 'the body: "rectangle" | "disk" | "semicircle" | "polygon" | "file" (2D); '
-        '"box" | "cylinder" | "hemisphere" (3D, z up)',
-        "width": "rectangle, box: size along x (m)",
-        "height": "rectangle: size along y; box, cylinder: size along z (m)",
-        "depth": "box: size along y (m)",
-        "nx": "rectangle, box: cells along x",
-        "ny": "rectangle, box: cells along y",
-        "nz": "box, cylinder: cells along z (cylinder default 4)",
-        "diagonal": 'rectangle: how each cell is split, "right" (default) | "left" | "alternate" | "crossed"',
-        "radius": "disk, semicircle, cylinder, hemisphere: radius (m)",
-        "n_rings": "disk, semicircle (default 8), cylinder (default 4): rings of cells",
-        "center": "disk, semicircle: centre [x, y] (m; default [0, 0])",
-        "vertices": "polygon: outline [[x, y], ...] (m)",
-        "h": "polygon: element size (m); hemisphere: element size (m; needs gmsh)",
-        "path": "file: a mesh file that meshio reads (.msh, .vtu, .xdmf), relative to the scenario file",
-        "orient": "file: reorient inverted elements instead of refusing them (default false)",
-    },
-    "material": {
-        "preset": '"clay" | "sweets" (Table I of the paper); the other keys set or override values',
-        "poisson": "Poisson's ratio",
-        "E<i>": "spring modulus of branch i = 1, 2, ... (Pa)",
-        "c<i>": "base viscosity of branch i (Pa s); with two branches c3 is the parallel dashpot",
-        "alpha<i>": "dual-moduli offset of branch i (Pa s): viscosity c_i + kappa alpha_i",
-        "c_parallel": "the parallel dashpot (Pa s) when there are three or more branches",
-    },
-    "body": {
-        "density": "density (kg/m^3; default 1000)",
-        "thickness": "2D: out-of-plane thickness (m; default 1)",
-        "gravity": "gravitational acceleration along -y (2D) or -z (3D) (m/s^2; default 0)",
-        "plane": '2D hypothesis: "strain" (default) | "stress"',
-        "kinematics": '"small" (default: the paper\'s linearised model) | "finite" (neo-Hookean finite strain)',
-        "volumetric": '"auto" (default: "nodal" where Poisson >= 0.45) | "element" (plain P1) | "nodal" '
-        "(averaged nodal volume, locking-free for nearly incompressible materials)",
-    },
-    "protocol": {
-        "kind": '"push-hold-release" (default) | "piecewise-linear" (a plate) | "instruments" '
-        "(with [[fixed]] and [[instrument]] tables)",
-        "speed": "push-hold-release: plate speed (m/s, downwards)",
-        "push_time": "push-hold-release: duration of the push (s)",
-        "hold_time": "push-hold-release: duration of the hold (s; default 0)",
-        "end_time": "end of the simulation (s; push-hold-release default: the release)",
-        "times": "piecewise-linear: knot times of the plate trajectory (s)",
-        "displacements": "piecewise-linear: plate displacement at each knot (m, negative = down)",
-        "release_time": "piecewise-linear: when the plate lets go (s; default never)",
-        "plate": 'plate protocols: "stick" (held sideways, default) | "slip" (frictionless)',
-        "top": 'plate protocols: node set pushed by the plate (default "top")',
-        "bottom": 'plate protocols: node set fixed to the ground (default "bottom")',
-    },
-    "fixed": {
-        "node_set": "a node set of the mesh (e.g. bottom, top, left, right)",
-        "components": 'directions held, e.g. ["x", "y"] (default: all)',
-        "name": "label of its reaction (default: the node set's name)",
-    },
-    "instrument": {
-        "name": "label of its force",
-        "shape": '2D: "square" | "rectangle" | "polygon" | "halfplane"; 3D: "box" | "halfspace"',
-        "friction": '"frictionless" (default; slanted faces: small strain only) | "stick" | a number μ >= 0: '
-        "Coulomb friction with that coefficient (small strain)",
-        "center": "square, rectangle, box: centre (m)",
-        "side": "square: side length (m)",
-        "width": "rectangle: size along x (m)",
-        "height": "rectangle: size along y (m)",
-        "size": "box: edge lengths [x, y, z] (m)",
-        "vertices": "polygon: convex outline [[x, y], ...] (m, either orientation)",
-        "point": "halfplane, halfspace: a point on the surface (m)",
-        "normal": "halfplane, halfspace: outward normal (out of the instrument)",
-        "times": "knot times of the instrument's translation (s; none: it stays fixed)",
-        "<axis>": "x, y (, z): the translation at each knot (m; default 0)",
-    },
-    "switch": {
-        "criterion": 'when kappa switches from +1 to -1: "time" (default with a release) | "contact-loss" (the '
-        'body has let go of the instrument) | "separation-onset" (the body starts to let go) | "none"',
-        "time": "time criterion: the switch time (s; default: the release)",
-        "instrument": "contact criteria: the instrument (or prescribed plate) whose separation switches",
-        "after": "contact criteria: separations before this time do not switch (s; default 0)",
-    },
-    "solver": {
-        "mode": '"quasi-static" (default) | "dynamic"',
-        "rtol": "relative tolerance of the adaptive steps (default 1e-6)",
-        "atol": "absolute tolerance, in units of the state's scale (default: rtol)",
-        "psi": "CSM frequency psi of the constraint stabilisation (1/s; default 2000)",
-        "mass": 'dynamic mode: "lumped" (default) | "consistent"',
-        "damping": "dynamic mode: stiffness-proportional damping beta_K (s; default 1e-4; 0: none)",
-        "max_steps": "step limit of each segment (default 16384)",
-        "max_events": "bound on contact events (segments) per simulation (default: from the number of contact "
-        "pairs; instruments only)",
-    },
-    "output": {
-        "n_save": "number of evenly spaced save times (default 201)",
-        "times": "explicit save times (s), instead of n_save",
-        "snapshots": "times of the deformed-mesh snapshots (s; default: start, end of push, release, end)",
-        "animation": "file name of a GIF animation to write (2D)",
-    },
-    "data": {
-        "force": "force CSV, relative to the experiment file (columns t, force; compression positive)",
-        "markers": "marker CSV (columns t, id, x, y[, z]; the first frame at t = 0)",
-        "force_columns": 'names of the time and force columns (default ["t", "force"])',
-        "marker_columns": 'names of the time, id and coordinate columns (default ["t", "id", "x", "y"])',
-        "time_unit": '"s" (default) | "ms"',
-        "force_unit": '"N" (default) | "mN" | "kN"',
-        "length_unit": '"m" (default) | "mm" | "um"',
-        "note": 'free text, e.g. "synthetic: ..."',
-        "force_positive": '"compression" (default) | "tension": the sign convention of the force column',
-    },
-}
-_PATTERNS = {"material": re.compile(r"(E|c|alpha)[1-9][0-9]*"), "instrument": re.compile(r"[xyz]")}
-
-
-def declared_key(kind: str, key: str) -> bool:
-    pat = _PATTERNS.get(kind)
-    return key in KEYS[kind] or (pat is not None and pat.fullmatch(key) is not None)
-
-
-def toml_reference() -> str:
-    """The scenario and experiment file reference (Markdown), from :data:`KEYS`."""
-    titles = {
-        "fixed": "[[fixed]] (protocol kind instruments)",
-        "instrument": "[[instrument]] (protocol kind instruments)",
-        "data": "[data] (experiment files only)",
-    }
-    out = [
-        "# Scenario and experiment files",
-        "",
-        "Scenario files are TOML, in SI units. An experiment file is a scenario file without",
-        "`[material]` (that is what is estimated) and with a `[data]` section. Every key is",
-        "checked: an unknown key, a wrong type or a value out of range is reported with the",
-        "file, the section and the key. This page is generated from the reader's own table of",
-        "keys (`rheojax.schema.KEYS`), and a test keeps the two equal.",
-        "",
-    ]
-    for kind, keys in KEYS.items():
-        out += [f"## {titles.get(kind, f'[{kind}]')}", "", "| key | meaning |", "|---|---|"]
-        out += [f"| `{k}` | {v} |" for k, v in keys.items()]
-        out.append("")
-    return "\n".join(out)
 
 
 @dataclass
@@ -217,7 +72,7 @@ class _Section:
 
     def get(self, key: str, kind: type, default: Any = ..., *, choices=None, positive=False, nonneg=False) -> Any:
         if not declared_key(self.kind, key):
-            raise AssertionError(f"the reader reads [{self.kind}] {key}, which rheojax.schema.KEYS does not declare")
+            raise AssertionError(f"the reader reads [{self.kind}] {key}, which the reader's KEYS do not declare")
         self.used.add(key)
         if key not in self.t:
             if default is ...:

@@ -3,21 +3,9 @@ named node sets, its generators, and meshio file reading."""
 
 from __future__ import annotations
 
-from ._mesh import (
-    Mesh,
-    MeshError,
-    box,
-    centroids,
-    cylinder,
-    disk,
-    element_groups,
-    hemisphere,
-    polygon,
-    read,
-    rectangle,
-    semicircle,
-    signed_volumes,
-)
+from ._generators import box, cylinder, disk, hemisphere, polygon, rectangle, semicircle
+from ._mesh import Mesh, MeshError, centroids, element_groups, signed_volumes
+from ._read import read
 
 __all__ = [
     "Mesh",

@@ -21,16 +21,16 @@ from where it touched). A *Coulomb* contact (``friction = μ``) sticks while the
 tangential force stays inside the cone, |λ_t| ≤ μ f_n, and slides otherwise: the
 tangential dof is then free and carries the force -s μ f_n, s the sliding direction,
 with f_n the (constrained) normal multiplier -- a row operation on the equations
-(:class:`rheojax.linalg.RowMix`), so each segment stays affine. Stick -> slip is an
+(:class:`rheojax.fe._linalg.RowMix`), so each segment stays affine. Stick -> slip is an
 event where the cone is left, slip -> stick one where the sliding velocity reverses.
 In 3D a slide keeps its direction ŝ between events (so that the segment stays affine)
 and a new segment starts, with ŝ along the velocity, where the velocity leaves a cone
 of 1° about ŝ: the friction force's direction is right to within that angle (slow
-slides keep their direction: see :mod:`rheojax.events`).
+slides keep their direction: see :mod:`rheojax.sim._events`).
 A *frictionless* contact constrains the normal component only;
 the constraint machinery is dof-wise, which is exact when the face normal is an axis
 (±x, ±y or ±z). On a slanted face the node's dofs are rotated into a frame whose axis
-is the face normal (:mod:`rheojax.frames`) for as long as the contact lasts, so both
+is the face normal (:mod:`rheojax.fe._frames`) for as long as the contact lasts, so both
 kinds work on faces of any orientation: convex polygons (:func:`polygon_instrument`)
 and half-planes / half-spaces. (A node held by a boundary constraint keeps the global
 frame: while that constraint is active, a slanted frictionless face does not act on
@@ -132,7 +132,7 @@ def contact_setup(
             nodes fixed in every direction throughout).
         penetration_tol: contact activates at this penetration (m; default 1e-6 of the
             largest prescribed or instrument displacement, see
-            :func:`rheojax.protocol.displacement_scale`).
+            :func:`rheojax.sim._protocol.displacement_scale`).
         max_events: bound on contact events (segments) per simulation.
         loss_instrument, loss_after: the instrument whose contact loss switches κ
             (-1: none), and the time before which losses do not switch.
@@ -167,9 +167,9 @@ def contact_setup(
         eps = float(penetration_tol)
     n_pairs = len(cand) * len(instruments)
     n_segments = len(bounds) - 1
-    # 3D Coulomb friction: a slide also ends where its velocity turns (rheojax.sim._friction.TURN_DEG),
-    # many times while the block's vibrations die out (a box sliding down a slope: ~30 per
-    # pair; pressed, then pushed diagonally: ~41): twice the most measured
+    # 3D Coulomb friction: a slide also ends where its velocity turns
+    # (rheojax.sim._friction.TURN_DEG), many times while a block's vibrations die out
+    # (tens of times per pair)
     turns = d == 3 and has_coulomb(instruments)
     per_pair, cap = (80, 5000) if turns else (4, 2000)
     bound = int(max_events) if max_events is not None else int(min(per_pair * n_pairs + 2 * n_segments + 8, cap))
@@ -240,7 +240,7 @@ class ContactTargets(eqx.Module):
         return owner
 
     def node_frames(self, n_nodes: int) -> Float[Array, "n dim dim"]:
-        """The frame of every node (:mod:`rheojax.frames`): the face frame of the
+        """The frame of every node (:mod:`rheojax.fe._frames`): the face frame of the
         slanted frictionless or Coulomb face a node presses (:meth:`frame_owner`),
         else the identity."""
         d = self.instruments[0].dim
@@ -323,7 +323,7 @@ class ContactTargets(eqx.Module):
         """The sliding Coulomb contacts, per superset dof: the instrument it slides on
         (-1: none), and the row operation that puts the friction force -μ f_n ŝ on a
         sliding node: its tangential row b (axis t_b) gains ``coef`` = μ σ (t_b·ŝ) times
-        row ``src``, the node's normal dof a (f_n = σ λ_a; :class:`rheojax.linalg.RowMix`)."""
+        row ``src``, the node's normal dof a (f_n = σ λ_a; :class:`rheojax.fe._linalg.RowMix`)."""
         st = self.setup
         ni = len(self.instruments)
         d = self.instruments[0].dim

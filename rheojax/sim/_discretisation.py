@@ -28,11 +28,11 @@ class Discretisation(eqx.Module):
     """The mesh work of a scenario: assembly and band layout of the body's mesh.
 
     Attributes:
-        asm: Jλ, Jμ and mass matrices on one sparse pattern (:mod:`rheojax.assembly`).
-        layout: block-banded layout of that pattern (:mod:`rheojax.linalg`).
+        asm: Jλ, Jμ and mass matrices on one sparse pattern (:mod:`rheojax.fe._assembly`).
+        layout: block-banded layout of that pattern (:mod:`rheojax.fe._linalg`).
         body: thickness, density, gravity, plane hypothesis, kinematics.
         elements: per-element data of the finite-strain laws and the strain
-            diagnostics (:mod:`rheojax.hyperelastic`).
+            diagnostics (:mod:`rheojax.fe._hyperelastic`).
         nodal: with ``body.volumetric`` "auto", the same discretisation with the
             averaged nodal volume (chosen by :meth:`resolve` from ν; built the first
             time a material asks for it), else None.
@@ -70,7 +70,7 @@ class Discretisation(eqx.Module):
     def resolve(self, poisson: Float[ArrayLike, "*batch"]) -> Discretisation:
         """The discretisation a material with Poisson's ratio ``poisson`` runs on: this
         one, or with ``"auto"`` the averaged nodal volume where ν ≥ the threshold
-        (:class:`rheojax.volumetric.AutoVolumetric`; a traced ν takes this one)."""
+        (:class:`rheojax.AutoVolumetric`; a traced ν takes this one)."""
         vol = self.body.volumetric
         if self.nodal is not None and isinstance(vol, AutoVolumetric):
             return self.select(isinstance(vol.resolve(poisson), NodalVolume))

@@ -31,7 +31,7 @@ its resolvent need only products with H, no solve. When the constraint set chang
 the elastic jump that restores equilibrium with the new free set (c3 = 0).
 
 Both terms are affine in the state for a fixed κ and constraint set, and expose their
-resolvent (I - θJ)^{-1} for :class:`rheojax.solvers.LinearESDIRK`.
+resolvent (I - θJ)^{-1} for :class:`rheojax.sim._solvers.LinearESDIRK`.
 """
 
 from __future__ import annotations
@@ -61,10 +61,6 @@ class State(eqx.Module):
         q: spring elongation field of each Maxwell branch, (N, ndof).
         u: nodal displacements, (ndof,).
         v: nodal velocities (dynamic mode; ``None`` in the quasi-static one).
-
-    (The field order q, u, v is the leaf order the solver's loop carries, as in the dict
-    {"q", "u", "v"} this replaced: with u first, the dynamic contact benchmark measured
-    1.12x the previous code in two rounds, with this order 0.99x -- noisy machine.)
     """
 
     q: Float[Array, "N ndof"]
@@ -82,7 +78,7 @@ class Outputs(eqx.Module):
         reactions: total reaction per constraint (and instrument) and component (N).
         inst_force: compressive contact force of each instrument (N), or None.
         jmin, strain: smallest element J = det F and largest principal strain
-            (:func:`rheojax.hyperelastic.peak_strain`), added by the drivers.
+            (:func:`rheojax.fe._hyperelastic.peak_strain`), added by the drivers.
     """
 
     u: Float[Array, " ndof"]

@@ -1,7 +1,7 @@
 r"""Event-driven simulation with contact: the active set changes only at events.
 
 Between events the set of active contacts is fixed and the vector fields are affine,
-so :class:`rheojax.solvers.LinearESDIRK` applies unchanged. A ``jax.lax.scan`` over
+so :class:`rheojax.sim._solvers.LinearESDIRK` applies unchanged. A ``jax.lax.scan`` over
 at most ``max_events`` segments runs one ``diffeqsolve`` per segment (compiled once)
 with a ``diffrax.Event`` whose condition is
 
@@ -27,7 +27,7 @@ The pair state (active, face, sticking offset) lives in the scan carry
 finding) and so is the solution.
 
 A segment in which nodes press slanted frictionless faces runs in nodal frames
-(:mod:`rheojax.frames`): its operators and its state are rotated at the segment's
+(:mod:`rheojax.fe._frames`): its operators and its state are rotated at the segment's
 start, and its state back at its end; the carry, the saved outputs and the event
 functions are always in global coordinates.
 """
@@ -69,8 +69,8 @@ SAVE_WINDOW = 32
 
 class StepBisection(optx.Bisection):
     """Bisection of the step in which the event function crossed zero (falling, so
-    ``flip=True``: positive at the step's start). Unlike Newton -- which cycles on
-    the kinks of the minimum over pairs, seen when a falling body lands and
+    ``flip=True``: positive at the step's start). Unlike Newton -- which can cycle on
+    the kinks of the minimum over pairs, e.g. where a falling body lands and
     chatters -- it cannot fail: each iteration halves the bracket, ~30 cheap
     dense-output evaluations per event. It stops on the bracket width alone (the
     event function is a minimum over pairs with values of different units)."""
@@ -275,7 +275,7 @@ class EventLoop(eqx.Module):
     @property
     def damped(self) -> bool:
         """Whether sliding nodes carry the damper of the linearised friction direction
-        (:meth:`rheojax.contact.ContactTargets.damper`): 3D Coulomb contacts in the
+        (:meth:`rheojax.sim._contact.ContactTargets.damper`): 3D Coulomb contacts in the
         dynamic mode, where a light sliding node turns its velocity faster than
         events could follow. (In 2D the direction can only reverse; quasi-static
         velocities follow the equilibrium.)"""

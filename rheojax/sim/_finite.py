@@ -1,12 +1,12 @@
-r"""The vector fields at finite strain (:class:`rheojax.kinematics.Finite`), both modes.
+r"""The vector fields at finite strain (:class:`rheojax.Finite`), both modes.
 
 State (:class:`FiniteState`): the branches' viscous internal variables ξ (per branch
-and element, :mod:`rheojax.hyperelastic`), the displacements u (in the scenario's
+and element, :mod:`rheojax.fe._hyperelastic`), the displacements u (in the scenario's
 unit ``su``) and, in the dynamic mode, the velocities v (in ``sv``).
 
 Quasi-static (:class:`FiniteQuasiStaticTerm`): at every evaluation the free dofs are
 put in nonlinear equilibrium with the constrained values d(t) and the current ξ
-(:func:`rheojax.equilibrium.solve_equilibrium`, Newton from the state's u). Then
+(:func:`rheojax.fe._equilibrium.solve_equilibrium`, Newton from the state's u). Then
 ξ' is the flow rule at that equilibrium and u' = ∂u*/∂ξ · ξ' + ∂u*/∂d · d', the
 implicit-function derivative, so that the state's u tracks the equilibrium and each
 Newton solve starts next to it (one or two iterations). The state's u is only that
@@ -21,7 +21,7 @@ c3 > 0 is not offered in this mode (it would make u a stiff state of its own).
 Dynamic (:class:`FiniteDynamicTerm`): M v' = f - ∂W/∂u - C(u) v + λ with the
 neo-Hookean springs, the finite-strain dashpot c_v = c3 + β_K ΣE_i, CSM rows as in
 the small-strain model, and ξ' the flow rule. The implicit stages are solved by
-modified Newton (:class:`rheojax.solvers.NewtonESDIRK`) with one banded factorisation
+modified Newton (:class:`rheojax.sim._solvers.NewtonESDIRK`) with one banded factorisation
 of M + θC + θ² Σ_i w_i K_i per step (K_i branch i's tangent at the step start,
 w_i = 1/(1 + θ r_i) from eliminating ξ), reused across the stages.
 """
@@ -68,8 +68,8 @@ class FiniteNorm(eqx.Module):
     """The step-size controller's norm of a finite-strain state: the RMS norm with ξ
     (dimensionless) in units of ``strain_unit``, the strain the forcing imposes (the
     displacement unit over the body's size), as u is in units of su. Without it ξ,
-    ~1e-4 at small strain, was controlled only to the absolute tolerance: a relaxation
-    of 8.5 s took one step of 7.6 s at rtol 1e-6, its force 1.5e-4 off."""
+    ~1e-4 at small strain, would be controlled only to the absolute tolerance, and a
+    relaxation would be crossed in one step."""
 
     strain_unit: float = eqx.field(static=True)
 
@@ -81,7 +81,7 @@ class FiniteNorm(eqx.Module):
 
 class _FiniteTerm(SegmentTerm):
     # E and r: (N,), or (N, m) per branch and element for a heterogeneous body
-    # (rheojax.material.Heterogeneous); gl, gm, c3: scalars or per element (m,)
+    # (rheojax.Heterogeneous); gl, gm, c3: scalars or per element (m,)
     el: hy.Elements
     layout: BandedLayout
     gl: Float[Array, " *em"]
@@ -231,7 +231,7 @@ class FiniteDynamicTerm(_FiniteTerm):
         lay = self.layout
 
         def band(B, z):
-            return lay.from_blocks(band_matvec(B[0], B[1], lay.to_blocks(z)))
+            return lay.from_blocks(band_matvec(B, lay.to_blocks(z)))
 
         _, dR = jax.jvp(
             lambda xi: self.internal(prepared.u0, xi), (prepared.xi0,), (hy.per_element(w)[..., None] * xxi,)

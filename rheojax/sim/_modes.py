@@ -1,7 +1,7 @@
 r"""Simulation modes: quasi-static and dynamic, as types.
 
 A mode owns everything that differs between the massless limit and the inertial model
-(the vector fields themselves are in :mod:`rheojax.dynamics`):
+(the vector fields themselves are in :mod:`rheojax.sim._dynamics`):
 
 - the state it integrates (:meth:`AbstractMode.initial_state`),
 - the term of a segment (:meth:`AbstractMode.term`) from the per-simulation
@@ -11,7 +11,7 @@ A mode owns everything that differs between the massless limit and the inertial 
 - the first step, the step-size controller and the reverse-mode adjoint.
 
 Both simulation drivers (:mod:`rheojax.simulate` for static constraint sets,
-:mod:`rheojax.events` for contact) build their terms here, so the two cannot drift.
+:mod:`rheojax.sim._events` for contact) build their terms here, so the two cannot drift.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ class Operators(eqx.Module):
         gl, gm: Lamé factors per unit modulus (per element for a heterogeneous body).
         kinematics: small or finite strain.
         frames: nodal frames (n_nodes, d, d) the operators are expressed in
-            (:mod:`rheojax.frames`; None: global coordinates), see :meth:`rotated`;
+            (:mod:`rheojax.fe._frames`; None: global coordinates), see :meth:`rotated`;
             blocks: the pattern's node blocks that rotate matrix values (with frames).
     """
 
@@ -82,7 +82,7 @@ class Operators(eqx.Module):
         return isinstance(self.kinematics, Finite)
 
     def rotated(self, frames: Float[Array, "n d d"]) -> Operators:
-        """The operators in the nodal frames ``frames`` (:mod:`rheojax.frames`): the
+        """The operators in the nodal frames ``frames`` (:mod:`rheojax.fe._frames`): the
         stiffness Tᵀ K T on the same pattern and the body force Tᵀ f (the mass follows
         in the dynamic mode: :meth:`Dynamic.mass_values`). Small strain only."""
         if self.finite:
@@ -106,7 +106,7 @@ class Operators(eqx.Module):
     def error_norm(self, length: float) -> Callable:
         """The step-size controller's norm for this state (``length``: the body's
         size): the RMS norm, with a finite-strain state's ξ in units of su / length
-        (:class:`rheojax.finite.FiniteNorm`)."""
+        (:class:`rheojax.sim._finite.FiniteNorm`)."""
         return FiniteNorm(self.su / length) if self.finite else optx.rms_norm
 
     def finite_fields(self) -> dict:
@@ -128,7 +128,7 @@ class ConstraintView(eqx.Module):
         n_owner: number of owners.
         targets: ``targets(t, ref) -> (d, d')`` at ``cdofs``.
         lift_dofs, lift_cols, lift_vals, n_lift: the lifting selection P
-            (:func:`rheojax.lifting.selection`); ``rep``: one position in ``cdofs``
+            (:func:`rheojax.fe._lifting.selection`); ``rep``: one position in ``cdofs``
             per column of P (a constrained value is constant on a column's dofs).
         lift_key: a hashable key under which the segment's lifting may be shared with
             other segments of the same simulation (None: not shared).
@@ -137,7 +137,7 @@ class ConstraintView(eqx.Module):
             ``cdofs`` slide (their contact force is reported like a multiplier).
         damp: dynamic 3D Coulomb contacts: the damper of the linearised friction
             direction on the sliding dofs (None: none;
-            :meth:`rheojax.contact.ContactTargets.damper`).
+            :meth:`rheojax.sim._contact.ContactTargets.damper`).
     """
 
     free: Float[Array, " ndof"]
@@ -211,7 +211,7 @@ class AbstractMode(eqx.Module):
         self, rtol: float, atol: float, norm: Callable = optx.rms_norm
     ) -> diffrax.AbstractAdaptiveStepSizeController:
         """The step-size controller (before clipping to the protocol's kinks); ``norm``
-        measures the scaled error of a step (a batch: :func:`rheojax.lockstep.batch_norm`)."""
+        measures the scaled error of a step (a batch: :func:`rheojax.sweep._lockstep.batch_norm`)."""
 
     @abc.abstractmethod
     def adjoint(self) -> diffrax.AbstractAdjoint:
@@ -303,10 +303,10 @@ class QuasiStatic(AbstractMode):
         return diffrax.PIDController(rtol=rtol, atol=atol, norm=norm)
 
     def adjoint(self) -> diffrax.RecursiveCheckpointAdjoint:
-        # Quasi-static solves take few steps per segment (12 for a push-hold-release):
-        # a checkpoint per step (32 slots: the state only, no factorisation is carried)
-        # avoids the recomputation of diffrax's default schedule (an FE gradient at
-        # 1,035 nodes: ~3x the forward solve instead of ~8x).
+        # Quasi-static solves take few steps per segment (a dozen for a
+        # push-hold-release): a checkpoint per step (32 slots: the state only, no
+        # factorisation is carried) avoids the recomputation of diffrax's default
+        # schedule.
         return diffrax.RecursiveCheckpointAdjoint(checkpoints=32)
 
 

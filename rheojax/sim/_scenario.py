@@ -241,14 +241,14 @@ class Scenario(eqx.Module):
         return self.options.psi * self.schedule.su
 
     def memory_estimate(self, averaged: bool | None = None) -> dict[str, int]:
-        """Bytes one simulation of this scenario needs (:func:`rheojax.resources.estimate_bytes`),
+        """Bytes one simulation of this scenario needs (:func:`rheojax._resources.estimate_bytes`),
         on the discretisation it runs on (``averaged``: the averaged-nodal-volume one;
         None: the default)."""
         return estimate_bytes(*self._sizes(averaged), finite=isinstance(self.body.kinematics, Finite))
 
     def check_memory(self, averaged: bool | None = None) -> dict[str, int]:
-        """:meth:`memory_estimate`, raising :class:`rheojax.resources.ResourceError` when
-        it exceeds the available memory (:func:`rheojax.resources.check_memory`)."""
+        """:meth:`memory_estimate`, raising :class:`rheojax._resources.ResourceError` when
+        it exceeds the available memory (:func:`rheojax._resources.check_memory`)."""
         return check_memory(*self._sizes(averaged), finite=isinstance(self.body.kinematics, Finite))
 
     def _sizes(self, averaged: bool | None) -> tuple[int, int, int, int]:

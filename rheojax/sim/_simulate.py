@@ -50,7 +50,7 @@ def require_x64() -> None:
 
 def reverse_adjoint(scenario: Scenario) -> diffrax.AbstractAdjoint:
     """The reverse-mode adjoint ``simulate`` uses by default (the mode's:
-    :meth:`rheojax.modes.AbstractMode.adjoint`)."""
+    :meth:`rheojax.AbstractMode.adjoint`)."""
     return scenario.mode.adjoint()
 
 
@@ -101,7 +101,7 @@ def simulate(
             the exact gradient of the discrete solve; ``diffrax.ForwardMode()`` for
             ``jax.jacfwd``).
         progress: show a status line on stderr (simulated time, steps, wall time; not
-            under vmap); or a :class:`rheojax.monitor.RunMonitor` (the status line, the
+            under vmap); or a :class:`rheojax.RunMonitor` (the status line, the
             outputs so far, stop on request).
         throw: raise if a solve fails (e.g. max_steps reached); else NaN-free
             partial results with ``num_steps`` at the limit.

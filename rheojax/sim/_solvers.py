@@ -225,8 +225,8 @@ def _prepare(term, theta, ref, args):
 
 def _while_select(skip, prev, operands, fn):
     # a while loop of zero or one trip: XLA updates its carry in place, whereas a
-    # `lax.cond` copies its operands and results (measured on XLA:CPU: ~0.2 ms a step,
-    # a third of a dynamic step at 477 nodes, for the banded factor and the term's bands)
+    # `lax.cond` copies its operands and results (on XLA:CPU, for the banded factor
+    # and the term's bands, a good part of a dynamic step)
     def body(state):
         return jnp.zeros_like(state[0]), fn(*operands)
 

@@ -5,7 +5,7 @@ compiled once per shape, chunked to fit memory, sharded across devices.
   says how: :class:`Sequential` (the default on CPU) runs the members one after another
   in one compiled call, each with its own steps, every device its share at once;
   :class:`Lockstep` (the default on accelerators where it applies) advances the whole
-  batch with one shared step sequence (:mod:`rheojax.lockstep`: no batched branch, the
+  batch with one shared step sequence (:mod:`rheojax.sweep._lockstep`: no batched branch, the
   loop's overhead paid once); :class:`PerMember` is ``jax.vmap`` of
   :func:`rheojax.simulate` (each member its own steps; contact and finite strain). A member whose run fails is
   reported (:class:`SweepWarning`, ``with_status=True``), and never stalls the others.
@@ -19,7 +19,7 @@ per call is a new function, and compiles anew).
 
 Batches are cut into chunks (one compiled shape for all of them, the last padded) when
 ``chunk_size`` says so, or when the batch would not fit in memory (``chunk_size=None``,
-the default, sizes chunks from :mod:`rheojax.resources`' estimate). With several
+the default, sizes chunks from :mod:`rheojax._resources`' estimate). With several
 devices (``jax.devices()``, or ``devices=``) each chunk is laid out along a 1-D device
 mesh (``jax.sharding.NamedSharding``); try it on CPU with
 ``XLA_FLAGS=--xla_force_host_platform_device_count=2``. ``progress=True`` shows a tqdm
@@ -73,7 +73,7 @@ class SweepWarning(UserWarning):
 
 
 class Lockstep(eqx.Module):
-    """Advance the batch with one shared step sequence (:mod:`rheojax.lockstep`).
+    """Advance the batch with one shared step sequence (:mod:`rheojax.sweep._lockstep`).
     Each member is integrated at least as accurately as its own adaptive run; results
     equal a loop of :func:`rheojax.simulate` to the solver tolerance."""
 
@@ -229,7 +229,7 @@ def _mapped_per_device(fn: Callable, xs: PyTree, mesh: Mesh) -> PyTree:
         return jax.block_until_ready(_mapped(fn, jax.tree_util.tree_unflatten(tree, part), None))
 
     # one host thread per device: a CPU device runs its executable on the calling
-    # thread (measured: dispatched one after the other, two devices gave 1.0x one)
+    # thread, so devices dispatched one after the other would run one after the other
     devices = list(mesh.devices.ravel())
     with concurrent.futures.ThreadPoolExecutor(max_workers=len(devices)) as pool:
         outs = list(pool.map(run, devices))
@@ -296,9 +296,8 @@ def _lockstep_run(materials: Material, scenario: Ref, outputs: Callable, average
 def _default_strategy(scenario: Scenario) -> Lockstep | Sequential | PerMember:
     """On CPU, :class:`Sequential`: a member costs there what it costs alone (its
     arithmetic, not the dispatch, dominates a step), so batching buys nothing and the
-    shared steps of :class:`Lockstep` cost more (64 runs of the 91-node example on one
-    core: 1.0x the loop against 0.65x, dynamic 1.0x against 0.74x; on two devices 2.6x
-    against 1.55x and 2.4x against 1.9x). Elsewhere (accelerators, where the members
+    shared steps of :class:`Lockstep` (as many as its slowest member needs) cost
+    more. Elsewhere (accelerators, where the members
     of a batch run in parallel), :class:`Lockstep` where it applies, else
     :class:`PerMember`."""
     if jax.default_backend() == "cpu":

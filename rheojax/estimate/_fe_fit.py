@@ -1,0 +1,335 @@
+r"""Parameter estimation by the FE route: :func:`fit_fe` fits (γ, E_i, η_i⁺ = c_i + α_i,
+η_i⁻ = c_i - α_i[, c3]) by Levenberg-Marquardt (or an optax optimiser) on the residuals of
+the full simulation (force curve and every marker frame, :mod:`rheojax.estimate._fe_residuals`),
+with the Jacobian from forward-mode autodiff through diffrax (``diffrax.ForwardMode``) and
+the scenario's switching criterion. Its start is the four-step route's estimate
+(:func:`rheojax.estimate.four_step_estimator`, the paper's analytic route), with the
+deformation set refitted to the recovery track (:func:`initial_guess`); its standard
+errors come from the grouped sandwich (:mod:`rheojax.estimate._uncertainty`).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+from jaxtyping import Array
+
+from ..io._experiment import Experiment
+from ..sim._material import Heterogeneous, Material
+from ..sim._modes import AbstractMode
+from ..sim._simulate import reverse_adjoint
+from . import _analytic as analytic
+from ._fe_residuals import FAILED_RESIDUAL, FELoss, FEResiduals, JointResiduals
+from ._fourstep import MarkerGeometry, estimate_analytic, least_squares
+from ._optimize import minimize
+from ._parameters import material_to_theta, param_names, physical_parameters
+from ._uncertainty import IdentifiabilityWarning, grouped_sandwich
+
+__all__ = ["FEFit", "fit_fe", "initial_guess", "data_warnings"]
+
+
+def data_warnings(experiment: Experiment, n_branches: int = 2) -> list[str]:
+    """What the experiment's data cannot determine, from their structure alone."""
+    out = []
+    mk = experiment.markers
+    prot = experiment.scenario.protocol
+    t_r = prot.release_time if prot is not None else np.inf
+    if mk is None:
+        out.append(
+            "no marker frames: Poisson's ratio and the deformation set are determined by the force alone "
+            "(Poisson's ratio only through the geometry factor; the deformation set not at all)"
+        )
+        return out
+    if not np.any((mk.times > 0) & (mk.times < t_r)):
+        out.append("no marker frame before release: Poisson's ratio is determined only through the force")
+    n_after = int(np.sum(mk.times > t_r))
+    if n_after == 0:
+        out.append("no marker frame after release: the deformation set is not determined")
+    elif n_after == 1 and n_branches > 1:
+        out.append(
+            "only one recovered frame: it fixes one combination of the deformation set (mainly Σ η_i⁻), "
+            "not each η_i⁻; record a recovery track to resolve them"
+        )
+    return out
+
+
+class FEFit(eqx.Module):
+    """Result of :func:`fit_fe`.
+
+    Attributes:
+        material: the fitted parameters.
+        theta: unconstrained parameters (logistic γ, logs of E_i, η_i⁺, η_i⁻[, c3]).
+        names: parameter names, matching ``se`` and ``cov``.
+        se: standard errors of the physical parameters (delta method).
+        cov: covariance of ``theta`` (Gauss-Newton, noise variance per data group
+            estimated from the residuals).
+        cond: condition number of the parameters' correlation matrix (from the
+            Gauss-Newton covariance): large means some combination is undetermined.
+        information: share of each parameter's Fisher information from each data group
+            (rows: parameters; columns: ``groups``).
+        force_rms, shape_rms: RMS residuals of force (N) and markers (m).
+        steps: iterations (Levenberg-Marquardt, or the optax optimiser's); wall_s:
+            seconds (incl. compilation).
+        history: the loss ½ Σ r² at every iteration (optax optimisers; None for
+            Levenberg-Marquardt).
+    """
+
+    material: Material | Heterogeneous
+    theta: Array
+    names: tuple[str, ...] = eqx.field(static=True)
+    se: Array | None = None
+    cov: Array | None = None
+    cond: float = eqx.field(static=True, default=float("nan"))
+    information: np.ndarray | None = None
+    groups: tuple[str, ...] = eqx.field(static=True, default=())
+    force_rms: float = eqx.field(static=True, default=float("nan"))
+    shape_rms: float = eqx.field(static=True, default=float("nan"))
+    steps: int = eqx.field(static=True, default=0)
+    wall_s: float = eqx.field(static=True, default=float("nan"))
+    warnings: tuple[str, ...] = eqx.field(static=True, default=())
+    history: np.ndarray | None = None
+
+    def to_dict(self) -> dict:
+        out: dict[str, Any] = dict(self.material.to_dict())
+        out["standard_errors"] = {n: float(s) for n, s in zip(self.names, np.asarray(self.se))}
+        out["losses"] = {"force_rms_N": self.force_rms, "shape_rms_m": self.shape_rms}
+        out["condition_number"] = self.cond
+        out["warnings"] = list(self.warnings)
+        return out
+
+
+def initial_guess(experiment: Experiment, *, n_branches: int = 2, fit_c3: bool = False) -> Material:
+    """Start for the FE route: γ and the force set from the four-step route (steps 1-2,
+    exact in the quasi-static regime), the deformation set fitted to the recovery track
+    with the closed-form quasi-static recovery (:func:`rheojax.estimate.recovery_scale`),
+    which honours the switch and the finite record. Falls back to the four-step
+    deformation set when there is no recovery track."""
+    fs, _ = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3, warn=False)
+    m0 = fs.material
+    mk = experiment.require_markers()
+    sc = experiment.scenario
+    t_r = experiment.release_time
+    after = np.flatnonzero(mk.times > t_r)
+    if len(after) < 1:
+        return m0
+    traj = sc.plate_trajectory()
+    geom = MarkerGeometry(sc, np.asarray(experiment.marker_elements), np.asarray(experiment.marker_weights))
+    Lp = geom.held(fs.poisson)[1]
+    u_after = jnp.asarray(mk.displacements[after])
+    scale = float(np.max(np.abs(mk.displacements)))
+    t_sw = sc.switch_time
+
+    def res(log_eta_d, _):
+        m = Material(
+            fs.poisson,
+            fs.E,
+            0.5 * (fs.eta_force + jnp.exp(log_eta_d)),
+            0.5 * (fs.eta_force - jnp.exp(log_eta_d)),
+            fs.c3,
+        )
+        beta = analytic.recovery_scale(m, traj, t_r, mk.times[after], t_sw)
+        return ((beta[:, None, None] * Lp[None] - u_after) / scale).ravel()
+
+    x0 = jnp.log(jnp.minimum(fs.eta_deformation, 0.999 * fs.eta_force))
+    x = jax.jit(lambda x0: least_squares(res, x0))(x0)
+    if not np.all(np.isfinite(np.asarray(x))):
+        return m0
+    eta_d = jnp.exp(x)
+    return Material(fs.poisson, fs.E, 0.5 * (fs.eta_force + eta_d), 0.5 * (fs.eta_force - eta_d), fs.c3)
+
+
+def fit_fe(
+    experiment: Experiment | Sequence[Experiment],
+    init: Material | Heterogeneous | None = None,
+    *,
+    mode: AbstractMode | None = None,
+    n_branches: int = 2,
+    fit_c3: bool = False,
+    force_weight: float = 1.0,
+    marker_weight: float = 1.0,
+    rtol: float | None = None,
+    max_steps: int = 60,
+    verbose: bool = False,
+    optimizer: optax.GradientTransformation | None = None,
+    labels: Sequence[str] | None = None,
+    groups: Sequence[int] | None = None,
+    forward_mode: bool = True,
+) -> FEFit:
+    """Fit (γ, E_i, η_i⁺ = c_i + α_i, η_i⁻ = c_i - α_i[, c3]) by Levenberg-Marquardt on
+    the residuals of the full FE simulation (force and all marker frames), with the
+    scenario's switching criterion. ``init`` defaults to the four-step estimate.
+
+    Which data determine which parameters (reported in ``FEFit.information``): the
+    held shape fixes γ; the force curve fixes E_i and the force set η_i⁺ (and c3); the
+    recovery fixes the deformation set η_i⁻ -- a single recovered frame only fixes one
+    combination of them (mainly Σ η_i⁻), a recovery track resolves each.
+
+    Several experiments (a sequence) are fitted jointly: one material for all, their
+    residuals concatenated (``labels`` name them in ``FEFit.groups``); ``init``
+    defaults to the first one's four-step estimate.
+
+    ``optimizer``: an optax optimiser (e.g. ``optax.lbfgs()``) to minimise ½ Σ r² with
+    gradients instead of Levenberg-Marquardt (:func:`rheojax.estimate.minimize`, at most
+    ``max_steps`` iterations; ``FEFit.history`` holds the loss history). The gradients
+    are taken in forward mode (``forward_mode=True``: one tangent per parameter, like
+    the Levenberg-Marquardt Jacobian; for these few parameters it compiles faster than
+    reverse mode) or in reverse mode through every simulation.
+
+    A heterogeneous body (one material per element group, finite kinematics): pass
+    ``init`` as a :class:`rheojax.Heterogeneous`, or ``groups`` (the group of each
+    element) to start every group at the four-step estimate. Every group's parameters
+    are fitted (names ``"E1[k]"`` for group k); the marker tracks are what tell the
+    groups apart, as the force alone sees only their combined response.
+    """
+    t0 = time.perf_counter()
+    warns: list[str] = []
+    exps = _experiments(experiment)
+    init, groups = _start(exps, init, groups, n_branches, fit_c3)
+    n_groups = None if groups is None else int(np.max(np.asarray(groups))) + 1
+    base = init.materials if isinstance(init, Heterogeneous) else init
+    common: dict[str, Any] = dict(
+        mode=mode,
+        n_branches=n_branches,
+        fit_c3=fit_c3,
+        c3=np.asarray(base.c3) if groups is not None else float(base.c3),
+        force_weight=force_weight,
+        marker_weight=marker_weight,
+        rtol=rtol,
+        poisson=float(np.max(np.asarray(base.poisson))),
+        groups=groups,
+    )
+    resid = JointResiduals([FEResiduals(e, **common) for e in exps], labels)
+    fn = eqx.filter_jit(lambda th, args: resid(th, args))
+    theta0 = _feasible_start(fn, resid, material_to_theta(init, fit_c3), n_branches, n_groups, warns)
+    if optimizer is None:
+        solver = optx.LevenbergMarquardt(rtol=1e-7, atol=1e-9, verbose=bool(verbose))
+        sol = optx.least_squares(fn, solver, theta0, max_steps=max_steps, throw=False)
+        theta, n_iter, history = sol.value, int(sol.stats["num_steps"]), None
+        if sol.result != optx.RESULTS.successful:
+            warns.append(f"FE route (Levenberg-Marquardt): stopped after {n_iter} iterations without converging")
+    else:
+        if forward_mode:  # the residuals' own (forward-mode) adjoint
+            loss = FELoss(resid)
+        else:
+            loss = FELoss(JointResiduals([FEResiduals(e, adjoint=reverse_adjoint(e.scenario), **common) for e in exps]))
+        run = minimize(loss, theta0, optimizer, steps=max_steps, progress=verbose or None, forward_mode=forward_mode)
+        theta, n_iter, history = run.theta, run.steps, run.history
+        if not run.converged:
+            warns.append(f"FE route ({type(optimizer).__name__}): stopped after {run.steps} iterations ({run.reason})")
+    r = np.asarray(fn(theta, None))
+    names = param_names(n_branches, fit_c3, n_groups)
+    unc = _uncertainty(resid, theta, r, names, fit_c3)
+    warns += unc.warnings
+    if len(exps) == 1:
+        warns += data_warnings(exps[0], n_branches)
+    for w in warns:
+        warnings.warn(w, IdentifiabilityWarning, stacklevel=2)
+    force_rms, shape_rms = resid.rms(r)
+    return FEFit(
+        material=resid.material(theta),
+        theta=theta,
+        names=tuple(names),
+        se=jnp.asarray(unc.se),
+        cov=jnp.asarray(unc.cov),
+        cond=unc.cond,
+        information=unc.information,
+        groups=tuple(resid.groups),
+        force_rms=force_rms,
+        shape_rms=shape_rms,
+        steps=n_iter,
+        wall_s=time.perf_counter() - t0,
+        warnings=tuple(warns),
+        history=history,
+    )
+
+
+def _experiments(experiment: Experiment | Sequence[Experiment]) -> list[Experiment]:
+    exps = [experiment] if isinstance(experiment, Experiment) else list(experiment)
+    if not exps or not all(isinstance(e, Experiment) for e in exps):
+        raise TypeError("fit_fe takes an Experiment or a sequence of Experiments")
+    return exps
+
+
+def _start(
+    exps: list[Experiment],
+    init: Material | Heterogeneous | None,
+    groups: Sequence[int] | None,
+    n_branches: int,
+    fit_c3: bool,
+) -> tuple[Material | Heterogeneous, Sequence[int] | None]:
+    """The starting material (default: the four-step estimate; one copy per group for
+    a heterogeneous body) and the element groups, checked against the data."""
+    if isinstance(init, Heterogeneous):
+        if groups is not None and tuple(int(k) for k in np.asarray(groups)) != init.groups:
+            raise ValueError("groups differs from init.groups; give one of them")
+        groups = init.groups
+    n_groups = None if groups is None else int(np.max(np.asarray(groups))) + 1
+    for e in exps:
+        e.require_force("fe", len(param_names(n_branches, fit_c3, n_groups)))
+    if init is None:
+        init = initial_guess(exps[0], n_branches=n_branches, fit_c3=fit_c3)
+    if groups is not None and isinstance(init, Material):
+        assert n_groups is not None
+        init = Heterogeneous([init] * n_groups, groups)
+    if init.n_branches != n_branches:
+        raise ValueError(f"init has {init.n_branches} branches, n_branches={n_branches}")
+    return init, groups
+
+
+def _feasible_start(fn, resid: JointResiduals, theta0, n_branches: int, n_groups: int | None, warns: list[str]):
+    """``theta0``, or where the simulation cannot run from it (e.g. a deformation set so
+    fast that the finite-strain quasi-static integrator hits its step limit) the same
+    with the deformation set at the force set (no dual-moduli difference), which is as
+    slow as the loading the data show."""
+    if not np.all(np.asarray(fn(theta0, None)) == FAILED_RESIDUAL):
+        return theta0
+    N = n_branches
+    blocks = jnp.reshape(theta0, (n_groups or 1, -1))
+    theta0 = blocks.at[:, 1 + 2 * N : 1 + 3 * N].set(blocks[:, 1 + N : 1 + 2 * N]).ravel()
+    warns.append(
+        "FE route: the simulation fails from the initial parameters; the deformation set starts at the force set"
+    )
+    if np.all(np.asarray(fn(theta0, None)) == FAILED_RESIDUAL):
+        raise RuntimeError(
+            "FE route: the simulation fails from the initial parameters (step limit reached or non-finite "
+            f"results: {resid.material(theta0).to_dict()}); pass `init`"
+        )
+    return theta0
+
+
+class _Uncertainty(eqx.Module):
+    cov: np.ndarray
+    se: np.ndarray
+    cond: float = eqx.field(static=True)
+    information: np.ndarray
+    warnings: list[str] = eqx.field(static=True)
+
+
+def _uncertainty(resid: JointResiduals, theta, r: np.ndarray, names: list[str], fit_c3: bool) -> _Uncertainty:
+    """Standard errors of the physical parameters (the sandwich of the Jacobian, in
+    forward mode: the residuals' own adjoint), each parameter's information by data
+    group, and warnings for what the data do not determine."""
+    J = jax.jit(jax.jacfwd(lambda th: resid(th)))(theta)
+
+    def to_phys(th):
+        return physical_parameters(resid.material(th), fit_c3)
+
+    cov, se, cond, info = grouped_sandwich(J, r, resid.group_index(), len(resid.groups), theta, to_phys)
+    rel = se / np.maximum(np.abs(np.asarray(to_phys(theta))), 1e-300)
+    warns = [
+        f"{n} is poorly determined by these data (relative standard error {x:.2g})"
+        for n, x in zip(names, rel)
+        if x > 0.5
+    ]
+    if cond > 1e8:
+        warns.append(f"the parameters are strongly correlated: condition number of their correlation matrix {cond:.3g}")
+    return _Uncertainty(cov, se, cond, info, warns)
