@@ -69,16 +69,17 @@ def deformed_limits(result, pad=0.15):
     return (lo[0] - pad * span[0], hi[0] + pad * span[0]), (lo[1] - pad * span[1], hi[1] + pad * span[1])
 
 
-def draw_snapshot(ax, result, i: int, lim) -> None:
+def draw_snapshot(ax, result, i: int, lim, *, ref: bool = True, time_format: str = ".3g") -> None:
     """The deformed mesh of a 2D result at save time ``i``, with the instruments, on
-    common axis limits ``lim`` (see :func:`deformed_limits`)."""
+    common axis limits ``lim`` (see :func:`deformed_limits`); ``ref``: the reference
+    mesh too."""
     mesh = result.mesh
     ts = np.asarray(result.ts)
-    draw_mesh(ax, mesh.nodes, mesh.elements, np.asarray(result.u)[i])
+    draw_mesh(ax, mesh.nodes, mesh.elements, np.asarray(result.u)[i], ref=ref)
     ax.set_xlim(*lim[0])
     ax.set_ylim(*lim[1])
     draw_instruments(ax, result, ts[i], lim)
-    ax.set_title(f"t = {ts[i]:.3g} s")
+    ax.set_title(f"t = {ts[i]:{time_format}} s")
     ax.set_xticks([])
     ax.set_yticks([])
 
@@ -139,8 +140,6 @@ def animate(result, path, *, fps: int = 20, max_frames: int = 160):
     from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
 
     ts = np.asarray(result.ts)
-    u = np.asarray(result.u)
-    mesh = result.mesh
     idx = np.unique(np.linspace(0, len(ts) - 1, min(max_frames, len(ts))).astype(int))
     fig = figure(figsize=(5, 4))
     ax = fig.add_subplot(1, 1, 1)
@@ -148,14 +147,7 @@ def animate(result, path, *, fps: int = 20, max_frames: int = 160):
 
     def frame(k):
         ax.clear()
-        i = idx[k]
-        draw_mesh(ax, mesh.nodes, mesh.elements, u[i], ref=False)
-        ax.set_xlim(*lim[0])
-        ax.set_ylim(*lim[1])
-        draw_instruments(ax, result, ts[i], lim)
-        ax.set_title(f"t = {ts[i]:.2f} s")
-        ax.set_xticks([])
-        ax.set_yticks([])
+        draw_snapshot(ax, result, int(idx[k]), lim, ref=False, time_format=".2f")
         return []
 
     anim = FuncAnimation(fig, frame, frames=len(idx), blit=False)

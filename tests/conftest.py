@@ -105,6 +105,26 @@ def execute_notebook(path: Path) -> str:
     return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
 
 
+def instrument_file(mesh: str, instrument: str, end_time: float, extra: str = "") -> str:
+    """The text of a scenario file: the body ``mesh`` (the [mesh] table's lines) of
+    clay, fixed at its bottom, and one instrument (the [[instrument]] table's lines),
+    for ``end_time`` s; ``extra``: further tables."""
+    return f"""
+[mesh]
+{mesh.strip()}
+[material]
+preset = "clay"
+[protocol]
+kind = "instruments"
+end_time = {end_time}
+[[fixed]]
+node_set = "bottom"
+[[instrument]]
+{instrument.strip()}
+{extra.strip()}
+"""
+
+
 def rel_err(a, b, ref=None):
     a, b = np.asarray(a), np.asarray(b)
     ref = np.max(np.abs(b)) if ref is None else ref

@@ -3,7 +3,7 @@ estimation."""
 
 import numpy as np
 import pytest
-from conftest import rel_err
+from conftest import instrument_file, rel_err
 
 import rheojax as rj
 from rheojax.estimate import _analytic as an
@@ -292,33 +292,23 @@ def test_3d_contact_events_and_contact_loss_switch():
 def test_3d_instruments_in_scenario_files(tmp_path):
     from rheojax.io import ScenarioError, load_scenario
 
-    text = """
-[mesh]
-shape = "box"
+    text = instrument_file(
+        """shape = "box"
 width = 0.02
 depth = 0.02
 height = 0.01
 nx = 2
 ny = 2
-nz = 1
-[material]
-preset = "clay"
-[protocol]
-kind = "instruments"
-end_time = 4.0
-[[fixed]]
-node_set = "bottom"
-[[instrument]]
-name = "top"
+nz = 1""",
+        """name = "top"
 shape = "box"
 center = [0.01, 0.01, 0.0155]
 size = [0.04, 0.04, 0.01]
 times = [0.0, 2.0, 4.0]
-z = [0.0, -0.002, 0.0]
-[switch]
-criterion = "contact-loss"
-instrument = "top"
-"""
+z = [0.0, -0.002, 0.0]""",
+        4.0,
+        '[switch]\ncriterion = "contact-loss"\ninstrument = "top"',
+    )
     (tmp_path / "s.toml").write_text(text)
     sc = load_scenario(tmp_path / "s.toml").scenario
     (inst,) = sc.instruments

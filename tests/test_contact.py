@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import rel_err
+from conftest import instrument_file, rel_err
 
 import rheojax as rj
 from rheojax.estimate import _analytic as an
@@ -414,28 +414,20 @@ def test_polygon_instrument_in_scenario_files(tmp_path):
     kinematics."""
     from rheojax.io import load_scenario
 
-    base = """
-[mesh]
-shape = "rectangle"
+    base = instrument_file(
+        """shape = "rectangle"
 width = 0.03
 height = 0.015
 nx = 6
-ny = 3
-[material]
-preset = "clay"
-[protocol]
-kind = "instruments"
-end_time = 2.0
-[[fixed]]
-node_set = "bottom"
-[[instrument]]
-name = "wedge"
+ny = 3""",
+        """name = "wedge"
 shape = "polygon"
 vertices = VERTS
 friction = "FRICTION"
 times = [0.0, 2.0]
-y = [0.0, -0.002]
-"""
+y = [0.0, -0.002]""",
+        2.0,
+    )
     wedge = "[[0.015, 0.0155], [0.03, 0.03], [0.0, 0.03]]"
 
     def load(verts, friction="stick"):

@@ -4,7 +4,7 @@ plateau) and against the frictionless and sticking contacts it must tend to."""
 
 import numpy as np
 import pytest
-from conftest import rel_err
+from conftest import instrument_file, rel_err
 
 import rheojax as rj
 from rheojax.io import ScenarioError
@@ -276,29 +276,21 @@ def test_coulomb_friction_in_scenario_files_and_refusals(tmp_path):
     from rheojax.io import load_scenario
     from rheojax.sim import box_instrument
 
-    text = """
-[mesh]
-shape = "rectangle"
+    text = instrument_file(
+        """shape = "rectangle"
 width = 0.01
 height = 0.005
 nx = 4
-ny = 2
-[material]
-preset = "clay"
-[protocol]
-kind = "instruments"
-end_time = 1.0
-[[fixed]]
-node_set = "bottom"
-[[instrument]]
-name = "plate"
+ny = 2""",
+        """name = "plate"
 shape = "halfplane"
 point = [0.0, 0.005]
 normal = [0.0, -1.0]
 friction = FRICTION
 times = [0.0, 1.0]
-y = [0.0, -0.00005]
-"""
+y = [0.0, -0.00005]""",
+        1.0,
+    )
     path = tmp_path / "s.toml"
     path.write_text(text.replace("FRICTION", "0.3"))
     sc = load_scenario(path)

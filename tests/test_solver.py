@@ -48,11 +48,10 @@ def problem():
     return J, rng.normal(size=6), rng.normal(size=6), rng.normal(size=6)
 
 
-def solve(J, b, c, y0, ts, rtol):
-    term = DenseAffine(jnp.asarray(J), jnp.asarray(b), jnp.asarray(c))
+def _run(term, solver, y0, ts, rtol):
     sol = diffrax.diffeqsolve(
         term,
-        LinearESDIRK(),
+        solver,
         0.0,
         float(ts[-1]),
         1e-4,
@@ -62,21 +61,16 @@ def solve(J, b, c, y0, ts, rtol):
         max_steps=100000,
     )
     return np.asarray(sol.ys), int(sol.stats["num_steps"])
+
+
+def solve(J, b, c, y0, ts, rtol):
+    """LinearESDIRK on the affine term (its exact stages)."""
+    return _run(DenseAffine(jnp.asarray(J), jnp.asarray(b), jnp.asarray(c)), LinearESDIRK(), y0, ts, rtol)
 
 
 def kvaerno5(J, b, c, y0, ts, rtol):
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(lambda t, y, a: jnp.asarray(J) @ y + b + c * t),
-        diffrax.Kvaerno5(),
-        0.0,
-        float(ts[-1]),
-        1e-4,
-        jnp.asarray(y0),
-        saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=rtol),
-        max_steps=100000,
-    )
-    return np.asarray(sol.ys), int(sol.stats["num_steps"])
+    """diffrax's Kvaerno5 (Newton stages) on the same ODE."""
+    return _run(diffrax.ODETerm(lambda t, y, a: jnp.asarray(J) @ y + b + c * t), diffrax.Kvaerno5(), y0, ts, rtol)
 
 
 def test_matches_closed_form_and_converges(problem):

@@ -319,23 +319,26 @@ class ContactTargets(eqx.Module):
         axis = self.instruments[i].axis_j[self.pairs.face[p]]
         return p, axis, self._acting(i, k, fowner) & (axis != comp) & (self.pairs.slip[p] == Slip.SLIDE)
 
+    def _superset_dofs(self):
+        """Per superset dof: its node's candidate index, its component, its node, the
+        instrument whose frame the node is in (-1: global) and its axis (global)."""
+        st = self.setup
+        k = jnp.maximum(jnp.asarray(st.s_cand), 0)
+        node = jnp.asarray(st.S) // self.instruments[0].dim
+        return k, jnp.asarray(st.s_comp), node, self._cand_frame_owner(), self.dof_axes()
+
     def slide_dofs(self) -> tuple[Int[Array, " nS"], Float[Array, " nS"], Int[Array, " nS"]]:
         """The sliding Coulomb contacts, per superset dof: the instrument it slides on
         (-1: none), and the row operation that puts the friction force -μ f_n ŝ on a
         sliding node: its tangential row b (axis t_b) gains ``coef`` = μ σ (t_b·ŝ) times
         row ``src``, the node's normal dof a (f_n = σ λ_a; :class:`rheojax.fe._linalg.RowMix`)."""
         st = self.setup
-        ni = len(self.instruments)
         d = self.instruments[0].dim
-        k = jnp.maximum(jnp.asarray(st.s_cand), 0)
-        comp = jnp.asarray(st.s_comp)
-        node = jnp.asarray(st.S) // d
-        fowner = self._cand_frame_owner()
+        k, comp, node, fowner, axis_s = self._superset_dofs()
         inst_pick = -jnp.ones(len(st.S), dtype=jnp.int32)
         coef = jnp.zeros(len(st.S))
         src = jnp.asarray(st.S)
-        axis_s = self.dof_axes()
-        for i in reversed(range(ni)):
+        for i in reversed(range(len(self.instruments))):
             inst = self.instruments[i]
             if not inst.coulomb:
                 continue
@@ -361,18 +364,13 @@ class ContactTargets(eqx.Module):
         keeps the segment affine. On the tangential dofs k, l of a node (frame axes
         t_k, s_k = t_k·ŝ): C_kk = ζ (1 - s_k²), C_kl = -ζ s_k s_l."""
         st = self.setup
-        ni = len(self.instruments)
         d = self.instruments[0].dim
-        k = jnp.maximum(jnp.asarray(st.s_cand), 0)
-        comp = jnp.asarray(st.s_comp)
-        node = jnp.asarray(st.S) // d
+        k, comp, node, fowner, axis_s = self._superset_dofs()
         S = jnp.asarray(st.S)
-        fowner = self._cand_frame_owner()
-        axis_s = self.dof_axes()
         diag = jnp.zeros(len(st.S))
         off = jnp.zeros(len(st.S))
         partner = S
-        for i in reversed(range(ni)):
+        for i in reversed(range(len(self.instruments))):
             inst = self.instruments[i]
             if not inst.coulomb:
                 continue
