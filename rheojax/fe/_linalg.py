@@ -110,7 +110,7 @@ def factor_block_tridiagonal(D: Float[Array, "nb b b"], L: Float[Array, "nb1 b b
     return BandedCholesky(Sinv, F)
 
 
-def band_matvec(blocks: tuple[Float[Array, "nb b b"], ...], x: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
+def band_matvec(blocks: tuple[Float[Array, "_ b b"], ...], x: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
     """y = A x in block layout for the block-tridiagonal A with ``blocks`` (D, L)
     (symmetric: the super-diagonal blocks are Lᵀ) or (D, L, U): diagonal blocks D_k,
     sub-diagonal L_k = A[k+1, k], super-diagonal U_k = A[k, k+1]."""
@@ -125,14 +125,14 @@ def band_matvec(blocks: tuple[Float[Array, "nb b b"], ...], x: Float[Array, "nb 
     return y
 
 
-def factor_blocks(blocks: tuple[Float[Array, "nb b b"], ...]) -> BandedCholesky | BandedLU:
+def factor_blocks(blocks: tuple[Float[Array, "_ b b"], ...]) -> BandedCholesky | BandedLU:
     """The factor of the block-tridiagonal matrix with ``blocks`` (see
     :func:`band_matvec`): LDLᵀ for (D, L), SPD; block LU for (D, L, U)."""
     return factor_block_tridiagonal(*blocks) if len(blocks) == 2 else factor_block_tridiagonal_lu(*blocks)
 
 
 @jax.custom_jvp
-def band_solve(blocks: tuple[Float[Array, "nb b b"], ...], rhs: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
+def band_solve(blocks: tuple[Float[Array, "_ b b"], ...], rhs: Float[Array, "nb b ..."]) -> Float[Array, "nb b ..."]:
     """A^{-1} rhs for the block-tridiagonal A with ``blocks`` (see :func:`band_matvec`),
     block layout.
 

@@ -278,9 +278,8 @@ class QuantisedStepSize(diffrax.AbstractAdaptiveStepSizeController):
     reuses its factorisation of (M + γh s K). The ladder costs a few percent more
     steps; the factorisation, the dominant cost of a dynamic step, is skipped on
     every repeat. With ``hold = m`` an accepted step grows only when the proposal is
-    more than m rungs above it (hysteresis, as in Hairer & Wanner's RADAU5): on the
-    flat 1,000-node and the contact benchmarks this costs ~10 % more steps and saves
-    ~40 % of the factorisations, 5-10 % of the wall time. Wrap this in
+    more than m rungs above it (hysteresis, as in Hairer & Wanner's RADAU5): a few
+    more steps, far fewer factorisations. Wrap this in
     ``diffrax.ClipStepSizeController`` for ``jump_ts``.
     """
 
@@ -362,8 +361,7 @@ class NewtonESDIRK(LinearESDIRK):
     iterations: int = eqx.field(static=True, default=2)
     # Dense output: cubic Hermite on the first and last stage derivatives (as diffrax's
     # Kvaerno5). The quintic one needs y'' = J f, and J times the stage iterates'
-    # residual, amplified by the stiff modes, spoilt it (interpolated velocities 0.17 m/s
-    # off on the flat clay benchmark at rtol 1e-6; exact f(t1, y1) was worse still).
+    # residual, amplified by the stiff modes, would spoil it.
     interpolation_cls: ClassVar[Callable[..., diffrax.AbstractLocalInterpolation]] = (
         diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
     )
