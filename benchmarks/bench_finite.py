@@ -7,8 +7,9 @@ against small kinematics in the same process, both modes: forward wall time afte
 time, accepted/rejected steps, wall time per step. The FE-route gradient: reverse-mode
 gradient of a least-squares force loss with respect to the eight material parameters,
 quasi-static finite kinematics, against its forward run. The semicircle example with
-finite kinematics (dynamic, 477 nodes). Newton iterations per equilibrium solve
-(quasi-static) are counted in a separate, untimed run with a host callback.
+finite kinematics (dynamic, 477 nodes). Newton iterations and factorisations of the
+equilibrium solves (quasi-static) are counted in a separate, untimed run with a host
+callback.
 
 Usage: python benchmarks/bench_finite.py [--nx 44] [--repeats 3] [--skip-semicircle]
 """
@@ -41,19 +42,25 @@ def _scenario(nx, mode, kin):
 
 
 def _newton_counts(mat, sc):
-    """Newton iterations of every equilibrium solve of one quasi-static run."""
+    """Newton iterations and factorisations of every equilibrium solve of one
+    quasi-static run (the solves inside the integrator and those of the outputs)."""
     import jax
     import numpy as np
 
     import rheojax as rj
     from rheojax.sim import _finite as fin
 
-    counts = []
+    rows = []
     inner = fin.solve_equilibrium
 
-    def counting(p, guess, *, problem):
-        out = inner(p, guess, problem=problem)
-        jax.debug.callback(lambda it: counts.append(int(np.max(it))), out[3])
+    def counting(p, guess, *, problem, start=None):
+        out = inner(p, guess, problem=problem, start=start)
+        before = 0 if start is None else start.factorisations
+
+        def note(it, after, before):
+            rows.append((int(np.max(it)), int(np.max(after)) - int(np.max(before))))
+
+        jax.debug.callback(note, out[3], out[1].factorisations, before)
         return out
 
     fin.solve_equilibrium = counting
@@ -61,8 +68,13 @@ def _newton_counts(mat, sc):
         jax.block_until_ready(rj.simulate(mat, sc.replace(rtol=sc.options.rtol * (1 + 1e-12))).force)
     finally:
         fin.solve_equilibrium = inner
-    c = np.asarray(counts)
-    return {"solves": len(c), "mean_iterations": round(float(c.mean()), 3), "max_iterations": int(c.max())}
+    c = np.asarray(rows)
+    return {
+        "solves": len(c),
+        "mean_iterations": round(float(c[:, 0].mean()), 3),
+        "max_iterations": int(c[:, 0].max()),
+        "factorisations": int(c[:, 1].sum()),
+    }
 
 
 def main() -> None:

@@ -300,6 +300,71 @@ def test_release_of_a_prestressed_body_with_an_indefinite_tangent():
     assert int(it) < 60
 
 
+def test_newton_started_with_an_earlier_factorisation_reaches_the_same_equilibrium():
+    """Modified Newton: a solve started with the factorisation of an earlier, nearby
+    solve (another plate position, relaxed branches) keeps it -- no refactorisation --
+    and converges to the equilibrium a fresh solve finds (1e-10 of the displacement
+    scale); started from a far state (twice the push) it refactorises and still does."""
+    from rheojax.fe._equilibrium import EquilibriumParams, EquilibriumProblem, solve_equilibrium
+
+    mesh = rj.mesh.rectangle(0.03, 0.015, 8, 4)
+    asm, layout, el = _elements(mesh)
+    X = mesh.nodes
+    bottom, top = np.flatnonzero(X[:, 1] < 1e-12), np.flatnonzero(X[:, 1] > 0.015 - 1e-12)
+    cdofs = np.sort(np.r_[2 * bottom, 2 * bottom + 1, 2 * top, 2 * top + 1])
+    free = np.ones(asm.n_dof)
+    free[cdofs] = 0.0
+    gl, gm = rj.lame_factors(0.3)
+    E = jnp.array([2e5, 1e5])
+    nc = hy.n_components(2)
+
+    def params(push, relax):
+        d = np.zeros(asm.n_dof)
+        d[2 * top + 1] = -push
+        xi = relax * jnp.ones((2, el.n_elements, nc)) * jnp.array([-0.01, 0.02, 0.0, 0.005])[:nc]
+        return EquilibriumParams(xi, E * gm, E * gl, jnp.zeros(asm.n_dof), jnp.asarray(d[cdofs]))
+
+    prob = EquilibriumProblem(el, layout, jnp.asarray(free), cdofs, 1e-10 * 3e-3, 40)
+    u_a, start_a, ok_a, _ = solve_equilibrium(params(3e-3, 0.0), jnp.zeros(asm.n_dof), problem=prob)
+    assert bool(ok_a)
+    p_b = params(3.1e-3, 0.3)
+    u_fresh, _, ok_f, _ = solve_equilibrium(p_b, u_a, problem=prob)
+    u_kept, start_b, ok_k, _ = solve_equilibrium(p_b, u_a, problem=prob, start=start_a)
+    assert bool(ok_f) and bool(ok_k)
+    assert float(jnp.max(jnp.abs(u_kept - u_fresh))) <= 1e-10 * 3e-3
+    assert np.array_equal(np.asarray(start_b.fac.Sinv), np.asarray(start_a.fac.Sinv))  # not refactorised
+    p_c = params(6e-3, 0.0)
+    u_far, start_c, ok_c, _ = solve_equilibrium(p_c, u_a, problem=prob, start=start_a)
+    u_ref, _, _, _ = solve_equilibrium(p_c, u_a, problem=prob)
+    assert bool(ok_c) and float(jnp.max(jnp.abs(u_far - u_ref))) <= 1e-10 * 3e-3
+    assert not np.array_equal(np.asarray(start_c.fac.Sinv), np.asarray(start_a.fac.Sinv))  # refactorised
+
+
+def test_outputs_along_the_save_times_equal_the_outputs_at_each():
+    """The quasi-static finite-strain outputs computed along the save times (each
+    equilibrium started with the factorisation of the one before) equal those solved
+    afresh at every save time, to the Newton tolerance."""
+    from rheojax.sim._simulate import operators
+
+    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
+    prot = rj.push_hold_release(1e-3, 4.0, 2.0, 10.0)
+    sc = rj.flat_compression(mesh, prot, body=rj.Body(kinematics="finite"), ts=11)
+    mat = rj.Material.preset("clay")
+    ops = operators(mat, sc)
+    mode = sc.mode
+    seg = sc.schedule.segments[0]
+    term = mode.term(ops, mode.prepare(ops), seg.kappa, seg.view(sc.constraints), {})
+    y0 = mode.initial_state(ops)
+    ts = jnp.asarray(seg.ts)
+    # states along the push: u a linear guess, ξ growing
+    ys = jax.vmap(lambda t: type(y0)(xi=y0.xi + 1e-3 * t, u=y0.u))(ts)
+    along = term.outputs_along(ts, ys)
+    each = jax.vmap(lambda t, y: term.outputs(t, y, None))(ts, ys)
+    scale = float(jnp.max(jnp.abs(each.u)))
+    assert float(jnp.max(jnp.abs(along.u - each.u))) <= 1e-9 * scale
+    assert rel_err(along.lam, each.lam) <= 1e-7
+
+
 def test_dynamic_energy_balance_and_dissipation():
     """Dynamic finite strain, 20 % push and hold with active branches, a parallel dashpot
     and the stiffness-proportional damping: the work of the constraint forces equals

@@ -8,7 +8,11 @@ values d on the constrained dofs, the free dofs solve
 
 Newton: K_ff δ = -R_f with K the tangent (:func:`rheojax.fe._hyperelastic.tangent_band`,
 factorised by :mod:`rheojax.fe._linalg`); the factorisation is kept while the corrections
-contract fast (ratio < 1/4) and refreshed otherwise. Where the tangent is not positive
+contract fast (by the ratio ``reuse_ratio`` or better) and refreshed otherwise -- modified Newton, as
+FEBio and Abaqus reform their stiffness only when the convergence slows. A solve may be
+handed the factorisation an earlier one ended with (:class:`NewtonStart`): a sequence of
+nearby equilibria (the stages and steps of an integrator, consecutive save times) then
+refactorises only where that one no longer serves. Where the tangent is not positive
 definite (a compressed body just released, compressive prestress) it is shifted,
 K_ff + σ s I with the smallest σ that factorises (Levenberg–Marquardt), so that δ is a
 descent direction of the potential Π = W - f·u. The step is halved until every element
@@ -37,7 +41,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import _hyperelastic as hy
 from ._linalg import BandedCholesky, BandedLayout
 
-__all__ = ["EquilibriumProblem", "EquilibriumParams", "solve_equilibrium", "equilibrium_tangent"]
+__all__ = ["EquilibriumProblem", "EquilibriumParams", "NewtonStart", "solve_equilibrium", "equilibrium_tangent"]
 
 
 def _place(n: int, idx, vals):
@@ -63,6 +67,22 @@ class EquilibriumParams(eqx.Module):
     d: Float[Array, " nc"]
 
 
+class NewtonStart(eqx.Module):
+    """A factorisation a Newton solve may start with: that of an earlier solve's
+    tangent (modified Newton), with its shift σ (:meth:`EquilibriumProblem.shifted_factor`).
+
+    Where it still contracts the corrections fast (ratio < 1/4) the solve keeps it and
+    costs a residual and a banded solve per iteration; otherwise it refactorises, as a
+    solve without a start does from its first iteration. ``valid``: False for a blank
+    start (shapes only), which the solve refactorises at once.
+    """
+
+    fac: BandedCholesky
+    sigma: Float[Array, ""]
+    valid: Bool[Array, ""]
+    factorisations: Int[Array, ""]  # how many the solves that handed it on made, in all
+
+
 class EquilibriumProblem(eqx.Module):
     """The mesh, layout and constraint set of an equilibrium solve (not differentiated).
 
@@ -73,6 +93,8 @@ class EquilibriumProblem(eqx.Module):
             prescribed, the others are ignored).
         tol: convergence threshold on the Newton correction (m).
         max_iter: most Newton iterations.
+        reuse_ratio: a factorisation is kept while it contracts the corrections by at
+            least this ratio per iteration, and refreshed otherwise.
     """
 
     el: hy.Elements
@@ -81,6 +103,7 @@ class EquilibriumProblem(eqx.Module):
     cdofs: Int[Array | np.ndarray, " nc"]
     tol: float = eqx.field(static=True)
     max_iter: int = eqx.field(static=True)
+    reuse_ratio: float = eqx.field(static=True, default=0.25)
 
     def impose(self, u: Float[Array, " ndof"], d: Float[Array, " nc"]) -> Float[Array, " ndof"]:
         """u with its constrained dofs set to d."""
@@ -135,24 +158,33 @@ class EquilibriumProblem(eqx.Module):
         sigma, fac, ok, _ = jax.lax.while_loop(cond, body, (sigma0, fac, ok, jnp.asarray(0)))
         return fac, jnp.where(ok, sigma, jnp.inf)
 
+    def blank_start(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> NewtonStart:
+        """A :class:`NewtonStart` of the right shapes that a solve refactorises at once."""
+        shape = jax.eval_shape(lambda: self.factor(u, p))
+        fac = jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
+        return NewtonStart(fac, jnp.asarray(0.0), jnp.asarray(False), jnp.asarray(0))
+
     def newton(
-        self, p: EquilibriumParams, guess: Float[Array, " ndof"]
-    ) -> tuple[Float[Array, " ndof"], BandedCholesky, Bool[Array, ""], Int[Array, ""]]:
-        """(u, last factorisation, converged, iterations) from ``guess``."""
+        self, p: EquilibriumParams, guess: Float[Array, " ndof"], start: NewtonStart | None = None
+    ) -> tuple[Float[Array, " ndof"], NewtonStart, Bool[Array, ""], Int[Array, ""]]:
+        """(u, last factorisation, converged, iterations) from ``guess``, starting with
+        the factorisation ``start`` where it serves (None: a fresh one)."""
         u0 = guess
         R0 = self.residual(u0, p)
-        fac0 = jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(lambda: self.factor(u0, p)))
+        start = self.blank_start(u0, p) if start is None else start
         big = jnp.asarray(jnp.inf)
 
         def cond(c):
-            _, _, _, it, done, _, _, _ = c
+            _, _, _, it, done, _, _, _, _ = c
             return (~done) & (it < self.max_iter)
 
         def body(c):
-            u, R, fac, it, _, prev, _, sigma = c
-            # a shifted factorisation is always refreshed, starting from a smaller shift
+            u, R, fac, it, _, prev, _, sigma, nfac = c
+            # refactorise where the factorisation in hand contracts too slowly (or is
+            # blank); a shifted one is always refreshed, starting from a smaller shift
+            refresh = (prev > self.reuse_ratio) | (sigma > 0)
             fresh, sigma = jax.lax.cond(
-                (it == 0) | (prev > 0.25) | (sigma > 0),
+                refresh,
                 lambda: self.shifted_factor(u, p, jnp.where(sigma > 1e-5, 0.01 * sigma, 0.0)),
                 lambda: (fac, sigma),
             )
@@ -160,14 +192,18 @@ class EquilibriumProblem(eqx.Module):
             # predictor δ_f = -K_ff⁻¹(R_f + K_fc δ_c)): a target far from the guess
             # never inverts elements by being imposed at once
             dc = self.impose(u, p.d) - u
-            _, Kdc = jax.jvp(lambda x: self.residual(x, p), (u,), (dc,))
+            moving = jnp.max(jnp.abs(dc)) > self.tol
+            # (once the targets are reached, dc is zero to the tolerance, and so is K dc)
+            Kdc = jax.lax.cond(
+                moving, lambda: jax.jvp(lambda x: self.residual(x, p), (u,), (dc,))[1], lambda: jnp.zeros_like(R)
+            )
             delta = dc - self.layout.solve(fresh, R + Kdc, self.free)
             nd = jnp.max(jnp.abs(delta))
             r0 = jnp.linalg.norm(R)
 
-            moving = jnp.max(jnp.abs(dc)) > self.tol
-
-            pi0 = self.potential(u, p)
+            # the potential is a merit of shifted steps only
+            shifted = sigma > 0
+            pi0 = jax.lax.cond(shifted, lambda: self.potential(u, p), lambda: jnp.zeros((), R.dtype))
             slope = jnp.dot(R, delta)  # < 0: δ is a descent direction of Π
 
             def trial(alpha):
@@ -177,10 +213,12 @@ class EquilibriumProblem(eqx.Module):
                 # from equilibrium lowers the energy before the residual. While the
                 # targets are not reached neither is a merit: any step that keeps the
                 # elements uninverted is taken
-                descent = self.potential(ut, p) <= pi0 + 1e-4 * alpha * slope
+                descent = jax.lax.cond(
+                    shifted, lambda: self.potential(ut, p) <= pi0 + 1e-4 * alpha * slope, lambda: jnp.asarray(False)
+                )
                 good = (jnp.min(hy.jacobians(self.el, ut)) > 0) & (
                     (jnp.linalg.norm(Rt) <= (1.0 - 1e-4 * alpha) * r0)
-                    | ((sigma > 0) & descent)
+                    | descent
                     | (alpha * nd <= 10.0 * self.tol)
                     | moving
                 )
@@ -200,7 +238,10 @@ class EquilibriumProblem(eqx.Module):
             step = alpha * nd
             done = good & (step <= self.tol) & ~moving & (sigma == 0)
             # the contraction measured on the full Newton step decides the next refresh
-            ratio = jnp.where(jnp.isfinite(c[6]), nd / jnp.where(c[6] > 0, c[6], 1.0), 1.0)
+            # (after the first step it is unknown: a fresh factorisation is refreshed, a
+            # valid start kept)
+            unknown = jnp.where(start.valid, 0.0, 1.0)
+            ratio = jnp.where(jnp.isfinite(c[6]), nd / jnp.where(c[6] > 0, c[6], 1.0), unknown)
             ratio = jnp.where(alpha < 1.0, 1.0, ratio)
             un = jnp.where(good, ut, u)
             Rn = jnp.where(good, Rt, R)
@@ -209,16 +250,22 @@ class EquilibriumProblem(eqx.Module):
                 Rn,
                 fresh,
                 it + 1,
-                done | ~good,
+                # a step that finds no descent ends the solve, unless it was taken with
+                # an earlier factorisation: the next one refactorises
+                done | (~good & refresh),
                 jnp.where(good, ratio, 1.0),
                 jnp.where(good, nd, big),
                 sigma,
+                nfac + refresh.astype(nfac.dtype),
             )
 
-        init = (u0, R0, fac0, jnp.asarray(0), jnp.asarray(False), jnp.asarray(1.0), big, jnp.asarray(0.0))
-        u, R, fac, it, done, _, last, _ = jax.lax.while_loop(cond, body, init)
+        # a blank start refactorises at once (contraction "1"); a valid one is trusted
+        # for its first correction, and judged by the contraction of the next
+        prev0 = jnp.where(start.valid, 0.0, 1.0)
+        init = (u0, R0, start.fac, jnp.asarray(0), jnp.asarray(False), prev0, big, start.sigma, start.factorisations)
+        u, R, fac, it, done, _, last, sigma, nfac = jax.lax.while_loop(cond, body, init)
         ok = done & (last <= self.tol) & (jnp.min(hy.jacobians(self.el, u)) > 0)
-        return u, fac, ok, it
+        return u, NewtonStart(fac, sigma, jnp.asarray(True), nfac), ok, it
 
 
 def equilibrium_tangent(
@@ -229,7 +276,8 @@ def equilibrium_tangent(
     fac: BandedCholesky | None = None,
 ) -> Float[Array, " ndof"]:
     """δu = ∂u*/∂p · δp at the equilibrium u (implicit function theorem); ``fac`` is a
-    factorisation of the tangent at u (computed when not given)."""
+    factorisation of the tangent at u (computed when not given; an earlier one gives an
+    approximate δu, e.g. for a Newton start)."""
     uf = u * problem.free
 
     def res(q: EquilibriumParams):
@@ -242,25 +290,33 @@ def equilibrium_tangent(
 
 
 @eqx.filter_custom_jvp
-def solve_equilibrium(p: EquilibriumParams, guess: Float[Array, " ndof"], *, problem: EquilibriumProblem):
-    """(u*, factorisation, converged, iterations): the equilibrium nearest ``guess``
-    (see the module docstring). Differentiable in ``p``; ``guess`` only starts Newton."""
-    return _newton(problem, p, guess)
+def solve_equilibrium(
+    p: EquilibriumParams,
+    guess: Float[Array, " ndof"],
+    *,
+    problem: EquilibriumProblem,
+    start: NewtonStart | None = None,
+):
+    """(u*, the last factorisation as a :class:`NewtonStart`, converged, iterations):
+    the equilibrium nearest ``guess`` (see the module docstring), Newton starting with
+    the factorisation ``start`` where it serves. Differentiable in ``p``; ``guess`` and
+    ``start`` only start Newton."""
+    return _newton(problem, p, guess, start)
 
 
 @eqx.filter_jit
-def _newton(problem: EquilibriumProblem, p: EquilibriumParams, guess: Float[Array, " ndof"]):
+def _newton(problem: EquilibriumProblem, p: EquilibriumParams, guess: Float[Array, " ndof"], start):
     # one trace per problem structure: a vector field calls this at every stage, save
     # and output, each of which diffrax traces separately; the trace is cached here
     # instead of repeated
-    return problem.newton(p, guess)
+    return problem.newton(p, guess, start)
 
 
 @solve_equilibrium.def_jvp
-def _solve_equilibrium_jvp(primals, tangents, *, problem: EquilibriumProblem):
+def _solve_equilibrium_jvp(primals, tangents, *, problem: EquilibriumProblem, start: NewtonStart | None = None):
     p, guess = primals
     dp, _ = tangents
-    u, fac, ok, it = _newton(problem, p, guess)
+    u, fac, ok, it = _newton(problem, p, guess, start)
     nofac = jtu.tree_map(lambda _: None, fac)
     if dp is None:
         return (u, fac, ok, it), (None, nofac, None, None)

@@ -44,11 +44,15 @@ class Finite(AbstractKinematics):
         stage_iterations: modified-Newton iterations per implicit stage (dynamic mode);
             the last correction enters the error estimate, so a stage that has not
             converged makes the step be rejected.
+        reuse_ratio: the quasi-static equilibrium solves keep a factorisation of the
+            tangent while it contracts their corrections by this ratio per iteration or
+            better, and refactorise otherwise (modified Newton).
     """
 
     newton_tol: float = eqx.field(static=True, default=1e-10)
     max_newton: int = eqx.field(static=True, default=25)
     stage_iterations: int = eqx.field(static=True, default=3)
+    reuse_ratio: float = eqx.field(static=True, default=0.25)
     name: ClassVar[str] = "finite"
 
     def __check_init__(self):
@@ -56,6 +60,8 @@ class Finite(AbstractKinematics):
             raise ValueError(f"newton_tol must be > 0, got {self.newton_tol}")
         if self.max_newton < 1 or self.stage_iterations < 1:
             raise ValueError("max_newton and stage_iterations must be >= 1")
+        if not 0 < self.reuse_ratio < 1:
+            raise ValueError(f"reuse_ratio must lie in (0, 1), got {self.reuse_ratio}")
 
 
 def kinematics_from_name(name: str | AbstractKinematics) -> AbstractKinematics:

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import diffrax
 import equinox as eqx
@@ -98,6 +98,10 @@ class SegmentTerm(AffineTerm):
     active contacts for instruments. ``owner`` maps each to the constraint or
     instrument its multiplier is reported under.
     """
+
+    # the drivers save the states and compute the outputs afterwards, along the save
+    # times (``outputs_along``), instead of computing them at each save time
+    saves_states: ClassVar[bool] = False
 
     asm: Assembly
     K: Float[Array, " nnz"]

@@ -8,11 +8,16 @@ Quasi-static (:class:`FiniteQuasiStaticTerm`): at every evaluation the free dofs
 put in nonlinear equilibrium with the constrained values d(t) and the current ξ
 (:func:`rheojax.fe._equilibrium.solve_equilibrium`, Newton from the state's u). Then
 ξ' is the flow rule at that equilibrium and u' = ∂u*/∂ξ · ξ' + ∂u*/∂d · d', the
-implicit-function derivative, so that the state's u tracks the equilibrium and each
-Newton solve starts next to it (one or two iterations). The state's u is only that
-starting point: the results are the equilibrium u*, and their derivatives come from
-the implicit function theorem. The remaining ODE in ξ is not stiff (its rates are the
-branches' E_i/η_i), so an explicit adaptive Runge-Kutta method integrates it. A
+implicit-function derivative (taken with the factorisation in hand), so that the state's
+u tracks the equilibrium and each Newton solve starts next to it. The state's u is only
+that starting point: the results are the equilibrium u*, their derivatives come from
+the implicit function theorem, and the step-size control measures ξ alone
+(:class:`FiniteNorm`). The remaining ODE in ξ is not stiff (its rates are the
+branches' E_i/η_i), so an explicit adaptive Runge-Kutta method integrates it
+(:class:`rheojax.sim._solvers.StartedTsit5`), handing every equilibrium solve the
+factorisation the one before ended with (modified Newton across stages and steps); the
+outputs at the save times are computed after the solve, along the save times, in the
+same way (:meth:`FiniteQuasiStaticTerm.outputs_along`). A
 Newton solve that fails (no convergence, inverted elements) makes the vector field
 non-finite, and the step is rejected and retried with a smaller one. A release is a
 nonlinear elastic re-equilibration with the new free set (:meth:`equilibrate`).
@@ -28,7 +33,8 @@ w_i = 1/(1 + θ r_i) from eliminating ξ), reused across the stages.
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 import diffrax
 import equinox as eqx
@@ -40,11 +46,17 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ..fe import _hyperelastic as hy
 from ..fe._assembly import scatter_dofs
-from ..fe._equilibrium import EquilibriumParams, EquilibriumProblem, equilibrium_tangent, solve_equilibrium
+from ..fe._equilibrium import (
+    EquilibriumParams,
+    EquilibriumProblem,
+    NewtonStart,
+    equilibrium_tangent,
+    solve_equilibrium,
+)
 from ..fe._kinematics import Finite
 from ..fe._linalg import BandedCholesky, BandedLayout, BandedLU, band_matvec
 from ._dynamics import Outputs, SegmentTerm
-from ._solvers import GuardedTsit5, NewtonESDIRK
+from ._solvers import NewtonESDIRK, StartedTsit5
 
 __all__ = ["FiniteState", "FiniteNorm", "FiniteQuasiStaticTerm", "FiniteDynamicTerm"]
 
@@ -69,12 +81,19 @@ class FiniteNorm(eqx.Module):
     (dimensionless) in units of ``strain_unit``, the strain the forcing imposes (the
     displacement unit over the body's size), as u is in units of su. Without it ξ,
     ~1e-4 at small strain, would be controlled only to the absolute tolerance, and a
-    relaxation would be crossed in one step."""
+    relaxation would be crossed in one step.
+
+    A quasi-static state (no v) is measured by ξ alone: its u is only where the next
+    equilibrium solve starts (every result is the equilibrium u*(ξ, t), whose error is
+    that of ξ), and its rate, the implicit-function derivative taken with whatever
+    factorisation is in hand, need not be accurate."""
 
     strain_unit: float = eqx.field(static=True)
 
     def __call__(self, y: Any) -> Array:
         if isinstance(y, FiniteState):
+            if y.v is None:
+                return optx.rms_norm(y.xi / self.strain_unit)
             y = FiniteState(xi=y.xi / self.strain_unit, u=y.u, v=y.v)
         return optx.rms_norm(y)
 
@@ -104,37 +123,59 @@ class _FiniteTerm(SegmentTerm):
 
 
 class FiniteQuasiStaticTerm(_FiniteTerm):
-    """Massless limit at finite strain (see the module docstring)."""
+    """Massless limit at finite strain (see the module docstring). Its drivers save the
+    states and compute the outputs afterwards (:meth:`outputs_along`), so that the
+    equilibria at consecutive save times share factorisations."""
+
+    saves_states: ClassVar[bool] = True
 
     def problem(self) -> EquilibriumProblem:
         return EquilibriumProblem(
-            self.el, self.layout, jnp.asarray(self.free), self.cdofs, self.kin.newton_tol * self.su, self.kin.max_newton
+            self.el,
+            self.layout,
+            jnp.asarray(self.free),
+            self.cdofs,
+            self.kin.newton_tol * self.su,
+            self.kin.max_newton,
+            self.kin.reuse_ratio,
         )
 
     def params(self, xi, d) -> EquilibriumParams:
         return EquilibriumParams(xi, self.mu, self.lam, self.f, d)
 
-    def solve(self, t, y: FiniteState, ref=None):
-        """(u*, factorisation, converged, targets' velocities) at (t, y)."""
+    def solve(self, t, y: FiniteState, ref=None, start: NewtonStart | None = None):
+        """(u*, the last factorisation, converged, parameters, targets' velocities) at
+        (t, y), Newton from y's u and the factorisation ``start`` (None: a fresh one)."""
         d, dv = self.target(t, ref)
         p = self.params(y.xi, d)
-        u, fac, ok, _ = solve_equilibrium(p, y.u * self.su, problem=self.problem())
+        u, fac, ok, _ = solve_equilibrium(p, y.u * self.su, problem=self.problem(), start=start)
         return u, fac, ok, p, dv
+
+    def blank_start(self, t, y: FiniteState) -> NewtonStart:
+        """A Newton start that the first solve refactorises (:class:`StartedTsit5`)."""
+        d, _ = self.target(t, None)
+        return self.problem().blank_start(y.u * self.su, self.params(y.xi, d))
 
     def displacement(self, t: Float[ArrayLike, ""], y: FiniteState) -> Float[Array, " ndof"]:
         return self.solve(t, y)[0]
 
     def rhs(self, t, y: FiniteState, args: Any, ref=None) -> FiniteState:
-        u, fac, ok, p, dv = self.solve(t, y, ref)
+        return self.rhs_from(t, y, None, ref)[0]
+
+    def rhs_from(self, t, y: FiniteState, start: NewtonStart | None, ref=None) -> tuple[FiniteState, NewtonStart]:
+        """The vector field at (t, y), its equilibrium solved from ``start``, and the
+        factorisation that solve ended with."""
+        u, fac, ok, p, dv = self.solve(t, y, ref, start)
         dxi = self.flow(u, y.xi)
         zero = jnp.zeros_like
         dp = EquilibriumParams(dxi, zero(p.mu), zero(p.lam), zero(p.f), dv)
-        # u' only steers the next Newton start: no derivative is taken through it
+        # u' only steers the next Newton start: no derivative is taken through it, and
+        # the factorisation in hand serves
         du = jax.lax.stop_gradient(
-            equilibrium_tangent(self.problem(), u, jax.lax.stop_gradient(p), jax.lax.stop_gradient(dp), fac)
+            equilibrium_tangent(self.problem(), u, jax.lax.stop_gradient(p), jax.lax.stop_gradient(dp), fac.fac)
         )
         bad = jnp.where(ok, 0.0, jnp.nan)
-        return FiniteState(xi=dxi + bad, u=du / self.su + bad)
+        return FiniteState(xi=dxi + bad, u=du / self.su + bad), fac
 
     def prepare(self, theta, ref, args):
         raise NotImplementedError("the quasi-static finite-strain term is integrated explicitly")
@@ -143,7 +184,7 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
         raise NotImplementedError("the quasi-static finite-strain term is integrated explicitly")
 
     def solver(self) -> diffrax.AbstractAdaptiveSolver:
-        return GuardedTsit5()
+        return StartedTsit5()
 
     def equilibrate(self, y: FiniteState, t0: Float[ArrayLike, ""]) -> FiniteState:
         """The nonlinear elastic re-equilibration at a segment start (a release): the
@@ -153,11 +194,27 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
         return FiniteState(xi=y.xi, u=jnp.where(ok, u / self.su, y.u), v=y.v)
 
     def outputs(self, t, y: FiniteState, args: Any) -> Outputs:
-        u, _, ok, p, _ = self.solve(t, y)
+        return self.outputs_from(t, y, None)[0]
+
+    def outputs_from(self, t, y: FiniteState, start: NewtonStart | None) -> tuple[Outputs, NewtonStart]:
+        """:meth:`outputs` with the equilibrium solved from ``start``, and the
+        factorisation that solve ended with."""
+        u, fac, ok, p, _ = self.solve(t, y, None, start)
         lam_c = (self.internal(u, y.xi) - self.f)[jnp.asarray(self.cdofs)] * self.cactive
         out = self.packed_outputs(u, lam_c)
         bad = jnp.where(ok, 0.0, jnp.nan)
-        return Outputs(out.u + bad, out.lam + bad, out.reactions + bad)
+        return Outputs(out.u + bad, out.lam + bad, out.reactions + bad), fac
+
+    def outputs_along(self, ts: Float[Array, " T"], ys: FiniteState, finish: Callable = lambda t, out: out) -> Outputs:
+        """``finish(t, outputs)`` at a sequence of save times and their states, each
+        equilibrium solved from the factorisation the one before ended with."""
+
+        def one(start, x):
+            out, start = self.outputs_from(x[0], x[1], start)
+            return start, finish(x[0], out)
+
+        y0 = jax.tree_util.tree_map(lambda a: a[0], ys)
+        return jax.lax.scan(one, self.blank_start(ts[0], y0), (ts, ys))[1]
 
 
 class _Prepared(eqx.Module):

@@ -174,7 +174,11 @@ def _simulate(
 
 
 def _saved(monitor: RunMonitor | None, t, ops: Operators, term, y):
-    out = ops.diagnose(term.outputs(t, y, None))
+    return _finished(monitor, t, ops, term.outputs(t, y, None))
+
+
+def _finished(monitor: RunMonitor | None, t, ops: Operators, out):
+    out = ops.diagnose(out)
     return out if monitor is None else monitor.saving(t, out)
 
 
@@ -196,7 +200,9 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: Ru
             mode.dt0(seg.t0, seg.t1),
             y,
             save_ts=seg.ts if len(seg.ts) else np.array([seg.t1]),
-            save_fn=lambda t, yy, term=term: _saved(progress, t, ops, term, yy),
+            save_fn=(lambda t, yy: yy)
+            if term.saves_states
+            else lambda t, yy, term=term: _saved(progress, t, ops, term, yy),
             controller=mode.step_controller(
                 opts.rtol, opts.atol, np.asarray(seg.kinks), ops.error_norm(scenario.mesh.size)
             ),
@@ -207,7 +213,11 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: Ru
         )
         y = sol.y1
         if len(seg.ts):
-            outs.append(sol.saved)
+            saved = sol.saved
+            if term.saves_states:
+                finish = lambda t, out: _finished(progress, t, ops, out)  # noqa: E731
+                saved = term.outputs_along(jnp.asarray(seg.ts), saved, finish)  # pyright: ignore[reportAttributeAccessIssue]
+            outs.append(saved)
             kappas.append(np.full(len(seg.ts), seg.kappa))
         steps.append(sol.steps)
         rejected.append(sol.rejected)

@@ -40,6 +40,7 @@ __all__ = [
     "LinearESDIRK",
     "NewtonESDIRK",
     "GuardedTsit5",
+    "StartedTsit5",
     "QuinticHermiteInterpolation",
     "QuantisedStepSize",
     "reuse_or_compute",
@@ -349,6 +350,79 @@ class GuardedTsit5(diffrax.Tsit5):
         y1, y_error, dense_info, solver_state, result = super().step(terms, t0, t1, y0, args, solver_state, made_jump)
         y1, y_error = _reject_nonfinite(y0, y1, y_error)
         return y1, y_error, dense_info, solver_state, result
+
+
+def _tsit5_tableau():
+    """Tsitouras' 5(4) tableau, from diffrax's public ``Tsit5.tableau``: the full 7 x 7 A
+    (the last row is the weights: FSAL), the weights, the error weights, the stage times."""
+    tab = diffrax.Tsit5.tableau
+    A = np.zeros((7, 7))
+    for i, row in enumerate(tab.a_lower):
+        A[i + 1, : len(row)] = row
+    return A, np.asarray(tab.b_sol), np.asarray(tab.b_error), np.r_[0.0, tab.c]
+
+
+_TA, _TB, _TBERR, _TC = _tsit5_tableau()
+
+
+class StartedTsit5(diffrax.AbstractAdaptiveSolver):
+    """Tsitouras' 5(4) method (diffrax's ``Tsit5`` tableau and dense output) for a vector
+    field whose every evaluation solves an equilibrium by Newton's method
+    (:class:`rheojax.sim._finite.FiniteQuasiStaticTerm`): the solver hands each
+    evaluation the factorisation the last one ended with, from stage to stage and step
+    to step, so that a solve refactorises only where that one no longer contracts fast
+    (:class:`rheojax.fe._equilibrium.NewtonStart`). The term provides
+    ``rhs_from(t, y, start) -> (f, start)`` and ``blank_start(t, y)``. Non-finite
+    steps (a Newton solve that failed) are rejected."""
+
+    term_structure: ClassVar = AbstractTerm
+    interpolation_cls: ClassVar[Callable[..., diffrax.AbstractLocalInterpolation]] = diffrax.Tsit5.interpolation_cls
+
+    def order(self, terms):
+        return 5
+
+    def error_order(self, terms):
+        return 5
+
+    def init(self, terms, t0, t1, y0, args):
+        term = _unwrap_any(terms)
+        return term.rhs_from(t0, y0, term.blank_start(t0, y0))
+
+    def func(self, terms, t0, y0, args):
+        return _unwrap_any(terms).rhs(t0, y0, args)
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        term = _unwrap_any(terms)
+        h = t1 - t0
+        f_prev, start = solver_state
+        f0, start = jax.lax.cond(made_jump, lambda: term.rhs_from(t0, y0, start), lambda: (f_prev, start))
+        k0 = jtu.tree_map(lambda f: h * f, f0)
+        buf = jtu.tree_map(lambda k: jnp.zeros((7,) + k.shape, k.dtype).at[0].set(k), k0)
+
+        def stage(carry, i):
+            buf, start = carry
+            a = jnp.asarray(_TA)[i]
+            yi = jtu.tree_map(lambda y, kb: y + jnp.tensordot(a, kb, axes=1), y0, buf)
+            f, start = term.rhs_from(t0 + jnp.asarray(_TC)[i] * h, yi, start)
+            buf = jtu.tree_map(lambda kb, ff: kb.at[i].set(h * ff), buf, f)
+            return (buf, start), None
+
+        # stages 1..6, the last at y1 (FSAL): one traced copy of the Newton solve
+        (buf, start), _ = jax.lax.scan(stage, (buf, start), jnp.arange(1, 7))
+        y1 = jtu.tree_map(lambda y, kb: y + jnp.tensordot(jnp.asarray(_TB), kb, axes=1), y0, buf)
+        y_error = jtu.tree_map(lambda kb: jnp.tensordot(jnp.asarray(_TBERR), kb, axes=1), buf)
+        f1 = jtu.tree_map(lambda kb, f: jnp.where(h > 0, kb[6] / jnp.where(h > 0, h, 1.0), f), buf, f0)
+        y1, y_error = _reject_nonfinite(y0, y1, y_error)
+        dense_info = dict(y0=y0, y1=y1, k=buf)
+        return y1, y_error, dense_info, (f1, start), diffrax.RESULTS.successful
+
+
+def _unwrap_any(terms) -> Any:
+    # the term inside diffeqsolve's direction wrapper (see _unwrap)
+    inner = getattr(terms, "term", None)
+    while isinstance(inner, AbstractTerm):
+        terms, inner = inner, getattr(inner, "term", None)
+    return terms
 
 
 class NewtonESDIRK(LinearESDIRK):
