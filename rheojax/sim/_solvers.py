@@ -39,7 +39,6 @@ __all__ = [
     "AffineTerm",
     "LinearESDIRK",
     "NewtonESDIRK",
-    "GuardedTsit5",
     "StartedTsit5",
     "QuinticHermiteInterpolation",
     "QuantisedStepSize",
@@ -341,15 +340,6 @@ def _reject_nonfinite(y0, y1, y_error):
     y1 = jtu.tree_map(lambda a, b: jnp.where(bad, a, b), y0, y1)
     y_error = jtu.tree_map(lambda e: jnp.where(bad, jnp.inf, e), y_error)
     return y1, y_error
-
-
-class GuardedTsit5(diffrax.Tsit5):
-    """diffrax's Tsit5, with non-finite steps rejected (:func:`_reject_nonfinite`)."""
-
-    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        y1, y_error, dense_info, solver_state, result = super().step(terms, t0, t1, y0, args, solver_state, made_jump)
-        y1, y_error = _reject_nonfinite(y0, y1, y_error)
-        return y1, y_error, dense_info, solver_state, result
 
 
 def _tsit5_tableau():
