@@ -1,6 +1,8 @@
 """Finite kinematics: objectivity, the neo-Hookean closed form, the small-strain limit,
 dissipation, dynamic vs quasi-static, gradients and vmap."""
 
+import dataclasses
+
 import diffrax
 import jax
 import jax.numpy as jnp
@@ -363,6 +365,59 @@ def test_outputs_along_the_save_times_equal_the_outputs_at_each():
     scale = float(jnp.max(jnp.abs(each.u)))
     assert float(jnp.max(jnp.abs(along.u - each.u))) <= 1e-9 * scale
     assert rel_err(along.lam, each.lam) <= 1e-7
+
+
+def test_dynamic_stages_keep_their_factorisation_across_steps():
+    """The dynamic finite-strain solver keeps its resolvent (one factorisation of
+    M + θC + θ²ΣwK) across steps of equal size while the stage iterations contract
+    well: the push factorises fewer times than it takes steps (one factorisation a step
+    without the reuse), and its reactions equal those of a run that factorises at every
+    step to the solver's tolerance."""
+    from rheojax.sim._simulate import operators
+    from rheojax.sim._solvers import NewtonESDIRK
+
+    mat = rj.Material.preset("clay")
+    sc = rj.flat_compression(
+        rj.mesh.rectangle(0.02, 0.01, 6, 3),
+        rj.push_hold_release(1e-3, 2.0, 1.0, 4.0),
+        body=rj.Body(thickness=0.03, kinematics="finite"),
+        mode=rj.Dynamic(mass="lumped"),
+    )
+    ops = operators(mat, sc)
+    mode, sched = sc.mode, sc.schedule
+    seg = sched.segments[0]
+    term = mode.term(ops, mode.prepare(ops), seg.kappa, seg.view(sched.constraints), {})
+    prepared = []
+
+    class Counting(type(term)):
+        def prepare(self, theta, ref, args, y0=None):
+            jax.debug.callback(lambda th: prepared.append(float(th)), theta)
+            return super().prepare(theta, ref, args, y0)
+
+    counting = Counting(**{f.name: getattr(term, f.name) for f in dataclasses.fields(term)})
+    y0 = mode.start_segment(counting, mode.initial_state(ops), seg.t0)
+    ts = np.linspace(seg.t0, seg.t1, 41)
+
+    def run(solver):
+        prepared.clear()
+        sol = diffrax.diffeqsolve(
+            counting,
+            solver,
+            seg.t0,
+            seg.t1,
+            mode.dt0(seg.t0, seg.t1),
+            y0,
+            saveat=diffrax.SaveAt(ts=jnp.asarray(ts), fn=lambda t, y, args: counting.outputs(t, y, args).reactions),
+            stepsize_controller=mode.step_controller(1e-6, 1e-6, np.asarray(seg.kinks)),
+            max_steps=100_000,
+        )
+        return np.asarray(sol.ys), int(sol.stats["num_steps"]), len(prepared)  # steps tried, accepted or not
+
+    kept, steps, n_kept = run(NewtonESDIRK(iterations=3))
+    fresh, steps_f, n_fresh = run(NewtonESDIRK(iterations=3, reuse_ratio=-1.0))
+    assert n_fresh == steps_f  # one factorisation a step
+    assert n_kept < steps - 5
+    assert rel_err(kept, fresh) <= 1e-4
 
 
 def test_dynamic_energy_balance_and_dissipation():

@@ -366,13 +366,7 @@ class EventLoop(eqx.Module):
         release = hit & pairs.active
         if now.coulomb is not None:
             assert start.coulomb is not None
-            upd = self.coulomb_events.flip(pairs, now.coulomb, start.coulomb, crossed, release, past, t)
-            pairs = eqx.tree_at(
-                lambda p: (p.slip, p.sdir, p.onset, p.turned, p.sdamp, p.aimed, p.wdir, p.reaims),
-                pairs,
-                (upd.slip, upd.sdir, upd.onset, upd.turned, upd.sdamp, upd.aimed, upd.wdir, upd.reaims),
-            )
-            restick = upd.restick
+            pairs, restick = self.coulomb_events.flip(pairs, now.coulomb, start.coulomb, crossed, release, past, t)
         else:
             restick = jnp.zeros_like(activate)
         # sticking: remember where the node met the instrument (or stopped sliding on

@@ -45,7 +45,6 @@ __all__ = [
     "REAIMS",
     "CoulombValues",
     "CoulombEvents",
-    "CoulombUpdate",
     "norms",
 ]
 
@@ -174,21 +173,6 @@ class CoulombValues(eqx.Module):
         return jnp.where(self.stick, jnp.minimum(base, self.cone), jnp.where(self.sliding, slide, base))
 
 
-class CoulombUpdate(eqx.Module):
-    """The Coulomb part of a pair's new state (see :func:`CoulombEvents.flip`), and
-    which pairs stick again (their contact point is set anew)."""
-
-    slip: Int[Array, " P"]
-    sdir: Float[Array, "P dim"]
-    onset: Float[Array, " P"]
-    turned: Bool[Array, " P"]
-    sdamp: Float[Array, " P"]
-    aimed: Bool[Array, " P"]
-    wdir: Float[Array, "P dim"]
-    reaims: Int[Array, " P"]
-    restick: Bool[Array, " P"]
-
-
 class CoulombEvents(eqx.Module):
     """The constants of the Coulomb events of one simulation.
 
@@ -273,10 +257,11 @@ class CoulombEvents(eqx.Module):
         release: Bool[Array, " P"],
         past: Bool[Array, ""],
         t: Float[Array, ""],
-    ) -> CoulombUpdate:
+    ) -> tuple[PairState, Bool[Array, " P"]]:
         """What the Coulomb pairs become at an event at ``t`` (``now``: their values
         there; ``start``: at the segment's start; ``crossed(v, v0)``: a value reached its
-        threshold; ``release``: pairs that let go; ``past``: the segment did not run).
+        threshold; ``release``: pairs that let go; ``past``: the segment did not run),
+        and which pairs stick again (their contact point is to be set anew).
 
         A sticking pair that left the cone slides, against its stick force (so the
         friction force is continuous); a sliding one whose velocity reversed sticks
@@ -298,17 +283,21 @@ class CoulombEvents(eqx.Module):
         # a slide that begins keeps the direction of its stick force at this instant;
         # one that turned at its onset may turn again
         reaims = jnp.where(reorient, jnp.where(at_onset, pairs.reaims + 1, 1), pairs.reaims)
-        return CoulombUpdate(
-            slip=slip,
-            sdir=sdir,
-            onset=jnp.where(to_slip | turn | reorient, t, pairs.onset),
-            turned=jnp.where(turn, True, jnp.where(to_slip, False, pairs.turned)),
-            sdamp=sdamp,
-            aimed=jnp.where(to_slip | turn | restick | reorient, False, jnp.where(disarm, True, pairs.aimed)),
-            wdir=jnp.where(disarm[:, None], _unit(now.w, now.w_norm), pairs.wdir),
-            reaims=jnp.where(to_slip, REAIMS, jnp.where(turn, 0, reaims)),
-            restick=restick & ~turn,
+        new = eqx.tree_at(
+            lambda p: (p.slip, p.sdir, p.onset, p.turned, p.sdamp, p.aimed, p.wdir, p.reaims),
+            pairs,
+            (
+                slip,
+                sdir,
+                jnp.where(to_slip | turn | reorient, t, pairs.onset),
+                jnp.where(turn, True, jnp.where(to_slip, False, pairs.turned)),
+                sdamp,
+                jnp.where(to_slip | turn | restick | reorient, False, jnp.where(disarm, True, pairs.aimed)),
+                jnp.where(disarm[:, None], _unit(now.w, now.w_norm), pairs.wdir),
+                jnp.where(to_slip, REAIMS, jnp.where(turn, 0, reaims)),
+            ),
         )
+        return new, restick & ~turn
 
     def _veers(self, pairs, now: CoulombValues, start: CoulombValues, crossed, release, restick, at_onset):
         """3D: (reorient, disarm) -- slides whose velocity left the cone about their

@@ -417,12 +417,18 @@ def _unwrap_any(terms) -> Any:
 
 class NewtonESDIRK(LinearESDIRK):
     """Kværnø 5(4) ESDIRK for nonlinear terms: every implicit stage is solved by
-    ``iterations`` modified-Newton iterations with the term's approximate resolvent,
-    prepared once per step at the step's start (``term.prepare(θ, ref, args, y0)``).
-    The last correction enters the error estimate, so a stage that has not converged
-    makes the step be rejected; non-finite steps are rejected too."""
+    ``iterations`` modified-Newton iterations with the term's approximate resolvent
+    (``term.prepare(θ, ref, args, y0)``, its Jacobian taken at a step's start). The last
+    correction enters the error estimate, so a stage that has not converged makes the
+    step be rejected; non-finite steps are rejected too.
+
+    The resolvent is kept from step to step while the step size is unchanged (see
+    :class:`QuantisedStepSize`) and the last step's stage iterations contracted by
+    ``reuse_ratio`` or better -- a W-method's use of an approximate Jacobian: the error
+    estimate tells when it no longer serves -- and prepared afresh otherwise."""
 
     iterations: int = eqx.field(static=True, default=2)
+    reuse_ratio: float = eqx.field(static=True, default=0.1)
     # Dense output: cubic Hermite on the first and last stage derivatives (as diffrax's
     # Kvaerno5). The quintic one needs y'' = J f, and J times the stage iterates'
     # residual, amplified by the stiff modes, would spoil it.
@@ -431,15 +437,22 @@ class NewtonESDIRK(LinearESDIRK):
     )
 
     def init(self, terms, t0, t1, y0, args):
-        return _unwrap(terms).rhs(t0, y0, args, ref=t0)
+        term = _unwrap(terms)
+        one = jnp.asarray(1.0, jnp.result_type(t0, float))
+        shape = jax.eval_shape(lambda: _prepare_at(term, one, t0, args, y0))
+        blank = jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
+        return term.rhs(t0, y0, args, ref=t0), -one, blank, one
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         term = _unwrap(terms)
         h = t1 - t0
         ref = t0 + 0.5 * h
         theta = _g * h
-        f0 = reuse_or_compute(jnp.logical_not(made_jump), solver_state, (term, t0, y0, args, ref), fn=_f)
-        prepared = term.prepare(theta, ref, args, y0)  # pyright: ignore[reportCallIssue] - nonlinear terms take y0
+        f_prev, theta_prev, prep_prev, rho_prev = solver_state
+        f0 = reuse_or_compute(jnp.logical_not(made_jump), f_prev, (term, t0, y0, args, ref), fn=_f)
+        same = (jnp.abs(theta - theta_prev) <= 1e-9 * jnp.abs(theta)) & (rho_prev <= self.reuse_ratio)
+        prepared = reuse_or_compute(same, prep_prev, (term, theta, ref, args, y0), fn=_prepare_at)
+        theta = jnp.where(same, theta_prev, theta)
         k0 = jtu.tree_map(lambda f: h * f, f0)
         buf = jtu.tree_map(lambda k: jnp.zeros((7,) + k.shape, k.dtype).at[0].set(k), k0)
         conv0 = jtu.tree_map(jnp.zeros_like, y0)
@@ -448,7 +461,7 @@ class NewtonESDIRK(LinearESDIRK):
             return jnp.max(jnp.stack([jnp.sqrt(jnp.mean(a * a)) for a in jtu.tree_leaves(x)]))
 
         def stage(carry, i):
-            buf, conv = carry
+            buf, conv, rho_max = carry
             a = jnp.asarray(_A)[i]
             Ri = jtu.tree_map(lambda y, kb: y + jnp.tensordot(a, kb, axes=1), y0, buf)
             ti = t0 + jnp.asarray(_C)[i] * h
@@ -463,23 +476,27 @@ class NewtonESDIRK(LinearESDIRK):
             # contraction of the iteration (Hairer & Wanner's estimate; ρ = 1: unknown)
             if self.iterations > 1:
                 rho = rms(dw) / jnp.maximum(rms(prev), 1e-300)
-                lack = jnp.where(rho < 0.9, rho / (1.0 - jnp.minimum(rho, 0.9)), jnp.inf)
                 # converged to round-off: the ratio of two noise-level corrections means nothing
-                lack = jnp.where(rms(dw) <= 1e-13 * rms(w), 0.0, lack)
+                rho = jnp.where(rms(dw) <= 1e-13 * rms(w), 0.0, rho)
+                lack = jnp.where(rho < 0.9, rho / (1.0 - jnp.minimum(rho, 0.9)), jnp.inf)
             else:
-                lack = jnp.asarray(0.0)
+                rho = lack = jnp.asarray(0.0)
             conv = jtu.tree_map(lambda c, d: c + lack * jnp.abs(theta * d), conv, dw)
             buf = jtu.tree_map(lambda kb, ww: kb.at[i].set(h * ww), buf, w)
-            return (buf, conv), None
+            return (buf, conv, jnp.maximum(rho_max, rho)), None
 
-        (buf, conv), _ = jax.lax.scan(stage, (buf, conv0), jnp.arange(1, 7))
+        (buf, conv, rho_max), _ = jax.lax.scan(stage, (buf, conv0, jnp.zeros_like(theta)), jnp.arange(1, 7))
         y1 = jtu.tree_map(lambda y, kb: y + jnp.tensordot(jnp.asarray(_B), kb, axes=1), y0, buf)
         y_error = jtu.tree_map(lambda kb, c: jnp.abs(jnp.tensordot(jnp.asarray(_BERR), kb, axes=1)) + c, buf, conv)
         f1 = jtu.tree_map(lambda kb, f: jnp.where(h > 0, kb[6] / jnp.where(h > 0, h, 1.0), f), buf, f0)
         y1, y_error = _reject_nonfinite(y0, y1, y_error)
         dense_info = dict(y0=y0, y1=y1, k=buf)
-        return y1, y_error, dense_info, f1, diffrax.RESULTS.successful
+        return y1, y_error, dense_info, (f1, theta, prepared, rho_max), diffrax.RESULTS.successful
 
 
 def _f(term, t, y, args, ref):
     return term.rhs(t, y, args, ref=ref)
+
+
+def _prepare_at(term, theta, ref, args, y0):
+    return term.prepare(theta, ref, args, y0)
