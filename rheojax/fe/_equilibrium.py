@@ -146,16 +146,18 @@ class EquilibriumProblem(eqx.Module):
 
         def cond(c):
             _, _, ok, k = c
-            return (~ok) & (k < 14)
+            return (~ok) & (k < 15)
 
-        def body(c):
+        def body(c):  # attempt k: σ₀, then 10 times the last σ (at least 1e-6)
             sigma, _, _, k = c
-            sigma = jnp.where(sigma > 0, 10.0 * sigma, 1e-6)
+            sigma = jnp.where(k == 0, sigma0, jnp.where(sigma > 0, 10.0 * sigma, 1e-6))
             fac, ok = attempt(sigma)
             return sigma, fac, ok, k + 1
 
-        fac, ok = attempt(sigma0)
-        sigma, fac, ok, _ = jax.lax.while_loop(cond, body, (sigma0, fac, ok, jnp.asarray(0)))
+        # one traced factorisation (the loop's): each is a large program to compile
+        blank = jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(lambda: attempt(sigma0)[0]))
+        init = (jnp.asarray(sigma0, D.dtype), blank, jnp.asarray(False), jnp.asarray(0))
+        sigma, fac, ok, _ = jax.lax.while_loop(cond, body, init)
         return fac, jnp.where(ok, sigma, jnp.inf)
 
     def blank_start(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> NewtonStart:

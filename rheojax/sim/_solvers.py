@@ -375,8 +375,11 @@ class StartedTsit5(diffrax.AbstractAdaptiveSolver):
         return 5
 
     def init(self, terms, t0, t1, y0, args):
+        # no first evaluation here: the first step makes it (FSAL unknown), in its one
+        # traced copy of the vector field
         term = _unwrap_any(terms)
-        return term.rhs_from(t0, y0, term.blank_start(t0, y0))
+        f0 = jtu.tree_map(jnp.zeros_like, y0)
+        return f0, term.blank_start(t0, y0), jnp.asarray(False)
 
     def func(self, terms, t0, y0, args):
         return _unwrap_any(terms).rhs(t0, y0, args)
@@ -384,27 +387,29 @@ class StartedTsit5(diffrax.AbstractAdaptiveSolver):
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         term = _unwrap_any(terms)
         h = t1 - t0
-        f_prev, start = solver_state
-        f0, start = jax.lax.cond(made_jump, lambda: term.rhs_from(t0, y0, start), lambda: (f_prev, start))
-        k0 = jtu.tree_map(lambda f: h * f, f0)
-        buf = jtu.tree_map(lambda k: jnp.zeros((7,) + k.shape, k.dtype).at[0].set(k), k0)
+        f_prev, start, known = solver_state
+        # the first-stage value: FSAL's, unless unknown (the first step, after a jump)
+        reuse0 = known & jnp.logical_not(made_jump)
+        buf = jtu.tree_map(lambda f: jnp.zeros((7,) + f.shape, f.dtype).at[0].set(h * f), f_prev)
 
         def stage(carry, i):
             buf, start = carry
             a = jnp.asarray(_TA)[i]
             yi = jtu.tree_map(lambda y, kb: y + jnp.tensordot(a, kb, axes=1), y0, buf)
-            f, start = term.rhs_from(t0 + jnp.asarray(_TC)[i] * h, yi, start)
+            ti = t0 + jnp.asarray(_TC)[i] * h
+            f, start = jax.lax.cond((i == 0) & reuse0, lambda: (f_prev, start), lambda: term.rhs_from(ti, yi, start))
             buf = jtu.tree_map(lambda kb, ff: kb.at[i].set(h * ff), buf, f)
             return (buf, start), None
 
-        # stages 1..6, the last at y1 (FSAL): one traced copy of the Newton solve
-        (buf, start), _ = jax.lax.scan(stage, (buf, start), jnp.arange(1, 7))
+        # stages 0..6, the last at y1 (FSAL): one traced copy of the Newton solve
+        (buf, start), _ = jax.lax.scan(stage, (buf, start), jnp.arange(7))
+        f0 = jtu.tree_map(lambda kb, f: jnp.where(h > 0, kb[0] / jnp.where(h > 0, h, 1.0), f), buf, f_prev)
         y1 = jtu.tree_map(lambda y, kb: y + jnp.tensordot(jnp.asarray(_TB), kb, axes=1), y0, buf)
         y_error = jtu.tree_map(lambda kb: jnp.tensordot(jnp.asarray(_TBERR), kb, axes=1), buf)
         f1 = jtu.tree_map(lambda kb, f: jnp.where(h > 0, kb[6] / jnp.where(h > 0, h, 1.0), f), buf, f0)
         y1, y_error = _reject_nonfinite(y0, y1, y_error)
         dense_info = dict(y0=y0, y1=y1, k=buf)
-        return y1, y_error, dense_info, (f1, start), diffrax.RESULTS.successful
+        return y1, y_error, dense_info, (f1, start, jnp.asarray(True)), diffrax.RESULTS.successful
 
 
 def _unwrap_any(terms) -> Any:
