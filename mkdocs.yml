@@ -9,6 +9,7 @@ nav:
   - Getting started: index.md
   - The method: method.md
   - Finite strain: finite.md
+  - Linear solvers: solvers.md
   - Scenario and experiment files: toml.md
   - Examples: examples.md
   - Architecture: architecture.md

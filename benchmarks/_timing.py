@@ -8,12 +8,13 @@ import time
 
 def single_threaded() -> None:
     """Run XLA and the BLAS libraries single-threaded, on one core, for stable numbers
-    (XLA_FLAGS, OPENBLAS_NUM_THREADS and OMP_NUM_THREADS only where not set already).
+    (XLA_FLAGS, OPENBLAS_NUM_THREADS, OMP_NUM_THREADS and MKL_NUM_THREADS only where not set already).
     One core also keeps jaxlib 0.10's batched LAPACK kernels from deadlocking a larger
     thread pool (README, "Batched sweeps on CPU"). Call before importing jax."""
     os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")  # PARDISO (the sparse backend)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 

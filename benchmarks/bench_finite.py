@@ -12,6 +12,7 @@ equilibrium solves (quasi-static) are counted in a separate, untimed run with a 
 callback.
 
 Usage: python benchmarks/bench_finite.py [--nx 44] [--repeats 3] [--skip-semicircle]
+       [--linear auto|banded|sparse]
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ single_threaded()
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _scenario(nx, mode, kin):
+def _scenario(nx, mode, kin, linear="auto"):
     import rheojax as rj
 
     mesh = rj.mesh.rectangle(0.03, 0.015, nx, nx // 2)
@@ -38,6 +39,7 @@ def _scenario(nx, mode, kin):
         prot,
         body=rj.Body(thickness=0.03, kinematics=kin),
         mode=rj.QuasiStatic() if mode == "quasi-static" else rj.Dynamic(),
+        linear=linear,
     )
 
 
@@ -83,6 +85,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-semicircle", action="store_true")
     ap.add_argument("--skip-gradient", action="store_true")
+    ap.add_argument("--linear", default="auto", choices=("auto", "banded", "sparse"))
     a = ap.parse_args()
     import jax
 
@@ -93,11 +96,11 @@ def main() -> None:
     from rheojax.estimate import material_to_theta, theta_to_material
 
     mat = rj.Material.preset("clay")
-    out: dict = {"bench": "finite", "nx": a.nx}
+    out: dict = {"bench": "finite", "nx": a.nx, "linear": a.linear}
     for mode in ("quasi-static", "dynamic"):
         row = {}
         for kin in ("small", "finite"):
-            sc = _scenario(a.nx, mode, kin)
+            sc = _scenario(a.nx, mode, kin, a.linear)
             r = compile_and_time(lambda m, sc=sc: rj.simulate(m, sc), mat, a.repeats)
             res = r["out"]
             steps = int(res.num_steps)
@@ -113,6 +116,7 @@ def main() -> None:
                 "peak_strain": round(float(jnp.max(res.peak_strain)), 4),
                 "smallest_J": round(float(jnp.min(res.min_jacobian)), 4),
                 "nodes": sc.mesh.n_nodes,
+                "linear": res.linear,
             }
             if kin == "finite" and mode == "quasi-static":
                 row[kin]["newton"] = _newton_counts(mat, sc)
@@ -123,7 +127,7 @@ def main() -> None:
     if a.skip_gradient:
         print(json.dumps(out))
         return
-    sc = _scenario(a.nx, "quasi-static", "finite")
+    sc = _scenario(a.nx, "quasi-static", "finite", a.linear)
     target = jax.block_until_ready(rj.simulate(mat, sc).force) * 1.05
     theta0 = material_to_theta(mat, False)
 

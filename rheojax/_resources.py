@@ -1,8 +1,9 @@
 """Will a run fit in memory? An estimate before anything large is allocated.
 
-The memory of a simulation is dominated by the block-banded matrices (each
+The memory of a simulation is dominated by its matrices (with the banded backend each
 ``2 · n_blocks · b² · 8`` bytes: the stiffness, its factorisation, the dynamic
-matrices, the finite-strain tangent) and by the saved outputs (displacements and
+matrices, the finite-strain tangent; with the sparse one the pattern's values and the
+host factorisations) and by the saved outputs (displacements and
 multipliers at every save time, held twice: while the solve fills them and as the
 result). A quasi-static run holds the saves twice plus about two bands, a dynamic one
 plus about five (XLA's ``memory_analysis`` tells); the estimate takes 8 bands (12 at
@@ -11,14 +12,19 @@ finite strain), so that it errs high.
 Before the mesh is assembled the band width is not known; :func:`check_mesh` guesses
 it from the node count (a front of ``d · n^((d-1)/d)`` dofs, what a reverse
 Cuthill-McKee ordering gives on a square grid) to refuse, before minutes of
-assembly, meshes whose stiffness and factorisation alone cannot fit.
+assembly, meshes whose stiffness and factorisation alone cannot fit; with the sparse
+backend (pypardiso) installed, which "auto" takes for large meshes, the smaller of the
+banded need and a lower bound of the sparse one (:func:`sparse_bytes`).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
 
-__all__ = ["ResourceError", "available_memory", "estimate_bytes", "check_memory", "check_mesh"]
+import numpy as np
+
+__all__ = ["ResourceError", "available_memory", "estimate_bytes", "check_memory", "check_mesh", "sparse_bytes"]
 
 BANDS = 8
 BANDS_FINITE = 12
@@ -43,11 +49,14 @@ def available_memory() -> int | None:
         return None
 
 
-def estimate_bytes(n_dof: int, n_blocks: int, block: int, n_save: int, *, finite: bool = False) -> dict[str, int]:
-    """The parts of the estimate (bytes): ``band`` (one banded matrix), ``bands`` (all of
-    them), ``saves`` (the outputs, held twice) and ``total``."""
-    band = 2 * n_blocks * block * block * 8
-    bands = (BANDS_FINITE if finite else BANDS) * band
+def estimate_bytes(
+    n_dof: int, matrix_bytes: int, n_save: int, *, finite: bool = False, fixed_bytes: int = 0
+) -> dict[str, int]:
+    """The parts of the estimate (bytes): ``band`` (one matrix in the backend's form,
+    ``matrix_bytes``), ``bands`` (all of them, plus ``fixed_bytes`` such as host
+    factorisations), ``saves`` (the outputs, held twice) and ``total``."""
+    band = int(matrix_bytes)
+    bands = (BANDS_FINITE if finite else BANDS) * band + int(fixed_bytes)
     saves = 2 * n_save * n_dof * 8 * 2
     return {"band": band, "bands": bands, "saves": saves, "total": bands + saves}
 
@@ -56,29 +65,52 @@ def _gb(x: float) -> str:
     return f"{x / 1e9:.3g} GB"
 
 
-def check_memory(n_dof: int, n_blocks: int, block: int, n_save: int, *, finite: bool = False) -> dict[str, int]:
+def check_memory(
+    n_dof: int, matrix_bytes: int, n_save: int, *, finite: bool = False, fixed_bytes: int = 0
+) -> dict[str, int]:
     """The estimate; :class:`ResourceError` with it when it exceeds the memory available."""
-    est = estimate_bytes(n_dof, n_blocks, block, n_save, finite=finite)
+    est = estimate_bytes(n_dof, matrix_bytes, n_save, finite=finite, fixed_bytes=fixed_bytes)
     avail = available_memory()
     if avail is not None and est["total"] > avail:
         raise ResourceError(
             f"this run needs about {_gb(est['total'])} of memory, the machine has {_gb(avail)} available: "
-            f"banded matrices {_gb(est['bands'])} ({n_dof:,} dofs, band {block} wide), saved outputs "
+            f"matrices {_gb(est['bands'])} ({n_dof:,} dofs), saved outputs "
             f"{_gb(est['saves'])} ({n_save:,} save times). Use a coarser mesh or fewer save times "
             "([output] n_save or times)"
         )
     return est
 
 
+def sparse_bytes(n_nodes: int, dim: int) -> int:
+    """A lower bound of the memory the sparse backend needs before its first solve
+    (bytes): the element-level assembly (one COO entry per element-matrix entry, with
+    its row, column and three values; ~2 triangles or ~6 tetrahedra per node), the
+    pattern's arrays (~14 or ~42 entries per dof), and one factorisation with a
+    nested-dissection fill of ~6 n log₂ n (2D) or ~20 n^(4/3) (3D) entries, n the dofs
+    (upper bounds of PARDISO's counts on rectangles and boxes of 10³-10⁵ dofs)."""
+    n_dof = n_nodes * dim
+    per_element = ((dim + 1) * dim) ** 2
+    assembly = (2 if dim == 2 else 6) * n_nodes * per_element * 5 * 8
+    pattern = n_dof * (14 if dim == 2 else 42) * (12 + dim) * 8
+    fill = 6 * n_dof * max(np.log2(max(n_dof, 2)), 1.0) if dim == 2 else 20 * n_dof ** (4 / 3)
+    return int(assembly + pattern + 2 * 8 * fill)
+
+
 def check_mesh(n_nodes: int, dim: int) -> None:
     """Refuse, before assembly, a mesh whose matrices alone cannot fit (see the module
-    docstring for the guess of the band width)."""
+    docstring for the guess of the band width; with pypardiso installed, the smaller of
+    the banded and the sparse need, :func:`sparse_bytes`)."""
     n_dof = n_nodes * dim
     front = max(dim, int(dim * n_nodes ** ((dim - 1) / dim)))
-    need = 2 * estimate_bytes(n_dof, max(1, n_dof // front), front, 0)["band"]  # the stiffness and its factor
+    need = 2 * (2 * max(1, n_dof // front) * front * front * 8)  # the stiffness and its factor
+    sparse = importlib.util.find_spec("pypardiso") is not None
+    what = f"for its banded matrices (band ~{front} dofs wide)"
+    if sparse and (sparse_need := sparse_bytes(n_nodes, dim)) < need:
+        need, what = sparse_need, "for its assembly and a sparse factorisation"
     avail = available_memory()
     if avail is not None and need > avail:
+        hint = "" if sparse else ", or install the sparse backend (pip install -e '.[sparse]')"
         raise ResourceError(
-            f"a mesh of {n_nodes:,} nodes needs at least {_gb(need)} for its banded matrices "
-            f"(band ~{front} dofs wide), the machine has {_gb(avail)} available: use a coarser mesh"
+            f"a mesh of {n_nodes:,} nodes needs at least {_gb(need)} {what}, the machine has "
+            f"{_gb(avail)} available: use a coarser mesh{hint}"
         )

@@ -400,7 +400,7 @@ def test_a_mesh_too_large_is_refused_before_assembly(tmp_path, capsys, monkeypat
 
 def test_a_run_too_large_is_refused_with_the_estimate(flat_mesh, body, protocol, monkeypatch):
     sc = rj.flat_compression(flat_mesh, protocol, body=body, ts=20001)
-    est = resources.estimate_bytes(sc.discretisation.asm.n_dof, 1, 1, 20001)
+    est = resources.estimate_bytes(sc.discretisation.asm.n_dof, 16, 20001)
     assert est["saves"] == 2 * 20001 * sc.discretisation.asm.n_dof * 8 * 2
     monkeypatch.setattr(resources, "available_memory", lambda: est["saves"] // 2)
     with pytest.raises(resources.ResourceError, match=r"saved outputs .* \(20,00\d save times\)"):

@@ -269,15 +269,18 @@ def test_small_strain_run_beyond_ten_percent_warns(flat):
         rj.simulate(rj.Material.preset("clay"), sc)
 
 
-def test_release_of_a_prestressed_body_with_an_indefinite_tangent():
+@pytest.mark.parametrize("linear", ["banded", "sparse"])
+def test_release_of_a_prestressed_body_with_an_indefinite_tangent(linear):
     """A slender bar (10:1) compressed by 20 % along its axis and let go: at that state
     the tangent is indefinite (compression beyond the Euler load), so plain Newton has
     no descent direction and the Cholesky factorisation fails. The shifted Newton must
-    still reach the stress-free equilibrium u = 0 of the bar clamped at x = 0."""
+    still reach the stress-free equilibrium u = 0 of the bar clamped at x = 0, with
+    either linear-solver backend."""
     from rheojax.fe._equilibrium import EquilibriumParams, EquilibriumProblem, solve_equilibrium
 
     mesh = rj.mesh.rectangle(0.1, 0.01, 20, 2)
-    asm, layout, el = _elements(mesh)
+    disc = Discretisation.build(mesh, rj.Body(), {"banded": rj.Banded(), "sparse": rj.Sparse()}[linear])
+    asm, layout, el = disc.asm, disc.layout, disc.elements
     X = mesh.nodes
     u0 = jnp.asarray(np.stack([-0.2 * X[:, 0], 0.06 * X[:, 1]], axis=1).ravel())
     clamp = np.flatnonzero(X[:, 0] < 1e-12)
@@ -290,12 +293,11 @@ def test_release_of_a_prestressed_body_with_an_indefinite_tangent():
         jnp.zeros((1, el.n_elements, hy.n_components(2))), E * gm, E * gl, jnp.zeros(asm.n_dof), jnp.zeros(len(cdofs))
     )
     prob = EquilibriumProblem(el, layout, jnp.asarray(free), cdofs, 1e-12, 60)
-    D, L = hy.tangent_band(el, layout, u0, p.xi, p.mu, p.lam)
+    Kt = hy.tangent_matrix(el, layout, u0, p.xi, p.mu, p.lam)
     K = jax.hessian(lambda u: hy.energy(el, u, p.xi, p.mu, p.lam))(u0)
     f = np.flatnonzero(free)
     assert np.linalg.eigvalsh(np.asarray(K)[np.ix_(f, f)])[0] < 0.0  # indefinite at the start
-    plain = layout.factor_band(D, L, prob.free)
-    assert not np.all(np.isfinite(np.asarray(plain.Sinv)))  # plain Cholesky fails
+    assert not bool(layout.factor_ok(layout.factor_matrix(Kt, prob.free)))  # plain Cholesky fails
     u, _, ok, it = solve_equilibrium(p, u0, problem=prob)
     assert bool(ok)
     assert float(jnp.max(jnp.abs(u))) <= 1e-10

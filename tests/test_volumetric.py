@@ -92,7 +92,7 @@ def test_coloured_tangent_equals_the_dense_hessian(dim):
     xi = jnp.asarray(0.05 * rng.normal(size=(2, el.n_elements, hy.n_components(dim))))
     mu, lam, w = jnp.array([1e4, 3e4]), jnp.array([2e4, 1e5]), jnp.array([0.3, 0.9])
     assert float(jnp.min(hy.jacobians(el, u))) > 0.3
-    D, L = hy.tangent_band(el, lay, u, xi, mu, lam, w)
+    D, L = hy.tangent_matrix(el, lay, u, xi, mu, lam, w)
 
     def W(x):
         return sum(w[i] * hy.energy(el, x, xi[i : i + 1], mu[i : i + 1], lam[i : i + 1]) for i in range(2))

@@ -26,7 +26,7 @@ from jaxtyping import Array, Float, Int
 
 from ..mesh._mesh import Mesh
 
-__all__ = ["Assembly", "assemble", "element_gradients", "strain_matrices", "element_matrices"]
+__all__ = ["Assembly", "assemble", "coo_matvec", "element_gradients", "strain_matrices", "element_matrices"]
 
 
 def element_gradients(nodes: np.ndarray, elements: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -113,8 +113,7 @@ class Assembly(eqx.Module):
 
     def matvec(self, values: Float[Array, " nnz"], x: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
         """y = A x for A given by ``values`` on this pattern (x may have trailing dims)."""
-        vals = values.reshape(values.shape + (1,) * (x.ndim - 1))
-        return jax.ops.segment_sum(vals * x[self.cols], self.rows, num_segments=self.n_dof, indices_are_sorted=True)
+        return coo_matvec(self.rows, self.cols, self.n_dof, values, x, sorted_rows=True)
 
     def ell(self, values: Float[Array, " nnz"]) -> Float[Array, "ndof w"]:
         """``values`` rearranged row by row (ELLPACK; padding is zero). Do this once,
@@ -146,6 +145,20 @@ class Assembly(eqx.Module):
         A = np.zeros((self.n_dof, self.n_dof))
         np.add.at(A, (self.rows, self.cols), np.asarray(values))
         return A
+
+
+def coo_matvec(
+    rows: Int[np.ndarray | Array, " nnz"],
+    cols: Int[np.ndarray | Array, " nnz"],
+    n: int,
+    values: Float[Array, " nnz"],
+    x: Float[Array, "n ..."],
+    *,
+    sorted_rows: bool = False,
+) -> Float[Array, "n ..."]:
+    """y = A x for A with ``values`` at (rows, cols) (x may have trailing dims)."""
+    vals = values.reshape(values.shape + (1,) * (x.ndim - 1))
+    return jax.ops.segment_sum(vals * x[cols], rows, num_segments=n, indices_are_sorted=sorted_rows)
 
 
 def scatter_dofs(n: int, idx, vals: Float[Array, "k ..."]) -> Float[Array, "n ..."]:

@@ -1,4 +1,4 @@
-r"""Nonlinear static equilibrium of the free dofs: Newton on the banded tangent, with a
+r"""Nonlinear static equilibrium of the free dofs: Newton on the sparse tangent, with a
 line search that keeps every element uninverted, differentiated implicitly.
 
 For given internal variables ξ, spring moduli (μ_i, λ_i), body force f and prescribed
@@ -6,8 +6,8 @@ values d on the constrained dofs, the free dofs solve
 
 .. math:: R_f(u) = \big(∂_u W(u, ξ) - f\big)_f = 0, \qquad u_c = d .
 
-Newton: K_ff δ = -R_f with K the tangent (:func:`rheojax.fe._hyperelastic.tangent_band`,
-factorised by :mod:`rheojax.fe._linalg`); the factorisation is kept while the corrections
+Newton: K_ff δ = -R_f with K the tangent (:func:`rheojax.fe._hyperelastic.tangent_matrix`,
+factorised by the layout's backend, :mod:`rheojax.fe._linear`); the factorisation is kept while the corrections
 contract fast (by the ratio ``reuse_ratio`` or better) and refreshed otherwise -- modified Newton, as
 FEBio and Abaqus reform their stiffness only when the convergence slows. A solve may be
 handed the factorisation an earlier one ended with (:class:`NewtonStart`): a sequence of
@@ -26,7 +26,7 @@ tangent, never an unrolled Newton loop (:func:`solve_equilibrium` is a
 
 No library offers this on CPU inside jit/vmap: ``optimistix.Newton`` solves its linear
 systems through lineax, which would materialise the dense Jacobian; here the tangent
-stays banded.
+stays banded or sparse.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import _hyperelastic as hy
-from ._linalg import BandedCholesky, BandedLayout
+from ._linear import Factor, Layout
 
 __all__ = ["EquilibriumProblem", "EquilibriumParams", "NewtonStart", "solve_equilibrium", "equilibrium_tangent"]
 
@@ -72,12 +72,12 @@ class NewtonStart(eqx.Module):
     tangent (modified Newton), with its shift σ (:meth:`EquilibriumProblem.shifted_factor`).
 
     Where it still contracts the corrections fast (ratio < 1/4) the solve keeps it and
-    costs a residual and a banded solve per iteration; otherwise it refactorises, as a
+    costs a residual and a solve per iteration; otherwise it refactorises, as a
     solve without a start does from its first iteration. ``valid``: False for a blank
     start (shapes only), which the solve refactorises at once.
     """
 
-    fac: BandedCholesky
+    fac: Factor
     sigma: Float[Array, ""]
     valid: Bool[Array, ""]
     factorisations: Int[Array, ""]  # how many the solves that handed it on made, in all
@@ -87,7 +87,7 @@ class EquilibriumProblem(eqx.Module):
     """The mesh, layout and constraint set of an equilibrium solve (not differentiated).
 
     Attributes:
-        el, layout: element data and band layout.
+        el, layout: element data and the linear-solver layout.
         free: 1.0 on free dofs, (ndof,).
         cdofs: dofs whose values ``EquilibriumParams.d`` holds (those with free = 0 are
             prescribed, the others are ignored).
@@ -98,7 +98,7 @@ class EquilibriumProblem(eqx.Module):
     """
 
     el: hy.Elements
-    layout: BandedLayout
+    layout: Layout
     free: Float[Array, " ndof"]
     cdofs: Int[Array | np.ndarray, " nc"]
     tol: float = eqx.field(static=True)
@@ -114,9 +114,9 @@ class EquilibriumProblem(eqx.Module):
         """R_f (zero on constrained dofs)."""
         return self.free * (hy.internal_force(self.el, u, p.xi, p.mu, p.lam) - p.f)
 
-    def factor(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> BandedCholesky:
-        D, L = hy.tangent_band(self.el, self.layout, u, p.xi, p.mu, p.lam)
-        return self.layout.factor_band(D, L, self.free)
+    def factor(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> Factor:
+        K = hy.tangent_matrix(self.el, self.layout, u, p.xi, p.mu, p.lam)
+        return self.layout.factor_matrix(K, self.free)
 
     def potential(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> Float[Array, ""]:
         """Π(u) = W(u, ξ) - f·u, whose gradient on the free dofs is the residual."""
@@ -124,7 +124,7 @@ class EquilibriumProblem(eqx.Module):
 
     def shifted_factor(
         self, u: Float[Array, " ndof"], p: EquilibriumParams, sigma0: Float[Array, ""]
-    ) -> tuple[BandedCholesky, Float[Array, ""]]:
+    ) -> tuple[Factor, Float[Array, ""]]:
         """Factorisation of K_ff + σ s I with the smallest σ ∈ {0} ∪ {σ₀·10^k} that is
         positive definite (s: the mean diagonal of K_ff), and σ.
 
@@ -134,15 +134,13 @@ class EquilibriumProblem(eqx.Module):
         system gives a descent direction of the potential (Levenberg–Marquardt); σ
         falls back to 0 as Newton nears a stable equilibrium, where the convergence is
         quadratic again."""
-        D, L = hy.tangent_band(self.el, self.layout, u, p.xi, p.mu, p.lam)
-        fb = self.layout.to_blocks(self.free)
-        diag = jnp.diagonal(D, axis1=-2, axis2=-1)
-        scale = jnp.sum(jnp.abs(diag) * fb) / jnp.maximum(jnp.sum(fb), 1.0)
-        eye = jnp.eye(self.layout.b, dtype=D.dtype)
+        lay = self.layout
+        K = hy.tangent_matrix(self.el, lay, u, p.xi, p.mu, p.lam)
+        scale = lay.mean_free_diagonal(K, self.free)
 
         def attempt(sigma):
-            fac = self.layout.factor_band(D + (sigma * scale) * eye, L, self.free)
-            return fac, jnp.all(jnp.isfinite(fac.Sinv))
+            fac = lay.factor_matrix(lay.shifted(K, sigma * scale), self.free)
+            return fac, lay.factor_ok(fac)
 
         def cond(c):
             _, _, ok, k = c
@@ -156,7 +154,7 @@ class EquilibriumProblem(eqx.Module):
 
         # one traced factorisation (the loop's): each is a large program to compile
         blank = jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(lambda: attempt(sigma0)[0]))
-        init = (jnp.asarray(sigma0, D.dtype), blank, jnp.asarray(False), jnp.asarray(0))
+        init = (jnp.asarray(sigma0, K[0].dtype), blank, jnp.asarray(False), jnp.asarray(0))
         sigma, fac, ok, _ = jax.lax.while_loop(cond, body, init)
         return fac, jnp.where(ok, sigma, jnp.inf)
 
@@ -275,7 +273,7 @@ def equilibrium_tangent(
     u: Float[Array, " ndof"],
     p: EquilibriumParams,
     dp: EquilibriumParams,
-    fac: BandedCholesky | None = None,
+    fac: Factor | None = None,
 ) -> Float[Array, " ndof"]:
     """δu = ∂u*/∂p · δp at the equilibrium u (implicit function theorem); ``fac`` is a
     factorisation of the tangent at u (computed when not given; an earlier one gives an

@@ -41,7 +41,8 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ..mesh._mesh import Mesh
 from ._assembly import Assembly, element_gradients
-from ._linalg import BandedLayout
+from ._linalg import Matrix
+from ._linear import Layout
 
 __all__ = [
     "per_element",
@@ -55,11 +56,11 @@ __all__ = [
     "peak_strain",
     "energy",
     "internal_force",
-    "tangent_band",
+    "tangent_matrix",
     "flow",
     "dissipation_rate",
     "dashpot_force",
-    "dashpot_band",
+    "dashpot_matrix",
 ]
 
 _SYM = {2: ((0, 0), (1, 1), (2, 2), (0, 1)), 3: ((0, 0), (1, 1), (2, 2), (1, 2), (0, 2), (0, 1))}
@@ -94,7 +95,7 @@ class Elements(eqx.Module):
         w: element measure times thickness (m² or m³ per unit depth), (m,).
         conn: element connectivity, (m, k).
         band_index: for each entry of each element matrix, its slot in the flat band
-            storage of the layout (:meth:`rheojax.fe._linalg.BandedLayout.band_scatter`).
+            storage of the layout (:meth:`rheojax.fe._linalg.BandedLayout.matrix_entries`).
         node_volume: Σ w_e over the elements around each node, (n,) (averaged nodal
             volume only, else None; :mod:`rheojax.fe._volumetric`).
         seeds: with the averaged nodal volume, a colouring of the tangent's columns
@@ -125,7 +126,7 @@ class Elements(eqx.Module):
         return int(self.w.shape[0])
 
 
-def elements(mesh: Mesh, thickness: float, asm: Assembly, layout: BandedLayout, averaged: bool = False) -> Elements:
+def elements(mesh: Mesh, thickness: float, asm: Assembly, layout: Layout, averaged: bool = False) -> Elements:
     """:class:`Elements` of ``mesh`` on the assembly's pattern and band layout
     (``averaged``: F̄ of the averaged nodal volume; the pattern must be its two-ring one,
     :func:`rheojax.fe._assembly.assemble` with ``nodal_volume=True``)."""
@@ -365,23 +366,23 @@ def _element_energy(Ue, G, w, Cvi, mu, lam, weights):
     return w * jnp.sum(weights * _neo_hookean(F[None], Cvi, mu, lam))
 
 
-def _band(layout: BandedLayout, el: Elements, Ke):
-    return layout.band_scatter(Ke.ravel(), el.band_index)
+def _band(layout: Layout, el: Elements, Ke):
+    return layout.matrix_entries(Ke.ravel(), el.band_index)
 
 
 @eqx.filter_jit
-def tangent_band(
+def tangent_matrix(
     el: Elements,
-    layout: BandedLayout,
+    layout: Layout,
     u: Float[Array, " ndof"],
     xi: Float[Array, "N m c"],
     mu: Float[Array, " N *em"],
     lam: Float[Array, " N *em"],
     weights: Float[ArrayLike, " N *em"] | None = None,
-) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
+) -> Matrix:
     """The tangent stiffness Σ_i weights_i ∂²Ψ_i/∂u² (element Hessians by autodiff;
     with the averaged nodal volume, Hessian-vector products on the column colouring)
-    in band form (:meth:`rheojax.fe._linalg.BandedLayout.band`)."""
+    in the layout's matrix form (:meth:`rheojax.fe._linalg.BandedLayout.matrix`)."""
     wts = jnp.ones(jnp.shape(mu)[:1]) if weights is None else jnp.asarray(weights)
     if el.averaged:
         assert el.seeds is not None and el.entry_colour is not None and el.entry_row is not None
@@ -393,7 +394,7 @@ def tangent_band(
 
         HV = jax.vmap(hvp)(jnp.asarray(el.seeds))  # (n_colours, ndof)
         vals = HV[jnp.asarray(el.entry_colour), jnp.asarray(el.entry_row)]
-        return layout.band_scatter(vals, el.entry_slot)
+        return layout.matrix_entries(vals, el.entry_slot)
     Ue = _nodal(el, u).reshape(el.n_elements, -1)
     Cvi = jnp.swapaxes(_branch_tensors(xi, el.dim), 0, 1)  # (m, N, 3, 3)
     shape = (xi.shape[0], el.n_elements)
@@ -488,14 +489,14 @@ def _element_dashpot(Ve, G, w, F, c, gl, gm):
 
 
 @eqx.filter_jit
-def dashpot_band(
+def dashpot_matrix(
     el: Elements,
-    layout: BandedLayout,
+    layout: Layout,
     u: Float[Array, " ndof"],
     c: Float[ArrayLike, " *em"],
     gl: Float[ArrayLike, " *em"],
     gm: Float[ArrayLike, " *em"],
-) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
+) -> Matrix:
     """∂(dashpot force)/∂v at displacement u, in band form."""
     F = deformation_gradients(el, u)
     V0 = jnp.zeros((el.n_elements, el.G.shape[1] * el.dim))

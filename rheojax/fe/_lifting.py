@@ -22,7 +22,8 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._assembly import Assembly
-from ._linalg import BandedLayout, RowMix
+from ._linalg import RowMix
+from ._linear import Layout
 
 __all__ = ["selection", "lifting", "lift_pattern"]
 
@@ -40,7 +41,7 @@ def selection(
 
 def lifting(
     asm: Assembly,
-    layout: BandedLayout,
+    layout: Layout,
     K: Float[Array, " nnz"],
     f: Float[Array, " ndof"],
     free: Float[Array, " ndof"],
@@ -62,7 +63,7 @@ def lifting(
 
 def lift_pattern(
     asm: Assembly,
-    layout: BandedLayout,
+    layout: Layout,
     K: Float[Array, " nnz"],
     free: Float[Array, " ndof"] | np.ndarray,
     pattern: Float[Array, " ndof"],

@@ -26,14 +26,36 @@ pivots stay those of the SPD matrix).
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import solve_triangular
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-__all__ = ["BandedLayout", "BandedCholesky", "BandedLU", "RowMix", "NodeCoupling", "banded_layout"]
+__all__ = [
+    "Matrix",
+    "BandedLayout",
+    "BandedCholesky",
+    "BandedLU",
+    "RowMix",
+    "NodeCoupling",
+    "banded_layout",
+    "combine",
+    "free_columns",
+]
+
+
+AnyFactor = Any
+"""A factorisation of either backend (:class:`BandedCholesky`, :class:`BandedLU`,
+:class:`rheojax.fe._sparse.SparseFactor`): the backends share their interface, and a
+layout accepts the factorisations it made."""
+
+Matrix = tuple[Array, ...]
+"""A matrix in a linear-solver layout's form: band blocks (D, L) here, ``(values,)`` on
+the pattern in :mod:`rheojax.fe._sparse`."""
 
 
 class BandedCholesky(eqx.Module):
@@ -265,6 +287,13 @@ class BandedLayout(eqx.Module):
     def n_pad(self) -> int:
         return self.nb * self.b
 
+    @property
+    def matrix_bytes(self) -> int:
+        """Bytes of one matrix (or factorisation) in this form."""
+        return 2 * self.nb * self.b * self.b * 8
+
+    host_bytes = 0  # nothing is held outside JAX
+
     def to_blocks(self, x: Float[Array, "ndof ..."]) -> Float[Array, "nb b ..."]:
         """Dof vector (or dof x k matrix) -> block layout, padding with zeros."""
         x = jnp.asarray(x)
@@ -349,7 +378,7 @@ class BandedLayout(eqx.Module):
         """x_f = (E A)_ff^{-1} rhs_f (rhs already premultiplied by E), differentiated
         implicitly (:func:`band_solve`)."""
         D, L, U = self.mixed_band(*self.band(values), mix, free)
-        f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
+        f = free_columns(free, rhs)
         return self.from_blocks(band_solve((D, L, U), self.to_blocks(rhs * f))) * f
 
     def solve_values(
@@ -358,15 +387,88 @@ class BandedLayout(eqx.Module):
         """x_f = A_ff^{-1} rhs_f for A given by ``values``: factorise and solve in one
         call, differentiated implicitly (:func:`band_solve`)."""
         D, L = self.masked_band(values, free)
-        f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
+        f = free_columns(free, rhs)
         return self.from_blocks(band_solve((D, L), self.to_blocks(rhs * f))) * f
 
     def solve(
-        self, fac: BandedCholesky | BandedLU, rhs: Float[Array, "ndof ..."], free: Float[ArrayLike, " ndof"]
+        self, fac: AnyFactor, rhs: Float[Array, "ndof ..."], free: Float[ArrayLike, " ndof"]
     ) -> Float[Array, "ndof ..."]:
-        """x_f = A_ff^{-1} rhs_f, x_c = 0 (rhs in dof layout, trailing dims allowed)."""
-        f = jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
+        """x_f = A_ff^{-1} rhs_f, x_c = 0 (rhs in dof layout, trailing dims allowed;
+        ``fac`` a :class:`BandedCholesky` or :class:`BandedLU` of this layout)."""
+        f = free_columns(free, rhs)
         return self.from_blocks(fac.solve(self.to_blocks(rhs * f))) * f
+
+    # The backend-neutral interface (shared with rheojax.fe._sparse.SparseLayout): a
+    # matrix is a tuple of arrays, here its band blocks (D, L); linear combinations of
+    # matrices on one layout are combinations of their arrays (:func:`combine`).
+
+    name = "banded"
+
+    def matrix(self, values: Float[Array, " nnz"]) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
+        """The matrix with ``values`` on the pattern, in this layout's form."""
+        return self.band(values)
+
+    def matrix_entries(
+        self, values: Float[Array, " e"], index: Int[ArrayLike, " e"]
+    ) -> tuple[Float[Array, "nb b b"], Float[Array, "nb1 b b"]]:
+        """The matrix of entries ``values`` summed into the slots ``index``."""
+        return self.band_scatter(values, index)
+
+    def factor_matrix(self, M: tuple[Float[Array, "_ b b"], ...], free: Float[ArrayLike, " ndof"]) -> BandedCholesky:
+        """Factor the free-free block of the symmetric positive definite matrix M."""
+        return self.factor_band(M[0], M[1], jnp.asarray(free))
+
+    def factor_matrix_mixed(
+        self, M: tuple[Float[Array, "_ b b"], ...], mix: RowMix, free: Float[ArrayLike, " ndof"]
+    ) -> BandedLU:
+        """Factor the free-free block of E M (:class:`RowMix`; M symmetric)."""
+        return self.factor_mixed(M[0], M[1], mix, free)
+
+    def matvec(self, M: tuple[Float[Array, "_ b b"], ...], x: Float[Array, " ndof"]) -> Float[Array, " ndof"]:
+        """M x."""
+        return self.from_blocks(band_matvec(M, self.to_blocks(x)))
+
+    def with_coupling(
+        self, M: tuple[Float[Array, "_ b b"], ...], C: NodeCoupling, scale: Float[ArrayLike, ""]
+    ) -> tuple[Float[Array, "_ b b"], ...]:
+        """M + scale C for a :class:`NodeCoupling` C."""
+        return (M[0] + scale * C.blocks(self),) + tuple(M[1:])
+
+    def shifted(
+        self, M: tuple[Float[Array, "_ b b"], ...], s: Float[ArrayLike, ""]
+    ) -> tuple[Float[Array, "_ b b"], ...]:
+        """M + s I."""
+        return (M[0] + s * jnp.eye(self.b, dtype=M[0].dtype),) + tuple(M[1:])
+
+    def mean_free_diagonal(
+        self, M: tuple[Float[Array, "_ b b"], ...], free: Float[ArrayLike, " ndof"]
+    ) -> Float[Array, ""]:
+        """The mean |M_ii| over the free dofs."""
+        fb = self.to_blocks(jnp.asarray(free, M[0].dtype))
+        diag = jnp.diagonal(M[0], axis1=-2, axis2=-1)
+        return jnp.sum(jnp.abs(diag) * fb) / jnp.maximum(jnp.sum(fb), 1.0)
+
+    @staticmethod
+    def factor_ok(fac: AnyFactor) -> Bool[Array, ""]:
+        """Whether the factorisation succeeded (for :meth:`factor_matrix`: the matrix is
+        positive definite)."""
+        return jnp.all(jnp.isfinite(fac.Sinv))
+
+
+def free_columns(free: Float[ArrayLike, " ndof"], rhs: Float[Array, "ndof ..."]) -> Float[Array, "ndof ..."]:
+    """The free-dof mask shaped to multiply ``rhs`` (which may have trailing dims)."""
+    return jnp.asarray(free).reshape((-1,) + (1,) * (jnp.ndim(rhs) - 1))
+
+
+def combine(coefs, matrices) -> Matrix:
+    """Σ_k coefs[k] · matrices[k] for matrices of one layout (tuples of arrays)."""
+    out = []
+    for arrays in zip(*matrices):
+        total = coefs[0] * arrays[0]
+        for c, a in zip(coefs[1:], arrays[1:]):
+            total = total + c * a
+        out.append(total)
+    return tuple(out)
 
 
 def banded_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int, min_block: int = 0) -> BandedLayout:

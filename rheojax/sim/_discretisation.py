@@ -15,7 +15,7 @@ from .._resources import check_mesh
 from ..fe._assembly import Assembly, assemble
 from ..fe._hyperelastic import Elements, elements
 from ..fe._kinematics import Finite
-from ..fe._linalg import BandedLayout, banded_layout
+from ..fe._linear import AutoLinear, Layout, LinearSolver, build_layout
 from ..fe._volumetric import AutoVolumetric, NodalVolume
 from ..mesh._mesh import Mesh
 from ._body import Body
@@ -29,7 +29,8 @@ class Discretisation(eqx.Module):
 
     Attributes:
         asm: Jλ, Jμ and mass matrices on one sparse pattern (:mod:`rheojax.fe._assembly`).
-        layout: block-banded layout of that pattern (:mod:`rheojax.fe._linalg`).
+        layout: the linear-solver backend's layout of that pattern: block-banded
+            (:mod:`rheojax.fe._linalg`) or sparse (:mod:`rheojax.fe._sparse`).
         body: thickness, density, gravity, plane hypothesis, kinematics.
         elements: per-element data of the finite-strain laws and the strain
             diagnostics (:mod:`rheojax.fe._hyperelastic`).
@@ -38,34 +39,37 @@ class Discretisation(eqx.Module):
             time a material asks for it), else None.
         averaged: whether asm, layout and elements are those of the averaged nodal
             volume (static).
+        linear: the backend choice, and ``linear_reason`` why it gave this layout.
     """
 
     mesh_ref: Ref = eqx.field(static=True)
     asm: Assembly
-    layout: BandedLayout
+    layout: Layout
     body: Body = eqx.field(static=True)
     elements: Elements | None = None
     nodal_ref: Ref | None = eqx.field(static=True, default=None)  # Ref(Deferred) of the variant
     averaged: bool = eqx.field(static=True, default=False)
+    linear: LinearSolver = eqx.field(static=True, default=AutoLinear())
+    linear_reason: str = eqx.field(static=True, default="")
 
     @property
     def nodal(self) -> Discretisation | None:
         return None if self.nodal_ref is None else self.nodal_ref.obj.get()
 
     @classmethod
-    def build(cls, mesh: Mesh, body: Body = Body()) -> Discretisation:
+    def build(cls, mesh: Mesh, body: Body = Body(), linear: LinearSolver = AutoLinear()) -> Discretisation:
         vol = body.volumetric
         averaged = isinstance(vol, NodalVolume)
         check_mesh(mesh.n_nodes, mesh.dim)
         asm = assemble(mesh, body.thickness, body.density, nodal_volume=averaged)
-        layout = banded_layout(asm.rows, asm.cols, asm.n_dof, mesh.dim)
+        layout, why = build_layout(linear, asm.rows, asm.cols, asm.n_dof, mesh.dim)
         finite = isinstance(body.kinematics, Finite)
         el = elements(mesh, body.thickness, asm, layout, averaged=averaged and finite)
         nodal = None
         if isinstance(vol, AutoVolumetric):  # both variants: ν picks one at simulate time
             alt = dataclasses.replace(body, volumetric=NodalVolume())
-            nodal = Ref(Deferred(lambda: cls.build(mesh, alt)))
-        return cls(Ref(mesh), asm, layout, body, el, nodal, averaged)
+            nodal = Ref(Deferred(lambda: cls.build(mesh, alt, linear)))
+        return cls(Ref(mesh), asm, layout, body, el, nodal, averaged, linear, why)
 
     def resolve(self, poisson: Float[ArrayLike, "*batch"]) -> Discretisation:
         """The discretisation a material with Poisson's ratio ``poisson`` runs on: this

@@ -48,7 +48,8 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ..fe._assembly import Assembly, scatter_dofs
-from ..fe._linalg import BandedCholesky, BandedLayout, BandedLU, NodeCoupling, RowMix
+from ..fe._linalg import Matrix, NodeCoupling, RowMix, combine
+from ..fe._linear import Factor, Layout
 from ._solvers import AffineTerm, LinearESDIRK
 
 __all__ = ["State", "Outputs", "SegmentTerm", "QuasiStaticTerm", "DynamicTerm", "dynamic_bands"]
@@ -260,12 +261,12 @@ class QuasiStaticTerm(SegmentTerm):
 
 
 def dynamic_bands(
-    asm: Assembly, layout: BandedLayout, K: Float[Array, " nnz"], mass: Float[Array, " n"], consistent: bool
-) -> tuple[tuple[Array, Array], tuple[Array, Array]]:
-    """K and the mass matrix in band form, for :class:`DynamicTerm` (once per simulation)."""
+    asm: Assembly, layout: Layout, K: Float[Array, " nnz"], mass: Float[Array, " n"], consistent: bool
+) -> tuple[Matrix, Matrix]:
+    """K and the mass matrix in the layout's form, for :class:`DynamicTerm` (once per simulation)."""
     if not consistent:
         mass = jnp.zeros(len(asm.rows), jnp.asarray(mass).dtype).at[jnp.asarray(asm.diag_index)].set(mass)
-    return layout.band(K), layout.band(mass)
+    return layout.matrix(K), layout.matrix(mass)
 
 
 class DynamicTerm(SegmentTerm):
@@ -273,12 +274,12 @@ class DynamicTerm(SegmentTerm):
 
     mass_values: Float[Array, " n"]  # lumped (ndof,) or consistent (nnz,) values
     consistent: bool = eqx.field(static=True)
-    layout: BandedLayout
-    mass_factor: BandedCholesky | BandedLU | None
+    layout: Layout
+    mass_factor: Factor | None
     c_v: Float[Array, ""]
     K_ell: Float[Array, "ndof w"]  # K row by row (Assembly.ell, made once per simulation)
-    K_band: tuple  # K and the mass matrix in band form (BandedLayout.band), made once
-    M_band: tuple
+    K_band: Matrix  # K and the mass matrix in the layout's form (its .matrix), made once
+    M_band: Matrix
 
     def _K_mv(self, x):
         return self.asm.ell_matvec(self.K_ell, x)
@@ -325,12 +326,13 @@ class DynamicTerm(SegmentTerm):
 
     def prepare(self, theta: Float[ArrayLike, ""], ref: Float[ArrayLike, ""], args: Any) -> Any:
         _, s = self._shift(theta)
-        (KD, KL), (MD, ML) = self.K_band, self.M_band
-        if self.damp is not None:  # its damper C enters as θ C (C lies in the diagonal blocks)
-            MD = MD + theta * self.damp.blocks(self.layout)
+        lay, M = self.layout, self.M_band
+        if self.damp is not None:  # its damper C enters as θ C
+            M = lay.with_coupling(M, self.damp, theta)
+        A = combine((theta * s, 1.0), (self.K_band, M))
         if self.mix is not None:  # sliding Coulomb contacts: the free rows of E (θ s K + M)
-            return theta, self.layout.factor_mixed(theta * s * KD + MD, theta * s * KL + ML, self.mix, self.free)
-        return theta, self.layout.factor_band(theta * s * KD + MD, theta * s * KL + ML, self.free)
+            return theta, lay.factor_matrix_mixed(A, self.mix, self.free)
+        return theta, lay.factor_matrix(A, self.free)
 
     def resolve(self, prepared: Any, x: State, args: Any) -> State:
         theta, fac = prepared

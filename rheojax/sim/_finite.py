@@ -26,7 +26,7 @@ c3 > 0 is not offered in this mode (it would make u a stiff state of its own).
 Dynamic (:class:`FiniteDynamicTerm`): M v' = f - ∂W/∂u - C(u) v + λ with the
 neo-Hookean springs, the finite-strain dashpot c_v = c3 + β_K ΣE_i, CSM rows as in
 the small-strain model, and ξ' the flow rule. The implicit stages are solved by
-modified Newton (:class:`rheojax.sim._solvers.NewtonESDIRK`) with one banded factorisation
+modified Newton (:class:`rheojax.sim._solvers.NewtonESDIRK`) with one factorisation
 of M + θC + θ² Σ_i w_i K_i per step (K_i branch i's tangent at the step start,
 w_i = 1/(1 + θ r_i) from eliminating ξ), reused across the stages.
 """
@@ -54,7 +54,8 @@ from ..fe._equilibrium import (
     solve_equilibrium,
 )
 from ..fe._kinematics import Finite
-from ..fe._linalg import BandedCholesky, BandedLayout, BandedLU, band_matvec
+from ..fe._linalg import Matrix, combine
+from ..fe._linear import Factor, Layout
 from ._dynamics import Outputs, SegmentTerm
 from ._solvers import NewtonESDIRK, StartedTsit5
 
@@ -102,7 +103,7 @@ class _FiniteTerm(SegmentTerm):
     # E and r: (N,), or (N, m) per branch and element for a heterogeneous body
     # (rheojax.Heterogeneous); gl, gm, c3: scalars or per element (m,)
     el: hy.Elements
-    layout: BandedLayout
+    layout: Layout
     gl: Float[Array, " *em"]
     gm: Float[Array, " *em"]
     kin: Finite = eqx.field(static=True)
@@ -219,7 +220,7 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
 
 class _Prepared(eqx.Module):
     theta: Float[Array, ""]
-    fac: BandedCholesky
+    fac: Factor
     K: tuple
     C: tuple
     u0: Float[Array, " ndof"]
@@ -231,8 +232,8 @@ class FiniteDynamicTerm(_FiniteTerm):
 
     mass_values: Float[Array, " n"]
     consistent: bool = eqx.field(static=True)
-    mass_factor: BandedCholesky | BandedLU | None
-    M_band: tuple
+    mass_factor: Factor | None
+    M_band: Matrix
     c_v: Float[Array, " *em"]
 
     def _mass_mv(self, x):
@@ -269,10 +270,9 @@ class FiniteDynamicTerm(_FiniteTerm):
         assert y0 is not None  # NewtonESDIRK passes the step's start
         u0, _, xi0 = self._split(y0)
         w = 1.0 / (1.0 + theta * self.r)
-        K = hy.tangent_band(self.el, self.layout, u0, xi0, self.mu, self.lam, w)
-        C = hy.dashpot_band(self.el, self.layout, u0, self.c_v, self.gl, self.gm)
-        (KD, KL), (CD, CL), (MD, ML) = K, C, self.M_band
-        fac = self.layout.factor_band(MD + theta * CD + theta**2 * KD, ML + theta * CL + theta**2 * KL, self.free)
+        K = hy.tangent_matrix(self.el, self.layout, u0, xi0, self.mu, self.lam, w)
+        C = hy.dashpot_matrix(self.el, self.layout, u0, self.c_v, self.gl, self.gm)
+        fac = self.layout.factor_matrix(combine((1.0, theta, theta**2), (self.M_band, C, K)), self.free)
         return _Prepared(jnp.asarray(theta), fac, K, C, u0, xi0)
 
     def resolve(self, prepared: _Prepared, x: FiniteState, args: Any) -> FiniteState:
@@ -287,8 +287,7 @@ class FiniteDynamicTerm(_FiniteTerm):
         Wc = scatter_dofs(self.n_dof, c, wvc)
         lay = self.layout
 
-        def band(B, z):
-            return lay.from_blocks(band_matvec(B, lay.to_blocks(z)))
+        band = lay.matvec
 
         _, dR = jax.jvp(
             lambda xi: self.internal(prepared.u0, xi), (prepared.xi0,), (hy.per_element(w)[..., None] * xxi,)

@@ -32,7 +32,8 @@ from ..fe._assembly import Assembly
 from ..fe._frames import BlockMap, block_map, rotate_dofs, rotate_values
 from ..fe._kinematics import AbstractKinematics, Finite, Small
 from ..fe._lifting import lifting, selection
-from ..fe._linalg import BandedLayout, NodeCoupling, RowMix
+from ..fe._linalg import Matrix, NodeCoupling, RowMix
+from ..fe._linear import Layout
 from ._dynamics import DynamicTerm, Outputs, QuasiStaticTerm, SegmentTerm, State, dynamic_bands
 from ._finite import FiniteDynamicTerm, FiniteNorm, FiniteQuasiStaticTerm, FiniteState
 from ._material import Material
@@ -62,7 +63,7 @@ class Operators(eqx.Module):
     """
 
     asm: Assembly
-    layout: BandedLayout
+    layout: Layout
     K: Float[Array, " nnz"]
     f: Float[Array, " ndof"]
     material: Material
@@ -162,8 +163,8 @@ class DynamicBands(eqx.Module):
     products inside the time loop, K and M in band form for the factorisations."""
 
     K_ell: Float[Array, "ndof w"]
-    K_band: tuple
-    M_band: tuple
+    K_band: Matrix
+    M_band: Matrix
 
 
 class AbstractMode(eqx.Module):
@@ -374,7 +375,7 @@ class Dynamic(AbstractMode):
                 if view.mix is None:
                     mfac = ops.layout.factor(mass, view.free)
                 else:  # sliding Coulomb contacts: the free rows of E M
-                    mfac = ops.layout.factor_mixed(*ops.layout.band(mass), view.mix, view.free)
+                    mfac = ops.layout.factor_matrix_mixed(ops.layout.matrix(mass), view.mix, view.free)
                 if view.lift_key is not None:
                     cache[key] = mfac
         c_v = ops.material.c3 + self.damping * jnp.sum(ops.material.E, axis=-1)

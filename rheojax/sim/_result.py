@@ -39,6 +39,9 @@ class Result(eqx.Module):
         peak_strain: largest principal strain magnitude at each save time (T,):
             Hencky strain for finite kinematics, the linearised strain for small.
         kinematics: ``"small"`` or ``"finite"``.
+        linear, linear_reason: the linear-solver backend that ran (``"banded"`` or
+            ``"sparse"``) and why it was chosen; :attr:`stats` gathers them with the
+            step counts.
     """
 
     ts: Float[Array, " T"]
@@ -61,6 +64,20 @@ class Result(eqx.Module):
     min_jacobian: Float[Array, " T"] | None = None
     peak_strain: Float[Array, " T"] | None = None
     kinematics: str = eqx.field(static=True, default="small")
+    linear: str = eqx.field(static=True, default="banded")
+    linear_reason: str = eqx.field(static=True, default="")
+
+    @property
+    def stats(self) -> dict:
+        """Solver statistics: steps, rejected steps, contact events, and the
+        linear-solver backend with the reason for it."""
+        return {
+            "num_steps": int(self.num_steps),
+            "num_rejected": int(self.num_rejected),
+            "n_events": None if self.n_events is None else int(self.n_events),
+            "linear": self.linear,
+            "linear_reason": self.linear_reason,
+        }
 
     @property
     def mesh(self):
@@ -136,4 +153,6 @@ def build_result(
         min_jacobian=out.jmin,
         peak_strain=out.strain,
         kinematics=kinematics_from_name(scenario.body.kinematics).name,
+        linear=scenario.discretisation.layout.name,
+        linear_reason=scenario.discretisation.linear_reason,
     )

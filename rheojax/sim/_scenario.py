@@ -28,6 +28,7 @@ import numpy as np
 
 from .._resources import check_memory, check_mesh, estimate_bytes
 from ..fe._kinematics import Finite
+from ..fe._linear import AutoLinear, LinearSolver, linear_from
 from ..fe._volumetric import AutoVolumetric, ElementVolume
 from ..mesh._mesh import Mesh
 from ._body import Body
@@ -53,12 +54,16 @@ class SolverOptions(eqx.Module):
             relative to those.
         psi: CSM angular frequency ψ (1/s).
         max_steps: per segment.
+        linear: the linear-solver backend (:class:`rheojax.AutoLinear` by default,
+            :class:`rheojax.Banded`, :class:`rheojax.Sparse`); ``Result.stats`` says
+            which one ran and why.
     """
 
     rtol: float = eqx.field(static=True, default=1e-6)
     atol: float = eqx.field(static=True, default=1e-6)
     psi: float = eqx.field(static=True, default=2000.0)
     max_steps: int = eqx.field(static=True, default=16384)
+    linear: LinearSolver = eqx.field(static=True, default=AutoLinear(), converter=linear_from)
 
     def __check_init__(self):
         for name in ("rtol", "atol", "psi"):
@@ -69,7 +74,7 @@ class SolverOptions(eqx.Module):
             raise ScenarioError(f"max_steps must be >= 16, got {self.max_steps}")
 
 
-_OPTIONS = ("rtol", "atol", "psi", "max_steps")
+_OPTIONS = ("rtol", "atol", "psi", "max_steps")  # "linear" is an option that rebuilds the discretisation
 _SCHEDULE = (
     "constraints",
     "end_time",
@@ -133,6 +138,7 @@ class Scenario(eqx.Module):
         atol: float | None = None,
         psi: float = 2000.0,
         max_steps: int = 16384,
+        linear: str | LinearSolver = "auto",
         **schedule: Any,
     ) -> Scenario:
         """Assemble and segment a scenario.
@@ -147,6 +153,8 @@ class Scenario(eqx.Module):
             atol: absolute tolerance in units of the state's scale (default: rtol).
             psi: CSM angular frequency ψ (1/s).
             max_steps: per segment.
+            linear: the linear-solver backend: "auto" | "banded" | "sparse" (or a
+                :class:`rheojax.LinearSolver`).
             **schedule: for :meth:`Schedule.build`: ``switch`` (κ criterion), ``ts``
                 (save times, or their number, evenly spaced on [0, end_time]),
                 ``force_on`` (the constraint or instrument whose force is
@@ -157,10 +165,12 @@ class Scenario(eqx.Module):
         unknown = set(schedule) - set(_SCHEDULE)
         if unknown:
             raise TypeError(f"Scenario.build got unexpected keyword(s) {sorted(unknown)}")
-        options = SolverOptions(float(rtol), float(rtol if atol is None else atol), float(psi), int(max_steps))
+        options = SolverOptions(
+            float(rtol), float(rtol if atol is None else atol), float(psi), int(max_steps), linear_from(linear)
+        )
         check_mesh(mesh.n_nodes, mesh.dim)  # before the schedule's and the assembly's work
         sched = Schedule.build(mesh, constraints, end_time, **schedule)
-        return cls(Discretisation.build(mesh, body), sched, mode, options)
+        return cls(Discretisation.build(mesh, body, options.linear), sched, mode, options)
 
     def replace(self, **kw) -> Scenario:
         """This scenario with some inputs changed, rebuilding only what they touch:
@@ -168,17 +178,17 @@ class Scenario(eqx.Module):
         psi, max_steps) reuse everything; schedule inputs (ts, switch, constraints,
         instruments, end_time, ...) reuse the discretisation; ``mesh`` or ``body``
         rebuild all."""
-        unknown = set(kw) - set(_OPTIONS) - set(_SCHEDULE) - set(_DISCRETISATION) - {"mode"}
+        unknown = set(kw) - set(_OPTIONS) - set(_SCHEDULE) - set(_DISCRETISATION) - {"mode", "linear"}
         if unknown:
             raise TypeError(f"Scenario.replace got unexpected keyword(s) {sorted(unknown)}")
         if "rtol" in kw and "atol" not in kw:
             kw["atol"] = kw["rtol"]
-        opts = {k: kw.pop(k) for k in _OPTIONS if k in kw}
+        opts = {k: kw.pop(k) for k in (*_OPTIONS, "linear") if k in kw}
         options = dataclasses.replace(self.options, **opts) if opts else self.options
         mode = kw.pop("mode", self.mode)
         disc = self.discretisation
-        if any(k in kw for k in _DISCRETISATION):
-            disc = Discretisation.build(kw.pop("mesh", self.mesh), kw.pop("body", self.body))
+        if any(k in kw for k in _DISCRETISATION) or options.linear != self.options.linear:
+            disc = Discretisation.build(kw.pop("mesh", self.mesh), kw.pop("body", self.body), options.linear)
         schedule = self.schedule.rebuild(disc.mesh, **kw) if (kw or disc is not self.discretisation) else self.schedule
         return Scenario(disc, schedule, mode, options)
 
@@ -191,7 +201,17 @@ class Scenario(eqx.Module):
             return self
         disc = self.discretisation.resolve(poisson)
         body = dataclasses.replace(self.body, volumetric=disc.body.volumetric if disc.averaged else ElementVolume())
-        new = Discretisation(disc.mesh_ref, disc.asm, disc.layout, body, disc.elements, None, disc.averaged)
+        new = Discretisation(
+            disc.mesh_ref,
+            disc.asm,
+            disc.layout,
+            body,
+            disc.elements,
+            None,
+            disc.averaged,
+            disc.linear,
+            disc.linear_reason,
+        )
         return Scenario(new, self.schedule, self.mode, self.options)
 
     # -- shortcuts ------------------------------------------------------------------
@@ -244,16 +264,19 @@ class Scenario(eqx.Module):
         """Bytes one simulation of this scenario needs (:func:`rheojax._resources.estimate_bytes`),
         on the discretisation it runs on (``averaged``: the averaged-nodal-volume one;
         None: the default)."""
-        return estimate_bytes(*self._sizes(averaged), finite=isinstance(self.body.kinematics, Finite))
+        n_dof, mat, fixed, n_save = self._sizes(averaged)
+        return estimate_bytes(n_dof, mat, n_save, finite=isinstance(self.body.kinematics, Finite), fixed_bytes=fixed)
 
     def check_memory(self, averaged: bool | None = None) -> dict[str, int]:
         """:meth:`memory_estimate`, raising :class:`rheojax._resources.ResourceError` when
         it exceeds the available memory (:func:`rheojax._resources.check_memory`)."""
-        return check_memory(*self._sizes(averaged), finite=isinstance(self.body.kinematics, Finite))
+        n_dof, mat, fixed, n_save = self._sizes(averaged)
+        return check_memory(n_dof, mat, n_save, finite=isinstance(self.body.kinematics, Finite), fixed_bytes=fixed)
 
     def _sizes(self, averaged: bool | None) -> tuple[int, int, int, int]:
         disc = self.discretisation if averaged is None else self.discretisation.select(averaged)
-        return disc.asm.n_dof, disc.layout.nb, disc.layout.b, len(self.ts)
+        lay = disc.layout
+        return disc.asm.n_dof, lay.matrix_bytes, lay.host_bytes, len(self.ts)
 
     def plate_trajectory(self) -> Trajectory:
         """The trajectory of the prescribed constraint whose force is ``Result.force``
