@@ -19,9 +19,22 @@ from rheojax.sim import Discretisation
 FROZEN = dict(E=[3e4, 7e4], c=[1e15, 1e15])  # viscous branches frozen: elastic limit
 
 
-def _elements(mesh):
-    disc = Discretisation.build(mesh, rj.Body())
+def _elements(mesh, linear="auto"):
+    choice = {"auto": rj.AutoLinear(), "banded": rj.Banded(), "sparse": rj.Sparse()}[linear]
+    disc = Discretisation.build(mesh, rj.Body(), choice)
     return disc.asm, disc.layout, disc.elements
+
+
+def _held_sample(mesh, linear="auto"):
+    """A 2D sample held on its bottom and top edges (every dof): the discretisation,
+    the top nodes, the constrained dofs and the free-dof mask."""
+    asm, layout, el = _elements(mesh, linear)
+    X = mesh.nodes
+    bottom, top = np.flatnonzero(X[:, 1] < 1e-12), np.flatnonzero(X[:, 1] > X[:, 1].max() - 1e-12)
+    cdofs = np.sort(np.r_[2 * bottom, 2 * bottom + 1, 2 * top, 2 * top + 1])
+    free = np.ones(asm.n_dof)
+    free[cdofs] = 0.0
+    return asm, layout, el, top, cdofs, free
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -311,13 +324,7 @@ def test_newton_started_with_an_earlier_factorisation_reaches_the_same_equilibri
     scale); started from a far state (twice the push) it refactorises and still does."""
     from rheojax.fe._equilibrium import EquilibriumParams, EquilibriumProblem, solve_equilibrium
 
-    mesh = rj.mesh.rectangle(0.03, 0.015, 8, 4)
-    asm, layout, el = _elements(mesh)
-    X = mesh.nodes
-    bottom, top = np.flatnonzero(X[:, 1] < 1e-12), np.flatnonzero(X[:, 1] > 0.015 - 1e-12)
-    cdofs = np.sort(np.r_[2 * bottom, 2 * bottom + 1, 2 * top, 2 * top + 1])
-    free = np.ones(asm.n_dof)
-    free[cdofs] = 0.0
+    asm, layout, el, top, cdofs, free = _held_sample(rj.mesh.rectangle(0.03, 0.015, 8, 4))
     gl, gm = rj.lame_factors(0.3)
     E = jnp.array([2e5, 1e5])
     nc = hy.n_components(2)
@@ -342,6 +349,36 @@ def test_newton_started_with_an_earlier_factorisation_reaches_the_same_equilibri
     u_ref, _, _, _ = solve_equilibrium(p_c, u_a, problem=prob)
     assert bool(ok_c) and float(jnp.max(jnp.abs(u_far - u_ref))) <= 1e-10 * 3e-3
     assert not np.array_equal(np.asarray(start_c.fac.Sinv), np.asarray(start_a.fac.Sinv))  # refactorised
+
+
+@pytest.mark.parametrize("linear", ["banded", "sparse"])
+def test_a_non_finite_guess_fails_at_once_without_factorising(linear):
+    """The later stages of a Runge-Kutta step whose earlier stage failed hand Newton a
+    non-finite guess: the solve reports failure after no iteration and no
+    factorisation, on both backends, and a finite guess after it still converges
+    with the factorisation handed on (the pool counts PARDISO's numeric ones)."""
+    from rheojax.fe._equilibrium import EquilibriumParams, EquilibriumProblem, solve_equilibrium
+
+    asm, layout, el, top, cdofs, free = _held_sample(rj.mesh.rectangle(0.03, 0.015, 6, 3), linear)
+    gl, gm = rj.lame_factors(0.3)
+    E = jnp.array([2e5, 1e5])
+    d = np.zeros(asm.n_dof)
+    d[2 * top + 1] = -2e-3
+    xi = jnp.zeros((2, el.n_elements, hy.n_components(2)))
+    p = EquilibriumParams(xi, E * gm, E * gl, jnp.zeros(asm.n_dof), jnp.asarray(d[cdofs]))
+    prob = EquilibriumProblem(el, layout, jnp.asarray(free), cdofs, 1e-10 * 2e-3, 40)
+    u_ok, start, ok, _ = solve_equilibrium(p, jnp.zeros(asm.n_dof), problem=prob)
+    assert bool(ok)
+    pool = getattr(layout, "pool", None)
+    before = None if pool is None else pool.factorisations
+    bad = jnp.zeros(asm.n_dof).at[3].set(jnp.nan)
+    u, start_bad, ok_bad, it = solve_equilibrium(p, bad, problem=prob, start=start)
+    assert not bool(ok_bad) and int(it) == 0
+    assert int(start_bad.factorisations) == int(start.factorisations)
+    if pool is not None:
+        assert pool.factorisations == before
+    u_again, _, ok_again, _ = solve_equilibrium(p, u_ok, problem=prob, start=start_bad)
+    assert bool(ok_again) and float(jnp.max(jnp.abs(u_again - u_ok))) <= 1e-10 * 2e-3
 
 
 def test_outputs_along_the_save_times_equal_the_outputs_at_each():

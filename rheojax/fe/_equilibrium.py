@@ -142,9 +142,11 @@ class EquilibriumProblem(eqx.Module):
             fac = lay.factor_matrix(lay.shifted(K, sigma * scale), self.free)
             return fac, lay.factor_ok(fac)
 
-        def cond(c):
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(m)) for m in K]))
+
+        def cond(c):  # a non-finite tangent is not tried at all
             _, _, ok, k = c
-            return (~ok) & (k < 15)
+            return (~ok) & (k < 15) & finite
 
         def body(c):  # attempt k: σ₀, then 10 times the last σ (at least 1e-6)
             sigma, _, _, k = c
@@ -262,7 +264,10 @@ class EquilibriumProblem(eqx.Module):
         # a blank start refactorises at once (contraction "1"); a valid one is trusted
         # for its first correction, and judged by the contraction of the next
         prev0 = jnp.where(start.valid, 0.0, 1.0)
-        init = (u0, R0, start.fac, jnp.asarray(0), jnp.asarray(False), prev0, big, start.sigma, start.factorisations)
+        # a non-finite guess (a later stage of a step whose earlier stage failed) is
+        # not solved: it fails at once instead of factorising non-finite tangents
+        hopeless = ~(jnp.all(jnp.isfinite(u0)) & jnp.all(jnp.isfinite(R0)))
+        init = (u0, R0, start.fac, jnp.asarray(0), hopeless, prev0, big, start.sigma, start.factorisations)
         u, R, fac, it, done, _, last, sigma, nfac = jax.lax.while_loop(cond, body, init)
         ok = done & (last <= self.tol) & (jnp.min(hy.jacobians(self.el, u)) > 0)
         return u, NewtonStart(fac, sigma, jnp.asarray(True), nfac), ok, it
