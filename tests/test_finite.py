@@ -199,8 +199,9 @@ def _flat(mesh, push, mode, kin, **kw):
 
 def _limit_difference(mesh, mode, push):
     mat = rj.Material.preset("clay")
-    small = rj.simulate(mat, _flat(mesh, push, mode, "small"))
-    fin = rj.simulate(mat, _flat(mesh, push, mode, "finite"))
+    # pushes of micrometres last milliseconds: the constraints must follow them (ψ ≫ 1/phase)
+    small = rj.simulate(mat, _flat(mesh, push, mode, "small", psi=1e5))
+    fin = rj.simulate(mat, _flat(mesh, push, mode, "finite", psi=1e5))
     sel = np.asarray(small.ts) > (0.05 if isinstance(mode, rj.Dynamic) else -1.0)
     assert np.all(np.asarray(fin.kappa)[np.asarray(fin.ts) > 10.0 + push] == -1.0)  # switched
     return rel_err(fin.force[sel], small.force[sel]), rel_err(fin.u, small.u, ref=push * 1e-3)
@@ -399,11 +400,109 @@ def test_outputs_along_the_save_times_equal_the_outputs_at_each():
     ts = jnp.asarray(seg.ts)
     # states along the push: u a linear guess, ξ growing
     ys = jax.vmap(lambda t: type(y0)(xi=y0.xi + 1e-3 * t, u=y0.u))(ts)
-    along = term.outputs_along(ts, ys)
+    along, warm = term.outputs_along(ts, ys)
+    assert int(warm.solves) == len(ts) and int(warm.newton.iterations) >= len(ts)
     each = jax.vmap(lambda t, y: term.outputs(t, y, None))(ts, ys)
     scale = float(jnp.max(jnp.abs(each.u)))
     assert float(jnp.max(jnp.abs(along.u - each.u))) <= 1e-9 * scale
     assert rel_err(along.lam, each.lam) <= 1e-7
+
+
+def _blank_warm(n):
+    from rheojax.fe._equilibrium import EquilibriumParams, EquilibriumProblem
+    from rheojax.sim._finite import Warm
+
+    asm, layout, el, _, cdofs, free = _held_sample(rj.mesh.rectangle(0.03, 0.015, 2, 1))
+    xi = jnp.zeros((2, el.n_elements, hy.n_components(2)))
+    p = EquilibriumParams(xi, jnp.ones(2), jnp.ones(2), jnp.zeros(asm.n_dof), jnp.zeros(len(cdofs)))
+    newton = EquilibriumProblem(el, layout, jnp.asarray(free), cdofs, 1e-12, 5).blank_start(jnp.zeros(asm.n_dof), p)
+    return Warm(newton, jnp.zeros(3), jnp.zeros((3, n)), jnp.asarray(0), jnp.asarray(0))
+
+
+def test_warm_start_extrapolates_the_last_equilibria():
+    """The next Newton start: the state's u while no equilibrium is known, the newest
+    alone, the line through two, the parabola through three (exact for a quadratic
+    path, within 1e-12); a solve at the newest time replaces it, a failed one is
+    dropped, and an inadmissible extrapolation (an inverted element) gives way to the
+    newest equilibrium."""
+
+    def path(t):
+        return jnp.array([1.0 + 2.0 * t - 0.5 * t**2, -3.0 * t**2, 0.25 + t])
+
+    yes, fallback = (lambda u: jnp.asarray(True)), jnp.full(3, 7.0)
+    w = _blank_warm(3)
+    assert np.array_equal(np.asarray(w.guess(0.3, fallback, yes)), np.asarray(fallback))
+    w = w.after(w.newton, 0.0, path(0.0), jnp.asarray(True))
+    assert np.allclose(w.guess(0.3, fallback, yes), path(0.0), rtol=0, atol=1e-14)
+    w = w.after(w.newton, 0.5, path(0.5), jnp.asarray(True))
+    line = path(0.5) + (path(0.5) - path(0.0)) / 0.5 * (0.8 - 0.5)
+    assert np.allclose(w.guess(0.8, fallback, yes), line, rtol=0, atol=1e-12)
+    # a failed solve changes nothing; one at the newest time replaces it
+    failed = w.after(w.newton, 0.7, jnp.full(3, jnp.nan), jnp.asarray(False))
+    assert int(failed.known) == 2 and np.array_equal(np.asarray(failed.u), np.asarray(w.u))
+    moved = w.after(w.newton, 0.5, path(0.5) + 1.0, jnp.asarray(True))
+    assert int(moved.known) == 2 and np.allclose(moved.u[2], path(0.5) + 1.0)
+    w = w.after(w.newton, 1.0, path(1.0), jnp.asarray(True))
+    w = w.after(w.newton, 1.2, path(1.2), jnp.asarray(True))  # the oldest (t = 0) drops out
+    assert int(w.known) == 3 and np.allclose(w.t, [0.5, 1.0, 1.2])
+    for t in (1.3, 1.7, 0.9):
+        assert np.allclose(w.guess(t, fallback, yes), path(t), rtol=0, atol=1e-12)
+    no = lambda u: jnp.asarray(False)  # noqa: E731
+    assert np.allclose(w.guess(1.7, fallback, no), path(1.2), rtol=0, atol=1e-14)
+
+
+def test_a_quasi_static_finite_step_ends_on_the_equilibrium():
+    """A step of the quasi-static finite-strain integrator leaves the state's u, the
+    next Newton start, on the equilibrium at the step's end state (to the Newton
+    tolerance), although its rate was computed with a stale factorisation."""
+    from rheojax.sim._simulate import operators
+
+    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
+    prot = rj.push_hold_release(1e-3, 4.0, 2.0, 10.0)
+    sc = rj.flat_compression(mesh, prot, body=rj.Body(kinematics="finite"), ts=11)
+    mat = rj.Material.preset("clay")
+    ops = operators(mat, sc)
+    mode = sc.mode
+    seg = sc.schedule.segments[0]
+    term = mode.term(ops, mode.prepare(ops), seg.kappa, seg.view(sc.constraints), {})
+    y0 = mode.initial_state(ops)
+    solver = term.solver()
+    state = solver.init(term, 0.0, 1.5, y0, None)
+    y = y0
+    for t0, t1 in ((0.0, 1.5), (1.5, 3.0)):
+        y, _, _, state, result = solver.step(term, t0, t1, y, None, state, False)
+        assert result == diffrax.RESULTS.successful
+        u_star = term.solve(t1, y)[0]
+        assert float(jnp.max(jnp.abs(y.u * term.su - u_star))) <= 1e-9 * 4e-3
+
+
+def test_result_stats_count_the_equilibrium_solves(monkeypatch):
+    """``Result.stats`` of a quasi-static finite-strain run counts the solves of the
+    integration and of the outputs, their Newton iterations and factorisations:
+    equal to a count taken at every solve as it runs; a small-strain run has none."""
+    from rheojax.sim import _finite as fin
+
+    rows = []
+    inner = fin.solve_equilibrium
+
+    def counting(p, guess, *, problem, start=None):
+        out = inner(p, guess, problem=problem, start=start)
+        if start is not None:  # a segment start's re-equilibration is not counted
+            note = lambda it, a, b: rows.append((int(it), int(a) - int(b)))  # noqa: E731
+            jax.debug.callback(note, out[3], out[1].factorisations, start.factorisations)
+        return out
+
+    monkeypatch.setattr(fin, "solve_equilibrium", counting)
+    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
+    prot = rj.push_hold_release(1e-3, 4.0, 2.0, 10.0)
+    sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03, kinematics="finite"), ts=11)
+    stats = rj.simulate(rj.Material.preset("clay"), sc).stats
+    c = np.asarray(rows)
+    assert stats["newton_solves"] == len(c) > 6 * stats["num_steps"]
+    assert stats["newton_iterations"] == int(c[:, 0].sum())
+    assert stats["factorisations"] == int(c[:, 1].sum()) >= 1
+    small = rj.simulate(rj.Material.preset("clay"), sc.replace(body=rj.Body(thickness=0.03))).stats
+    assert "newton_solves" not in small
 
 
 def test_dynamic_stages_keep_their_factorisation_across_steps():

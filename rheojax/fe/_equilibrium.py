@@ -81,6 +81,7 @@ class NewtonStart(eqx.Module):
     sigma: Float[Array, ""]
     valid: Bool[Array, ""]
     factorisations: Int[Array, ""]  # how many the solves that handed it on made, in all
+    iterations: Int[Array, ""]  # and how many Newton iterations
 
 
 class EquilibriumProblem(eqx.Module):
@@ -164,7 +165,7 @@ class EquilibriumProblem(eqx.Module):
         """A :class:`NewtonStart` of the right shapes that a solve refactorises at once."""
         shape = jax.eval_shape(lambda: self.factor(u, p))
         fac = jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
-        return NewtonStart(fac, jnp.asarray(0.0), jnp.asarray(False), jnp.asarray(0))
+        return NewtonStart(fac, jnp.asarray(0.0), jnp.asarray(False), jnp.asarray(0), jnp.asarray(0))
 
     def newton(
         self, p: EquilibriumParams, guess: Float[Array, " ndof"], start: NewtonStart | None = None
@@ -270,7 +271,7 @@ class EquilibriumProblem(eqx.Module):
         init = (u0, R0, start.fac, jnp.asarray(0), hopeless, prev0, big, start.sigma, start.factorisations)
         u, R, fac, it, done, _, last, sigma, nfac = jax.lax.while_loop(cond, body, init)
         ok = done & (last <= self.tol) & (jnp.min(hy.jacobians(self.el, u)) > 0)
-        return u, NewtonStart(fac, sigma, jnp.asarray(True), nfac), ok, it
+        return u, NewtonStart(fac, sigma, jnp.asarray(True), nfac, start.iterations + it), ok, it
 
 
 def equilibrium_tangent(

@@ -36,7 +36,7 @@ from ._material import Heterogeneous, Material, MaterialError, lame_factors
 from ._modes import AbstractMode, Dynamic, QuasiStatic
 from ._monitor import RunMonitor, StopRequested
 from ._protocol import Protocol, Trajectory, piecewise_linear, push_hold_release
-from ._result import Result
+from ._result import NewtonCounts, Result
 from ._scenario import Scenario, SolverOptions, flat_compression
 from ._schedule import Schedule
 from ._simulate import simulate
@@ -81,6 +81,7 @@ __all__ = [
     "SolverOptions",
     "flat_compression",
     "Result",
+    "NewtonCounts",
     "RunMonitor",
     "StopRequested",
     "simulate",

@@ -33,6 +33,7 @@ class SegmentSolve(eqx.Module):
         maxed: it used up ``max_steps``.
         ok: it succeeded.
         controller_state: the step-size controller's final state (None unless asked for).
+        solver_state: the solver's final state (None unless asked for).
     """
 
     saved: Any
@@ -44,6 +45,7 @@ class SegmentSolve(eqx.Module):
     maxed: Bool[Array, ""]
     ok: Bool[Array, ""]
     controller_state: Any = None
+    solver_state: Any = None
 
 
 def solve_segment(
@@ -63,6 +65,7 @@ def solve_segment(
     meter: diffrax.AbstractProgressMeter | None = None,
     event: diffrax.Event | None = None,
     keep_controller_state: bool = False,
+    keep_solver_state: bool = False,
 ) -> SegmentSolve:
     """Integrate one segment (see the module docstring)."""
     saveat = diffrax.SaveAt(
@@ -71,6 +74,7 @@ def solve_segment(
             diffrax.SubSaveAt(t1=True),
         ],
         controller_state=keep_controller_state,
+        solver_state=keep_solver_state,
     )
     sol = diffrax.diffeqsolve(
         term,
@@ -99,4 +103,5 @@ def solve_segment(
         maxed=sol.result == diffrax.RESULTS.max_steps_reached,
         ok=sol.result == diffrax.RESULTS.successful,
         controller_state=sol.controller_state if keep_controller_state else None,
+        solver_state=sol.solver_state if keep_solver_state else None,
     )

@@ -4,24 +4,26 @@ State (:class:`FiniteState`): the branches' viscous internal variables ξ (per b
 and element, :mod:`rheojax.fe._hyperelastic`), the displacements u (in the scenario's
 unit ``su``) and, in the dynamic mode, the velocities v (in ``sv``).
 
-Quasi-static (:class:`FiniteQuasiStaticTerm`): at every evaluation the free dofs are
-put in nonlinear equilibrium with the constrained values d(t) and the current ξ
-(:func:`rheojax.fe._equilibrium.solve_equilibrium`, Newton from the state's u). Then
-ξ' is the flow rule at that equilibrium and u' = ∂u*/∂ξ · ξ' + ∂u*/∂d · d', the
-implicit-function derivative (taken with the factorisation in hand), so that the state's
-u tracks the equilibrium and each Newton solve starts next to it. The state's u is only
-that starting point: the results are the equilibrium u*, their derivatives come from
-the implicit function theorem, and the step-size control measures ξ alone
-(:class:`FiniteNorm`). The remaining ODE in ξ is not stiff (its rates are the
-branches' E_i/η_i), so an explicit adaptive Runge-Kutta method integrates it
-(:class:`rheojax.sim._solvers.StartedTsit5`), handing every equilibrium solve the
-factorisation the one before ended with (modified Newton across stages and steps); the
-outputs at the save times are computed after the solve, along the save times, in the
-same way (:meth:`FiniteQuasiStaticTerm.outputs_along`). A
-Newton solve that fails (no convergence, inverted elements) makes the vector field
-non-finite, and the step is rejected and retried with a smaller one. A release is a
-nonlinear elastic re-equilibration with the new free set (:meth:`equilibrate`).
-c3 > 0 is not offered in this mode (it would make u a stiff state of its own).
+Quasi-static (:class:`FiniteQuasiStaticTerm`): at every evaluation the free dofs are put
+in nonlinear equilibrium with the constrained values d(t) and the current ξ
+(:func:`rheojax.fe._equilibrium.solve_equilibrium`, Newton started next to the solution,
+see below). Then ξ' is the flow rule at that equilibrium and u' = ∂u*/∂ξ·ξ' + ∂u*/∂d·d',
+the implicit-function derivative (taken with the factorisation in hand). The state's u
+is only a starting point: the results are the equilibrium u*, their derivatives come
+from the implicit function theorem, and the step-size control measures ξ alone
+(:class:`FiniteNorm`). Each solve starts from the quadratic extrapolation in time of the
+last three equilibria found (:class:`Warm`), with the factorisation the one before ended
+with (modified Newton across stages and steps), and every step ends with the state's u
+set to its last stage's equilibrium (:meth:`FiniteQuasiStaticTerm.settle`), so that the
+u' computed with a stale factorisation never lets it drift. The remaining ODE in ξ is
+not stiff (its rates are the branches' E_i/η_i), so an explicit adaptive Runge-Kutta
+method integrates it (:class:`rheojax.sim._solvers.StartedTsit5`); the outputs at the
+save times are computed after the solve, along the save times, in the same way
+(:meth:`FiniteQuasiStaticTerm.outputs_along`). A Newton solve that fails (no
+convergence, inverted elements) makes the vector field non-finite, and the step is
+rejected and retried with a smaller one. A release is a nonlinear elastic
+re-equilibration with the new free set (:meth:`equilibrate`). c3 > 0 is not offered in
+this mode (it would make u a stiff state of its own).
 
 Dynamic (:class:`FiniteDynamicTerm`): M v' = f - ∂W/∂u - C(u) v + λ with the
 neo-Hookean springs, the finite-strain dashpot c_v = c3 + β_K ΣE_i, CSM rows as in
@@ -42,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ..fe import _hyperelastic as hy
 from ..fe._assembly import scatter_dofs
@@ -59,7 +61,7 @@ from ..fe._linear import Factor, Layout
 from ._dynamics import Outputs, SegmentTerm
 from ._solvers import NewtonESDIRK, StartedTsit5
 
-__all__ = ["FiniteState", "FiniteNorm", "FiniteQuasiStaticTerm", "FiniteDynamicTerm"]
+__all__ = ["FiniteState", "Warm", "FiniteNorm", "FiniteQuasiStaticTerm", "FiniteDynamicTerm"]
 
 
 class FiniteState(eqx.Module):
@@ -75,6 +77,61 @@ class FiniteState(eqx.Module):
     xi: Float[Array, "N m c"]
     u: Float[Array, " ndof"]
     v: Float[Array, " ndof"] | None = None
+
+
+class Warm(eqx.Module):
+    """What a quasi-static equilibrium solve hands the next one: the factorisation it
+    ended with (:class:`rheojax.fe._equilibrium.NewtonStart`) and the last three
+    equilibria it and its predecessors found, u* (m) at times t (newest last), from
+    which the next solve starts: their quadratic extrapolation to the new time (linear
+    while only two are known, the newest alone while one is). ``known``: how many are
+    (none: the guess is the state's u); ``solves``: how many solves handed it on.
+    Never differentiated: it only says where Newton starts."""
+
+    newton: NewtonStart
+    t: Float[Array, " 3"]
+    u: Float[Array, "3 ndof"]
+    known: Int[Array, ""]
+    solves: Int[Array, ""]
+
+    def guess(self, t, fallback: Float[Array, " ndof"], admissible: Callable) -> Float[Array, " ndof"]:
+        """The extrapolation to t, or the newest equilibrium where that is not
+        ``admissible`` (an inverted element); ``fallback`` while none is known."""
+        t0, t1, t2 = self.t
+        u0, u1, u2 = self.u
+
+        def safe(x):
+            return jnp.where(x == 0, 1.0, x)
+
+        # Lagrange weights through (t0, t1, t2) and through (t1, t2)
+        q = (
+            (t - t1) * (t - t2) / safe((t0 - t1) * (t0 - t2)),
+            (t - t0) * (t - t2) / safe((t1 - t0) * (t1 - t2)),
+            (t - t0) * (t - t1) / safe((t2 - t0) * (t2 - t1)),
+        )
+        lin = ((t - t2) / safe(t1 - t2), (t - t1) / safe(t2 - t1))
+        quadratic = q[0] * u0 + q[1] * u1 + q[2] * u2
+        linear = lin[0] * u1 + lin[1] * u2
+        pred = jnp.where(self.known >= 3, quadratic, jnp.where(self.known == 2, linear, u2))
+        return jnp.where(self.known == 0, fallback, jnp.where(admissible(pred), pred, u2))
+
+    def after(self, newton: NewtonStart, t, u, ok) -> Warm:
+        """The start for the next solve. A converged solve's equilibrium joins the
+        three (replacing the newest where it is at the same time); a failed one is
+        dropped (its factorisation is handed on either way)."""
+        t = jax.lax.stop_gradient(jnp.asarray(t, self.t.dtype))
+        u = jax.lax.stop_gradient(u)
+        same = (self.known > 0) & (t == self.t[2])
+        shifted_t = jnp.where(same, self.t.at[2].set(t), jnp.concatenate([self.t[1:], t[None]]))
+        shifted_u = jnp.where(same, self.u.at[2].set(u), jnp.concatenate([self.u[1:], u[None]]))
+        known = jnp.where(same, self.known, jnp.minimum(self.known + 1, 3))
+        return Warm(
+            newton,
+            jnp.where(ok, shifted_t, self.t),
+            jnp.where(ok, shifted_u, self.u),
+            jnp.where(ok, known, self.known),
+            self.solves + 1,
+        )
 
 
 class FiniteNorm(eqx.Module):
@@ -144,18 +201,26 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     def params(self, xi, d) -> EquilibriumParams:
         return EquilibriumParams(xi, self.mu, self.lam, self.f, d)
 
-    def solve(self, t, y: FiniteState, ref=None, start: NewtonStart | None = None):
+    def solve(self, t, y: FiniteState, ref=None, start: NewtonStart | None = None, guess=None):
         """(u*, the last factorisation, converged, parameters, targets' velocities) at
-        (t, y), Newton from y's u and the factorisation ``start`` (None: a fresh one)."""
+        (t, y), Newton from ``guess`` (default: y's u) and the factorisation ``start``
+        (None: a fresh one)."""
         d, dv = self.target(t, ref)
         p = self.params(y.xi, d)
-        u, fac, ok, _ = solve_equilibrium(p, y.u * self.su, problem=self.problem(), start=start)
+        guess = y.u * self.su if guess is None else jax.lax.stop_gradient(guess)
+        u, fac, ok, _ = solve_equilibrium(p, guess, problem=self.problem(), start=start)
         return u, fac, ok, p, dv
 
-    def blank_start(self, t, y: FiniteState) -> NewtonStart:
-        """A Newton start that the first solve refactorises (:class:`StartedTsit5`)."""
+    def admissible(self, u: Float[Array, " ndof"]) -> Bool[Array, ""]:
+        """Whether u is finite and inverts no element (a Newton start)."""
+        return jnp.all(jnp.isfinite(u)) & (jnp.min(hy.jacobians(self.el, u)) > 0)
+
+    def blank_start(self, t, y: FiniteState) -> Warm:
+        """A start that the first solve refactorises, from y's u (:class:`StartedTsit5`)."""
         d, _ = self.target(t, None)
-        return self.problem().blank_start(y.u * self.su, self.params(y.xi, d))
+        u = jax.lax.stop_gradient(y.u * self.su)
+        newton = self.problem().blank_start(u, self.params(y.xi, d))
+        return Warm(newton, jnp.zeros(3, u.dtype), jnp.zeros((3,) + u.shape, u.dtype), jnp.asarray(0), jnp.asarray(0))
 
     def displacement(self, t: Float[ArrayLike, ""], y: FiniteState) -> Float[Array, " ndof"]:
         return self.solve(t, y)[0]
@@ -163,20 +228,30 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     def rhs(self, t, y: FiniteState, args: Any, ref=None) -> FiniteState:
         return self.rhs_from(t, y, None, ref)[0]
 
-    def rhs_from(self, t, y: FiniteState, start: NewtonStart | None, ref=None) -> tuple[FiniteState, NewtonStart]:
-        """The vector field at (t, y), its equilibrium solved from ``start``, and the
-        factorisation that solve ended with."""
-        u, fac, ok, p, dv = self.solve(t, y, ref, start)
+    def rhs_from(self, t, y: FiniteState, start: Warm | None, ref=None) -> tuple[FiniteState, Warm]:
+        """The vector field at (t, y), its equilibrium solved from ``start`` (where the
+        last solve left off), and the start for the next solve."""
+        start = self.blank_start(t, y) if start is None else start
+        u, fac, ok, p, dv = self.solve(t, y, ref, start.newton, start.guess(t, y.u * self.su, self.admissible))
         dxi = self.flow(u, y.xi)
         zero = jnp.zeros_like
         dp = EquilibriumParams(dxi, zero(p.mu), zero(p.lam), zero(p.f), dv)
-        # u' only steers the next Newton start: no derivative is taken through it, and
+        # u' steers the next Newton starts: no derivative is taken through it, and
         # the factorisation in hand serves
         du = jax.lax.stop_gradient(
             equilibrium_tangent(self.problem(), u, jax.lax.stop_gradient(p), jax.lax.stop_gradient(dp), fac.fac)
         )
         bad = jnp.where(ok, 0.0, jnp.nan)
-        return FiniteState(xi=dxi + bad, u=du / self.su + bad), fac
+        warm = start.after(fac, t, u, ok)
+        return FiniteState(xi=dxi + bad, u=du / self.su + bad), warm
+
+    def settle(self, t, y: FiniteState, start: Warm) -> FiniteState:
+        """y with its u set to the equilibrium the last solve found at (t, y) (the last
+        stage of a step is at its end point): the state's u, only where the next
+        solves start, then stays on the equilibrium instead of drifting with its
+        approximate rate."""
+        at = (start.known > 0) & (start.t[2] == t)
+        return FiniteState(xi=y.xi, u=jnp.where(at, start.u[2] / self.su, y.u), v=y.v)
 
     def prepare(self, theta, ref, args):
         raise NotImplementedError("the quasi-static finite-strain term is integrated explicitly")
@@ -197,25 +272,31 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     def outputs(self, t, y: FiniteState, args: Any) -> Outputs:
         return self.outputs_from(t, y, None)[0]
 
-    def outputs_from(self, t, y: FiniteState, start: NewtonStart | None) -> tuple[Outputs, NewtonStart]:
-        """:meth:`outputs` with the equilibrium solved from ``start``, and the
-        factorisation that solve ended with."""
-        u, fac, ok, p, _ = self.solve(t, y, None, start)
+    def outputs_from(self, t, y: FiniteState, start: Warm | None) -> tuple[Outputs, Warm]:
+        """:meth:`outputs` with the equilibrium solved from ``start``, and the start for
+        the next solve."""
+        start = self.blank_start(t, y) if start is None else start
+        u, fac, ok, _, _ = self.solve(t, y, None, start.newton, start.guess(t, y.u * self.su, self.admissible))
         lam_c = (self.internal(u, y.xi) - self.f)[jnp.asarray(self.cdofs)] * self.cactive
         out = self.packed_outputs(u, lam_c)
         bad = jnp.where(ok, 0.0, jnp.nan)
-        return Outputs(out.u + bad, out.lam + bad, out.reactions + bad), fac
+        warm = start.after(fac, t, u, ok)
+        return Outputs(out.u + bad, out.lam + bad, out.reactions + bad), warm
 
-    def outputs_along(self, ts: Float[Array, " T"], ys: FiniteState, finish: Callable = lambda t, out: out) -> Outputs:
+    def outputs_along(
+        self, ts: Float[Array, " T"], ys: FiniteState, finish: Callable = lambda t, out: out
+    ) -> tuple[Any, Warm]:
         """``finish(t, outputs)`` at a sequence of save times and their states, each
-        equilibrium solved from the factorisation the one before ended with."""
+        equilibrium solved from where the one before left off, and the last start
+        (its counts: the solves' work)."""
 
         def one(start, x):
             out, start = self.outputs_from(x[0], x[1], start)
             return start, finish(x[0], out)
 
         y0 = jax.tree_util.tree_map(lambda a: a[0], ys)
-        return jax.lax.scan(one, self.blank_start(ts[0], y0), (ts, ys))[1]
+        warm, outs = jax.lax.scan(one, self.blank_start(ts[0], y0), (ts, ys))
+        return outs, warm
 
 
 class _Prepared(eqx.Module):

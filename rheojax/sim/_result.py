@@ -11,7 +11,29 @@ from ._dynamics import Outputs
 from ._scenario import Scenario
 from ._static import Ref
 
-__all__ = ["Result", "build_result"]
+__all__ = ["Result", "NewtonCounts", "build_result"]
+
+
+class NewtonCounts(eqx.Module):
+    """The work of a run's nonlinear equilibrium solves (those of the integration and
+    of the outputs at the save times), in all.
+
+    Attributes:
+        solves: equilibrium solves.
+        iterations: Newton iterations of those solves.
+        factorisations: factorisations of the tangent they made.
+    """
+
+    solves: Int[Array, ""]
+    iterations: Int[Array, ""]
+    factorisations: Int[Array, ""]
+
+    def __add__(self, other: NewtonCounts) -> NewtonCounts:
+        return NewtonCounts(
+            self.solves + other.solves,
+            self.iterations + other.iterations,
+            self.factorisations + other.factorisations,
+        )
 
 
 class Result(eqx.Module):
@@ -42,6 +64,8 @@ class Result(eqx.Module):
         linear, linear_reason: the linear-solver backend that ran (``"banded"`` or
             ``"sparse"``) and why it was chosen; :attr:`stats` gathers them with the
             step counts.
+        newton: the work of the nonlinear equilibrium solves (:class:`NewtonCounts`;
+            quasi-static finite strain without instruments, None otherwise).
     """
 
     ts: Float[Array, " T"]
@@ -66,18 +90,29 @@ class Result(eqx.Module):
     kinematics: str = eqx.field(static=True, default="small")
     linear: str = eqx.field(static=True, default="banded")
     linear_reason: str = eqx.field(static=True, default="")
+    newton: NewtonCounts | None = None
 
     @property
     def stats(self) -> dict:
-        """Solver statistics: steps, rejected steps, contact events, and the
-        linear-solver backend with the reason for it."""
-        return {
+        """Solver statistics: steps, rejected steps, contact events, the
+        linear-solver backend with the reason for it, and, where counted
+        (:attr:`newton`), the equilibrium solves, their Newton iterations and
+        factorisations, in all and per step (accepted or rejected)."""
+        out = {
             "num_steps": int(self.num_steps),
             "num_rejected": int(self.num_rejected),
             "n_events": None if self.n_events is None else int(self.n_events),
             "linear": self.linear,
             "linear_reason": self.linear_reason,
         }
+        if self.newton is not None:
+            tried = max(int(self.num_steps) + int(self.num_rejected), 1)
+            out["newton_solves"] = int(self.newton.solves)
+            out["newton_iterations"] = int(self.newton.iterations)
+            out["factorisations"] = int(self.newton.factorisations)
+            out["factorisations_per_step"] = round(int(self.newton.factorisations) / tried, 3)
+            out["newton_iterations_per_solve"] = round(int(self.newton.iterations) / max(int(self.newton.solves), 1), 3)
+        return out
 
     @property
     def mesh(self):
@@ -113,6 +148,7 @@ def build_result(
     contact_lost: Float[Array, " ni"] | None = None,
     n_events: Int[Array, ""] | None = None,
     out_of_events: Bool[Array, ""] | None = None,
+    newton: NewtonCounts | None = None,
 ) -> Result:
     """A :class:`Result` from the outputs saved at ``ts``. ``Result.force`` is the force
     on the scenario's ``force_on``: an instrument's contact force, or a constraint's
@@ -155,4 +191,5 @@ def build_result(
         kinematics=kinematics_from_name(scenario.body.kinematics).name,
         linear=scenario.discretisation.layout.name,
         linear_reason=scenario.discretisation.linear_reason,
+        newton=newton,
     )

@@ -19,6 +19,7 @@ hold to 1e-6; float32 cannot carry that.
 from __future__ import annotations
 
 import functools
+import operator
 
 import diffrax
 import jax
@@ -33,7 +34,7 @@ from ._finite import check_finite_material
 from ._material import Heterogeneous, Material
 from ._modes import Operators, QuasiStatic
 from ._monitor import RunMonitor
-from ._result import Result, build_result
+from ._result import NewtonCounts, Result, build_result
 from ._scenario import Scenario
 from ._static import Ref
 
@@ -188,7 +189,7 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: Ru
     y = mode.initial_state(ops)
     prepared = mode.prepare(ops)
     cache: dict = {}
-    outs, kappas, steps, rejected = [], [], [], []
+    outs, kappas, steps, rejected, counts = [], [], [], [], []
     for seg in sched.segments:
         term = mode.term(ops, prepared, seg.kappa, seg.view(sched.constraints), cache)
         y = mode.start_segment(term, y, seg.t0)
@@ -210,13 +211,17 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: Ru
             adjoint=adjoint,
             throw=throw,
             meter=None if progress is None else progress.meter(seg.t0, seg.t1),
+            keep_solver_state=term.saves_states,
         )
         y = sol.y1
+        if term.saves_states:
+            counts.append(_counts(sol.solver_state[1]))  # StartedTsit5's state: (f, start, known)
         if len(seg.ts):
             saved = sol.saved
             if term.saves_states:
                 finish = lambda t, out: _finished(progress, t, ops, out)  # noqa: E731
-                saved = term.outputs_along(jnp.asarray(seg.ts), saved, finish)  # pyright: ignore[reportAttributeAccessIssue]
+                saved, warm = term.outputs_along(jnp.asarray(seg.ts), saved, finish)  # pyright: ignore[reportAttributeAccessIssue]
+                counts.append(_counts(warm))
             outs.append(saved)
             kappas.append(np.full(len(seg.ts), seg.kappa))
         steps.append(sol.steps)
@@ -229,4 +234,10 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: Ru
         np.concatenate(kappas),
         jnp.sum(jnp.stack(steps)),
         jnp.sum(jnp.stack(rejected)),
+        newton=functools.reduce(operator.add, counts) if counts else None,
     )
+
+
+def _counts(warm) -> NewtonCounts:
+    # the counts a quasi-static finite-strain start carries (rheojax.sim._finite.Warm)
+    return NewtonCounts(warm.solves, warm.newton.iterations, warm.newton.factorisations)

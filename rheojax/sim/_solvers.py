@@ -362,8 +362,10 @@ class StartedTsit5(diffrax.AbstractAdaptiveSolver):
     evaluation the factorisation the last one ended with, from stage to stage and step
     to step, so that a solve refactorises only where that one no longer contracts fast
     (:class:`rheojax.fe._equilibrium.NewtonStart`). The term provides
-    ``rhs_from(t, y, start) -> (f, start)`` and ``blank_start(t, y)``. Non-finite
-    steps (a Newton solve that failed) are rejected."""
+    ``rhs_from(t, y, start) -> (f, start)``, ``blank_start(t, y)`` and
+    ``settle(t1, y1, start) -> y1`` (the step's end state, which the term may correct
+    with what the last stage, at that state, solved). Non-finite steps (a Newton solve
+    that failed) are rejected."""
 
     term_structure: ClassVar = AbstractTerm
     interpolation_cls: ClassVar[Callable[..., diffrax.AbstractLocalInterpolation]] = diffrax.Tsit5.interpolation_cls
@@ -409,6 +411,7 @@ class StartedTsit5(diffrax.AbstractAdaptiveSolver):
         f1 = jtu.tree_map(lambda kb, f: jnp.where(h > 0, kb[6] / jnp.where(h > 0, h, 1.0), f), buf, f0)
         y1, y_error = _reject_nonfinite(y0, y1, y_error)
         dense_info = dict(y0=y0, y1=y1, k=buf)
+        y1 = term.settle(t1, y1, start)
         return y1, y_error, dense_info, (f1, start, jnp.asarray(True)), diffrax.RESULTS.successful
 
 
