@@ -6,19 +6,18 @@ unit ``su``) and, in the dynamic mode, the velocities v (in ``sv``).
 
 Quasi-static (:class:`FiniteQuasiStaticTerm`): at every evaluation the free dofs are put
 in nonlinear equilibrium with the constrained values d(t) and the current ξ
-(:func:`rheojax.fe._equilibrium.solve_equilibrium`, Newton started next to the solution,
-see below). Then ξ' is the flow rule at that equilibrium and u' = ∂u*/∂ξ·ξ' + ∂u*/∂d·d',
-the implicit-function derivative (taken with the factorisation in hand). The state's u
-is only a starting point: the results are the equilibrium u*, their derivatives come
-from the implicit function theorem, and the step-size control measures ξ alone
-(:class:`FiniteNorm`). Each solve starts from the quadratic extrapolation in time of the
-last three equilibria found (:class:`Warm`), with the factorisation the one before ended
-with (modified Newton across stages and steps), and every step ends with the state's u
-set to its last stage's equilibrium (:meth:`FiniteQuasiStaticTerm.settle`), so that the
-u' computed with a stale factorisation never lets it drift. The remaining ODE in ξ is
-not stiff (its rates are the branches' E_i/η_i), so an explicit adaptive Runge-Kutta
-method integrates it (:class:`rheojax.sim._solvers.StartedTsit5`); the outputs at the
-save times are computed after the solve, along the save times, in the same way
+(:func:`rheojax.fe._equilibrium.solve_equilibrium`), and ξ' is the flow rule at that
+equilibrium. The results are the equilibrium u*, their derivatives come from the
+implicit function theorem, and the step-size control measures ξ alone
+(:class:`FiniteNorm`). The state's u is only where Newton starts when nothing better is
+known: each solve starts from the quadratic extrapolation in time of the last three
+equilibria found (:class:`Warm`), with the factorisation the one before ended with
+(modified Newton across stages and steps); u' = 0, and every step ends with the state's
+u set to its last stage's equilibrium (:meth:`FiniteQuasiStaticTerm.settle`), so that a
+segment ends on the solution. The remaining ODE in ξ is not stiff (its rates are the
+branches' E_i/η_i), so an explicit adaptive Runge-Kutta method integrates it
+(:class:`rheojax.sim._solvers.StartedTsit5`); the outputs at the save times are computed
+after the solve, along the save times, in the same way
 (:meth:`FiniteQuasiStaticTerm.outputs_along`). A Newton solve that fails (no
 convergence, inverted elements) makes the vector field non-finite, and the step is
 rejected and retried with a smaller one. A release is a nonlinear elastic
@@ -52,7 +51,6 @@ from ..fe._equilibrium import (
     EquilibriumParams,
     EquilibriumProblem,
     NewtonStart,
-    equilibrium_tangent,
     solve_equilibrium,
 )
 from ..fe._kinematics import Finite
@@ -143,8 +141,7 @@ class FiniteNorm(eqx.Module):
 
     A quasi-static state (no v) is measured by ξ alone: its u is only where the next
     equilibrium solve starts (every result is the equilibrium u*(ξ, t), whose error is
-    that of ξ), and its rate, the implicit-function derivative taken with whatever
-    factorisation is in hand, need not be accurate."""
+    that of ξ)."""
 
     strain_unit: float = eqx.field(static=True)
 
@@ -234,16 +231,10 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
         start = self.blank_start(t, y) if start is None else start
         u, fac, ok, p, dv = self.solve(t, y, ref, start.newton, start.guess(t, y.u * self.su, self.admissible))
         dxi = self.flow(u, y.xi)
-        zero = jnp.zeros_like
-        dp = EquilibriumParams(dxi, zero(p.mu), zero(p.lam), zero(p.f), dv)
-        # u' steers the next Newton starts: no derivative is taken through it, and
-        # the factorisation in hand serves
-        du = jax.lax.stop_gradient(
-            equilibrium_tangent(self.problem(), u, jax.lax.stop_gradient(p), jax.lax.stop_gradient(dp), fac.fac)
-        )
         bad = jnp.where(ok, 0.0, jnp.nan)
-        warm = start.after(fac, t, u, ok)
-        return FiniteState(xi=dxi + bad, u=du / self.su + bad), warm
+        # u' = 0: the solves start from the extrapolated equilibria, and every step
+        # ends with u on its last stage's equilibrium (settle)
+        return FiniteState(xi=dxi + bad, u=jnp.zeros_like(y.u) + bad), start.after(fac, t, u, ok)
 
     def settle(self, t, y: FiniteState, start: Warm) -> FiniteState:
         """y with its u set to the equilibrium the last solve found at (t, y) (the last
