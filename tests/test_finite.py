@@ -382,21 +382,26 @@ def test_a_non_finite_guess_fails_at_once_without_factorising(linear):
     assert bool(ok_again) and float(jnp.max(jnp.abs(u_again - u_ok))) <= 1e-10 * 2e-3
 
 
-def test_outputs_along_the_save_times_equal_the_outputs_at_each():
-    """The quasi-static finite-strain outputs computed along the save times (each
-    equilibrium started with the factorisation of the one before) equal those solved
-    afresh at every save time, to the Newton tolerance."""
+def _push_term():
+    """The quasi-static finite-strain term of a small push's first segment, the
+    segment and the initial state."""
     from rheojax.sim._simulate import operators
 
     mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
     prot = rj.push_hold_release(1e-3, 4.0, 2.0, 10.0)
     sc = rj.flat_compression(mesh, prot, body=rj.Body(kinematics="finite"), ts=11)
-    mat = rj.Material.preset("clay")
-    ops = operators(mat, sc)
+    ops = operators(rj.Material.preset("clay"), sc)
     mode = sc.mode
     seg = sc.schedule.segments[0]
     term = mode.term(ops, mode.prepare(ops), seg.kappa, seg.view(sc.constraints), {})
-    y0 = mode.initial_state(ops)
+    return term, seg, mode.initial_state(ops)
+
+
+def test_outputs_along_the_save_times_equal_the_outputs_at_each():
+    """The quasi-static finite-strain outputs computed along the save times (each
+    equilibrium started with the factorisation of the one before) equal those solved
+    afresh at every save time, to the Newton tolerance."""
+    term, seg, y0 = _push_term()
     ts = jnp.asarray(seg.ts)
     # states along the push: u a linear guess, ξ growing
     ys = jax.vmap(lambda t: type(y0)(xi=y0.xi + 1e-3 * t, u=y0.u))(ts)
@@ -416,7 +421,7 @@ def _blank_warm(n):
     xi = jnp.zeros((2, el.n_elements, hy.n_components(2)))
     p = EquilibriumParams(xi, jnp.ones(2), jnp.ones(2), jnp.zeros(asm.n_dof), jnp.zeros(len(cdofs)))
     newton = EquilibriumProblem(el, layout, jnp.asarray(free), cdofs, 1e-12, 5).blank_start(jnp.zeros(asm.n_dof), p)
-    return Warm(newton, jnp.zeros(3), jnp.zeros((3, n)), jnp.asarray(0), jnp.asarray(0))
+    return Warm.blank(newton, n, jnp.result_type(float))
 
 
 def test_warm_start_extrapolates_the_last_equilibria():
@@ -454,18 +459,8 @@ def test_warm_start_extrapolates_the_last_equilibria():
 def test_a_quasi_static_finite_step_ends_on_the_equilibrium():
     """A step of the quasi-static finite-strain integrator leaves the state's u, the
     next Newton start, on the equilibrium at the step's end state (to the Newton
-    tolerance), although its rate was computed with a stale factorisation."""
-    from rheojax.sim._simulate import operators
-
-    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
-    prot = rj.push_hold_release(1e-3, 4.0, 2.0, 10.0)
-    sc = rj.flat_compression(mesh, prot, body=rj.Body(kinematics="finite"), ts=11)
-    mat = rj.Material.preset("clay")
-    ops = operators(mat, sc)
-    mode = sc.mode
-    seg = sc.schedule.segments[0]
-    term = mode.term(ops, mode.prepare(ops), seg.kappa, seg.view(sc.constraints), {})
-    y0 = mode.initial_state(ops)
+    tolerance)."""
+    term, _, y0 = _push_term()
     solver = term.solver()
     state = solver.init(term, 0.0, 1.5, y0, None)
     y = y0

@@ -92,6 +92,11 @@ class Warm(eqx.Module):
     known: Int[Array, ""]
     solves: Int[Array, ""]
 
+    @classmethod
+    def blank(cls, newton: NewtonStart, n_dof: int, dtype) -> Warm:
+        """A start that knows no equilibrium yet."""
+        return cls(newton, jnp.zeros(3, dtype), jnp.zeros((3, n_dof), dtype), jnp.asarray(0), jnp.asarray(0))
+
     def guess(self, t, fallback: Float[Array, " ndof"], admissible: Callable) -> Float[Array, " ndof"]:
         """The extrapolation to t, or the newest equilibrium where that is not
         ``admissible`` (an inverted element); ``fallback`` while none is known."""
@@ -216,8 +221,14 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
         """A start that the first solve refactorises, from y's u (:class:`StartedTsit5`)."""
         d, _ = self.target(t, None)
         u = jax.lax.stop_gradient(y.u * self.su)
-        newton = self.problem().blank_start(u, self.params(y.xi, d))
-        return Warm(newton, jnp.zeros(3, u.dtype), jnp.zeros((3,) + u.shape, u.dtype), jnp.asarray(0), jnp.asarray(0))
+        return Warm.blank(self.problem().blank_start(u, self.params(y.xi, d)), u.shape[0], u.dtype)
+
+    def solve_from(self, t, y: FiniteState, start: Warm | None, ref=None):
+        """(u*, converged, the start for the next solve) at (t, y), Newton from where
+        ``start`` left off (None: from y's u, with a fresh factorisation)."""
+        start = self.blank_start(t, y) if start is None else start
+        u, fac, ok, _, _ = self.solve(t, y, ref, start.newton, start.guess(t, y.u * self.su, self.admissible))
+        return u, ok, start.after(fac, t, u, ok)
 
     def displacement(self, t: Float[ArrayLike, ""], y: FiniteState) -> Float[Array, " ndof"]:
         return self.solve(t, y)[0]
@@ -228,19 +239,16 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     def rhs_from(self, t, y: FiniteState, start: Warm | None, ref=None) -> tuple[FiniteState, Warm]:
         """The vector field at (t, y), its equilibrium solved from ``start`` (where the
         last solve left off), and the start for the next solve."""
-        start = self.blank_start(t, y) if start is None else start
-        u, fac, ok, p, dv = self.solve(t, y, ref, start.newton, start.guess(t, y.u * self.su, self.admissible))
-        dxi = self.flow(u, y.xi)
+        u, ok, warm = self.solve_from(t, y, start, ref)
         bad = jnp.where(ok, 0.0, jnp.nan)
         # u' = 0: the solves start from the extrapolated equilibria, and every step
         # ends with u on its last stage's equilibrium (settle)
-        return FiniteState(xi=dxi + bad, u=jnp.zeros_like(y.u) + bad), start.after(fac, t, u, ok)
+        return FiniteState(xi=self.flow(u, y.xi) + bad, u=jnp.zeros_like(y.u) + bad), warm
 
     def settle(self, t, y: FiniteState, start: Warm) -> FiniteState:
         """y with its u set to the equilibrium the last solve found at (t, y) (the last
-        stage of a step is at its end point): the state's u, only where the next
-        solves start, then stays on the equilibrium instead of drifting with its
-        approximate rate."""
+        stage of a step is at its end point), so that a segment ends on the solution
+        (a release re-equilibrates from there)."""
         at = (start.known > 0) & (start.t[2] == t)
         return FiniteState(xi=y.xi, u=jnp.where(at, start.u[2] / self.su, y.u), v=y.v)
 
@@ -266,12 +274,10 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     def outputs_from(self, t, y: FiniteState, start: Warm | None) -> tuple[Outputs, Warm]:
         """:meth:`outputs` with the equilibrium solved from ``start``, and the start for
         the next solve."""
-        start = self.blank_start(t, y) if start is None else start
-        u, fac, ok, _, _ = self.solve(t, y, None, start.newton, start.guess(t, y.u * self.su, self.admissible))
+        u, ok, warm = self.solve_from(t, y, start)
         lam_c = (self.internal(u, y.xi) - self.f)[jnp.asarray(self.cdofs)] * self.cactive
         out = self.packed_outputs(u, lam_c)
         bad = jnp.where(ok, 0.0, jnp.nan)
-        warm = start.after(fac, t, u, ok)
         return Outputs(out.u + bad, out.lam + bad, out.reactions + bad), warm
 
     def outputs_along(
