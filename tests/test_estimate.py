@@ -223,7 +223,7 @@ def test_fe_gradients_match_finite_differences(mode):
 
 
 @pytest.mark.extended  # ~2 min: both routes fit noisy data
-def test_uncertainty_covers_truth_with_one_percent_force_noise():
+def test_uncertainty_covers_truth_with_one_percent_force_noise(capsys):
     """1 % force noise (markers 2 µm): the truth lies within ±3σ of both routes'
     estimates, on an experiment whose relaxation times (5 s, 0.5 s) the record resolves."""
     truth = rj.Material(0.33, [4e4, 1e5], [1.6e5, 4.5e4], [4e4, 5e3])
@@ -239,12 +239,15 @@ def test_uncertainty_covers_truth_with_one_percent_force_noise():
         assert abs(float(v) - float(t)) <= 3 * float(se), ("four-step", name, float(v), float(se), float(t))
     from rheojax.estimate import fit_fe
 
-    fe = fit_fe(exp)
+    fe = fit_fe(exp, verbose=True)
     phys = np.r_[fe.material.poisson, fe.material.E, fe.material.force_set, fe.material.deformation_set]
     true = np.r_[truth.poisson, truth.E, truth.force_set, truth.deformation_set]
     se = np.asarray(fe.se)
     assert np.all(np.abs(phys - true) <= 3 * se), (fe.names, phys, se, true)
     assert np.all(se > 0)
+    assert fe.offset <= 1e-3, fe.offset  # converged: the result the inference rests on
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("Levenberg-Marquardt step")]
+    assert len(lines) == fe.steps and lines[0] == lines[0].split(",")[0]  # one per step; the start alone
 
 
 def test_identifiability_warnings():

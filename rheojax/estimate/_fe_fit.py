@@ -10,6 +10,7 @@ errors come from the grouped sandwich (:mod:`rheojax.estimate._uncertainty`).
 
 from __future__ import annotations
 
+import sys
 import time
 import warnings
 from collections.abc import Sequence
@@ -30,6 +31,7 @@ from ..sim._simulate import reverse_adjoint
 from . import _analytic as analytic
 from ._fe_residuals import FAILED_RESIDUAL, FELoss, FEResiduals, JointResiduals
 from ._fourstep import MarkerGeometry, estimate_analytic, least_squares
+from ._least_squares import OffsetLevenbergMarquardt, relative_offset
 from ._optimize import minimize
 from ._parameters import material_to_theta, param_names, physical_parameters
 from ._uncertainty import IdentifiabilityWarning, grouped_sandwich
@@ -79,6 +81,9 @@ class FEFit(eqx.Module):
         force_rms, shape_rms: RMS residuals of force (N) and markers (m).
         steps: iterations (Levenberg-Marquardt, or the optax optimiser's); wall_s:
             seconds (incl. compilation).
+        offset: the relative offset of Bates and Watts at the result (how far a
+            Gauss-Newton step would still move it, in units of the confidence
+            region's radius; inf where undefined, e.g. noise-free data fitted exactly).
         history: the loss ½ Σ r² at every iteration (optax optimisers; None for
             Levenberg-Marquardt).
     """
@@ -97,12 +102,14 @@ class FEFit(eqx.Module):
     wall_s: float = eqx.field(static=True, default=float("nan"))
     warnings: tuple[str, ...] = eqx.field(static=True, default=())
     history: np.ndarray | None = None
+    offset: float = eqx.field(static=True, default=float("nan"))
 
     def to_dict(self) -> dict:
         out: dict[str, Any] = dict(self.material.to_dict())
         out["standard_errors"] = {n: float(s) for n, s in zip(self.names, np.asarray(self.se))}
         out["losses"] = {"force_rms_N": self.force_rms, "shape_rms_m": self.shape_rms}
         out["condition_number"] = self.cond
+        out["relative_offset"] = self.offset if np.isfinite(self.offset) else None
         out["warnings"] = list(self.warnings)
         return out
 
@@ -163,10 +170,16 @@ def fit_fe(
     labels: Sequence[str] | None = None,
     groups: Sequence[int] | None = None,
     forward_mode: bool = True,
+    offset_tol: float = 1e-3,
 ) -> FEFit:
     """Fit (γ, E_i, η_i⁺ = c_i + α_i, η_i⁻ = c_i - α_i[, c3]) by Levenberg-Marquardt on
     the residuals of the full FE simulation (force and all marker frames), with the
     scenario's switching criterion. ``init`` defaults to the four-step estimate.
+    Levenberg-Marquardt stops when the relative offset of Bates and Watts falls to
+    ``offset_tol`` (what a further Gauss-Newton step would change, in units of the
+    confidence region's radius: :mod:`rheojax.estimate._least_squares`; reported as
+    ``FEFit.offset``), or when the parameters and residuals stop changing (relative
+    1e-7), or after ``max_steps`` iterations.
 
     Which data determine which parameters (reported in ``FEFit.information``): the
     held shape fixes γ; the force curve fixes E_i and the force set η_i⁺ (and c3); the
@@ -211,7 +224,9 @@ def fit_fe(
     fn = eqx.filter_jit(lambda th, args: resid(th, args))
     theta0 = _feasible_start(fn, resid, material_to_theta(init, fit_c3), n_branches, n_groups, warns)
     if optimizer is None:
-        solver = optx.LevenbergMarquardt(rtol=1e-7, atol=1e-9, verbose=bool(verbose))
+        solver = OffsetLevenbergMarquardt(
+            rtol=1e-7, atol=1e-9, offset_tol=offset_tol, verbose=_progress if verbose else None
+        )
         sol = optx.least_squares(fn, solver, theta0, max_steps=max_steps, throw=False)
         theta, n_iter, history = sol.value, int(sol.stats["num_steps"]), None
         if sol.result != optx.RESULTS.successful:
@@ -249,6 +264,25 @@ def fit_fe(
         wall_s=time.perf_counter() - t0,
         warnings=tuple(warns),
         history=history,
+        offset=unc.offset,
+    )
+
+
+def _progress(**kwargs) -> None:
+    """One line per Levenberg-Marquardt step on stderr (optimistix's verbose hook)."""
+
+    def show(k, loss, best, accepted):
+        line = f"Levenberg-Marquardt step {int(k) + 1}: loss {float(loss):.6g}"
+        if int(accepted) > 0:  # the first step evaluates the start
+            line += f", best {float(best):.6g}, {int(accepted)} accepted"
+        print(line, file=sys.stderr, flush=True)
+
+    jax.debug.callback(
+        show,
+        kwargs["num_steps"][1],
+        kwargs["loss_this_step"][1],
+        kwargs["loss_last_accepted_step"][1],
+        kwargs["accepted_steps"][1],
     )
 
 
@@ -312,6 +346,7 @@ class _Uncertainty(eqx.Module):
     cond: float = eqx.field(static=True)
     information: np.ndarray
     warnings: list[str] = eqx.field(static=True)
+    offset: float = eqx.field(static=True)
 
 
 def _uncertainty(resid: JointResiduals, theta, r: np.ndarray, names: list[str], fit_c3: bool) -> _Uncertainty:
@@ -332,4 +367,4 @@ def _uncertainty(resid: JointResiduals, theta, r: np.ndarray, names: list[str], 
     ]
     if cond > 1e8:
         warns.append(f"the parameters are strongly correlated: condition number of their correlation matrix {cond:.3g}")
-    return _Uncertainty(cov, se, cond, info, warns)
+    return _Uncertainty(cov, se, cond, info, warns, float(relative_offset(J, jnp.asarray(r))))
