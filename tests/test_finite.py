@@ -638,3 +638,28 @@ def test_semicircle_plate_force_converges_under_mesh_refinement():
     d1, d2 = abs(peaks[1] - peaks[0]), abs(peaks[2] - peaks[1])
     assert d2 < 0.75 * d1
     assert abs(peaks[1] / peaks[2] - 1) <= 0.02
+
+
+@pytest.mark.slow  # two compilations of a finite-strain push and release (~25 s)
+def test_a_run_started_by_its_first_stage_equals_one_started_by_the_mode(monkeypatch):
+    """The quasi-static finite-strain driver leaves the first segment's starting
+    equilibrium to the first stage of its first step: the push and release equal the
+    run that equilibrates first, to the Newton tolerance, with the same steps."""
+    from rheojax.sim._finite import FiniteQuasiStaticTerm
+
+    mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
+    mat = rj.Material.preset("clay")
+
+    def run():
+        prot = rj.push_hold_release(1e-3, 4.0, 2.0, 10.0)
+        sc = rj.flat_compression(mesh, prot, body=rj.Body(thickness=0.03, kinematics="finite"), ts=11)
+        return rj.simulate(mat, sc)
+
+    own = run()
+    monkeypatch.setattr(FiniteQuasiStaticTerm, "starts_itself", False)
+    moded = run()
+    peak = float(jnp.max(jnp.abs(moded.force)))
+    np.testing.assert_allclose(np.asarray(own.force), np.asarray(moded.force), rtol=0, atol=1e-9 * peak)
+    np.testing.assert_allclose(np.asarray(own.u), np.asarray(moded.u), rtol=0, atol=1e-9 * 1e-3)
+    assert int(own.num_steps) == int(moded.num_steps)
+    assert float(jnp.max(jnp.abs(own.force[-1]))) < 1e-6 * peak  # released: no plate force

@@ -236,8 +236,8 @@ class EquilibriumProblem(eqx.Module):
                 ut, Rt, good = trial(alpha)
                 return alpha, ut, Rt, good
 
-            ut, Rt, good = trial(jnp.asarray(1.0))
-            alpha, ut, Rt, good = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(1.0), ut, Rt, good))
+            # the first pass tries the full step (α = 1): one traced copy of the trial
+            alpha, ut, Rt, good = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(2.0), u, R, jnp.asarray(False)))
             step = alpha * nd
             done = good & (step <= self.tol) & ~moving & (sigma == 0)
             # the contraction measured on the full Newton step decides the next refresh

@@ -103,6 +103,10 @@ class SegmentTerm(AffineTerm):
     # the drivers save the states and compute the outputs afterwards, along the save
     # times (``outputs_along``), instead of computing them at each save time
     saves_states: ClassVar[bool] = False
+    # its integrator's first stage solves the starting equilibrium from the state as
+    # it comes (afresh), so a driver may skip the mode's ``start_segment`` where that
+    # state is already a good Newton start (one traced solve less)
+    starts_itself: ClassVar[bool] = False
 
     asm: Assembly
     K: Float[Array, " nnz"]

@@ -188,6 +188,7 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     equilibria at consecutive save times share factorisations."""
 
     saves_states: ClassVar[bool] = True
+    starts_itself: ClassVar[bool] = True
 
     def problem(self) -> EquilibriumProblem:
         return EquilibriumProblem(

@@ -192,7 +192,11 @@ def _simulate_segments(ops: Operators, scenario: Scenario, adjoint, progress: Ru
     outs, kappas, steps, rejected, counts = [], [], [], [], []
     for seg in sched.segments:
         term = mode.term(ops, prepared, seg.kappa, seg.view(sched.constraints), cache)
-        y = mode.start_segment(term, y, seg.t0)
+        # (the initial state of a term that starts itself is its first stage's Newton
+        # start as it comes: one traced solve less; a release re-equilibrates first,
+        # so that its stages and outputs start from the released equilibrium)
+        if not (term.starts_itself and seg is sched.segments[0]):
+            y = mode.start_segment(term, y, seg.t0)
         sol = solve_segment(
             term,
             term.solver(),
