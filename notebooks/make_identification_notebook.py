@@ -65,7 +65,7 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     # the simulations inside the fit at rtol 1e-7 (the data were made at 1e-9): ~1e-7 of
     # the force, far below the noise, and half the steps
-    joint = fit_fe(tests, init=start, optimizer=optax.lbfgs(), max_steps=200, rtol=1e-7,
+    joint = fit_fe(tests, init=start, optimizer=optax.lbfgs(), max_iterations=200, rtol=1e-7,
                    labels=["5 s push", "2 s push"])
 print(f"L-BFGS: {joint.steps} iterations, {joint.wall_s:.0f} s (compilation included)")
 
@@ -107,7 +107,7 @@ layered = synthetic_experiment(body, sc2, frame_times=[0, 5, 9.9, 10.5, 12, 15, 
 init = rj.Heterogeneous([rj.Material(0.33, [2.5e4], [1e5], [2e4])] * 2, groups)
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
-    two = fit_fe(layered, init, n_branches=1, rtol=1e-7, max_steps=25)
+    two = fit_fe(layered, init, n_branches=1, rtol=1e-7, max_iterations=25)
 print(f"Levenberg-Marquardt: {two.steps} iterations, {two.wall_s:.0f} s (compilation included)")
 for w in two.warnings:
     print("note:", w)

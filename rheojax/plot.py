@@ -106,7 +106,8 @@ def plot_result(result, path=None, *, times: Sequence[float] | None = None, titl
     else:
         ax.plot(ts, force, color="C3", lw=1.5)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("instrument force (N, compression > 0)")
+    unit = getattr(result, "force_unit", "N")
+    ax.set_ylabel(f"instrument force ({'N per m of depth' if unit == 'N/m' else unit}, compression > 0)")
     ax.grid(alpha=0.3)
     for t in times:
         ax.axvline(t, color="0.6", lw=0.6, ls=":")

@@ -107,13 +107,16 @@ def execute_notebook(path: Path) -> str:
 
 def instrument_file(mesh: str, instrument: str, end_time: float, extra: str = "") -> str:
     """The text of a scenario file: the body ``mesh`` (the [mesh] table's lines) of
-    clay, fixed at its bottom, and one instrument (the [[instrument]] table's lines),
-    for ``end_time`` s; ``extra``: further tables."""
+    clay (1 m deep in 2D: forces per metre of depth), fixed at its bottom, and one instrument
+    (the [[instrument]] table's lines), for ``end_time`` s; ``extra``: further tables."""
+    three_d = any(f'shape = "{s}"' in mesh for s in ("box", "cylinder", "hemisphere"))
     return f"""
 [mesh]
 {mesh.strip()}
 [material]
 preset = "clay"
+[body]
+{"" if three_d else "thickness = 1.0"}
 [protocol]
 kind = "instruments"
 end_time = {end_time}

@@ -198,7 +198,7 @@ def test_3d_fe_route_recovers_parameters():
         fe = fit_fe(exp_sw, rtol=1e-8)
     got, want = fe.material.to_dict(), truth.to_dict()
     for k in want:
-        if k != "c3":
+        if k != "c_parallel":
             assert abs(got[k] / want[k] - 1) < 1e-2, (k, got[k], want[k])
 
 

@@ -344,7 +344,14 @@ def test_progress_true_shows_the_status_and_does_not_recompile(flat_mesh, body, 
     assert last.startswith(f"t = 20 s of 20 s · {int(res.num_steps):,} steps · ")
 
 
-def test_ctrl_c_during_a_cli_solve_writes_partial_results(tmp_path):
+@pytest.mark.parametrize(
+    "sig, flags",
+    [(signal.SIGINT, ["--progress"]), (signal.SIGTERM, [])],
+    ids=["ctrl-c with --progress", "sigterm without a terminal"],
+)
+def test_an_interrupted_cli_solve_writes_partial_results(tmp_path, sig, flags):
+    """Ctrl-C, or a batch scheduler's SIGTERM to a run without a terminal (stderr is a
+    pipe here): the run stops within a step and writes what it computed."""
     # 600 pushes and releases of 1 mm, one a second: ~40,000 steps, tens of seconds
     times = ", ".join(str(float(k)) for k in range(601))
     disp = ", ".join("0.0" if k % 2 == 0 else "-1e-3" for k in range(601))
@@ -358,7 +365,7 @@ def test_ctrl_c_during_a_cli_solve_writes_partial_results(tmp_path):
     # exec (Python then installs no KeyboardInterrupt handler): give the child the
     # default disposition, as a terminal would
     p = subprocess.Popen(
-        [sys.executable, "-m", "rheojax.cli", "simulate", str(f), "--out", str(out), "--progress", "--no-plots"],
+        [sys.executable, "-m", "rheojax.cli", "simulate", str(f), "--out", str(out), *flags, "--no-plots"],
         stderr=subprocess.PIPE,
         stdout=subprocess.DEVNULL,
         text=True,
@@ -373,7 +380,7 @@ def test_ctrl_c_during_a_cli_solve_writes_partial_results(tmp_path):
             break
     time.sleep(1.0)
     t_int = time.perf_counter()
-    p.send_signal(signal.SIGINT)
+    p.send_signal(sig)
     rest = p.stderr.read()
     rc = p.wait(timeout=60)
     stopped_in = time.perf_counter() - t_int
@@ -383,7 +390,7 @@ def test_ctrl_c_during_a_cli_solve_writes_partial_results(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     man = json.loads((out / "manifest.json").read_text())
     assert summary["partial"] and man["partial"] and not man["finished"]
-    t = np.loadtxt(out / "force.csv", delimiter=",", skiprows=1)[:, 0]
+    t = np.loadtxt(out / "force.csv", delimiter=",", skiprows=2)[:, 0]
     assert t[-1] == pytest.approx(summary["stopped_at_s"]) and 0 < t[-1] < 600.0
 
 

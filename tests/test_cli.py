@@ -18,8 +18,8 @@ EX = ROOT / "examples"
 def test_simulate_writes_force_csv_npz_and_plots(tmp_path):
     assert main(["simulate", str(EX / "clay_flat.toml"), "--out", str(tmp_path), "--quiet"]) == 0
     lines = (tmp_path / "force.csv").read_text().splitlines()
-    assert lines[0] == "t,force"
-    t, f = np.loadtxt(tmp_path / "force.csv", delimiter=",", skiprows=1).T
+    assert lines[0] == "# t: s, force: N (compression positive)" and lines[1] == "t,force"
+    t, f = np.loadtxt(tmp_path / "force.csv", delimiter=",", skiprows=2).T
     assert t[0] == 0 and t[-1] == 20.0 and f.max() > 30 and np.all(np.diff(t) >= 0)
     z = np.load(tmp_path / "result.npz")
     sf = load_scenario(EX / "clay_flat.toml")
@@ -68,6 +68,7 @@ BASE = (EX / "clay_flat.toml").read_text()
         (('preset = "clay"', 'preset = "clay"\nE7 = 5.0'), r"unknown material key 'E7'"),
         (("[switch]", "[swich]"), r"unknown section \[swich\]"),
         (("width = 0.03\n", ""), r"mesh.width: is required"),
+        (("thickness = 0.03\n", ""), r"body.thickness: is required for a 2D mesh \(m: the sample's depth"),
     ],
 )
 def test_bad_scenario_keys_name_the_key(edit, msg):
@@ -97,9 +98,93 @@ def test_fit_analytic_writes_params_json(tmp_path):
     exp = EX / "experiment_clay" / "experiment.toml"
     assert main(["fit", str(exp), "--route", "analytic", "--out", str(tmp_path), "--quiet"]) == 0
     p = json.loads((tmp_path / "params.json").read_text())
-    for k in ("poisson", "E1", "E2", "c1", "c2", "c3", "alpha1", "alpha2"):
+    for k in ("poisson", "E1", "E2", "c1", "c2", "c_parallel", "alpha1", "alpha2"):
         assert isinstance(p[k], float)
     assert "standard_errors" in p and "losses" in p
     truth = json.loads((exp.parent / "truth.json").read_text())
     assert abs(p["poisson"] / truth["poisson"] - 1) < 0.05
     assert (tmp_path / "fit.png").stat().st_size > 10000
+
+
+def test_a_fitted_material_simulates_again_from_its_file(tmp_path):
+    """fit -> material.toml -> simulate --material: the force of the fitted material."""
+    exp = EX / "experiment_clay" / "experiment.toml"
+    assert main(["fit", str(exp), "--route", "analytic", "--out", str(tmp_path / "fit"), "--quiet"]) == 0
+    fitted = rj.Material.from_file(tmp_path / "fit" / "params.json")
+    assert rj.Material.from_file(tmp_path / "fit" / "material.toml").to_dict() == fitted.to_dict()
+    scenario = EX / "clay_flat.toml"
+    args = ["simulate", str(scenario), "--material", str(tmp_path / "fit" / "material.toml")]
+    assert main([*args, "--out", str(tmp_path / "sim"), "--quiet", "--no-plots"]) == 0
+    got = np.load(tmp_path / "sim" / "result.npz")["force"]
+    want = np.asarray(rj.simulate(fitted, load_scenario(scenario).scenario).force)
+    assert np.max(np.abs(got - want)) <= 1e-8 * np.max(np.abs(want))
+    assert json.loads((tmp_path / "sim" / "manifest.json").read_text())  # a finished run
+
+
+@pytest.mark.parametrize(
+    "flags, msg",
+    [
+        (["--fix", "nu=0.4"], "unknown parameter 'nu'"),
+        (["--fix", "poisson"], "expected NAME=VALUE"),
+        (["--bound", "E1=5"], "expected NAME=LO:HI"),
+        (["--fix", "E1=5", "--bound", "E1=10:20"], "outside its bounds"),
+        (["--fix", "E1=4e4", "--route", "analytic"], "the analytic route takes --fix poisson=V only"),
+        (["--init", "missing.toml"], "does not exist"),
+    ],
+)
+def test_fit_flags_are_checked_before_any_work(tmp_path, capsys, flags, msg):
+    exp = EX / "experiment_clay" / "experiment.toml"
+    assert main(["fit", str(exp), "--out", str(tmp_path), "--quiet", *flags]) == 2
+    assert msg in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing was started
+
+
+def test_a_2d_body_without_thickness_reports_forces_per_metre(tmp_path):
+    """In Python a 2D body's thickness may be left out: its forces are then per metre
+    of depth and say so; a scenario file must state it (above)."""
+    sc = load_scenario(EX / "clay_flat.toml").scenario
+    mat = rj.Material.preset("clay")
+    per_m = rj.simulate(mat, sc.replace(body=rj.Body()))
+    deep = rj.simulate(mat, sc)
+    assert per_m.force_unit == "N/m" and deep.force_unit == "N" and sc.body.thickness == 0.03
+    # the same run to the integration's tolerance (rtol 1e-6: the step-size control
+    # sees thickness-scaled multipliers), with the same steps
+    peak = float(np.max(np.abs(deep.force)))
+    assert np.max(np.abs(np.asarray(per_m.force) * 0.03 - deep.force)) <= 1e-7 * peak
+    assert per_m.stats["num_steps"] == deep.stats["num_steps"]
+
+
+def test_fit_of_a_force_only_record_and_a_fixed_poisson_ratio(tmp_path):
+    """The experiment without its marker file: the analytic route fits the force set for
+    the given Poisson's ratio and marks the rest not estimated; with markers, --fix
+    poisson skips step 1."""
+    src = EX / "experiment_clay"
+    text = (src / "experiment.toml").read_text().replace('markers = "markers.csv"\n', "")
+    (tmp_path / "exp.toml").write_text(text)
+    (tmp_path / "force.csv").write_text((src / "force.csv").read_text())
+    out = tmp_path / "fo"
+    args = ["fit", str(tmp_path / "exp.toml"), "--route", "analytic", "--fix", "poisson=0.29"]
+    assert main([*args, "--out", str(out), "--quiet"]) == 0
+    p = json.loads((out / "params.json").read_text())
+    assert p["poisson"] == 0.29 and p["deformation_set"] is None
+    assert p["not_estimated"] == ["poisson", "eta_deformation1", "eta_deformation2"]
+    assert rj.Material.from_file(out / "material.toml").poisson == 0.29
+    out2 = tmp_path / "mk"
+    assert (
+        main(
+            [
+                "fit",
+                str(src / "experiment.toml"),
+                "--route",
+                "analytic",
+                "--fix",
+                "poisson=0.29",
+                "--out",
+                str(out2),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    p2 = json.loads((out2 / "params.json").read_text())
+    assert p2["poisson"] == 0.29 and p2["not_estimated"] == ["poisson"] and len(p2["deformation_set"]) == 2

@@ -455,7 +455,11 @@ y = [0.0, -0.002]""",
     # finite kinematics, where frames are not implemented
     assert load(wedge, "frictionless").scenario.instruments[0].needs_frames
     p = tmp_path / "f.toml"
-    p.write_text(base.replace("VERTS", wedge).replace("FRICTION", "frictionless") + '[body]\nkinematics = "finite"\n')
+    p.write_text(
+        base.replace("VERTS", wedge)
+        .replace("FRICTION", "frictionless")
+        .replace("[body]\n", '[body]\nkinematics = "finite"\n')
+    )
     with pytest.raises(rj.ScenarioError, match="slanted faces .* small strain only"):
         load_scenario(p)
 

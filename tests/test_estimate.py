@@ -176,7 +176,7 @@ def test_fe_route_recovers_every_parameter_and_shows_the_four_step_bias(switched
         out = compare(switched_clay, truth=MATERIALS["clay"])
     fe, fs = out["routes"]["fe"], out["routes"]["analytic"]
     for k, e in fe["rel_err"].items():
-        if k != "c3":
+        if k != "c_parallel":
             assert abs(e) < 1e-2, (k, e)
     # the paper's route gets the force set right and the deformation set wrong
     assert abs(fs["rel_err"]["E1"]) < 1e-3 and abs(fs["rel_err"]["poisson"]) < 1e-3

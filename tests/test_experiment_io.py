@@ -1,5 +1,7 @@
 """Experiment files: loading, and errors that name the file and line."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -97,3 +99,34 @@ def test_experiment_file_errors(tmp_path):
     exp = _write(tmp_path / "e4.toml", SCENARIO + '[data]\nforce = "nope.csv"\n')
     with pytest.raises(DataError, match=r"data file .*nope.csv does not exist"):
         load_experiment(exp)
+
+
+def test_a_texture_analyser_file_reads_as_its_si_twin(tmp_path):
+    """A tab-separated export with a preamble, force in grams-force, time in ms and the
+    probe travel in mm reads to the same experiment as the SI force.csv it came from."""
+    src = Path(__file__).parents[1] / "examples" / "experiment_clay"
+    toml = (src / "experiment.toml").read_text().replace('markers = "markers.csv"\n', "")
+    (tmp_path / "force.csv").write_text((src / "force.csv").read_text())
+    (tmp_path / "si.toml").write_text(toml)
+    si = load_experiment(tmp_path / "si.toml")
+    plate = np.abs(si.scenario.plate_trajectory().position_np(si.t).reshape(len(si.t), -1)[:, 0])
+    rows = ["Exponent export\tclay sample 3", "Probe: 50 mm plate\t", "", "Time (msec)\tForce (g)\tDistance (mm)"]
+    rows += [f"{t * 1e3:.17g}\t{f / 9.80665e-3:.17g}\t{d * 1e3:.17g}" for t, f, d in zip(si.t, si.force, plate)]
+    (tmp_path / "ta.txt").write_text("\n".join(rows) + "\n")
+    data = (
+        '[data]\nforce = "ta.txt"\nskip_rows = 3\nforce_columns = ["Time (msec)", "Force (g)"]\n'
+        'time_unit = "ms"\nforce_unit = "g"\ndisplacement_column = "Distance (mm)"\ndisplacement_unit = "mm"\n'
+    )
+    (tmp_path / "ta.toml").write_text(toml.split("[data]")[0] + data)
+    ta = load_experiment(tmp_path / "ta.toml")
+    assert np.allclose(ta.t, si.t, rtol=1e-13, atol=0) and np.allclose(ta.force, si.force, rtol=1e-13, atol=1e-15)
+    assert ta.markers is None and np.allclose(ta.displacement, plate, rtol=1e-13, atol=1e-16)
+    # a travel that does not follow the protocol (an offset zero) is refused
+    shifted = "\n".join(
+        rows[:4] + [r.rsplit("\t", 1)[0] + f"\t{float(r.rsplit(chr(9), 1)[1]) + 1.0:.17g}" for r in rows[4:]]
+    )
+    (tmp_path / "ta.txt").write_text(shifted + "\n")
+    with pytest.raises(DataError, match="departs from the protocol's plate travel"):
+        load_experiment(tmp_path / "ta.toml")
+    with pytest.raises(DataError, match="unknown force unit 'lb'"):
+        read_force_csv(tmp_path / "ta.txt", force_unit="lb")

@@ -296,7 +296,7 @@ y = [0.0, -0.00005]""",
     sc = load_scenario(path)
     (plate,) = sc.scenario.instruments
     assert plate.coulomb and plate.mu == 0.3
-    path.write_text(text.replace("FRICTION", "0.3") + '[body]\nkinematics = "finite"\n')
+    path.write_text(text.replace("FRICTION", "0.3").replace("[body]\n", '[body]\nkinematics = "finite"\n'))
     with pytest.raises(ScenarioError, match="Coulomb friction is implemented for small strain only"):
         load_scenario(path)
     path.write_text(text.replace("FRICTION", "-0.1"))

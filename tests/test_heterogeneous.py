@@ -158,7 +158,7 @@ def test_fit_recovers_both_layers_of_a_two_layer_sample():
     init = rj.Heterogeneous([layers[0].replace(E1=3e4, poisson=0.33), layers[1].replace(E1=2e4, poisson=0.33)], g)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        fit = fit_fe(exp, init, n_branches=1, max_steps=40)
+        fit = fit_fe(exp, init, n_branches=1, max_iterations=40)
     assert fit.names[:4] == ("poisson[0]", "E1[0]", "eta_force1[0]", "eta_deformation1[0]")
     for k, truth in enumerate(layers):
         got = fit.material.group(k)

@@ -84,7 +84,7 @@ START = rj.Material(0.25, [2.5e4, 1.3e4], [4e5, 1.5e4], [0.8e5, 6e3])
 def test_optax_lbfgs_agrees_with_levenberg_marquardt(two_speeds):
     exp = two_speeds[0]
     lm = fit_fe(exp, init=START)
-    lb = fit_fe(exp, init=START, optimizer=optax.lbfgs(), max_steps=200)
+    lb = fit_fe(exp, init=START, optimizer=optax.lbfgs(), max_iterations=200)
     assert lb.history is not None and lb.history[-1] < 1e-10 * lb.history[0]
     assert np.max(_rel(lm.material)) < 1e-4
     assert np.max(_rel(lb.material)) < 1e-4

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import rheojax as rj
 from rheojax import Material, MaterialError
 
 
@@ -54,6 +55,15 @@ def test_flat_dict_round_trip_and_errors():
     d = three.to_dict()
     assert d["c3"] == 6.0 and d["c_parallel"] == 7.0
     assert Material.from_dict(d).to_dict() == d
+
+
+def test_a_material_shows_its_numbers():
+    m = rj.Material.preset("clay")
+    assert repr(m).startswith("Material(poisson=0.2902, E1=37731, E2=80952, c1=1.1247e+07")
+    html = m._repr_html_()
+    assert "<td>E1</td><td>37731</td><td>Pa</td>" in html and "<td>c_parallel</td>" in html
+    batched = jax.vmap(lambda e: rj.Material(0.3, e[None], jnp.ones(1)))(jnp.ones(3))
+    assert "f64[3]" in repr(batched) or "f32[3]" in repr(batched)  # batched: shapes, not numbers
 
 
 def test_traced_construction_skips_checks_and_vmaps():

@@ -57,7 +57,7 @@ def collect() -> dict[str, np.ndarray]:
             v = getattr(fs, k, None)
             if v is not None:
                 out[f"four_step/{k}"] = np.asarray(v)
-        fe = fit_fe(exp, max_steps=5)
+        fe = fit_fe(exp, max_iterations=5)
         out["fit_fe/theta"] = np.asarray(fe.theta)
         out["fit_fe/se"] = np.asarray(fe.se)
     return out

@@ -30,15 +30,21 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
         estimate_analytic,
         evaluate,
         fit_fe,
+        fixed_poisson,
         format_table,
         initial_guess,
         param_names,
         plot_comparison,
     )
-    from ..io import RunFolder, load_experiment
+    from ..io import DataError, RunFolder, load_experiment
     from ..sim import Material
     from ..sim._modes import mode_from_name
 
+    spec = _param_spec(args)  # bad flags fail before any work
+    init = Material.from_file(args.init) if args.init else None
+    nu = fixed_poisson(spec)
+    if args.route == "analytic" and (set(spec) - {"poisson"} or (spec and nu is None) or init is not None):
+        raise DataError("of --fix, --bound and --init, the analytic route takes --fix poisson=V only")
     exp = heartbeat(lambda: load_experiment(args.experiment), f"reading {args.experiment}", args.quiet)
     mode = mode_from_name(args.mode) if args.mode else None
     truth = _read_truth(args.truth) if args.truth else None
@@ -57,7 +63,18 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
     )
     if args.route == "both":
         say("running both routes (the FE route compiles the simulation and its Jacobian first: ~1 min)...")
-        res = compare(exp, truth=truth, mode=mode, n_branches=args.branches, fit_c3=args.fit_c3, verbose=not args.quiet)
+        res = compare(
+            exp,
+            truth=truth,
+            mode=mode,
+            n_branches=args.branches,
+            fit_c3=args.fit_c3,
+            verbose=not args.quiet,
+            init=init,
+            params=spec,
+            max_iterations=args.max_iterations,
+        )
+        mat = res["routes"]["fe"]["material"]
         params = dict(res["routes"]["fe"]["params"])
         params["routes"] = {
             k: {**v["params"], "force_rms_N": v["force_rms_N"], "shape_rms_m": v["shape_rms_m"], "wall_s": v["wall_s"]}
@@ -70,18 +87,22 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
         plot_comparison(res, exp, folder.file("fit.png"))
     else:
         if args.route == "analytic":
-            fs, wall = estimate_analytic(exp, n_branches=args.branches, fit_c3=args.fit_c3)
+            fs, wall = estimate_analytic(exp, n_branches=args.branches, fit_c3=args.fit_c3, poisson=nu)
             params, mat = fs.to_dict(), fs.material
             params["wall_s_after_jit"] = wall
         else:
             say("FE route: compiling the simulation and its Jacobian (~1 min), then Levenberg-Marquardt...")
             fe = fit_fe(
                 exp,
-                initial_guess(exp, n_branches=args.branches, fit_c3=args.fit_c3),
+                init
+                if init is not None
+                else initial_guess(exp, n_branches=args.branches, fit_c3=args.fit_c3, poisson=nu),
                 mode=mode,
                 n_branches=args.branches,
                 fit_c3=args.fit_c3,
                 verbose=not args.quiet,
+                params=spec,
+                max_iterations=args.max_iterations,
             )
             params, mat = fe.to_dict(), fe.material
             assert isinstance(mat, Material)  # the CLI fits one material
@@ -93,17 +114,49 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
     params["route"] = args.route
     params["units"] = {"poisson": "1", "E": "Pa", "c, alpha, c3": "Pa s"}
     folder.file("params.json").write_text(json.dumps(_jsonable(params), indent=2))
+    folder.file("material.toml").write_text(material_toml(mat, f"fitted by rheojax fit --route {args.route}"))
     problems = fit_problems(params, exp)
     if problems:
         params["problems"] = problems
         folder.file("params.json").write_text(json.dumps(_jsonable(params), indent=2))
     folder.finish(problems=problems)
-    say(f"wrote {out}/params.json and fit.png")
+    say(f"wrote {out}/params.json, material.toml (rheojax simulate --material) and fit.png")
     if problems:
         for p in problems:
             print(f"error: the fit is not trustworthy: {p}", file=sys.stderr)
         return 3
     return 0
+
+
+def material_toml(material, comment: str) -> str:
+    """The material as a scenario's ``[material]`` table (floats at full precision)."""
+    lines = [f"# {comment}", "[material]"]
+    lines += [f"{k} = {float(v)!r}" for k, v in material.to_dict().items()]
+    return "\n".join(lines) + "\n"
+
+
+def _param_spec(args) -> dict:
+    """The FE route's ``params`` from ``--fix NAME=V`` and ``--bound NAME=LO:HI``."""
+    from ..estimate import param_names, parse_assignment, parse_bound, parse_params
+    from ..io import DataError
+
+    spec: dict = {}
+    try:
+        for text in args.fix:
+            name, value = parse_assignment(text)
+            spec.setdefault(name, {}).update(value=value, vary=False)
+        for text in args.bound:
+            name, lo, hi = parse_bound(text)
+            spec.setdefault(name, {}).update(min=lo, max=hi)
+        names = param_names(args.branches, args.fit_c3)
+        for name, p in parse_params(spec, names).items():
+            if p.value is not None and (
+                (p.min is not None and p.value < p.min) or (p.max is not None and p.value > p.max)
+            ):
+                raise ValueError(f"{name} = {p.value} lies outside its bounds [{p.min}, {p.max}]")
+    except (ValueError, TypeError) as e:
+        raise DataError(f"--fix/--bound: {e}") from None
+    return spec
 
 
 def _read_truth(path: str):

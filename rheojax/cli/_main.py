@@ -33,15 +33,23 @@ def build_parser() -> argparse.ArgumentParser:
     common(s)
     s.add_argument("--mode", choices=("quasi-static", "dynamic"), help="override [solver] mode")
     s.add_argument("--preset", help="material preset if the file has no [material]")
+    s.add_argument(
+        "--material",
+        help="material file (.toml with [material], or .json, e.g. a fit's material.toml): replaces [material]",
+    )
     s.add_argument("--no-plots", action="store_true")
     s.add_argument("--quiet", action="store_true")
     g = s.add_mutually_exclusive_group()
     g.add_argument(
         "--progress",
         action="store_true",
-        help="live status, and partial results on Ctrl-C, also without a terminal (default: on a terminal)",
+        help="live status also without a terminal (default: live on a terminal, a line every 30 s without one)",
     )
-    g.add_argument("--no-progress", action="store_true", help="no live status (the run is then cacheable)")
+    g.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no status and no partial results on Ctrl-C/SIGTERM (the compiled run is then cached)",
+    )
     s.set_defaults(func=cmd_simulate)
     f = sub.add_parser("fit", help="estimate parameters from an experiment file, write params.json and plots")
     f.add_argument("experiment", help="experiment TOML file (a scenario file with [data], without [material])")
@@ -49,8 +57,20 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--route", choices=("analytic", "fe", "both"), default="both")
     f.add_argument("--mode", choices=("quasi-static", "dynamic"), help="simulation mode of the FE route")
     f.add_argument("--branches", type=int, default=2, help="number of Maxwell branches")
-    f.add_argument("--fit-c3", action="store_true", help="also fit the parallel dashpot c3")
+    f.add_argument("--fit-c3", action="store_true", help="also fit the parallel dashpot (c_parallel)")
     f.add_argument("--truth", help="params.json with known parameters (synthetic data): report errors")
+    f.add_argument("--init", metavar="FILE", help="FE route: start from this material file (.toml or .json)")
+    f.add_argument(
+        "--fix", metavar="NAME=VALUE", action="append", default=[], help="FE route: hold a parameter (repeatable)"
+    )
+    f.add_argument(
+        "--bound",
+        metavar="NAME=LO:HI",
+        action="append",
+        default=[],
+        help="FE route: bound a parameter, either side may be empty (repeatable)",
+    )
+    f.add_argument("--max-iterations", type=int, default=60, help="FE route: iteration limit (default 60)")
     f.add_argument("--quiet", action="store_true")
     f.set_defaults(func=cmd_fit)
     d = sub.add_parser("demo", help="the main demo: simulations of a clay sample and a fit, plots")

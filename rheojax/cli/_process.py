@@ -9,6 +9,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 
 def enable_x64() -> None:
@@ -42,12 +43,28 @@ def enable_cache(args) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def monitored(args) -> bool:
-    """Show the live status (and keep partial results on Ctrl-C) on a terminal, or on
-    request; a run that shows it is not cached (JAX does not cache host callbacks)."""
-    if args.quiet or args.no_progress:
-        return False
-    return bool(args.progress or sys.stderr.isatty())
+class Monitoring(NamedTuple):
+    """How a command-line run is watched: ``record`` keeps the outputs as they come (a
+    partial result on Ctrl-C or SIGTERM); the status goes to ``stream`` (None: nowhere)
+    every ``refresh`` seconds."""
+
+    record: bool
+    stream: Any
+    refresh: float
+
+
+def monitored(args) -> Monitoring:
+    """Every run keeps partial results on Ctrl-C or SIGTERM, with or without a
+    terminal, except with ``--no-progress`` (then it is cacheable: JAX does not cache
+    programs with host callbacks). The status is live on a terminal (or with
+    ``--progress``), a line every 30 s without one (a batch job's log), none with
+    ``--quiet``."""
+    if args.no_progress:
+        return Monitoring(False, None, 0.0)
+    if args.quiet:
+        return Monitoring(True, None, 0.25)
+    live = bool(args.progress or sys.stderr.isatty())
+    return Monitoring(True, "stderr", 0.25 if live else 30.0)
 
 
 def heartbeat(fn, what: str, quiet: bool, first: float = 3.0, every: float = 10.0):
@@ -75,11 +92,19 @@ class Interrupted(Exception):
     """The user stopped the run (Ctrl-C)."""
 
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
 def run_interruptibly(fn, monitor):
-    """``fn()`` in a worker thread, so that Ctrl-C reaches Python at once: the monitor
-    is asked to stop (the solve ends at its next step) and :class:`Interrupted` is
-    raised. A second Ctrl-C quits at once."""
+    """``fn()`` in a worker thread, so that Ctrl-C -- or SIGTERM, which batch
+    schedulers send before they kill -- reaches Python at once: the monitor is asked
+    to stop (the solve ends at its next step) and :class:`Interrupted` is raised. A
+    second signal quits at once."""
     box: dict = {}
+    previous = (
+        signal.signal(signal.SIGTERM, _terminate) if threading.current_thread() is threading.main_thread() else None
+    )
 
     def work():
         try:
@@ -105,6 +130,9 @@ def run_interruptibly(fn, monitor):
                 th.join(0.1)
         except KeyboardInterrupt:
             os._exit(130)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     if monitor is not None and monitor.stop_requested:
         raise Interrupted()
     if "err" in box:

@@ -51,28 +51,33 @@ def _load(args):
     from ..sim import Material
     from ..sim._modes import mode_from_name
 
+    given = Material.from_file(args.material) if args.material else None  # a bad file fails before any work
     sf = heartbeat(
         lambda: load_scenario(args.scenario), f"building the mesh and matrices of {args.scenario}", args.quiet
     )
     sc = sf.scenario if not args.mode else sf.scenario.replace(mode=mode_from_name(args.mode))
-    mat = sf.material
+    mat = given if given is not None else sf.material
     if mat is None:
         if not args.preset:
-            print(f"error: {args.scenario} has no [material] section (pass --preset)", file=sys.stderr)
+            print(f"error: {args.scenario} has no [material] section (pass --preset or --material)", file=sys.stderr)
             return None
         mat = Material.preset(args.preset)
     return sf, sc, mat
 
 
-def _solve(mat, sc, live: bool, say) -> tuple[Any, bool]:
-    """(result, partial): the whole run, or what it computed before a Ctrl-C (None:
-    nothing)."""
+def _solve(mat, sc, watch, say) -> tuple[Any, bool]:
+    """(result, partial): the whole run, or what it computed before a Ctrl-C or a
+    SIGTERM (None: nothing)."""
     from ..sim import RunMonitor, simulate
 
-    monitor = RunMonitor(sc.end_time) if live else None
+    monitor = RunMonitor(sc.end_time, stream=watch.stream, refresh=watch.refresh) if watch.record else None
     say(
         f"{sc.mesh.n_nodes:,} nodes, {sc.mode.name}: compiling the simulation "
-        + ("(not cached while the live status is shown) ..." if monitor else "(cached after the first run) ...")
+        + (
+            "(not cached, so that an interrupted run keeps its results; --no-progress caches it) ..."
+            if monitor
+            else "(cached after the first run) ..."
+        )
     )
     quiet_callback_logs()
     try:
@@ -118,7 +123,7 @@ def _summary(args, sc, mat, res, wall: float, partial: bool) -> dict:
         "steps": int(res.num_steps),
         "rejected_steps": int(res.num_rejected),
         "wall_time_s_including_compile": round(wall, 3),
-        "peak_force_N": float(np.max(res.force)),
+        ("peak_force_N" if res.force_unit == "N" else "peak_force_N_per_m"): float(np.max(res.force)),
         "kinematics": res.kinematics,
         "peak_strain": float(np.max(res.peak_strain)),
         "smallest_J": float(np.min(res.min_jacobian)),
@@ -150,13 +155,17 @@ def _write(folder, args, sf, sc, res, summary: dict) -> None:
     from ..io import write_force_csv, write_result_npz, write_vtu_series
     from ..plot import animate, plot_snapshots
 
-    write_force_csv(folder.file("force.csv"), res.ts, res.force)
+    write_force_csv(folder.file("force.csv"), res.ts, res.force, unit=res.force_unit)
     write_result_npz(folder.file("result.npz"), res)
     if res.instrument_forces is not None:
         names = [i.name for i in sc.instruments]
         data = np.c_[np.asarray(res.ts), np.asarray(res.instrument_forces)]
         np.savetxt(
-            folder.file("instrument_forces.csv"), data, delimiter=",", header="t," + ",".join(names), comments=""
+            folder.file("instrument_forces.csv"),
+            data,
+            delimiter=",",
+            header=f"# t: s, forces: {res.force_unit} (compression positive)\nt," + ",".join(names),
+            comments="",
         )
     if not args.no_plots:
         t_end = float(np.asarray(res.ts)[-1])

@@ -25,10 +25,11 @@ from ._analytic import (
 from ._compare import compare, evaluate, format_table, plot_comparison, strain_statement
 from ._design import Design, choose_protocol, predicted_errors
 from ._fe_fit import FEFit, data_warnings, fit_fe, initial_guess
-from ._fe_residuals import FELoss, FEResiduals, JointResiduals, fe_loss
+from ._fe_residuals import FELoss, FEResiduals, FreeResiduals, JointResiduals, fe_loss
 from ._fourstep import FourStepData, FourStepResult, estimate_analytic, four_step_estimator, four_step_warnings
 from ._optimize import Minimized, forward_gradient, minimize
 from ._parameters import material_to_theta, param_names, theta_to_material
+from ._spec import Param, ParameterSpec, fixed_poisson, parse_assignment, parse_bound, parse_params
 from ._synthetic import default_frames, default_markers, random_materials, synthetic_experiment
 from ._uncertainty import IdentifiabilityWarning, gauss_newton_covariance, sandwich_errors
 
@@ -50,6 +51,13 @@ __all__ = [
     "FELoss",
     "FEResiduals",
     "JointResiduals",
+    "FreeResiduals",
+    "Param",
+    "ParameterSpec",
+    "parse_params",
+    "parse_assignment",
+    "parse_bound",
+    "fixed_poisson",
     "fit_fe",
     "fe_loss",
     "initial_guess",

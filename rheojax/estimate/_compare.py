@@ -11,6 +11,8 @@ is where it shows.
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import numpy as np
@@ -22,6 +24,7 @@ from ..sim._modes import AbstractMode
 from ..sim._simulate import simulate
 from ._fe_fit import fit_fe, initial_guess
 from ._fourstep import estimate_analytic
+from ._spec import fixed_poisson
 
 __all__ = ["compare", "evaluate", "format_table", "plot_comparison", "strain_statement"]
 
@@ -63,19 +66,27 @@ def compare(
     n_branches: int = 2,
     fit_c3: bool = False,
     verbose: bool = False,
+    init: Material | None = None,
+    params: Mapping[str, Any] | None = None,
+    max_iterations: int = 60,
 ) -> dict:
-    """Run both routes and evaluate them (see module docstring)."""
+    """Run both routes and evaluate them (see module docstring); ``init``, ``params``
+    and ``max_iterations`` go to the FE route (:func:`rheojax.estimate.fit_fe`), and a
+    Poisson's ratio fixed in ``params`` to both."""
     t0 = time.perf_counter()
-    fs, wall_jit = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3)
+    nu = fixed_poisson(params)
+    fs, wall_jit = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3, poisson=nu)
     t_analytic = time.perf_counter() - t0
     t0 = time.perf_counter()
     fe = fit_fe(
         experiment,
-        initial_guess(experiment, n_branches=n_branches, fit_c3=fit_c3),
+        init if init is not None else initial_guess(experiment, n_branches=n_branches, fit_c3=fit_c3, poisson=nu),
         mode=mode,
         n_branches=n_branches,
         fit_c3=fit_c3,
         verbose=verbose,
+        params=params,
+        max_iterations=max_iterations,
     )
     t_fe = time.perf_counter() - t0
     routes = {

@@ -13,7 +13,7 @@ from __future__ import annotations
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import equinox as eqx
@@ -29,11 +29,12 @@ from ..sim._material import Heterogeneous, Material
 from ..sim._modes import AbstractMode
 from ..sim._simulate import reverse_adjoint
 from . import _analytic as analytic
-from ._fe_residuals import FAILED_RESIDUAL, FELoss, FEResiduals, JointResiduals
+from ._fe_residuals import FAILED_RESIDUAL, FELoss, FEResiduals, FreeResiduals, JointResiduals
 from ._fourstep import MarkerGeometry, estimate_analytic, least_squares
 from ._least_squares import OffsetLevenbergMarquardt, relative_offset
 from ._optimize import minimize
 from ._parameters import material_to_theta, param_names, physical_parameters
+from ._spec import ParameterSpec
 from ._uncertainty import IdentifiabilityWarning, grouped_sandwich
 
 __all__ = ["FEFit", "fit_fe", "initial_guess", "data_warnings"]
@@ -70,9 +71,10 @@ class FEFit(eqx.Module):
     Attributes:
         material: the fitted parameters.
         theta: unconstrained parameters (logistic γ, logs of E_i, η_i⁺, η_i⁻[, c3]).
-        names: parameter names, matching ``se`` and ``cov``.
-        se: standard errors of the physical parameters (delta method).
-        cov: covariance of ``theta`` (Gauss-Newton, noise variance per data group
+        names: the free parameters' names, matching ``se`` and ``cov``.
+        se: standard errors of the free physical parameters (delta method).
+        cov: covariance of the free parameters' unconstrained coordinates (θ where a
+            parameter has no bound; Gauss-Newton, noise variance per data group
             estimated from the residuals).
         cond: condition number of the parameters' correlation matrix (from the
             Gauss-Newton covariance): large means some combination is undetermined.
@@ -86,6 +88,8 @@ class FEFit(eqx.Module):
             region's radius; inf where undefined, e.g. noise-free data fitted exactly).
         history: the loss ½ Σ r² at every iteration (optax optimisers; None for
             Levenberg-Marquardt).
+        fixed: the names of the parameters held fixed.
+        spec: the parameter specification the fit ran with (free, fixed, bounds).
     """
 
     material: Material | Heterogeneous
@@ -103,10 +107,81 @@ class FEFit(eqx.Module):
     warnings: tuple[str, ...] = eqx.field(static=True, default=())
     history: np.ndarray | None = None
     offset: float = eqx.field(static=True, default=float("nan"))
+    fixed: tuple[str, ...] = eqx.field(static=True, default=())
+    spec: ParameterSpec | None = None
+
+    @property
+    def values(self) -> dict[str, float]:
+        """Every fitted parameter's value (free and fixed), by name."""
+        fit_c3 = any(n.startswith("c_parallel") for n in (*self.names, *self.fixed))
+        phys = np.asarray(physical_parameters(self.material, fit_c3))
+        names = self.spec.names if self.spec is not None else self.names
+        return {n: float(v) for n, v in zip(names, phys)}
+
+    def report(self) -> str:
+        """An lmfit-like report: every parameter's value, standard error and status
+        (free, fixed, held at a bound), the fit's statistics, the strongest
+        correlations between the free parameters, and the warnings."""
+        se = dict(zip(self.names, np.asarray(self.se, float))) if self.se is not None else {}
+        lines = ["[[Fit statistics]]"]
+        lines.append(f"    iterations         = {self.steps}")
+        lines.append(f"    force RMS          = {self.force_rms:.6g} N")
+        if np.isfinite(self.shape_rms):
+            lines.append(f"    marker RMS         = {self.shape_rms:.6g} m")
+        lines.append(f"    relative offset    = {self.offset:.3g}  (converged: <= 1e-3)")
+        lines.append(f"    condition number   = {self.cond:.3g}")
+        lines.append(f"    wall time          = {self.wall_s:.1f} s")
+        lines.append("[[Parameters]]")
+        for n, v in self.values.items():
+            desc = self.spec.describe(n) if self.spec is not None else {"vary": True, "at_bound": False}
+            if not desc["vary"]:
+                status = "(fixed)"
+            elif desc.get("at_bound"):
+                status = "(at bound)"
+            elif n in se and np.isfinite(se[n]):
+                status = f"+/- {se[n]:.4g} ({100 * se[n] / abs(v):.2f}%)"
+            else:
+                status = "+/- inf (not determined)"
+            lines.append(f"    {n:<20} {v:>12.6g} {status}")
+        if self.cov is not None and len(self.names) > 1:
+            c = np.asarray(self.cov, float)
+            d = np.sqrt(np.clip(np.diag(c), 1e-300, None))
+            corr = c / np.outer(d, d)
+            pairs = [
+                (abs(corr[i, j]), self.names[i], self.names[j], corr[i, j])
+                for i in range(len(self.names))
+                for j in range(i + 1, len(self.names))
+                if np.isfinite(corr[i, j]) and abs(corr[i, j]) >= 0.5
+            ]
+            if pairs:
+                lines.append("[[Correlations]] (|corr| >= 0.5)")
+                for _, a, b, r in sorted(pairs, reverse=True)[:10]:
+                    lines.append(f"    C({a}, {b}) = {r:+.4f}")
+        if self.warnings:
+            lines.append("[[Warnings]]")
+            lines += [f"    {w}" for w in self.warnings]
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        return f"FEFit({', '.join(f'{k}={v:.6g}' for k, v in self.values.items())}; {self.steps} iterations)"
+
+    def _repr_html_(self) -> str:
+        import html
+
+        return f"<pre>{html.escape(self.report())}</pre>"
 
     def to_dict(self) -> dict:
         out: dict[str, Any] = dict(self.material.to_dict())
-        out["standard_errors"] = {n: float(s) for n, s in zip(self.names, np.asarray(self.se))}
+        se = dict(zip(self.names, np.asarray(self.se, float))) if self.se is not None else {}
+        out["parameters"] = {
+            n: {
+                "value": v,
+                "stderr": float(se[n]) if n in se and np.isfinite(se[n]) else None,
+                **(self.spec.describe(n) if self.spec is not None else {"vary": True, "min": None, "max": None}),
+            }
+            for n, v in self.values.items()
+        }
+        out["standard_errors"] = {n: float(s) for n, s in se.items()}
         out["losses"] = {"force_rms_N": self.force_rms, "shape_rms_m": self.shape_rms}
         out["condition_number"] = self.cond
         out["relative_offset"] = self.offset if np.isfinite(self.offset) else None
@@ -114,14 +189,22 @@ class FEFit(eqx.Module):
         return out
 
 
-def initial_guess(experiment: Experiment, *, n_branches: int = 2, fit_c3: bool = False) -> Material:
+def initial_guess(
+    experiment: Experiment, *, n_branches: int = 2, fit_c3: bool = False, poisson: float | None = None
+) -> Material:
     """Start for the FE route: γ and the force set from the four-step route (steps 1-2,
     exact in the quasi-static regime), the deformation set fitted to the recovery track
     with the closed-form quasi-static recovery (:func:`rheojax.estimate.recovery_scale`),
     which honours the switch and the finite record. Falls back to the four-step
-    deformation set when there is no recovery track."""
-    fs, _ = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3, warn=False)
+    deformation set when there is no recovery track. ``poisson``: γ when known. A
+    force-only record starts from the force set for the given (or the four-step route's
+    assumed) γ, with the deformation set equal to the force set."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
+        fs, _ = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3, warn=False, poisson=poisson)
     m0 = fs.material
+    if experiment.markers is None:
+        return m0
     mk = experiment.require_markers()
     sc = experiment.scenario
     t_r = experiment.release_time
@@ -164,13 +247,15 @@ def fit_fe(
     force_weight: float = 1.0,
     marker_weight: float = 1.0,
     rtol: float | None = None,
-    max_steps: int = 60,
     verbose: bool = False,
     optimizer: optax.GradientTransformation | None = None,
     labels: Sequence[str] | None = None,
     groups: Sequence[int] | None = None,
     forward_mode: bool = True,
     offset_tol: float = 1e-3,
+    params: Mapping[str, Any] | None = None,
+    max_iterations: int = 60,
+    max_steps: int | None = None,
 ) -> FEFit:
     """Fit (γ, E_i, η_i⁺ = c_i + α_i, η_i⁻ = c_i - α_i[, c3]) by Levenberg-Marquardt on
     the residuals of the full FE simulation (force and all marker frames), with the
@@ -179,7 +264,7 @@ def fit_fe(
     ``offset_tol`` (what a further Gauss-Newton step would change, in units of the
     confidence region's radius: :mod:`rheojax.estimate._least_squares`; reported as
     ``FEFit.offset``), or when the parameters and residuals stop changing (relative
-    1e-7), or after ``max_steps`` iterations.
+    1e-7), or after ``max_iterations`` iterations.
 
     Which data determine which parameters (reported in ``FEFit.information``): the
     held shape fixes γ; the force curve fixes E_i and the force set η_i⁺ (and c3); the
@@ -192,7 +277,7 @@ def fit_fe(
 
     ``optimizer``: an optax optimiser (e.g. ``optax.lbfgs()``) to minimise ½ Σ r² with
     gradients instead of Levenberg-Marquardt (:func:`rheojax.estimate.minimize`, at most
-    ``max_steps`` iterations; ``FEFit.history`` holds the loss history). The gradients
+    ``max_iterations`` iterations; ``FEFit.history`` holds the loss history). The gradients
     are taken in forward mode (``forward_mode=True``: one tangent per parameter, like
     the Levenberg-Marquardt Jacobian; for these few parameters it compiles faster than
     reverse mode) or in reverse mode through every simulation.
@@ -202,11 +287,24 @@ def fit_fe(
     element) to start every group at the four-step estimate. Every group's parameters
     are fitted (names ``"E1[k]"`` for group k); the marker tracks are what tell the
     groups apart, as the force alone sees only their combined response.
+
+    ``params``: which parameters are free, fixed or bounded, and their initial values,
+    as in lmfit (:class:`rheojax.estimate.Param`; names as in ``FEFit.names``: poisson,
+    E1, eta_force1, eta_deformation1, ..., c_parallel): e.g. ``{"poisson": {"value":
+    0.49, "vary": False}, "E1": {"min": 1e3, "max": 1e6}}``; a plain name applies to
+    every group of a heterogeneous body. Bounds hold at every trial point
+    (:mod:`rheojax.estimate._spec`); the standard errors, the covariance and the
+    identifiability report cover the free parameters; a parameter that ends at a bound
+    is named in the warnings. ``max_iterations`` limits the optimiser's iterations
+    (``max_steps`` is its old name, deprecated).
     """
+    if max_steps is not None:
+        warnings.warn("fit_fe(max_steps=) is now max_iterations=", DeprecationWarning, stacklevel=2)
+        max_iterations = max_steps
     t0 = time.perf_counter()
     warns: list[str] = []
     exps = _experiments(experiment)
-    init, groups = _start(exps, init, groups, n_branches, fit_c3)
+    init, groups = _start(exps, init, groups, n_branches, fit_c3, _given_value(params, "poisson"))
     n_groups = None if groups is None else int(np.max(np.asarray(groups))) + 1
     base = init.materials if isinstance(init, Heterogeneous) else init
     common: dict[str, Any] = dict(
@@ -220,39 +318,78 @@ def fit_fe(
         poisson=float(np.max(np.asarray(base.poisson))),
         groups=groups,
     )
-    resid = JointResiduals([FEResiduals(e, **common) for e in exps], labels)
-    fn = eqx.filter_jit(lambda th, args: resid(th, args))
-    theta0 = _feasible_start(fn, resid, material_to_theta(init, fit_c3), n_branches, n_groups, warns)
-    if optimizer is None:
-        solver = OffsetLevenbergMarquardt(
-            rtol=1e-7, atol=1e-9, offset_tol=offset_tol, verbose=_progress if verbose else None
-        )
-        sol = optx.least_squares(fn, solver, theta0, max_steps=max_steps, throw=False)
-        theta, n_iter, history = sol.value, int(sol.stats["num_steps"]), None
-        if sol.result != optx.RESULTS.successful:
-            warns.append(f"FE route (Levenberg-Marquardt): stopped after {n_iter} iterations without converging")
-    else:
+    names = param_names(n_branches, fit_c3, n_groups)
+    if all(e.markers is None for e in exps):
+        params = _force_only_params(params, names, warns)
+    spec = ParameterSpec.build(names, material_to_theta(init, fit_c3), params)
+    joint = JointResiduals([FEResiduals(e, **common) for e in exps], labels)
+    theta0 = _feasible_start(
+        eqx.filter_jit(lambda th, args: joint(th, args)), joint, spec.theta_fixed, n_branches, n_groups, warns
+    )
+    if theta0 is not spec.theta_fixed:  # the user's values stay as given
+        spec = ParameterSpec.build(names, theta0, params)
+
+    def run(spec: ParameterSpec) -> tuple[FreeResiduals, Any, Any, int, Any, str | None]:
+        """(residuals, their jitted function, the optimum φ, iterations, loss history, why
+        it did not converge) of the fit of ``spec``'s free parameters from its start."""
+        resid = FreeResiduals(joint, spec)
+        fn = eqx.filter_jit(lambda phi, args: resid(phi, args))
+        phi0 = spec.phi(spec.theta_fixed)
+        if optimizer is None:
+            solver = OffsetLevenbergMarquardt(
+                rtol=1e-7, atol=1e-9, offset_tol=offset_tol, verbose=_progress if verbose else None
+            )
+            sol = optx.least_squares(fn, solver, phi0, max_steps=max_iterations, throw=False)
+            n_iter = int(sol.stats["num_steps"])
+            why = None
+            if sol.result != optx.RESULTS.successful:
+                why = f"FE route (Levenberg-Marquardt): stopped after {n_iter} iterations without converging"
+            return resid, fn, sol.value, n_iter, None, why
         if forward_mode:  # the residuals' own (forward-mode) adjoint
             loss = FELoss(resid)
         else:
-            loss = FELoss(JointResiduals([FEResiduals(e, adjoint=reverse_adjoint(e.scenario), **common) for e in exps]))
-        run = minimize(loss, theta0, optimizer, steps=max_steps, progress=verbose or None, forward_mode=forward_mode)
-        theta, n_iter, history = run.theta, run.steps, run.history
-        if not run.converged:
-            warns.append(f"FE route ({type(optimizer).__name__}): stopped after {run.steps} iterations ({run.reason})")
-    r = np.asarray(fn(theta, None))
-    names = param_names(n_branches, fit_c3, n_groups)
-    unc = _uncertainty(resid, theta, r, names, fit_c3)
-    warns += unc.warnings
+            rev = [FEResiduals(e, adjoint=reverse_adjoint(e.scenario), **common) for e in exps]
+            loss = FELoss(FreeResiduals(JointResiduals(rev), spec))
+        res = minimize(loss, phi0, optimizer, steps=max_iterations, progress=verbose or None, forward_mode=forward_mode)
+        why = None
+        if not res.converged:
+            why = f"FE route ({type(optimizer).__name__}): stopped after {res.steps} iterations ({res.reason})"
+        return resid, fn, res.theta, res.steps, res.history, why
+
+    resid, fn, phi, n_iter, history, why = run(spec)
+    r = np.asarray(fn(phi, None))
+    # A bound the optimum lies beyond: the smooth map onto the bounded range flattens
+    # next to it, so the optimiser only creeps towards it. Where the loss still falls
+    # outwards, hold those parameters at their bounds and fit the rest (one round of
+    # an active-set method); keep that fit if it is no worse.
+    near = spec.near_bounds(spec.theta(phi), gap=0.05)
+    if near:
+        g = np.asarray(jax.jit(jax.jacfwd(lambda ph: resid(ph)))(phi)).T @ r
+        k = {n: j for j, n in enumerate(spec.free_names)}
+        outward = [n for n, side in near if side * g[k[n]] < 0]
+        if outward:
+            held = spec.hold(spec.theta(phi), outward)
+            resid2, fn2, phi2, n2, history2, why2 = run(held)
+            r2 = np.asarray(fn2(phi2, None))
+            if np.sum(r2**2) <= np.sum(r**2) * (1 + 1e-9):
+                spec, resid, fn, phi, r, history, why = held, resid2, fn2, phi2, r2, history2, why2
+            n_iter += n2
+    if why is not None:
+        warns.append(why)
+    theta = spec.theta(phi)
+    unc = _uncertainty(resid, phi, r, fit_c3)
+    warns += unc.warnings + spec.at_bounds()
     if len(exps) == 1:
         warns += data_warnings(exps[0], n_branches)
     for w in warns:
         warnings.warn(w, IdentifiabilityWarning, stacklevel=2)
     force_rms, shape_rms = resid.rms(r)
     return FEFit(
-        material=resid.material(theta),
+        material=joint.material(theta),
         theta=theta,
-        names=tuple(names),
+        names=spec.free_names,
+        fixed=spec.fixed_names,
+        spec=spec,
         se=jnp.asarray(unc.se),
         cov=jnp.asarray(unc.cov),
         cond=unc.cond,
@@ -286,6 +423,37 @@ def _progress(**kwargs) -> None:
     )
 
 
+def _given_value(params: Mapping[str, Any] | None, name: str) -> float | None:
+    """The initial value the user gave ``name`` in ``params`` (None: none)."""
+    p = (params or {}).get(name)
+    if isinstance(p, (int, float)) and not isinstance(p, bool):
+        return float(p)
+    v = p.get("value") if isinstance(p, Mapping) else getattr(p, "value", None)
+    return None if v is None else float(v)
+
+
+def _force_only_params(params: Mapping[str, Any] | None, names: Sequence[str], warns: list[str]) -> dict:
+    """``params`` with Poisson's ratio and the deformation set held at their start
+    where the user did not specify them: a force record determines E_i G(ν) (so not ν
+    beside the E_i; exactly so at small strain, where every branch shares G(ν)) and the
+    force set, not the deformation set."""
+    out = dict(params or {})
+    held = []
+    for n in names:
+        base = n.split("[")[0]
+        if (base == "poisson" or base.startswith("eta_deformation")) and n not in out and base not in out:
+            out[base] = {"vary": False}
+            held.append(base)
+    if held:
+        warns.append(
+            "FE route: the data are a force record without marker frames, which does not determine "
+            f"{', '.join(dict.fromkeys(held))}: held at their start values (Poisson's ratio trades off against "
+            "the moduli, the deformation set acts only on the recovered shape); give them in params= or "
+            "--fix if known, or free them with params={name: {'vary': True}}"
+        )
+    return out
+
+
 def _experiments(experiment: Experiment | Sequence[Experiment]) -> list[Experiment]:
     exps = [experiment] if isinstance(experiment, Experiment) else list(experiment)
     if not exps or not all(isinstance(e, Experiment) for e in exps):
@@ -299,6 +467,7 @@ def _start(
     groups: Sequence[int] | None,
     n_branches: int,
     fit_c3: bool,
+    given_poisson: float | None = None,
 ) -> tuple[Material | Heterogeneous, Sequence[int] | None]:
     """The starting material (default: the four-step estimate; one copy per group for
     a heterogeneous body) and the element groups, checked against the data."""
@@ -310,7 +479,7 @@ def _start(
     for e in exps:
         e.require_force("fe", len(param_names(n_branches, fit_c3, n_groups)))
     if init is None:
-        init = initial_guess(exps[0], n_branches=n_branches, fit_c3=fit_c3)
+        init = initial_guess(exps[0], n_branches=n_branches, fit_c3=fit_c3, poisson=given_poisson)
     if groups is not None and isinstance(init, Material):
         assert n_groups is not None
         init = Heterogeneous([init] * n_groups, groups)
@@ -349,17 +518,19 @@ class _Uncertainty(eqx.Module):
     offset: float = eqx.field(static=True)
 
 
-def _uncertainty(resid: JointResiduals, theta, r: np.ndarray, names: list[str], fit_c3: bool) -> _Uncertainty:
-    """Standard errors of the physical parameters (the sandwich of the Jacobian, in
-    forward mode: the residuals' own adjoint), each parameter's information by data
+def _uncertainty(resid: FreeResiduals, phi, r: np.ndarray, fit_c3: bool) -> _Uncertainty:
+    """Standard errors of the free physical parameters (the sandwich of the Jacobian,
+    in forward mode: the residuals' own adjoint), each one's information by data
     group, and warnings for what the data do not determine."""
-    J = jax.jit(jax.jacfwd(lambda th: resid(th)))(theta)
+    J = jax.jit(jax.jacfwd(lambda ph: resid(ph)))(phi)
+    names = resid.spec.free_names
+    free = np.asarray(resid.spec.free, int)
 
-    def to_phys(th):
-        return physical_parameters(resid.material(th), fit_c3)
+    def to_phys(ph):
+        return physical_parameters(resid.material(ph), fit_c3)[free]
 
-    cov, se, cond, info = grouped_sandwich(J, r, resid.group_index(), len(resid.groups), theta, to_phys)
-    rel = se / np.maximum(np.abs(np.asarray(to_phys(theta))), 1e-300)
+    cov, se, cond, info = grouped_sandwich(J, r, resid.group_index(), len(resid.groups), phi, to_phys)
+    rel = se / np.maximum(np.abs(np.asarray(to_phys(phi))), 1e-300)
     warns = [
         f"{n} is poorly determined by these data (relative standard error {x:.2g})"
         for n, x in zip(names, rel)

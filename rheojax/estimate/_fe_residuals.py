@@ -20,8 +20,9 @@ from ..sim._modes import AbstractMode, QuasiStatic
 from ..sim._result import Result
 from ..sim._simulate import reverse_adjoint, simulate
 from ._parameters import group_theta, theta_to_material
+from ._spec import ParameterSpec
 
-__all__ = ["FAILED_RESIDUAL", "FEResiduals", "JointResiduals", "FELoss", "fe_loss"]
+__all__ = ["FAILED_RESIDUAL", "FEResiduals", "JointResiduals", "FreeResiduals", "FELoss", "fe_loss"]
 
 
 FAILED_RESIDUAL = 1e3
@@ -166,11 +167,34 @@ class JointResiduals:
         return float(np.sqrt(f2 / max(nf, 1))), (float(np.sqrt(u2 / nu)) if nu else float("nan"))
 
 
-class FELoss(eqx.Module):
-    """½ Σ r² of :class:`JointResiduals`: a scalar loss of the unconstrained parameters
-    for gradient-based optimisers (reverse-mode gradients through the simulations)."""
+class FreeResiduals:
+    """:class:`JointResiduals` as a function of the free parameters' unconstrained
+    vector φ of a :class:`rheojax.estimate.ParameterSpec` (fixed parameters held,
+    bounds applied)."""
 
-    residuals: JointResiduals = eqx.field(static=True)
+    def __init__(self, residuals: JointResiduals, spec: ParameterSpec):
+        self.residuals, self.spec = residuals, spec
+        self.groups = residuals.groups
+
+    def material(self, phi: Float[Array, " f"]) -> Material | Heterogeneous:
+        return self.residuals.material(self.spec.theta(phi))
+
+    def __call__(self, phi: Float[Array, " f"], args: Any = None) -> Float[Array, " r"]:
+        return self.residuals(self.spec.theta(phi), args)
+
+    def group_index(self) -> np.ndarray:
+        return self.residuals.group_index()
+
+    def rms(self, r: np.ndarray) -> tuple[float, float]:
+        return self.residuals.rms(r)
+
+
+class FELoss(eqx.Module):
+    """½ Σ r² of :class:`JointResiduals` (or :class:`FreeResiduals`): a scalar loss of
+    the unconstrained parameters for gradient-based optimisers (reverse-mode gradients
+    through the simulations)."""
+
+    residuals: JointResiduals | FreeResiduals = eqx.field(static=True)
 
     def __call__(self, theta: Float[Array, " p"]) -> Float[Array, ""]:
         r = self.residuals(theta)

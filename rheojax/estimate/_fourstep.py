@@ -123,6 +123,11 @@ class FourStepResult(eqx.Module):
     branches whose fitted rate lies outside step 2's rate grid (a relaxation time beyond
     100 t_release or below t_push / 50 with the default grid: the record does not
     resolve it; its rate may have stopped at step 2's bound).
+    ``poisson_given``: γ was given (or, for a force-only record, assumed), not fitted
+    (step 1 skipped; ``se_poisson`` NaN). ``force_only``: the record had no marker
+    frames, so steps 3-4 were skipped: the deformation set is not determined and is
+    reported equal to the force set (no dual-moduli difference), Σc, ρ and the losses of
+    steps 1, 3, 4 NaN.
     """
 
     poisson: Float[Array, ""]
@@ -140,6 +145,8 @@ class FourStepResult(eqx.Module):
     se_c3: Float[Array, ""]
     cond: Float[Array, ""]
     unresolved: Bool[Array, " N"]
+    poisson_given: bool = eqx.field(static=True, default=False)
+    force_only: bool = eqx.field(static=True, default=False)
 
     @property
     def c(self) -> Float[Array, " N"]:
@@ -157,15 +164,21 @@ class FourStepResult(eqx.Module):
         out: dict[str, Any] = dict(self.material.to_dict())
         out["sum_c"] = float(self.sum_c)
         out["losses"] = {f"step{k + 1}": float(v) for k, v in enumerate(np.asarray(self.losses))}
-        se = {"poisson": float(self.se_poisson)}
+        se = {"poisson": float(self.se_poisson) if np.isfinite(float(self.se_poisson)) else None}
         for i in range(len(self.E)):
             se[f"E{i + 1}"] = float(self.se_E[i])
             se[f"eta_force{i + 1}"] = float(self.se_eta_force[i])
         if float(self.c3) > 0 or float(self.se_c3) > 0:
-            se["c3"] = float(self.se_c3)
+            se["c_parallel"] = float(self.se_c3)
         out["standard_errors"] = se
         out["force_set"] = [float(x) for x in self.eta_force]
-        out["deformation_set"] = [float(x) for x in self.eta_deformation]
+        out["deformation_set"] = None if self.force_only else [float(x) for x in self.eta_deformation]
+        out["losses"] = {k: (v if np.isfinite(v) else None) for k, v in out["losses"].items()}
+        if self.force_only or self.poisson_given:
+            out["sum_c"] = None if self.force_only else out["sum_c"]
+            out["not_estimated"] = (["poisson"] if self.poisson_given else []) + (
+                [f"eta_deformation{i + 1}" for i in range(len(self.E))] if self.force_only else []
+            )
         return out
 
 
@@ -208,6 +221,8 @@ class FourStepSetup(eqx.Module):
         rate_margin: step 2 holds its rates within the grid's range widened by this
             factor at both ends.
         n_branches, fit_c3: the model.
+        poisson: γ when given (step 1 is skipped), else None.
+        force_only: no marker frames (steps 3-4 are skipped).
     """
 
     geometry: MarkerGeometry
@@ -221,6 +236,8 @@ class FourStepSetup(eqx.Module):
     n_branches: int = eqx.field(static=True)
     fit_c3: bool = eqx.field(static=True)
     rate_margin: float = eqx.field(static=True, default=RATE_MARGIN)
+    poisson: float | None = eqx.field(static=True, default=None)
+    force_only: bool = eqx.field(static=True, default=False)
 
     def basis(
         self, data: FourStepData, G: Float[ArrayLike, ""], sign: float, rates: Float[ArrayLike, " R"]
@@ -430,11 +447,21 @@ def step4_deformation_set(
 
 
 def four_step(setup: FourStepSetup, data: FourStepData) -> FourStepResult:
-    """The four steps in order (pure; jit and vmap over ``data``)."""
-    gamma, G, sign, loss1, se_gamma = step1_poisson(setup, data)
+    """The four steps in order (pure; jit and vmap over ``data``); step 1 only where γ
+    is not given, steps 3-4 only where there are marker frames."""
+    nan = jnp.asarray(jnp.nan)
+    if setup.poisson is None:
+        gamma, G, sign, loss1, se_gamma = step1_poisson(setup, data)
+    else:
+        gamma, loss1, se_gamma = jnp.asarray(setup.poisson), nan, nan
+        geo = analytic.geometry_factor(setup.geometry.scenario, gamma, residual=False)
+        G, sign = geo.G, geo.sign
     fset = step2_force_set(setup, data, G, sign)
-    sum_c, rho, loss3 = step3_sum_c(setup, data, gamma, G, sign, fset)
-    eta_d, loss4 = step4_deformation_set(setup, data, G, sign, fset, sum_c)
+    if setup.force_only:
+        sum_c, rho, loss3, eta_d, loss4 = nan, nan, nan, fset.eta, nan
+    else:
+        sum_c, rho, loss3 = step3_sum_c(setup, data, gamma, G, sign, fset)
+        eta_d, loss4 = step4_deformation_set(setup, data, G, sign, fset, sum_c)
     return FourStepResult(
         poisson=gamma,
         E=fset.E,
@@ -451,7 +478,14 @@ def four_step(setup: FourStepSetup, data: FourStepData) -> FourStepResult:
         se_c3=fset.se_c3,
         cond=fset.cond,
         unresolved=fset.unresolved,
+        poisson_given=setup.poisson is not None,
+        force_only=setup.force_only,
     )
+
+
+ASSUMED_POISSON = 0.3
+"""Poisson's ratio the four-step route assumes for a force-only record when none is
+given (a force record fixes only E_i G(ν), not ν: the estimate warns)."""
 
 
 def four_step_estimator(
@@ -461,6 +495,7 @@ def four_step_estimator(
     fit_c3: bool = False,
     rate_grid: int = 24,
     rate_margin: float = RATE_MARGIN,
+    poisson: float | None = None,
 ):
     """Build the jitted four-step estimator for an experiment's setup.
 
@@ -469,6 +504,12 @@ def four_step_estimator(
     ``data`` is the experiment's own data. Step 2 starts from the best of ``rate_grid``
     relaxation rates (geometric, from 0.01 / t_release to 50 / t_push) and holds its rates
     within that range widened by ``rate_margin`` at both ends (:func:`step2_force_set`).
+
+    ``poisson``: Poisson's ratio when known (step 1 is skipped). A record without
+    marker frames (force only) gives what a force record determines: the force set
+    (E_i, η_i⁺, c3) for the given Poisson's ratio (:data:`ASSUMED_POISSON` if none is
+    given: the force fixes E_i G(ν), not ν), with steps 3-4 skipped -- the deformation
+    set is not determined without shape data (:attr:`FourStepResult.force_only`).
     """
     if not rate_margin > 1.0:
         raise ValueError(f"rate_margin must be > 1 (a factor beyond the rate grid's ends), got {rate_margin!r}")
@@ -476,9 +517,11 @@ def four_step_estimator(
     prot = sc.protocol
     if prot is None or not np.isfinite(prot.release_time):
         raise DataError("the four-step route needs a push-hold-release protocol (a release)")
-    if experiment.markers is None or experiment.marker_elements is None or experiment.marker_weights is None:
-        raise DataError("the four-step route needs marker frames (held and recovered shapes): add [data] markers")
+    if poisson is not None and not -0.9 < float(poisson) < 0.499:
+        raise ValueError(f"poisson must lie in (-0.9, 0.499), got {poisson}")
     experiment.require_force("analytic", 2 * int(n_branches) + bool(fit_c3))
+    if experiment.markers is None or experiment.marker_elements is None or experiment.marker_weights is None:
+        return _force_only_estimator(experiment, n_branches, fit_c3, rate_grid, rate_margin, poisson)
     mk = experiment.markers
     t_r = float(prot.release_time)
     if not np.any(mk.times < t_r):
@@ -501,12 +544,24 @@ def four_step_estimator(
         u_held=jnp.asarray(mk.displacements[k_held]),
         u_rec=jnp.asarray(mk.displacements[-1]),
     )
+    geometry = MarkerGeometry(sc, np.asarray(experiment.marker_elements), np.asarray(experiment.marker_weights))
+    held = float(np.ravel(traj.position_np(mk.times[k_held]))[0])
+    setup = _setup(sc, geometry, t, held, n_branches, fit_c3, rate_grid, rate_margin, poisson, False)
+    return jax.jit(functools.partial(four_step, setup)), data
+
+
+def _setup(sc, geometry, t, d_held, n_branches, fit_c3, rate_grid, rate_margin, poisson, force_only) -> FourStepSetup:
+    """The :class:`FourStepSetup` of a push-hold-release scenario, its force samples
+    before the release ``t`` and the plate's travel at the held frame ``d_held``."""
+    prot = sc.protocol
+    traj = sc.plate_trajectory()
+    t_r = float(prot.release_time)
     t_p = float(prot.push_time) if prot.push_time is not None else t_r
-    setup = FourStepSetup(
-        geometry=MarkerGeometry(sc, np.asarray(experiment.marker_elements), np.asarray(experiment.marker_weights)),
+    return FourStepSetup(
+        geometry=geometry,
         trajectory=traj,
         t_release=t_r,
-        d_held=float(np.ravel(traj.position_np(mk.times[k_held]))[0]),
+        d_held=d_held,
         d_release=float(np.ravel(traj.position_np(t_r))[0]),
         # d'(t) at the data times (for c3's term): piecewise constant
         dv=jnp.asarray(traj.velocity_np(t).reshape(len(t), -1)[:, 0]),
@@ -515,7 +570,41 @@ def four_step_estimator(
         n_branches=int(n_branches),
         fit_c3=bool(fit_c3),
         rate_margin=float(rate_margin),
+        poisson=None if poisson is None else float(poisson),
+        force_only=force_only,
     )
+
+
+def _force_only_estimator(experiment: Experiment, n_branches, fit_c3, rate_grid, rate_margin, poisson):
+    """:func:`four_step_estimator` for a record without marker frames: steps 2 alone."""
+    sc = experiment.scenario
+    prot = sc.protocol
+    assert prot is not None
+    t_r = float(prot.release_time)
+    traj = sc.plate_trajectory()
+    keep = np.asarray(experiment.t) < t_r
+    t = np.asarray(experiment.t)[keep]
+    if len(t) < 2 * int(n_branches) + bool(fit_c3) + 1:
+        raise DataError(f"the four-step route needs force samples before the release at t = {t_r:g} s")
+    d = sc.mesh.dim
+    data = FourStepData(
+        t=jnp.asarray(t),
+        force=jnp.asarray(np.asarray(experiment.force)[keep]),
+        weight=jnp.ones(len(t)),
+        u_held=jnp.zeros((0, d)),
+        u_rec=jnp.zeros((0, d)),
+    )
+    if poisson is None:
+        warnings.warn(
+            f"four-step route: a force record does not determine Poisson's ratio (it fixes E_i G(nu), not nu): "
+            f"assumed {ASSUMED_POISSON}, and the E_i scale with it; give it if known (poisson=, --fix poisson=)",
+            IdentifiabilityWarning,
+            stacklevel=3,
+        )
+    geometry = MarkerGeometry(sc, np.zeros((0,), int), np.zeros((0, d + 1)))
+    nu = ASSUMED_POISSON if poisson is None else poisson
+    d_release = float(np.ravel(traj.position_np(t_r))[0])
+    setup = _setup(sc, geometry, t, d_release, n_branches, fit_c3, rate_grid, rate_margin, nu, True)
     return jax.jit(functools.partial(four_step, setup)), data
 
 
@@ -536,6 +625,13 @@ def estimate_analytic(experiment: Experiment, *, warn: bool = True, **kw: Any) -
 
 def four_step_warnings(res: FourStepResult) -> list[str]:
     out = []
+    if res.force_only:
+        out.append(
+            "four-step route: a force record without marker frames does not determine the deformation set "
+            "(eta_deformation_i): reported equal to the force set; add marker frames after the release "
+            "(the recovery) to estimate it"
+        )
+
     if float(res.cond) > 1e8:
         out.append(
             f"four-step route, step 2: the force set is poorly conditioned (correlation condition number "

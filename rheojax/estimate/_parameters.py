@@ -68,7 +68,7 @@ def param_names(N: int, fit_c3: bool, n_groups: int | None = None) -> list[str]:
     group's set, named ``"E1[0]"`` etc."""
     names = ["poisson"] + [f"E{i + 1}" for i in range(N)] + [f"eta_force{i + 1}" for i in range(N)]
     names += [f"eta_deformation{i + 1}" for i in range(N)]
-    names += ["c3"] if fit_c3 else []
+    names += ["c_parallel"] if fit_c3 else []
     if n_groups is None:
         return names
     return [f"{n}[{k}]" for k in range(n_groups) for n in names]

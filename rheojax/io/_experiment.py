@@ -46,19 +46,45 @@ class DataError(ValueError):
     """An experiment data file is malformed; the message names the file and line."""
 
 
-TIME_UNITS = {"s": 1.0, "ms": 1e-3}
-FORCE_UNITS = {"N": 1.0, "mN": 1e-3, "kN": 1e3}
+STANDARD_GRAVITY = 9.80665
+"""m/s², by which texture analysers' gram- and kilogram-force are newtons."""
+
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "min": 60.0}
+FORCE_UNITS = {
+    "N": 1.0,
+    "mN": 1e-3,
+    "kN": 1e3,
+    "g": 1e-3 * STANDARD_GRAVITY,  # gram-force, as texture analysers write "g"
+    "gf": 1e-3 * STANDARD_GRAVITY,
+    "kgf": STANDARD_GRAVITY,
+    "lbf": 0.45359237 * STANDARD_GRAVITY,
+}
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6}
 
 
-def _read_csv(path: Path, columns: Sequence[str]):
-    """Rows of the named columns, as floats; errors name the file and the line."""
+def _delimiter(header: str) -> str:
+    """The field separator of a header line: a tab, a semicolon or a comma."""
+    for d in ("\t", ";", ","):
+        if d in header:
+            return d
+    return ","
+
+
+def _read_csv(path: Path, columns: Sequence[str], skip_rows: int = 0):
+    """Rows of the named columns, as floats (comma-, semicolon- or tab-separated, the
+    separator taken from the header; ``skip_rows`` lines of an instrument's preamble
+    before it; blank lines and ``#`` comments skipped); errors name the file and line."""
     lines = read_text(path, "data", DataError).splitlines()
-    body = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
+    if skip_rows >= len(lines):
+        raise DataError(f"{path}: skip_rows = {skip_rows}, but the file has {len(lines)} lines")
+    body = [
+        (i + 1, ln) for i, ln in enumerate(lines) if i >= skip_rows and ln.strip() and not ln.lstrip().startswith("#")
+    ]
     if not body:
         raise DataError(f"{path}: empty file")
     hline, header = body[0]
-    names = [h.strip() for h in next(csv.reader([header]))]
+    delim = _delimiter(header)
+    names = [h.strip() for h in next(csv.reader([header], delimiter=delim))]
     missing = [c for c in columns if c not in names]
     if missing:
         raise DataError(f"{path} line {hline}: missing column {missing[0]!r} (the header has: {', '.join(names)})")
@@ -66,7 +92,7 @@ def _read_csv(path: Path, columns: Sequence[str]):
     out = {c: [] for c in columns}
     lineno = []
     for n, ln in body[1:]:
-        row = next(csv.reader([ln]))
+        row = next(csv.reader([ln], delimiter=delim))
         if len(row) < len(names):
             raise DataError(f"{path} line {n}: {len(row)} fields, the header has {len(names)}")
         for c, k in zip(columns, idx):
@@ -91,15 +117,28 @@ def read_force_csv(
     force_column: str = "force",
     time_unit: str = "s",
     force_unit: str = "N",
-) -> tuple[Float[np.ndarray, " n"], Float[np.ndarray, " n"]]:
-    """Force-time CSV -> (t in s, force in N, compression positive). Time must increase;
-    a time repeated on two consecutive rows is a jump (a release: the left and the right
-    limit, as :func:`write_force_csv` writes a simulation's) and keeps the right limit,
-    the row after the jump, which is what a simulation is compared with."""
+    skip_rows: int = 0,
+    displacement_column: str | None = None,
+    length_unit: str = "m",
+) -> tuple[Float[np.ndarray, " n"], ...]:
+    """Force-time CSV (or TSV) -> (t in s, force in N[, displacement in m]). Time must
+    increase; a time repeated on two consecutive rows is a jump (a release: the left and
+    the right limit, as :func:`write_force_csv` writes a simulation's) and keeps the
+    right limit, the row after the jump, which is what a simulation is compared with.
+    Units: :data:`TIME_UNITS`, :data:`FORCE_UNITS` (``g``, ``kgf`` are forces, with
+    standard gravity), :data:`LENGTH_UNITS`. With ``displacement_column`` the third
+    array is that column (e.g. a texture analyser's probe travel)."""
     path = Path(path)
-    rows, lines = _read_csv(path, [time_column, force_column])
+    for what, unit, table in (("time", time_unit, TIME_UNITS), ("force", force_unit, FORCE_UNITS)):
+        if unit not in table:
+            raise DataError(f"{path}: unknown {what} unit {unit!r} (known: {', '.join(table)})")
+    if length_unit not in LENGTH_UNITS:
+        raise DataError(f"{path}: unknown length unit {length_unit!r} (known: {', '.join(LENGTH_UNITS)})")
+    cols = [time_column, force_column] + ([displacement_column] if displacement_column else [])
+    rows, lines = _read_csv(path, cols, skip_rows)
     t = rows[time_column] * TIME_UNITS[time_unit]
     f = rows[force_column] * FORCE_UNITS[force_unit]
+    disp = rows[displacement_column] * LENGTH_UNITS[length_unit] if displacement_column else None
     dt = np.diff(t)
     triple = np.flatnonzero((dt[:-1] == 0) & (dt[1:] == 0))
     if triple.size:
@@ -107,6 +146,7 @@ def read_force_csv(
         raise DataError(f"{path} line {lines[k + 2]}: time {rows[time_column][k]} appears on three rows")
     keep = np.r_[dt != 0, True]  # of a repeated time, the last row
     t, f, lines = t[keep], f[keep], [ln for ln, k in zip(lines, keep) if k]
+    disp = None if disp is None else disp[keep]
     rows = {time_column: rows[time_column][keep]}
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
@@ -115,7 +155,7 @@ def read_force_csv(
             f"{path} line {lines[k + 1]}: time {rows[time_column][k + 1]} does not increase "
             f"(previous row, line {lines[k]}: {rows[time_column][k]})"
         )
-    return t, f
+    return (t, f) if disp is None else (t, f, disp)
 
 
 class Markers(eqx.Module):
@@ -208,6 +248,8 @@ class Experiment(eqx.Module):
             each marker's initial position, (M,) and (M, d+1).
         note: free text from the file ([data] note), e.g. "synthetic: ...".
         source: where the force data came from (named in errors about them).
+        displacement: the instrument's travel at the force samples (m), where the
+            record has it (a force-displacement pair), else None.
     """
 
     scenario: Scenario
@@ -218,6 +260,7 @@ class Experiment(eqx.Module):
     marker_weights: np.ndarray | None
     note: str = ""
     source: str = "the force data"
+    displacement: np.ndarray | None = None
 
     def require_force(self, route: str, n_params: int) -> None:
         """A :class:`DataError` saying what is missing when the force record cannot
@@ -310,10 +353,15 @@ def locate(
 
 
 def write_force_csv(
-    path: str | Path, ts: Float[ArrayLike, " T"] | Sequence[float], force: Float[ArrayLike, " T"]
+    path: str | Path,
+    ts: Float[ArrayLike, " T"] | Sequence[float],
+    force: Float[ArrayLike, " T"],
+    unit: str = "N",
 ) -> None:
-    """``t,force`` (s, N; compression positive)."""
+    """``t,force`` (s, N -- or ``unit``; compression positive), after a ``#`` line that
+    states the units (readers of these files skip it)."""
     with open(path, "w", newline="") as fh:
+        fh.write(f"# t: s, force: {unit} (compression positive)\n")
         w = csv.writer(fh)
         w.writerow(["t", "force"])
         for t, f in zip(np.asarray(ts), np.asarray(force)):

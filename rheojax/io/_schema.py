@@ -94,6 +94,8 @@ class _Section:
                 raise self._err(key, f"must be an integer, got {v!r}")
             if positive and v <= 0:
                 raise self._err(key, f"must be > 0, got {v}")
+            if nonneg and v < 0:
+                raise self._err(key, f"must be >= 0, got {v}")
         elif kind is str:
             if not isinstance(v, str):
                 raise self._err(key, f"must be a string, got {v!r}")
@@ -187,7 +189,9 @@ def _material(sec: _Section) -> Material:
         if k == "preset":
             continue
         if not declared_key("material", k):
-            raise sec._err(k, "unknown key (allowed here: preset, poisson, E1, E2, ..., c1, ..., alpha1, ..., c3)")
+            raise sec._err(
+                k, "unknown key (allowed here: preset, poisson, E1, E2, ..., c1, ..., alpha1, ..., c_parallel)"
+            )
         vals[k] = sec.get(k, float)
     try:
         return Material.preset(preset, **vals) if preset else Material.from_dict(vals)
@@ -237,8 +241,13 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
     mesh = _mesh(secs["mesh"], base)
     material = _material(secs["material"]) if "material" in doc else None
     b = secs["body"]
+    if mesh.dim == 2 and "thickness" not in b.t:
+        raise b._err(
+            "thickness",
+            "is required for a 2D mesh (m: the sample's depth out of the plane; every force scales with it)",
+        )
     body = Body(
-        thickness=b.get("thickness", float, 1.0, positive=True),
+        thickness=b.get("thickness", float, None, positive=True) if mesh.dim == 2 else None,
         density=b.get("density", float, 1000.0, positive=True),
         gravity=b.get("gravity", float, 0.0),
         plane=b.get("plane", str, "strain", choices=("strain", "stress")),
@@ -460,7 +469,8 @@ def load_experiment(path) -> Experiment:
         force = "force.csv"        # columns t, force (s, N), compression positive
         markers = "markers.csv"    # columns t, id, x, y (s, -, m)
         # optional: force_columns = ["t", "force"], marker_columns = ["t", "id", "x", "y"],
-        # time_unit = "s" | "ms", force_unit = "N" | "mN" | "kN", length_unit = "m" | "mm",
+        # time_unit = "s" | "ms", force_unit = "N" | "mN" | "kN" | "g" | "kgf", length_unit = "m" | "mm",
+        # skip_rows = 0, displacement_column = "Distance (mm)",
         # note = "synthetic: ..."
 
     Paths are relative to the experiment file.
@@ -483,10 +493,26 @@ def load_experiment(path) -> Experiment:
     sign = sec.get("force_positive", str, "compression", choices=("compression", "tension"))
     fpath = path.parent / sec.get("force", str)
     mfile = sec.get("markers", str, None)
+    skip = sec.get("skip_rows", int, 0, nonneg=True)
+    dcol = sec.get("displacement_column", str, None)
+    du = sec.get("displacement_unit", str, lu, choices=tuple(LENGTH_UNITS))
     sec.finish()
-    t, f = read_force_csv(fpath, time_column=fcols[0], force_column=fcols[1], time_unit=tu, force_unit=fu)
+    got = read_force_csv(
+        fpath,
+        time_column=fcols[0],
+        force_column=fcols[1],
+        time_unit=tu,
+        force_unit=fu,
+        skip_rows=skip,
+        displacement_column=dcol,
+        length_unit=du,
+    )
+    t, f = got[0], got[1]
+    disp = got[2] if dcol else None
     if sign == "tension":
         f = -f
+    if disp is not None:
+        _check_travel(sf.scenario, t, disp, fpath, dcol)
     end = sf.scenario.end_time
     if t[-1] > end * (1 + 1e-12):
         raise DataError(
@@ -506,4 +532,20 @@ def load_experiment(path) -> Experiment:
             el, w = locate(sf.scenario.mesh, markers.positions[0], what="marker")
         except DataError as e:
             raise DataError(f"{mpath}: {e} (marker ids {markers.ids.tolist()})") from None
-    return Experiment(sf.scenario, t, f, markers, el, w, note, str(fpath))
+    return Experiment(sf.scenario, t, f, markers, el, w, note, str(fpath), disp)
+
+
+def _check_travel(scenario, t, disp, path, column: str) -> None:
+    """The record's instrument travel must be the protocol's plate travel (up to its
+    sign): the simulation drives the plate by the protocol, not by the record."""
+    if scenario.protocol is None:
+        return
+    plate = np.abs(np.asarray(scenario.plate_trajectory().position_np(t)).reshape(len(t), -1)[:, 0])
+    dev = np.abs(np.abs(disp) - plate)
+    k = int(np.argmax(dev))
+    if dev[k] > 0.02 * max(float(np.max(plate)), 1e-12):
+        raise DataError(
+            f"{path}: the {column!r} column ({abs(disp[k]):.6g} m at t = {t[k]:g} s) departs from the protocol's "
+            f"plate travel ({plate[k]:.6g} m) by more than 2 % of the push: align the record's zero (e.g. "
+            "the trigger point) with the protocol, or fix the protocol"
+        )

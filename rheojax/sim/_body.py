@@ -25,7 +25,7 @@ class Body:
     formulation (:mod:`rheojax.fe._volumetric`: ``"element"``, ``"nodal"`` --
     locking-free -- or ``"auto"``, the default: nodal for ν ≥ 0.45)."""
 
-    thickness: float = 1.0
+    thickness: float | None = None
     density: float = 1000.0
     gravity: float | tuple[float, ...] = 0.0
     plane: AbstractPlane | str = PlaneStrain()
@@ -44,10 +44,21 @@ class Body:
                 "finite kinematics is plane strain (F33 = 1) or 3D; plane stress at finite strain "
                 "needs an out-of-plane stretch per element and is not offered"
             )
-        if not self.thickness > 0:
+        if self.thickness is not None and not self.thickness > 0:
             raise ScenarioError(f"body.thickness must be > 0, got {self.thickness}")
         if not self.density > 0:
             raise ScenarioError(f"body.density must be > 0, got {self.density}")
+
+    @property
+    def depth(self) -> float:
+        """The out-of-plane thickness a 2D body is computed with (m): ``thickness``, or
+        1 where it is not given, so that forces are per metre of depth (N/m)."""
+        return 1.0 if self.thickness is None else float(self.thickness)
+
+    def force_unit(self, dim: int) -> str:
+        """The unit of forces on the body: ``"N"``, or ``"N/m"`` (per metre of depth)
+        for a 2D body whose thickness is not given."""
+        return "N/m" if dim == 2 and self.thickness is None else "N"
 
     def gravity_vector(self, dim: int) -> np.ndarray:
         g = np.asarray(self.gravity, dtype=float)

@@ -61,10 +61,10 @@ class Discretisation(eqx.Module):
         vol = body.volumetric
         averaged = isinstance(vol, NodalVolume)
         check_mesh(mesh.n_nodes, mesh.dim)
-        asm = assemble(mesh, body.thickness, body.density, nodal_volume=averaged)
+        asm = assemble(mesh, body.depth, body.density, nodal_volume=averaged)
         layout, why = build_layout(linear, asm.rows, asm.cols, asm.n_dof, mesh.dim)
         finite = isinstance(body.kinematics, Finite)
-        el = elements(mesh, body.thickness, asm, layout, averaged=averaged and finite)
+        el = elements(mesh, body.depth, asm, layout, averaged=averaged and finite)
         nodal = None
         if isinstance(vol, AutoVolumetric):  # both variants: ν picks one at simulate time
             alt = dataclasses.replace(body, volumetric=NodalVolume())

@@ -20,8 +20,11 @@ c_i - |α_i| > 0 (both sets positive), c3 >= 0, ν in (-1, 0.5).
 from __future__ import annotations
 
 import json
+import re
+import tomllib
 from collections.abc import Sequence
 from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import equinox as eqx
@@ -34,7 +37,7 @@ from ..fe._plane import AbstractPlane, plane_from_name
 
 __all__ = ["Material", "Heterogeneous", "MaterialError", "lame_factors", "presets", "PARAM_NAMES"]
 
-PARAM_NAMES = ("poisson", "E1", "E2", "c1", "c2", "c3", "alpha1", "alpha2")
+PARAM_NAMES = ("poisson", "E1", "E2", "c1", "c2", "c_parallel", "alpha1", "alpha2")
 
 
 class MaterialError(ValueError):
@@ -163,12 +166,40 @@ class Material(eqx.Module):
     def lame(self, plane: AbstractPlane | str = "strain") -> tuple[Any, Any]:
         return lame_factors(self.poisson, plane)
 
+    # -- display ----------------------------------------------------------------------
+    def _rows(self) -> list[tuple[str, str, str]] | None:
+        """(name, value, unit) of every flat key, or None where the fields are traced
+        or batched."""
+        if any(_concrete(getattr(self, k)) is None for k in ("poisson", "E", "c", "alpha", "c3")):
+            return None
+        if np.ndim(self.poisson) != 0:
+            return None
+        units = {"poisson": "1", "E": "Pa", "c": "Pa·s", "a": "Pa·s"}
+        out = []
+        for k, v in self.to_dict().items():
+            unit = units.get(k.rstrip("0123456789")[:1] if k != "poisson" else k, "Pa·s")
+            out.append((k, f"{v:.6g}", unit))
+        return out
+
+    def __repr__(self) -> str:
+        rows = self._rows()
+        if rows is None:
+            return eqx.tree_pformat(self)
+        return "Material(" + ", ".join(f"{k}={v}" for k, v, _ in rows) + ")"
+
+    def _repr_html_(self) -> str:
+        rows = self._rows()
+        if rows is None:
+            return f"<pre>{eqx.tree_pformat(self)}</pre>"
+        body = "".join(f"<tr><td>{k}</td><td>{v}</td><td>{u}</td></tr>" for k, v, u in rows)
+        return f"<table><tr><th>parameter</th><th>value</th><th>unit</th></tr>{body}</table>"
+
     # -- conversions ----------------------------------------------------------------
     @classmethod
     def from_dict(cls, d: dict) -> Material:
         """From flat keys: ``poisson``, ``E1..EN``, ``c1..cN``, ``alpha1..alphaN`` and the
-        parallel dashpot, named ``c3`` as in the paper when N <= 2 (``c_parallel`` is
-        accepted always, and is the only name for it when N >= 3)."""
+        parallel dashpot ``c_parallel`` (the paper's ``c3`` is read as it when N <= 2;
+        with N >= 3, ``c3`` is the third branch's viscosity)."""
         d = dict(d)
         if "poisson" not in d:
             raise MaterialError("material needs 'poisson'")
@@ -198,17 +229,54 @@ class Material(eqx.Module):
         return cls(float(d["poisson"]), E, c, a, c3)
 
     def to_dict(self) -> dict[str, float]:
-        """Flat keys (see :meth:`from_dict`), SI units."""
+        """Flat keys (see :meth:`from_dict`; the parallel dashpot is always
+        ``c_parallel``), SI units."""
         n = self.n_branches
         out = {"poisson": float(self.poisson)}
         for i in range(n):
             out[f"E{i + 1}"] = float(self.E[i])
         for i in range(n):
             out[f"c{i + 1}"] = float(self.c[i])
-        out["c3" if n <= 2 else "c_parallel"] = float(self.c3)
+        out["c_parallel"] = float(self.c3)
         for i in range(n):
             out[f"alpha{i + 1}"] = float(self.alpha[i])
         return out
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> Material:
+        """A material from a file: ``.toml`` with a ``[material]`` table as in a scenario
+        file (``preset`` and flat keys; or the flat keys at the top level), or ``.json``
+        with the flat keys (:meth:`from_dict`) — also the ``material.json`` and
+        ``params.json`` a fit writes, whose other entries are skipped."""
+        p = Path(path)
+        if not p.is_file():
+            raise MaterialError(f"material file {p} does not exist or is not a file")
+        try:
+            text = p.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise MaterialError(f"material file {p} cannot be read as text: {e}") from None
+        try:
+            if p.suffix.lower() == ".toml":
+                doc = tomllib.loads(text)
+            elif p.suffix.lower() == ".json":
+                doc = json.loads(text)
+            else:
+                raise MaterialError(f"material file {p}: expected a .toml or .json file")
+        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+            raise MaterialError(f"material file {p}: not valid {p.suffix[1:].upper()} ({e})") from None
+        if not isinstance(doc, dict):
+            raise MaterialError(f"material file {p}: expected a table of parameters")
+        d = doc.get("material", doc)
+        if not isinstance(d, dict):
+            raise MaterialError(f"material file {p}: 'material' is not a table of parameters")
+        if d is doc and ("parameters" in doc or "standard_errors" in doc):  # a fit's params.json
+            d = {k: v for k, v in doc.items() if _is_material_key(k)}
+        d = dict(d)
+        try:
+            name = d.pop("preset", None)
+            return cls.preset(name, **d) if name is not None else cls.from_dict(d)
+        except (TypeError, ValueError) as e:
+            raise MaterialError(f"material file {p}: {e}") from None
 
     @classmethod
     def preset(cls, name: str, **overrides) -> Material:
@@ -216,15 +284,11 @@ class Material(eqx.Module):
         table = presets()
         if name not in table:
             raise MaterialError(f"unknown material preset {name!r}; available: {sorted(table)}")
-        d = dict(table[name])
-        d.update(overrides)
-        return cls.from_dict(d)
+        return cls.from_dict(_merge(table[name], overrides))
 
     def replace(self, **kw) -> Material:
         """A copy with some flat keys changed (``E1=...``, ``alpha2=...``)."""
-        d = self.to_dict()
-        d.update(kw)
-        return Material.from_dict(d)
+        return Material.from_dict(_merge(self.to_dict(), kw))
 
 
 class Heterogeneous(eqx.Module):
@@ -299,6 +363,22 @@ class Heterogeneous(eqx.Module):
         """The parameters of every element: a Material with batch shape (m,)."""
         idx = np.asarray(self.groups)
         return jax.tree_util.tree_map(lambda x: x[idx], self.materials)
+
+
+def _is_material_key(k: str) -> bool:
+    return k in ("poisson", "c_parallel") or re.fullmatch(r"(E|c|alpha)\d+", k) is not None
+
+
+def _merge(base: dict, overrides: dict) -> dict:
+    """``base`` updated by ``overrides``, where either may name the parallel dashpot of a
+    two-branch material by the paper's ``c3`` or by ``c_parallel``."""
+    n = sum(1 for k in {**base, **overrides} if k.startswith("E") and k[1:].isdigit())
+    out = dict(base)
+    if n <= 2 and ("c3" in overrides or "c_parallel" in overrides):
+        out.pop("c3", None)
+        out.pop("c_parallel", None)
+    out.update(overrides)
+    return out
 
 
 def presets() -> dict[str, dict[str, float]]:

@@ -138,7 +138,7 @@ class RunMonitor:
         if self._stop.is_set():
             raise StopRequested(f"stopped at t = {self.t:.6g} s on request")
         now = time.perf_counter()
-        if self.stream is not None and now - self._last >= (self.refresh if self._tty else 10.0):
+        if self.stream is not None and now - self._last >= (self.refresh if self._tty else max(self.refresh, 10.0)):
             self._last = now
             self._open = self._tty
             self.stream.write(("\r" if self._tty else "") + self.status() + ("" if self._tty else "\n"))

@@ -66,6 +66,9 @@ class Result(eqx.Module):
             step counts.
         newton: the work of the nonlinear equilibrium solves (:class:`NewtonCounts`;
             quasi-static finite strain without instruments, None otherwise).
+        force_unit: the unit of ``force``, ``lam``, ``reactions`` and
+            ``instrument_forces``: ``"N"``, or ``"N/m"`` for a 2D body without a
+            thickness (forces per metre of depth).
     """
 
     ts: Float[Array, " T"]
@@ -91,6 +94,7 @@ class Result(eqx.Module):
     linear: str = eqx.field(static=True, default="banded")
     linear_reason: str = eqx.field(static=True, default="")
     newton: NewtonCounts | None = None
+    force_unit: str = eqx.field(static=True, default="N")
 
     @property
     def stats(self) -> dict:
@@ -192,4 +196,5 @@ def build_result(
         linear=scenario.discretisation.layout.name,
         linear_reason=scenario.discretisation.linear_reason,
         newton=newton,
+        force_unit=scenario.body.force_unit(d),
     )
