@@ -10,6 +10,7 @@ nav:
   - The method: method.md
   - Finite strain: finite.md
   - Linear solvers: solvers.md
+  - Fit your own data: fit-your-data.md
   - Scenario and experiment files: toml.md
   - Examples: examples.md
   - Architecture: architecture.md
