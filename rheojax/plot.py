@@ -177,23 +177,27 @@ def draw_surface(ax, mesh, u, *, cmap="viridis"):
     ax.set_zticks([])
 
 
-def plot_force(curves: dict, path=None, *, title=None, ylabel="force (N)"):
-    """Several force curves: ``{label: (t, f)}``; labels starting with "data" are
-    drawn as points."""
-    fig = figure(figsize=(6.4, 4))
-    ax = fig.add_subplot(1, 1, 1)
+def plot_force(curves: dict, path=None, *, title=None, ylabel="force (N)", xlabel="time (s)", ax=None):
+    """Several force curves: ``{label: (x, f)}`` against time (or, with ``xlabel``,
+    e.g. the plate's travel); labels starting with "data" are drawn as points. With
+    ``ax`` (a matplotlib Axes, e.g. a notebook's subplot) they are drawn there and the
+    Axes is returned; otherwise a new figure, saved to ``path`` if given."""
+    fig = None
+    if ax is None:
+        fig = figure(figsize=(6.4, 4))
+        ax = fig.add_subplot(1, 1, 1)
     for k, (label, (t, f)) in enumerate(curves.items()):
         if label.startswith("data"):
             ax.plot(t, f, ".", ms=3, color="0.3", label=label)
         else:
             ax.plot(t, f, lw=1.5, color=f"C{k}", label=label)
-    ax.set_xlabel("time (s)")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend()
     if title:
         ax.set_title(title)
-    return save_figure(fig, path)
+    return ax if fig is None else save_figure(fig, path)
 
 
 def plot_snapshots(result, times: Sequence[float], path=None):

@@ -188,3 +188,20 @@ def test_fit_of_a_force_only_record_and_a_fixed_poisson_ratio(tmp_path):
     )
     p2 = json.loads((out2 / "params.json").read_text())
     assert p2["poisson"] == 0.29 and p2["not_estimated"] == ["poisson"] and len(p2["deformation_set"]) == 2
+
+
+def test_a_3d_run_without_meshio_says_so_first_and_writes_the_rest(tmp_path, capsys, monkeypatch):
+    """The VTU series needs the mesh extra: without it, a one-line note before the
+    solve, then every other output (no ImportError at the end)."""
+    text = (EX / "box_clay_3d.toml").read_text()
+    text = text.replace("nx = 8\nny = 8\nnz = 4", "nx = 2\nny = 2\nnz = 1").replace(
+        "end_time = 20.0", "end_time = 12.0"
+    )
+    (tmp_path / "box.toml").write_text(text)
+    monkeypatch.setattr("rheojax.cli._simulate._have_meshio", lambda: False)
+    rc = main(["simulate", str(tmp_path / "box.toml"), "--out", str(tmp_path / "o"), "--no-plots", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert err.index("meshio is not installed, so the ParaView (VTU) series is skipped") < err.index("compiling")
+    assert not (tmp_path / "o" / "vtu").exists() and (tmp_path / "o" / "force.csv").exists()
+    assert "vtu" not in json.loads((tmp_path / "o" / "summary.json").read_text())

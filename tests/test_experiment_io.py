@@ -121,6 +121,10 @@ def test_a_texture_analyser_file_reads_as_its_si_twin(tmp_path):
     ta = load_experiment(tmp_path / "ta.toml")
     assert np.allclose(ta.t, si.t, rtol=1e-13, atol=0) and np.allclose(ta.force, si.force, rtol=1e-13, atol=1e-15)
     assert ta.markers is None and np.allclose(ta.displacement, plate, rtol=1e-13, atol=1e-16)
+    # the force-displacement curve, drawn into a notebook's axes
+    ax = rj.plot.figure().add_subplot(1, 1, 1)
+    assert rj.plot.plot_force({"data": (ta.displacement * 1e3, ta.force)}, xlabel="travel (mm)", ax=ax) is ax
+    assert np.allclose(ax.lines[0].get_xdata(), ta.displacement * 1e3) and ax.get_xlabel() == "travel (mm)"
     # a travel that does not follow the protocol (an offset zero) is refused
     shifted = "\n".join(
         rows[:4] + [r.rsplit("\t", 1)[0] + f"\t{float(r.rsplit(chr(9), 1)[1]) + 1.0:.17g}" for r in rows[4:]]

@@ -23,6 +23,12 @@ def cmd_simulate(args) -> int:
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     if folder.removed:
         say(f"removed {len(folder.removed)} file(s) of the previous run in {folder.path} (listed in its manifest)")
+    if sc.mesh.dim == 3 and not _have_meshio():
+        print(
+            "note: meshio is not installed, so the ParaView (VTU) series is skipped; "
+            "pip install 'rheojax-fe[mesh]' to write it",
+            file=sys.stderr,
+        )
     t0 = time.perf_counter()
     res, partial = _solve(mat, sc, monitored(args), say)
     if res is None:
@@ -43,6 +49,12 @@ def cmd_simulate(args) -> int:
         )
         return 130
     return 0
+
+
+def _have_meshio() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("meshio") is not None
 
 
 def _load(args):
@@ -175,7 +187,7 @@ def _write(folder, args, sf, sc, res, summary: dict) -> None:
             plot_snapshots(res, snaps, folder.file("snapshots.png"))
         if sf.animation and sc.mesh.dim == 2:
             animate(res, folder.file(sf.animation))
-    if sc.mesh.dim == 3:
+    if sc.mesh.dim == 3 and _have_meshio():
         every = max(1, len(res.ts) // 100)
         summary["vtu"] = str(write_vtu_series(res, folder.file("vtu"), Path(args.scenario).stem, every=every))
     folder.file("summary.json").write_text(json.dumps(summary, indent=2))
