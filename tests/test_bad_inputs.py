@@ -440,7 +440,7 @@ def test_force_data_past_the_end_time_name_the_file(tmp_path, capsys):
 def test_the_csv_simulate_writes_can_be_read_back_as_data(tmp_path, capsys):
     assert run(["simulate", EX / "clay_flat.toml", "--out", tmp_path / "o", "--quiet", "--no-plots"], capsys)[0] == 0
     csv = tmp_path / "o" / "force.csv"
-    t_all = np.loadtxt(csv, delimiter=",", skiprows=1)
+    t_all = np.loadtxt(csv, delimiter=",", skiprows=2)  # the units line, the header
     assert np.sum(np.diff(t_all[:, 0]) == 0) == 1  # the release: left and right limit
     t, f = read_force_csv(csv)
     k = int(np.flatnonzero(np.diff(t_all[:, 0]) == 0)[0])
@@ -479,8 +479,11 @@ def test_the_cli_says_it_is_compiling(tmp_path, capsys):
 
 # -- 14. compilation cache ------------------------------------------------------------
 def test_a_second_cli_run_reads_the_compilation_cache(tmp_path):
+    """With --no-progress (no host callbacks, which JAX does not cache; such a run
+    keeps no partial result when interrupted)."""
     env = {**os.environ, "RHEOJAX_CACHE_DIR": str(tmp_path / "cache")}
     cmd = [sys.executable, "-m", "rheojax.cli", "simulate", str(EX / "clay_flat.toml"), "--quiet", "--no-plots"]
+    cmd.append("--no-progress")
     walls = []
     for k in range(2):
         t0 = time.perf_counter()
