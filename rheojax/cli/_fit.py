@@ -148,12 +148,7 @@ def _param_spec(args) -> dict:
         for text in args.bound:
             name, lo, hi = parse_bound(text)
             spec.setdefault(name, {}).update(min=lo, max=hi)
-        names = param_names(args.branches, args.fit_c3)
-        for name, p in parse_params(spec, names).items():
-            if p.value is not None and (
-                (p.min is not None and p.value < p.min) or (p.max is not None and p.value > p.max)
-            ):
-                raise ValueError(f"{name} = {p.value} lies outside its bounds [{p.min}, {p.max}]")
+        parse_params(spec, param_names(args.branches, args.fit_c3))  # names, keys, bounds
     except (ValueError, TypeError) as e:
         raise DataError(f"--fix/--bound: {e}") from None
     return spec

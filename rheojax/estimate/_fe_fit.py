@@ -34,7 +34,7 @@ from ._fourstep import MarkerGeometry, estimate_analytic, least_squares
 from ._least_squares import OffsetLevenbergMarquardt, relative_offset
 from ._optimize import minimize
 from ._parameters import material_to_theta, param_names, physical_parameters
-from ._spec import ParameterSpec
+from ._spec import ParameterSpec, initial_value
 from ._uncertainty import IdentifiabilityWarning, grouped_sandwich
 
 __all__ = ["FEFit", "fit_fe", "initial_guess", "data_warnings"]
@@ -113,9 +113,8 @@ class FEFit(eqx.Module):
     @property
     def values(self) -> dict[str, float]:
         """Every fitted parameter's value (free and fixed), by name."""
-        fit_c3 = any(n.startswith("c_parallel") for n in (*self.names, *self.fixed))
-        phys = np.asarray(physical_parameters(self.material, fit_c3))
         names = self.spec.names if self.spec is not None else self.names
+        phys = np.asarray(physical_parameters(self.material, any(n.startswith("c_parallel") for n in names)))
         return {n: float(v) for n, v in zip(names, phys)}
 
     def report(self) -> str:
@@ -304,7 +303,7 @@ def fit_fe(
     t0 = time.perf_counter()
     warns: list[str] = []
     exps = _experiments(experiment)
-    init, groups = _start(exps, init, groups, n_branches, fit_c3, _given_value(params, "poisson"))
+    init, groups = _start(exps, init, groups, n_branches, fit_c3, initial_value(params, "poisson"))
     n_groups = None if groups is None else int(np.max(np.asarray(groups))) + 1
     base = init.materials if isinstance(init, Heterogeneous) else init
     common: dict[str, Any] = dict(
@@ -362,9 +361,11 @@ def fit_fe(
     # next to it, so the optimiser only creeps towards it. Where the loss still falls
     # outwards, hold those parameters at their bounds and fit the rest (one round of
     # an active-set method); keep that fit if it is no worse.
+    J = None  # the Jacobian at the result, where it is needed before the uncertainty
     near = spec.near_bounds(spec.theta(phi), gap=0.05)
     if near:
-        g = np.asarray(jax.jit(jax.jacfwd(lambda ph: resid(ph)))(phi)).T @ r
+        J = _jacobian(resid, phi)
+        g = J.T @ r
         k = {n: j for j, n in enumerate(spec.free_names)}
         outward = [n for n, side in near if side * g[k[n]] < 0]
         if outward:
@@ -372,12 +373,12 @@ def fit_fe(
             resid2, fn2, phi2, n2, history2, why2 = run(held)
             r2 = np.asarray(fn2(phi2, None))
             if np.sum(r2**2) <= np.sum(r**2) * (1 + 1e-9):
-                spec, resid, fn, phi, r, history, why = held, resid2, fn2, phi2, r2, history2, why2
+                spec, resid, fn, phi, r, history, why, J = held, resid2, fn2, phi2, r2, history2, why2, None
             n_iter += n2
     if why is not None:
         warns.append(why)
     theta = spec.theta(phi)
-    unc = _uncertainty(resid, phi, r, fit_c3)
+    unc = _uncertainty(resid, phi, r, fit_c3, _jacobian(resid, phi) if J is None else J)
     warns += unc.warnings + spec.at_bounds()
     if len(exps) == 1:
         warns += data_warnings(exps[0], n_branches)
@@ -421,15 +422,6 @@ def _progress(**kwargs) -> None:
         kwargs["loss_last_accepted_step"][1],
         kwargs["accepted_steps"][1],
     )
-
-
-def _given_value(params: Mapping[str, Any] | None, name: str) -> float | None:
-    """The initial value the user gave ``name`` in ``params`` (None: none)."""
-    p = (params or {}).get(name)
-    if isinstance(p, (int, float)) and not isinstance(p, bool):
-        return float(p)
-    v = p.get("value") if isinstance(p, Mapping) else getattr(p, "value", None)
-    return None if v is None else float(v)
 
 
 def _force_only_params(params: Mapping[str, Any] | None, names: Sequence[str], warns: list[str]) -> dict:
@@ -518,11 +510,15 @@ class _Uncertainty(eqx.Module):
     offset: float = eqx.field(static=True)
 
 
-def _uncertainty(resid: FreeResiduals, phi, r: np.ndarray, fit_c3: bool) -> _Uncertainty:
-    """Standard errors of the free physical parameters (the sandwich of the Jacobian,
-    in forward mode: the residuals' own adjoint), each one's information by data
-    group, and warnings for what the data do not determine."""
-    J = jax.jit(jax.jacfwd(lambda ph: resid(ph)))(phi)
+def _jacobian(resid: FreeResiduals, phi) -> np.ndarray:
+    """The residuals' Jacobian at ``phi`` (forward mode: the residuals' own adjoint)."""
+    return np.asarray(jax.jit(jax.jacfwd(lambda ph: resid(ph)))(phi))
+
+
+def _uncertainty(resid: FreeResiduals, phi, r: np.ndarray, fit_c3: bool, J: np.ndarray) -> _Uncertainty:
+    """Standard errors of the free physical parameters (the sandwich of the Jacobian
+    ``J`` at ``phi``), each one's information by data group, and warnings for what the
+    data do not determine."""
     names = resid.spec.free_names
     free = np.asarray(resid.spec.free, int)
 
@@ -538,4 +534,4 @@ def _uncertainty(resid: FreeResiduals, phi, r: np.ndarray, fit_c3: bool) -> _Unc
     ]
     if cond > 1e8:
         warns.append(f"the parameters are strongly correlated: condition number of their correlation matrix {cond:.3g}")
-    return _Uncertainty(cov, se, cond, info, warns, float(relative_offset(J, jnp.asarray(r))))
+    return _Uncertainty(cov, se, cond, info, warns, float(relative_offset(jnp.asarray(J), jnp.asarray(r))))

@@ -67,6 +67,8 @@ __all__ = [
 ]
 
 _GAMMA_LO, _GAMMA_HI = -0.9, 0.499
+POISSON_RANGE = (_GAMMA_LO, _GAMMA_HI)
+"""The open interval of Poisson's ratios the routes estimate or take as given."""
 
 
 def poisson_from_logit(s: Float[ArrayLike, ""]) -> Float[Array, ""]:
@@ -162,8 +164,10 @@ class FourStepResult(eqx.Module):
 
     def to_dict(self) -> dict:
         out: dict[str, Any] = dict(self.material.to_dict())
-        out["sum_c"] = float(self.sum_c)
-        out["losses"] = {f"step{k + 1}": float(v) for k, v in enumerate(np.asarray(self.losses))}
+        out["sum_c"] = None if self.force_only else float(self.sum_c)
+        out["losses"] = {
+            f"step{k + 1}": float(v) if np.isfinite(v) else None for k, v in enumerate(np.asarray(self.losses))
+        }
         se = {"poisson": float(self.se_poisson) if np.isfinite(float(self.se_poisson)) else None}
         for i in range(len(self.E)):
             se[f"E{i + 1}"] = float(self.se_E[i])
@@ -173,9 +177,7 @@ class FourStepResult(eqx.Module):
         out["standard_errors"] = se
         out["force_set"] = [float(x) for x in self.eta_force]
         out["deformation_set"] = None if self.force_only else [float(x) for x in self.eta_deformation]
-        out["losses"] = {k: (v if np.isfinite(v) else None) for k, v in out["losses"].items()}
         if self.force_only or self.poisson_given:
-            out["sum_c"] = None if self.force_only else out["sum_c"]
             out["not_estimated"] = (["poisson"] if self.poisson_given else []) + (
                 [f"eta_deformation{i + 1}" for i in range(len(self.E))] if self.force_only else []
             )
@@ -517,47 +519,54 @@ def four_step_estimator(
     prot = sc.protocol
     if prot is None or not np.isfinite(prot.release_time):
         raise DataError("the four-step route needs a push-hold-release protocol (a release)")
-    if poisson is not None and not -0.9 < float(poisson) < 0.499:
-        raise ValueError(f"poisson must lie in (-0.9, 0.499), got {poisson}")
+    if poisson is not None and not POISSON_RANGE[0] < float(poisson) < POISSON_RANGE[1]:
+        raise ValueError(f"poisson must lie in {POISSON_RANGE}, got {poisson}")
     experiment.require_force("analytic", 2 * int(n_branches) + bool(fit_c3))
-    if experiment.markers is None or experiment.marker_elements is None or experiment.marker_weights is None:
-        return _force_only_estimator(experiment, n_branches, fit_c3, rate_grid, rate_margin, poisson)
     mk = experiment.markers
+    force_only = mk is None or experiment.marker_elements is None or experiment.marker_weights is None
     t_r = float(prot.release_time)
-    if not np.any(mk.times < t_r):
-        raise DataError(
-            f"the four-step route needs a marker frame before the release at t = {t_r:g} s (the held shape)"
-        )
-    k_held = mk.frame_before(t_r)
-    if mk.times[-1] <= t_r:
-        raise DataError(
-            f"the four-step route needs a marker frame after the release at t = {t_r:g} s (the recovered "
-            f"shape); the last frame is at t = {mk.times[-1]:g} s"
-        )
     traj = sc.plate_trajectory()
+    d = sc.mesh.dim
+    if force_only:
+        geometry = MarkerGeometry(sc, np.zeros((0,), int), np.zeros((0, d + 1)))
+        u_held = u_rec = jnp.zeros((0, d))
+        d_held = float(np.ravel(traj.position_np(t_r))[0])
+        if poisson is None:
+            warnings.warn(
+                "four-step route: a force record does not determine Poisson's ratio (it fixes E_i G(nu), not nu): "
+                f"assumed {ASSUMED_POISSON}, and the E_i scale with it; give it if known (poisson=, --fix poisson=)",
+                IdentifiabilityWarning,
+                stacklevel=3,
+            )
+            poisson = ASSUMED_POISSON
+    else:
+        assert mk is not None
+        if not np.any(mk.times < t_r):
+            raise DataError(
+                f"the four-step route needs a marker frame before the release at t = {t_r:g} s (the held shape)"
+            )
+        k_held = mk.frame_before(t_r)
+        if mk.times[-1] <= t_r:
+            raise DataError(
+                f"the four-step route needs a marker frame after the release at t = {t_r:g} s (the recovered "
+                f"shape); the last frame is at t = {mk.times[-1]:g} s"
+            )
+        geometry = MarkerGeometry(sc, np.asarray(experiment.marker_elements), np.asarray(experiment.marker_weights))
+        u_held, u_rec = jnp.asarray(mk.displacements[k_held]), jnp.asarray(mk.displacements[-1])
+        d_held = float(np.ravel(traj.position_np(mk.times[k_held]))[0])
     keep = np.asarray(experiment.t) < t_r  # the route uses the push and hold only
     t = np.asarray(experiment.t)[keep]
+    if force_only and len(t) < 2 * int(n_branches) + bool(fit_c3) + 1:
+        raise DataError(f"the four-step route needs force samples before the release at t = {t_r:g} s")
     data = FourStepData(
         t=jnp.asarray(t),
         force=jnp.asarray(np.asarray(experiment.force)[keep]),
         weight=jnp.ones(len(t)),
-        u_held=jnp.asarray(mk.displacements[k_held]),
-        u_rec=jnp.asarray(mk.displacements[-1]),
+        u_held=u_held,
+        u_rec=u_rec,
     )
-    geometry = MarkerGeometry(sc, np.asarray(experiment.marker_elements), np.asarray(experiment.marker_weights))
-    held = float(np.ravel(traj.position_np(mk.times[k_held]))[0])
-    setup = _setup(sc, geometry, t, held, n_branches, fit_c3, rate_grid, rate_margin, poisson, False)
-    return jax.jit(functools.partial(four_step, setup)), data
-
-
-def _setup(sc, geometry, t, d_held, n_branches, fit_c3, rate_grid, rate_margin, poisson, force_only) -> FourStepSetup:
-    """The :class:`FourStepSetup` of a push-hold-release scenario, its force samples
-    before the release ``t`` and the plate's travel at the held frame ``d_held``."""
-    prot = sc.protocol
-    traj = sc.plate_trajectory()
-    t_r = float(prot.release_time)
     t_p = float(prot.push_time) if prot.push_time is not None else t_r
-    return FourStepSetup(
+    setup = FourStepSetup(
         geometry=geometry,
         trajectory=traj,
         t_release=t_r,
@@ -573,38 +582,6 @@ def _setup(sc, geometry, t, d_held, n_branches, fit_c3, rate_grid, rate_margin, 
         poisson=None if poisson is None else float(poisson),
         force_only=force_only,
     )
-
-
-def _force_only_estimator(experiment: Experiment, n_branches, fit_c3, rate_grid, rate_margin, poisson):
-    """:func:`four_step_estimator` for a record without marker frames: steps 2 alone."""
-    sc = experiment.scenario
-    prot = sc.protocol
-    assert prot is not None
-    t_r = float(prot.release_time)
-    traj = sc.plate_trajectory()
-    keep = np.asarray(experiment.t) < t_r
-    t = np.asarray(experiment.t)[keep]
-    if len(t) < 2 * int(n_branches) + bool(fit_c3) + 1:
-        raise DataError(f"the four-step route needs force samples before the release at t = {t_r:g} s")
-    d = sc.mesh.dim
-    data = FourStepData(
-        t=jnp.asarray(t),
-        force=jnp.asarray(np.asarray(experiment.force)[keep]),
-        weight=jnp.ones(len(t)),
-        u_held=jnp.zeros((0, d)),
-        u_rec=jnp.zeros((0, d)),
-    )
-    if poisson is None:
-        warnings.warn(
-            f"four-step route: a force record does not determine Poisson's ratio (it fixes E_i G(nu), not nu): "
-            f"assumed {ASSUMED_POISSON}, and the E_i scale with it; give it if known (poisson=, --fix poisson=)",
-            IdentifiabilityWarning,
-            stacklevel=3,
-        )
-    geometry = MarkerGeometry(sc, np.zeros((0,), int), np.zeros((0, d + 1)))
-    nu = ASSUMED_POISSON if poisson is None else poisson
-    d_release = float(np.ravel(traj.position_np(t_r))[0])
-    setup = _setup(sc, geometry, t, d_release, n_branches, fit_c3, rate_grid, rate_margin, nu, True)
     return jax.jit(functools.partial(four_step, setup)), data
 
 
@@ -631,7 +608,6 @@ def four_step_warnings(res: FourStepResult) -> list[str]:
             "(eta_deformation_i): reported equal to the force set; add marker frames after the release "
             "(the recovery) to estimate it"
         )
-
     if float(res.cond) > 1e8:
         out.append(
             f"four-step route, step 2: the force set is poorly conditioned (correlation condition number "

@@ -24,9 +24,17 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._fourstep import logit_from_poisson, poisson_from_logit
+from ._fourstep import POISSON_RANGE, logit_from_poisson, poisson_from_logit
 
-__all__ = ["Param", "ParameterSpec", "parse_params", "parse_assignment", "parse_bound", "fixed_poisson"]
+__all__ = [
+    "Param",
+    "ParameterSpec",
+    "parse_params",
+    "parse_assignment",
+    "parse_bound",
+    "fixed_poisson",
+    "initial_value",
+]
 
 
 class Param(eqx.Module):
@@ -50,6 +58,10 @@ class Param(eqx.Module):
                 raise ValueError(f"{k} must be finite, got {v}")
         if self.min is not None and self.max is not None and not self.min < self.max:
             raise ValueError(f"min must be < max, got min={self.min}, max={self.max}")
+        if self.value is not None and (
+            (self.min is not None and self.value < self.min) or (self.max is not None and self.value > self.max)
+        ):
+            raise ValueError(f"the initial value {self.value} lies outside its bounds [{self.min}, {self.max}]")
 
 
 _KEYS = {"value", "vary", "min", "max"}
@@ -99,8 +111,8 @@ def _to_internal(name: str, x: float) -> float:
     """The internal coordinate θ of a physical value (logit for Poisson's ratio, log
     for the moduli and viscosities)."""
     if name.startswith("poisson"):
-        if not -0.9 < x < 0.499:
-            raise ValueError(f"{name} = {x}: Poisson's ratio is fitted within (-0.9, 0.499)")
+        if not POISSON_RANGE[0] < x < POISSON_RANGE[1]:
+            raise ValueError(f"{name} = {x}: Poisson's ratio is fitted within {POISSON_RANGE}")
         return float(logit_from_poisson(x))
     if not x > 0:
         raise ValueError(f"{name} = {x}: must be > 0")
@@ -135,7 +147,7 @@ class ParameterSpec(eqx.Module):
     @classmethod
     def build(cls, names: Sequence[str], theta0: Float[Array, " p"], params: Mapping[str, Any] | None) -> ParameterSpec:
         """From the start θ0 (in ``names``' order) and the user's ``params``. Initial
-        values outside their bounds are an error; a start taken from ``theta0`` outside
+        values outside their bounds are an error (:class:`Param`); a start taken from ``theta0`` outside
         them is moved inside (1 % of a two-sided range, or a factor e^0.01 from a
         one-sided bound)."""
         names = tuple(names)
@@ -150,8 +162,6 @@ class ParameterSpec(eqx.Module):
             if s.max is not None:
                 hi[i] = _to_internal(n, s.max)
             if s.value is not None:
-                if (s.min is not None and s.value < s.min) or (s.max is not None and s.value > s.max):
-                    raise ValueError(f"{n}: initial value {s.value} lies outside its bounds [{s.min}, {s.max}]")
                 theta[i] = _to_internal(n, s.value)
             elif s.vary:
                 margin = 0.01 * (hi[i] - lo[i]) if np.isfinite(hi[i] - lo[i]) else 0.01
@@ -264,12 +274,14 @@ def _softplus_inverse(y: float) -> float:
     return y + math.log(-math.expm1(-y))
 
 
+def initial_value(params: Mapping[str, Any] | None, name: str) -> float | None:
+    """The initial value ``params`` gives ``name`` (None: none)."""
+    return _param(name, (params or {}).get(name)).value
+
+
 def fixed_poisson(params: Mapping[str, Any] | None) -> float | None:
     """The value of Poisson's ratio where ``params`` fixes it (None otherwise)."""
-    p = (params or {}).get("poisson")
-    if p is None or isinstance(p, (int, float)):
-        return None
-    p = _param("poisson", p)
+    p = _param("poisson", (params or {}).get("poisson"))
     return p.value if not p.vary else None
 
 
