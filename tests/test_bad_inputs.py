@@ -441,11 +441,17 @@ def test_the_csv_simulate_writes_can_be_read_back_as_data(tmp_path, capsys):
     assert run(["simulate", EX / "clay_flat.toml", "--out", tmp_path / "o", "--quiet", "--no-plots"], capsys)[0] == 0
     csv = tmp_path / "o" / "force.csv"
     t_all = np.loadtxt(csv, delimiter=",", skiprows=2)  # the units line, the header
-    assert np.sum(np.diff(t_all[:, 0]) == 0) == 1  # the release: left and right limit
+    assert np.all(np.diff(t_all[:, 0]) > 0)  # one row per time: a unique index
     t, f = read_force_csv(csv)
-    k = int(np.flatnonzero(np.diff(t_all[:, 0]) == 0)[0])
-    assert len(t) == len(t_all) - 1 and np.all(np.diff(t) > 0)
-    assert f[k] == t_all[k + 1, 1]  # the right limit is kept
+    assert np.array_equal(t, t_all[:, 0]) and np.array_equal(f, t_all[:, 1])
+    # the release: the row holds the right limit, the units line the left one
+    z = np.load(tmp_path / "o" / "result.npz")
+    k = int(np.flatnonzero(np.diff(z["t"]) == 0)[0])
+    row = int(np.flatnonzero(t == z["t"][k])[0])
+    assert f[row] == z["force"][k + 1]
+    head = csv.read_text().splitlines()[0]
+    before = float(z["force"][k])
+    assert f"at t = {float(z['t'][k])!r} s a jump (the row: after it; before it: force {before!r} N)" in head
 
 
 def test_no_snapshots_writes_no_blank_figure(tmp_path, capsys):

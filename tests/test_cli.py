@@ -18,14 +18,16 @@ EX = ROOT / "examples"
 def test_simulate_writes_force_csv_npz_and_plots(tmp_path):
     assert main(["simulate", str(EX / "clay_flat.toml"), "--out", str(tmp_path), "--quiet"]) == 0
     lines = (tmp_path / "force.csv").read_text().splitlines()
-    assert lines[0] == "# t: s, force: N (compression positive)" and lines[1] == "t,force"
+    assert (
+        lines[0].startswith("# t: s, force: N (compression positive); at t = 10.0 s a jump") and lines[1] == "t,force"
+    )
     t, f = np.loadtxt(tmp_path / "force.csv", delimiter=",", skiprows=2).T
-    assert t[0] == 0 and t[-1] == 20.0 and f.max() > 30 and np.all(np.diff(t) >= 0)
+    assert t[0] == 0 and t[-1] == 20.0 and f.max() > 30 and np.all(np.diff(t) > 0)  # one row per time
     z = np.load(tmp_path / "result.npz")
     sf = load_scenario(EX / "clay_flat.toml")
     n = sf.scenario.mesh.n_nodes
-    assert z["u"].shape == (len(t), n, 2) and z["nodes"].shape == (n, 2) and z["triangles"].shape[1] == 3
-    assert np.allclose(z["t"], t)
+    assert z["u"].shape == (len(z["t"]), n, 2) and z["nodes"].shape == (n, 2) and z["triangles"].shape[1] == 3
+    assert np.array_equal(np.unique(z["t"]), t)  # the arrays keep both limits of the release
     for png in ("simulation.png", "snapshots.png"):
         assert (tmp_path / png).stat().st_size > 10000
 

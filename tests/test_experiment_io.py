@@ -134,3 +134,41 @@ def test_a_texture_analyser_file_reads_as_its_si_twin(tmp_path):
         load_experiment(tmp_path / "ta.toml")
     with pytest.raises(DataError, match="unknown force unit 'lb'"):
         read_force_csv(tmp_path / "ta.txt", force_unit="lb")
+
+
+def test_a_creep_recovery_record_gives_the_travel_after_the_release_as_shape_data(tmp_path):
+    """A texture analyser that follows the recovering surface after the release: its
+    travel there is read as a recovery of the top face when the file says so, and
+    refused (with the key to say so) when it does not."""
+    src = Path(__file__).parents[1] / "examples" / "experiment_clay"
+    toml = (src / "experiment.toml").read_text().split("[data]")[0]
+    si = load_experiment(src / "experiment.toml")
+    t_r = si.release_time
+    plate = np.abs(si.scenario.plate_trajectory().position_np(si.t).reshape(len(si.t), -1)[:, 0])
+    recovered = plate[si.t <= t_r][-1] * (0.4 + 0.6 * np.exp(-(si.t - t_r) / 20.0))
+    travel = np.where(si.t > t_r, recovered, plate)
+    rows = ["Time (s),Force (N),Distance (mm)"] + [
+        f"{t:.17g},{f:.17g},{-d * 1e3:.17g}"
+        for t, f, d in zip(si.t, si.force, travel)  # counted downwards
+    ]
+    (tmp_path / "ta.csv").write_text("\n".join(rows) + "\n")
+    data = (
+        '[data]\nforce = "ta.csv"\nforce_columns = ["Time (s)", "Force (N)"]\n'
+        'displacement_column = "Distance (mm)"\ndisplacement_unit = "mm"\n'
+    )
+    (tmp_path / "plain.toml").write_text(toml + data)
+    with pytest.raises(DataError, match=r"after the release, say so with \[data\] recovery_travel = true"):
+        load_experiment(tmp_path / "plain.toml")
+    (tmp_path / "rec.toml").write_text(toml + data + "recovery_travel = true\n")
+    e = load_experiment(tmp_path / "rec.toml")
+    assert e.recovery is not None and e.has_shape_data and e.markers is None
+    after = si.t > t_r
+    assert np.array_equal(e.recovery.times, si.t[after])
+    assert np.allclose(e.recovery.travel, recovered[after], rtol=1e-13, atol=0)  # compression positive
+    top = np.flatnonzero(np.isclose(si.scenario.mesh.nodes[:, 1], 0.015))
+    assert sorted(e.recovery.nodes.tolist()) == top.tolist()
+    (tmp_path / "nodisp.toml").write_text(
+        toml + '[data]\nforce = "ta.csv"\nforce_columns = ["Time (s)", "Force (N)"]\nrecovery_travel = true\n'
+    )
+    with pytest.raises(rj.ScenarioError, match="recovery_travel = true needs the record's travel"):
+        load_experiment(tmp_path / "nodisp.toml")

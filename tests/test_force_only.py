@@ -8,7 +8,7 @@ import pytest
 
 import rheojax as rj
 from rheojax.estimate import IdentifiabilityWarning, estimate_analytic, fit_fe, synthetic_experiment
-from rheojax.io import Experiment
+from rheojax.io import DataError, Experiment, Markers, locate, recovery_from_travel
 
 TRUTH = rj.Material(0.3, [3e4, 1e4], [1.5e5, 1e4], [5e4, 2e3])  # relaxation 5 s and 1 s
 NOISE = 0.003  # of the peak force
@@ -61,3 +61,77 @@ def test_the_fe_route_fits_the_force_set_and_holds_what_a_force_cannot_give(forc
         start, _ = estimate_analytic(force_only, poisson=0.3)
     assert np.allclose(fit.material.deformation_set, start.eta_force, rtol=1e-12)
     assert fit.to_dict()["parameters"]["eta_deformation1"]["stderr"] is None
+
+
+TRAVEL_NOISE = 1e-6  # m: a texture analyser's resolution
+
+
+@pytest.fixture(scope="module")
+def with_recovery(force_only):
+    """The force-only record plus the probe's travel after the release, where it
+    followed the recovering top face (a creep-recovery end of the test), from the same
+    simulation of the truth, with noise."""
+    sc, t = force_only.scenario, np.asarray(force_only.t)
+    res = rj.simulate(TRUTH, sc.replace(ts=t))
+    u = np.asarray(res.u)[np.searchsorted(np.asarray(res.ts), t, side="right") - 1]  # right limits
+    plate = np.abs(np.asarray(sc.plate_trajectory().position_np(t)).reshape(len(t), -1)[:, 0])
+    exact = recovery_from_travel(sc, t, plate)
+    face = np.asarray(exact.travel_of(u))
+    noise = np.random.default_rng(7).normal(0.0, TRAVEL_NOISE, len(t))
+    travel = -np.where(t > force_only.release_time, face + noise, plate)  # counted downwards, as many do
+    rec = recovery_from_travel(sc, t, travel)
+    exp = Experiment(sc, t, force_only.force, None, None, None, "recovery", displacement=travel, recovery=rec)
+    return exp, u, face
+
+
+def test_a_recovery_travel_is_the_least_compression_of_the_contact_face(with_recovery):
+    exp, u, face = with_recovery
+    rec, t = exp.recovery, np.asarray(exp.t)
+    assert rec is not None and np.all(rec.times > exp.release_time)
+    # compression positive whatever way the record counts, the noise only
+    assert np.max(np.abs(rec.travel - face[t > exp.release_time])) < 6 * TRAVEL_NOISE
+    top = np.flatnonzero(np.isclose(exp.scenario.mesh.nodes[:, 1], 0.015))
+    assert sorted(rec.nodes.tolist()) == top.tolist() and np.allclose(rec.direction, [0.0, -1.0])
+    assert np.allclose(face, np.min(-u[:, top, 1], axis=1), rtol=0, atol=1e-15)
+    with pytest.raises(DataError, match="no travel samples after the release"):
+        recovery_from_travel(exp.scenario, t[t <= 10.0], t[t <= 10.0])
+
+
+def test_the_four_step_route_reads_the_recovered_shape_off_the_probe(with_recovery):
+    """Step 3 from the probe's last travel equals step 3 from markers on the contact
+    face at the same time (noise-free), and steps 3-4 then give a deformation set."""
+    exp, u, face = with_recovery
+    sc, t = exp.scenario, np.asarray(exp.t)
+    exact = recovery_from_travel(sc, t, face)
+    top = np.asarray(exact.nodes)
+    pos = sc.mesh.nodes[top]
+    k_held = int(np.flatnonzero(t < exp.release_time)[-1])
+    mk = Markers(
+        np.arange(len(top)), np.array([0.0, t[k_held], t[-1]]), pos + np.stack([0 * pos, u[k_held, top], u[-1, top]])
+    )
+    el, w = locate(sc.mesh, pos)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
+        by_markers, _ = estimate_analytic(Experiment(sc, t, exp.force, mk, el, w), poisson=0.3)
+        by_probe, _ = estimate_analytic(Experiment(sc, t, exp.force, None, None, None, recovery=exact), poisson=0.3)
+    assert not by_probe.force_only and np.isfinite(float(by_probe.sum_c))
+    assert np.isclose(float(by_probe.rho), float(by_markers.rho), rtol=1e-9, atol=0)
+    assert np.allclose(by_probe.eta_deformation, by_markers.eta_deformation, rtol=1e-8, atol=0)
+    d = by_probe.to_dict()
+    assert d["deformation_set"] is not None and d["not_estimated"] == ["poisson"]
+
+
+def test_the_fe_route_fits_the_deformation_set_to_a_recovery_travel(with_recovery):
+    exp, _, _ = with_recovery
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always", IdentifiabilityWarning)
+        fit = fit_fe(exp, params={"poisson": {"value": 0.3, "vary": False}})
+    said = [str(w.message) for w in rec]
+    assert any("deformation set by the recovery travel" in s for s in said), said
+    assert fit.fixed == ("poisson",) and "recovery travel" in fit.groups
+    truth = np.r_[TRUTH.E, TRUTH.force_set, TRUTH.deformation_set]
+    got = np.r_[fit.material.E, fit.material.force_set, fit.material.deformation_set]
+    se = np.asarray(fit.se)
+    assert np.all(np.abs(got - truth) <= 3 * se), (got, se)
+    assert np.all(se[-2:] < 0.25 * TRUTH.deformation_set)  # the travel determines them
+    assert fit.shape_rms < 3 * TRAVEL_NOISE

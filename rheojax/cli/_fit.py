@@ -59,7 +59,9 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
         say(f"removed {len(folder.removed)} file(s) of the previous run in {out} (listed in its manifest)")
     say(
         f"experiment {args.experiment}: {len(exp.t)} force samples, "
-        f"{0 if exp.markers is None else len(exp.markers.times)} marker frames; {exp.note}"
+        f"{0 if exp.markers is None else len(exp.markers.times)} marker frames"
+        + ("" if exp.recovery is None else f", {len(exp.recovery.times)} recovery travel samples")
+        + f"; {exp.note}"
     )
     if args.route == "both":
         say("running both routes (the FE route compiles the simulation and its Jacobian first: ~1 min)...")

@@ -164,20 +164,19 @@ def _write(folder, args, sf, sc, res, summary: dict) -> None:
     series (3D) and summary.json (which gains the series' name)."""
     import numpy as np
 
-    from ..io import write_force_csv, write_result_npz, write_vtu_series
+    from ..io import write_force_csv, write_result_npz, write_table_csv, write_vtu_series
     from ..plot import animate, plot_snapshots
 
     write_force_csv(folder.file("force.csv"), res.ts, res.force, unit=res.force_unit)
     write_result_npz(folder.file("result.npz"), res)
     if res.instrument_forces is not None:
-        names = [i.name for i in sc.instruments]
-        data = np.c_[np.asarray(res.ts), np.asarray(res.instrument_forces)]
-        np.savetxt(
+        forces = np.asarray(res.instrument_forces)
+        write_table_csv(
             folder.file("instrument_forces.csv"),
-            data,
-            delimiter=",",
-            header=f"# t: s, forces: {res.force_unit} (compression positive)\nt," + ",".join(names),
-            comments="",
+            res.ts,
+            {i.name: forces[:, k] for k, i in enumerate(sc.instruments)},
+            f"forces: {res.force_unit} (compression positive)",
+            res.force_unit,
         )
     if not args.no_plots:
         t_end = float(np.asarray(res.ts)[-1])

@@ -46,6 +46,12 @@ def data_warnings(experiment: Experiment, n_branches: int = 2) -> list[str]:
     mk = experiment.markers
     prot = experiment.scenario.protocol
     t_r = prot.release_time if prot is not None else np.inf
+    if mk is None and experiment.recovery is not None:
+        out.append(
+            "no marker frames: Poisson's ratio is determined by the force alone (only through the geometry "
+            "factor); the deformation set by the recovery travel of the contact face"
+        )
+        return out
     if mk is None:
         out.append(
             "no marker frames: Poisson's ratio and the deformation set are determined by the force alone "
@@ -80,7 +86,8 @@ class FEFit(eqx.Module):
             Gauss-Newton covariance): large means some combination is undetermined.
         information: share of each parameter's Fisher information from each data group
             (rows: parameters; columns: ``groups``).
-        force_rms, shape_rms: RMS residuals of force (N) and markers (m).
+        force_rms, shape_rms: RMS residuals of force (N) and shape (m: markers and
+            recovery travel).
         steps: iterations (Levenberg-Marquardt, or the optax optimiser's); wall_s:
             seconds (incl. compilation).
         offset: the relative offset of Bates and Watts at the result (how far a
@@ -126,7 +133,7 @@ class FEFit(eqx.Module):
         lines.append(f"    iterations         = {self.steps}")
         lines.append(f"    force RMS          = {self.force_rms:.6g} N")
         if np.isfinite(self.shape_rms):
-            lines.append(f"    marker RMS         = {self.shape_rms:.6g} m")
+            lines.append(f"    shape RMS          = {self.shape_rms:.6g} m")
         lines.append(f"    relative offset    = {self.offset:.3g}  (converged: <= 1e-3)")
         lines.append(f"    condition number   = {self.cond:.3g}")
         lines.append(f"    wall time          = {self.wall_s:.1f} s")
@@ -319,7 +326,7 @@ def fit_fe(
     )
     names = param_names(n_branches, fit_c3, n_groups)
     if all(e.markers is None for e in exps):
-        params = _force_only_params(params, names, warns)
+        params = _force_only_params(params, names, warns, recovery=any(e.recovery is not None for e in exps))
     spec = ParameterSpec.build(names, material_to_theta(init, fit_c3), params)
     joint = JointResiduals([FEResiduals(e, **common) for e in exps], labels)
     theta0 = _feasible_start(
@@ -424,23 +431,32 @@ def _progress(**kwargs) -> None:
     )
 
 
-def _force_only_params(params: Mapping[str, Any] | None, names: Sequence[str], warns: list[str]) -> dict:
+def _force_only_params(
+    params: Mapping[str, Any] | None, names: Sequence[str], warns: list[str], recovery: bool = False
+) -> dict:
     """``params`` with Poisson's ratio and the deformation set held at their start
     where the user did not specify them: a force record determines E_i G(ν) (so not ν
     beside the E_i; exactly so at small strain, where every branch shares G(ν)) and the
-    force set, not the deformation set."""
+    force set, not the deformation set. With a ``recovery`` travel (shape data of the
+    contact face) only ν is held: the travel determines the deformation set."""
     out = dict(params or {})
     held = []
     for n in names:
         base = n.split("[")[0]
-        if (base == "poisson" or base.startswith("eta_deformation")) and n not in out and base not in out:
+        hold = base == "poisson" or (base.startswith("eta_deformation") and not recovery)
+        if hold and n not in out and base not in out:
             out[base] = {"vary": False}
             held.append(base)
     if held:
+        what = "a force record with a recovery travel" if recovery else "a force record"
+        why = (
+            "Poisson's ratio trades off against the moduli"
+            if recovery
+            else "Poisson's ratio trades off against the moduli, the deformation set acts only on the recovered shape"
+        )
         warns.append(
-            "FE route: the data are a force record without marker frames, which does not determine "
-            f"{', '.join(dict.fromkeys(held))}: held at their start values (Poisson's ratio trades off against "
-            "the moduli, the deformation set acts only on the recovered shape); give them in params= or "
+            f"FE route: the data are {what} without marker frames, which does not determine "
+            f"{', '.join(dict.fromkeys(held))}: held at their start values ({why}); give them in params= or "
             "--fix if known, or free them with params={name: {'vary': True}}"
         )
     return out

@@ -31,9 +31,10 @@ FAILED_RESIDUAL = 1e3
 
 
 class FEResiduals:
-    """Residuals of the FE simulation against an experiment (force curve and every
-    marker frame after t = 0), normalised per data group so that each group has
-    comparable weight; a pure function of the unconstrained parameters."""
+    """Residuals of the FE simulation against an experiment (force curve, every
+    marker frame after t = 0, and the recovery travel where there is one), normalised
+    per data group so that each group has comparable weight; a pure function of the
+    unconstrained parameters."""
 
     def __init__(
         self,
@@ -89,6 +90,14 @@ class FEResiduals:
             self.groups += ["markers before release", "markers after release"]
         self.wf = np.sqrt(force_weight / len(experiment.t))
         self.wm = np.sqrt(marker_weight / max(1, 0 if experiment.markers is None else self.udata.size))
+        self.recovery = experiment.recovery
+        if self.recovery is not None:  # the probe's travel after the release: shape data of the face
+            rec = self.recovery
+            self.ri = right_limit_index(all_ts, rec.times)
+            self.hdata = jnp.asarray(rec.travel)
+            self.hscale = float(max(np.max(np.abs(rec.travel)), 1e-30))
+            self.wr = np.sqrt(marker_weight / len(rec.times))
+            self.groups += ["recovery travel"]
 
     def material(self, theta: Float[Array, " p"]) -> Material | Heterogeneous:
         if self.groups_of_elements is not None:
@@ -104,12 +113,13 @@ class FEResiduals:
         # large, so the optimiser rejects the step and shrinks its trust region.
         res = self.simulate(theta, throw=False)
         rf = (res.force[self.fi] - self.force) / self.fscale * self.wf
-        if self.markers is None:
-            r = rf
-        else:
+        parts = [rf]
+        if self.markers is not None:
             um = self.experiment.interpolate(res.u[self.ui])  # (K, M, d)
-            ru = (um - self.udata) / self.uscale * self.wm
-            r = jnp.concatenate([rf, ru.ravel()])
+            parts.append(((um - self.udata) / self.uscale * self.wm).ravel())
+        if self.recovery is not None:
+            parts.append((self.recovery.travel_of(res.u[self.ri]) - self.hdata) / self.hscale * self.wr)
+        r = jnp.concatenate(parts)
         failed = (res.num_steps >= self.scenario.options.max_steps) | ~jnp.all(jnp.isfinite(r))
         safe = jnp.where(failed, 0.0, r)  # double where: no NaN in the derivative
         return jnp.where(failed, FAILED_RESIDUAL, safe)
@@ -119,6 +129,8 @@ class FEResiduals:
         if self.markers is not None:
             M, d = self.udata.shape[1:]
             g.append(np.repeat(self.frame_group, M * d))
+        if self.recovery is not None:
+            g.append(np.full(len(self.ri), len(self.groups) - 1))
         return np.concatenate(g)
 
 
@@ -152,7 +164,8 @@ class JointResiduals:
         return np.concatenate(out)
 
     def rms(self, r: np.ndarray) -> tuple[float, float]:
-        """RMS force residual (N) and marker residual (m), over all experiments."""
+        """RMS force residual (N) and shape residual (m: markers and recovery travel),
+        over all experiments."""
         f2, nf, u2, nu, k = 0.0, 0, 0.0, 0, 0
         for p in self.parts:
             n_f = len(p.fi)
@@ -164,6 +177,11 @@ class JointResiduals:
                 ru = r[k : k + n_u] / p.wm * p.uscale
                 u2, nu = u2 + float(np.sum(ru**2)), nu + n_u
                 k += n_u
+            if p.recovery is not None:
+                n_h = len(p.ri)
+                rh = r[k : k + n_h] / p.wr * p.hscale
+                u2, nu = u2 + float(np.sum(rh**2)), nu + n_h
+                k += n_h
         return float(np.sqrt(f2 / max(nf, 1))), (float(np.sqrt(u2 / nu)) if nu else float("nan"))
 
 

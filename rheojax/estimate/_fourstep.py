@@ -41,7 +41,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
 
-from ..io._experiment import DataError, Experiment, marker_values
+from ..io._experiment import DataError, Experiment, Recovery, marker_values
 from ..sim._material import Material
 from ..sim._protocol import Trajectory
 from ..sim._scenario import Scenario
@@ -105,7 +105,8 @@ class FourStepData(eqx.Module):
         t, force: force record (s, N).
         weight: per-sample weights (1: the samples are the push/hold record, t < release).
         u_held: marker displacements in the last frame before release, (M, d).
-        u_rec: marker displacements in the last frame, (M, d).
+        u_rec: marker displacements in the last frame, (M, d); with a recovery travel
+            instead of markers, the probe's last travel, (1, 1).
     """
 
     t: Float[Array, " n"]
@@ -126,8 +127,8 @@ class FourStepResult(eqx.Module):
     100 t_release or below t_push / 50 with the default grid: the record does not
     resolve it; its rate may have stopped at step 2's bound).
     ``poisson_given``: γ was given (or, for a force-only record, assumed), not fitted
-    (step 1 skipped; ``se_poisson`` NaN). ``force_only``: the record had no marker
-    frames, so steps 3-4 were skipped: the deformation set is not determined and is
+    (step 1 skipped; ``se_poisson`` NaN). ``force_only``: the record had no shape data
+    (marker frames or a recovery travel), so steps 3-4 were skipped: the deformation set is not determined and is
     reported equal to the force set (no dual-moduli difference), Σc, ρ and the losses of
     steps 1, 3, 4 NaN.
     """
@@ -186,14 +187,20 @@ class FourStepResult(eqx.Module):
 
 class MarkerGeometry(eqx.Module):
     """The analytic patterns of a scenario (:func:`rheojax.estimate.geometry_factor`)
-    at the markers."""
+    at the markers -- or, given a recovery travel instead (``recovery``), at the
+    probe on the contact face: one datum, the face's least compression along the push
+    (:meth:`rheojax.io.Recovery.travel_of`), as a (1, 1) array (step 3 solves for
+    the sign of the residual scale, which the least compression is not linear in)."""
 
     scenario: Scenario
     elements: np.ndarray
     weights: np.ndarray
+    recovery: Recovery | None = None
 
     def at_markers(self, field: Float[Array, " ndof"]) -> Float[Array, "M d"]:
         d = self.scenario.mesh.dim
+        if self.recovery is not None:
+            return self.recovery.travel_of(field.reshape(-1, d)).reshape(1, 1)
         return marker_values(self.scenario.mesh, self.elements, self.weights, field.reshape(-1, d))
 
     def held(self, gamma: Float[ArrayLike, ""]) -> tuple[Float[Array, ""], Float[Array, "M d"], float]:
@@ -224,7 +231,9 @@ class FourStepSetup(eqx.Module):
             factor at both ends.
         n_branches, fit_c3: the model.
         poisson: γ when given (step 1 is skipped), else None.
-        force_only: no marker frames (steps 3-4 are skipped).
+        force_only: no shape data (steps 3-4 are skipped). Without marker frames but
+            with a recovery travel (``geometry.recovery``), step 3 fits the probe's
+            last travel.
     """
 
     geometry: MarkerGeometry
@@ -406,9 +415,19 @@ def step3_sum_c(
     fset: ForceSet,
 ) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
     """Step 3: Σc from Eq. 7 and the recovered frame. Returns (Σc, ρ, RMS residual (m))."""
-    Lw = setup.geometry.residual_pattern(gamma)
-    rho = jnp.sum(Lw * data.u_rec) / jnp.sum(Lw * Lw)
-    loss3 = _rms(data.u_rec - rho * Lw)
+    geom = setup.geometry
+    if geom.recovery is None:
+        Lw = geom.residual_pattern(gamma)
+        rho = jnp.sum(Lw * data.u_rec) / jnp.sum(Lw * Lw)
+        loss3 = _rms(data.u_rec - rho * Lw)
+    else:  # the probe's travel h = min_i p·(ρ w_i): ρ max_i p·w_i for ρ < 0, ρ min_i p·w_i for ρ > 0
+        rec, d = geom.recovery, geom.scenario.mesh.dim
+        w = analytic.geometry_factor(geom.scenario, gamma).w.reshape(-1, d)
+        pw = w[np.asarray(rec.nodes)] @ jnp.asarray(rec.direction)
+        h = data.u_rec[0, 0]
+        rho_neg, rho_pos = h / jnp.max(pw), h / jnp.min(pw)
+        rho = jnp.where(rho_neg < 0, rho_neg, rho_pos)
+        loss3 = jnp.abs(rec.travel_of(rho * w) - h)
     _, IA = setup.basis(data, G, sign, fset.rates)
     sum_c = (jnp.sum(IA * fset.eta) + fset.c3 * setup.d_release) / rho
     return sum_c, rho, loss3
@@ -512,6 +531,9 @@ def four_step_estimator(
     (E_i, η_i⁺, c3) for the given Poisson's ratio (:data:`ASSUMED_POISSON` if none is
     given: the force fixes E_i G(ν), not ν), with steps 3-4 skipped -- the deformation
     set is not determined without shape data (:attr:`FourStepResult.force_only`).
+    A recovery travel instead of marker frames (:attr:`rheojax.io.Experiment.recovery`)
+    is shape data of the contact face: step 1 needs ``poisson`` (or assumes it, as for
+    a force record), step 3 fits the last travel sample as the recovered shape.
     """
     if not rate_margin > 1.0:
         raise ValueError(f"rate_margin must be > 1 (a factor beyond the rate grid's ends), got {rate_margin!r}")
@@ -523,17 +545,22 @@ def four_step_estimator(
         raise ValueError(f"poisson must lie in {POISSON_RANGE}, got {poisson}")
     experiment.require_force("analytic", 2 * int(n_branches) + bool(fit_c3))
     mk = experiment.markers
-    force_only = mk is None or experiment.marker_elements is None or experiment.marker_weights is None
+    no_markers = mk is None or experiment.marker_elements is None or experiment.marker_weights is None
+    rec = experiment.recovery if no_markers else None  # shape data, when present, stay markers
+    force_only = no_markers and rec is None
     t_r = float(prot.release_time)
     traj = sc.plate_trajectory()
     d = sc.mesh.dim
-    if force_only:
-        geometry = MarkerGeometry(sc, np.zeros((0,), int), np.zeros((0, d + 1)))
-        u_held = u_rec = jnp.zeros((0, d))
+    if no_markers:
+        geometry = MarkerGeometry(sc, np.zeros((0,), int), np.zeros((0, d + 1)), rec)
+        # the recovered shape: the probe's last travel (a recovery travel), or none
+        u_rec = jnp.zeros((0, d)) if rec is None else jnp.asarray(rec.travel[-1:]).reshape(1, 1)
+        u_held = jnp.zeros_like(u_rec)  # unused: step 1 is skipped
         d_held = float(np.ravel(traj.position_np(t_r))[0])
         if poisson is None:
+            what = "a force record" if rec is None else "a force record with a recovery travel"
             warnings.warn(
-                "four-step route: a force record does not determine Poisson's ratio (it fixes E_i G(nu), not nu): "
+                f"four-step route: {what} does not determine Poisson's ratio (the force fixes E_i G(nu), not nu): "
                 f"assumed {ASSUMED_POISSON}, and the E_i scale with it; give it if known (poisson=, --fix poisson=)",
                 IdentifiabilityWarning,
                 stacklevel=3,

@@ -2,7 +2,8 @@
 
 - the TOML reader: scenario and experiment files, every key (:func:`load_scenario`,
   :func:`load_experiment`, :func:`toml_reference`);
-- experiments and the force and marker CSV formats (:class:`Experiment`);
+- experiments and the force and marker CSV formats (:class:`Experiment`), a
+  recovery travel as shape data (:class:`Recovery`);
 - result arrays and ParaView series (:func:`write_result_npz`, :func:`write_vtu_series`);
 - output folders and their manifests (:class:`RunFolder`).
 """
@@ -14,11 +15,14 @@ from ._experiment import (
     DataError,
     Experiment,
     Markers,
+    Recovery,
     locate,
     read_force_csv,
     read_markers_csv,
+    recovery_from_travel,
     write_experiment,
     write_force_csv,
+    write_table_csv,
 )
 from ._keys import toml_reference
 from ._output import write_result_npz, write_vtu_series
@@ -34,10 +38,13 @@ __all__ = [
     "ScenarioError",
     "Experiment",
     "Markers",
+    "Recovery",
+    "recovery_from_travel",
     "DataError",
     "read_force_csv",
     "read_markers_csv",
     "write_force_csv",
+    "write_table_csv",
     "write_experiment",
     "locate",
     "write_result_npz",

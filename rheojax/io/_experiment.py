@@ -32,8 +32,11 @@ __all__ = [
     "LENGTH_UNITS",
     "read_force_csv",
     "write_force_csv",
+    "write_table_csv",
     "Markers",
     "read_markers_csv",
+    "Recovery",
+    "recovery_from_travel",
     "Experiment",
     "locate",
     "marker_values",
@@ -123,8 +126,8 @@ def read_force_csv(
 ) -> tuple[Float[np.ndarray, " n"], ...]:
     """Force-time CSV (or TSV) -> (t in s, force in N[, displacement in m]). Time must
     increase; a time repeated on two consecutive rows is a jump (a release: the left and
-    the right limit, as :func:`write_force_csv` writes a simulation's) and keeps the
-    right limit, the row after the jump, which is what a simulation is compared with.
+    the right limit) and keeps the right limit, the row after the jump, which is what a
+    simulation is compared with (and what :func:`write_force_csv` writes).
     Units: :data:`TIME_UNITS`, :data:`FORCE_UNITS` (``g``, ``kgf`` are forces, with
     standard gravity), :data:`LENGTH_UNITS`. With ``displacement_column`` the third
     array is that column (e.g. a texture analyser's probe travel)."""
@@ -237,6 +240,68 @@ def read_markers_csv(
     return Markers(first, frames, pos)
 
 
+class Recovery(eqx.Module):
+    """The instrument's travel after the release, where the probe followed the
+    recovering contact face under (almost) zero force: a creep-recovery record, shape
+    data of the contact face.
+
+    A flat probe resting on the face touches its highest point, so the recorded travel
+    at time t is the least compression of the face's nodes along the push,
+    ``min_i p · u_i(t)`` (:meth:`travel_of`).
+
+    Attributes:
+        times: sample times after the release (s), (K,).
+        travel: the probe's travel at them (m), compression positive (into the body), (K,).
+        nodes: the contact face: the node indices of the pushing constraint, (F,).
+        direction: the unit push direction p, (d,).
+    """
+
+    times: np.ndarray
+    travel: np.ndarray
+    nodes: np.ndarray
+    direction: np.ndarray
+
+    def travel_of(self, u: Float[ArrayLike, "... n d"]) -> Float[Array, ...]:
+        """The probe's travel on a body displaced by ``u`` (..., n_nodes, d): the
+        least compression of the face's nodes along the push."""
+        face = jnp.asarray(u)[..., np.asarray(self.nodes), :] @ jnp.asarray(self.direction)
+        return jnp.min(face, axis=-1)
+
+
+def recovery_from_travel(
+    scenario: Scenario, t: Float[ArrayLike, " n"], travel: Float[ArrayLike, " n"], *, source: str = "the record"
+) -> Recovery:
+    """The samples of an instrument-travel record after the scenario's release, as a
+    :class:`Recovery` of the face that the pushing constraint (``force_on``) holds.
+    ``travel`` may count either way: its sign is taken from the push (compression
+    positive)."""
+    t, travel = np.asarray(t, float), np.asarray(travel, float)
+    if t.shape != travel.shape or t.ndim != 1:
+        raise DataError(f"{source}: times and travel must be 1-D arrays of one length, got {t.shape}, {travel.shape}")
+    prot = scenario.protocol
+    t_r = float(prot.release_time) if prot is not None else np.inf
+    if not np.isfinite(t_r):
+        raise DataError(f"{source}: a recovery travel needs a protocol with a release")
+    after = t > t_r
+    if not np.any(after):
+        raise DataError(f"{source}: no travel samples after the release at t = {t_r:g} s (the recovery)")
+    pushing = (t > 0) & (t <= t_r)
+    sign = float(np.sign(np.median(travel[pushing]))) if np.any(pushing) else 1.0
+    con = scenario.constraint(scenario.force_on) if scenario.force_on is not None else None
+    if con is None or con.trajectory is None:
+        raise DataError(
+            f"{source}: a recovery travel needs a scenario pushed by a moving plate (a prescribed constraint)"
+        )
+    d = scenario.mesh.dim
+    p = np.asarray(con.push[:d], float) if con.push is not None else np.eye(d)[-1] * -1.0
+    return Recovery(
+        times=t[after],
+        travel=(sign or 1.0) * travel[after],
+        nodes=np.asarray(con.nodes),
+        direction=p / np.linalg.norm(p),
+    )
+
+
 class Experiment(eqx.Module):
     """A compression experiment: the scenario it was run in, and its data.
 
@@ -250,6 +315,8 @@ class Experiment(eqx.Module):
         source: where the force data came from (named in errors about them).
         displacement: the instrument's travel at the force samples (m), where the
             record has it (a force-displacement pair), else None.
+        recovery: the travel after the release as shape data of the contact face
+            (:class:`Recovery`; ``[data] recovery_travel = true``), else None.
     """
 
     scenario: Scenario
@@ -261,6 +328,12 @@ class Experiment(eqx.Module):
     note: str = ""
     source: str = "the force data"
     displacement: np.ndarray | None = None
+    recovery: Recovery | None = None
+
+    @property
+    def has_shape_data(self) -> bool:
+        """Marker frames or a recovery travel: data that see the recovered shape."""
+        return self.markers is not None or self.recovery is not None
 
     def require_force(self, route: str, n_params: int) -> None:
         """A :class:`DataError` saying what is missing when the force record cannot
@@ -359,13 +432,39 @@ def write_force_csv(
     unit: str = "N",
 ) -> None:
     """``t,force`` (s, N -- or ``unit``; compression positive), after a ``#`` line that
-    states the units (readers of these files skip it)."""
+    states the units (readers of these files skip it). One row per time, so that the
+    time is a unique index (e.g. for pandas): at a time saved twice (a release: the left
+    and the right limit) the row holds the value after the jump, and the ``#`` line
+    gives the value before it."""
+    write_table_csv(path, ts, {"force": force}, f"force: {unit} (compression positive)", unit)
+
+
+def write_table_csv(
+    path: str | Path,
+    ts: Float[ArrayLike, " T"] | Sequence[float],
+    columns: dict[str, Float[ArrayLike, " T"]],
+    units: str,
+    unit: str = "N",
+) -> None:
+    """``t`` and the named columns, after a ``#`` line ``t: s, <units>``; one row per
+    time (see :func:`write_force_csv`), the values before each jump in that line."""
+    ts = np.asarray(ts, float)
+    cols = {k: np.asarray(v, float).reshape(len(ts)) for k, v in columns.items()}
+    left = np.flatnonzero(np.diff(ts) == 0)  # the left limits of the jumps
+    note = "".join(
+        f"; at t = {float(ts[k])!r} s a jump (the row: after it; before it: "
+        + ", ".join(f"{name} {float(v[k])!r} {unit}" for name, v in cols.items())
+        + ")"
+        for k in left
+    )
+    keep = np.ones(len(ts), bool)
+    keep[left] = False
     with open(path, "w", newline="") as fh:
-        fh.write(f"# t: s, force: {unit} (compression positive)\n")
+        fh.write(f"# t: s, {units}{note}\n")
         w = csv.writer(fh)
-        w.writerow(["t", "force"])
-        for t, f in zip(np.asarray(ts), np.asarray(force)):
-            w.writerow([repr(float(t)), repr(float(f))])
+        w.writerow(["t", *cols])
+        for i in np.flatnonzero(keep):
+            w.writerow([repr(float(ts[i]))] + [repr(float(v[i])) for v in cols.values()])
 
 
 def write_experiment(

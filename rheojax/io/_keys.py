@@ -122,6 +122,9 @@ KEYS: dict[str, dict[str, str]] = {
         "displacement_column": "name of the force file's instrument-travel column (a force-displacement record): "
         "checked against the protocol's plate travel",
         "displacement_unit": '"m" | "mm" | "um" of the displacement column (default: length_unit)',
+        "recovery_travel": "true: after the release the displacement column is the travel of a probe that followed "
+        "the recovering contact face under ~zero force (a creep-recovery record): shape data of the face for "
+        "the fits (default false: the travel follows the protocol's plate throughout)",
         "note": 'free text, e.g. "synthetic: ..."',
         "force_positive": '"compression" (default) | "tension": the sign convention of the force column',
     },

@@ -31,6 +31,7 @@ from ._experiment import (
     locate,
     read_force_csv,
     read_markers_csv,
+    recovery_from_travel,
 )
 from ._files import read_text
 from ._keys import KEYS, declared_key
@@ -496,7 +497,12 @@ def load_experiment(path) -> Experiment:
     skip = sec.get("skip_rows", int, 0, nonneg=True)
     dcol = sec.get("displacement_column", str, None)
     du = sec.get("displacement_unit", str, lu, choices=tuple(LENGTH_UNITS))
+    rec = sec.get("recovery_travel", bool, False)
     sec.finish()
+    if rec and dcol is None:
+        raise ScenarioError(
+            f"{where}[data] recovery_travel = true needs the record's travel: name it with displacement_column"
+        )
     got = read_force_csv(
         fpath,
         time_column=fcols[0],
@@ -511,8 +517,11 @@ def load_experiment(path) -> Experiment:
     disp = got[2] if dcol else None
     if sign == "tension":
         f = -f
+    recovery = None
     if disp is not None:
-        _check_travel(sf.scenario, t, disp, fpath, dcol)
+        _check_travel(sf.scenario, t, disp, fpath, dcol, until_release=rec)
+        if rec:
+            recovery = recovery_from_travel(sf.scenario, t, disp, source=str(fpath))
     end = sf.scenario.end_time
     if t[-1] > end * (1 + 1e-12):
         raise DataError(
@@ -532,14 +541,19 @@ def load_experiment(path) -> Experiment:
             el, w = locate(sf.scenario.mesh, markers.positions[0], what="marker")
         except DataError as e:
             raise DataError(f"{mpath}: {e} (marker ids {markers.ids.tolist()})") from None
-    return Experiment(sf.scenario, t, f, markers, el, w, note, str(fpath), disp)
+    return Experiment(sf.scenario, t, f, markers, el, w, note, str(fpath), disp, recovery)
 
 
-def _check_travel(scenario, t, disp, path, column: str) -> None:
+def _check_travel(scenario, t, disp, path, column: str, until_release: bool = False) -> None:
     """The record's instrument travel must be the protocol's plate travel (up to its
-    sign): the simulation drives the plate by the protocol, not by the record."""
+    sign): the simulation drives the plate by the protocol, not by the record. With
+    ``until_release`` only up to the release (after it the probe follows the face)."""
     if scenario.protocol is None:
         return
+    t_r = float(scenario.protocol.release_time)
+    if until_release:
+        keep = t <= t_r
+        t, disp = t[keep], disp[keep]
     plate = np.abs(np.asarray(scenario.plate_trajectory().position_np(t)).reshape(len(t), -1)[:, 0])
     dev = np.abs(np.abs(disp) - plate)
     k = int(np.argmax(dev))
@@ -548,4 +562,10 @@ def _check_travel(scenario, t, disp, path, column: str) -> None:
             f"{path}: the {column!r} column ({abs(disp[k]):.6g} m at t = {t[k]:g} s) departs from the protocol's "
             f"plate travel ({plate[k]:.6g} m) by more than 2 % of the push: align the record's zero (e.g. "
             "the trigger point) with the protocol, or fix the protocol"
+            + (
+                "; if the probe followed the recovering surface after the release, say so with [data] "
+                "recovery_travel = true"
+                if not until_release and t[k] > t_r
+                else ""
+            )
         )
