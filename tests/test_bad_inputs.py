@@ -478,6 +478,28 @@ def test_the_status_line_shows_simulated_time_and_steps_not_an_eta():
     assert "<" not in line and "%" not in line
 
 
+def test_in_a_notebook_the_progress_is_a_tqdm_bar(flat_mesh, body, protocol, monkeypatch):
+    """In a Jupyter kernel (where a status line on stderr is lost) the default display
+    is tqdm's auto bar; it runs to the end time and is closed at the end."""
+    import io
+
+    assert not monitor_mod.RunMonitor(20.0).bar  # not in a kernel: the status line
+
+    class Kernel:
+        config = {"IPKernelApp": {}}
+
+    monkeypatch.setitem(sys.modules, "IPython", type(sys)("IPython"))
+    monkeypatch.setattr(sys.modules["IPython"], "get_ipython", lambda: Kernel(), raising=False)
+    buf = io.StringIO()
+    mon = monitor_mod.RunMonitor(protocol.end_time, stream=buf)
+    assert mon.bar
+    sc = rj.flat_compression(flat_mesh, protocol, body=body)
+    rj.simulate(rj.Material.preset("clay"), sc, progress=mon)
+    shown = buf.getvalue()
+    assert "simulate: 100%" in shown and "steps" in shown and "t = " not in shown, shown
+    assert mon._bar is None  # closed
+
+
 def test_the_cli_says_it_is_compiling(tmp_path, capsys):
     rc, err = run(["simulate", EX / "clay_flat.toml", "--out", tmp_path / "o", "--no-plots"], capsys)
     assert rc == 0 and "91 nodes, quasi-static: compiling the simulation" in err

@@ -2,6 +2,8 @@
 error dynamics, reactions, uniaxial compression, mesh refinement, dynamic vs
 quasi-static."""
 
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -221,3 +223,28 @@ def test_jit_grad_vmap_go_through(flat_mesh, body, protocol):
     assert np.isclose(g, fd, rtol=1e-5)
     es = jnp.array([2e4, 3.7e4, 6e4])
     assert np.allclose(jax.jit(jax.vmap(peak))(es), [peak(e) for e in es], rtol=1e-10)
+
+
+def test_a_result_as_a_table_and_a_dataframe_has_one_row_per_time(flat_mesh, body, protocol, monkeypatch):
+    import pandas as pd  # in the test extra
+
+    sc = _scenario(flat_mesh, protocol, body, switch=rj.Switch("time"))
+    res = rj.simulate(rj.Material.preset("clay"), sc)
+    ts = np.asarray(res.ts)
+    k = int(np.flatnonzero(np.diff(ts) == 0)[0])  # the release, saved twice
+    tab = res.table()
+    assert np.array_equal(tab["t"], np.unique(ts)) and len(tab["t"]) == len(ts) - 1
+    row = int(np.flatnonzero(tab["t"] == ts[k])[0])
+    assert tab["force"][row] == float(res.force[k + 1])  # the right limit
+    assert tab["kappa"][row] == -1.0 and tab["kappa"][row - 1] == 1.0
+    names = [c.name for c in sc.constraints]
+    plate = sc.force_on
+    assert tab[f"reaction_{plate}_y"][row - 1] == float(res.reaction(plate)[k - 1, 1])
+    assert {f"reaction_{n}_{a}" for n in names for a in "xy"} <= set(tab)
+    df = res.to_dataframe()
+    assert isinstance(df, pd.DataFrame) and df.index.is_unique and df.index.name == "t"
+    assert np.array_equal(df["force"].to_numpy(), tab["force"]) and list(df.columns) == list(tab)[1:]
+    assert df.attrs["units"]["force"] == "N" and df.attrs["units"]["t"] == "s"
+    monkeypatch.setitem(sys.modules, "pandas", None)
+    with pytest.raises(ImportError, match=r"needs pandas, .*Result.table\(\)"):
+        res.to_dataframe()

@@ -45,6 +45,8 @@ class RunMonitor:
         stream: where the status goes (default: sys.stderr at construction; None: nowhere).
         refresh: seconds between status updates.
         record: keep the outputs at every save time (for a partial result).
+        bar: show the progress as a tqdm bar (``tqdm.auto``: a widget in Jupyter)
+            instead of a status line; default: in a Jupyter kernel only.
     """
 
     def __init__(
@@ -53,6 +55,7 @@ class RunMonitor:
         stream: TextIO | io.TextIOBase | Literal["stderr"] | None = "stderr",
         refresh: float = 0.25,
         record: bool = True,
+        bar: bool | None = None,
     ):
         out: TextIO | io.TextIOBase | None = sys.stderr if isinstance(stream, str) else stream  # the current one
         self.end_time = float(end_time)
@@ -68,13 +71,16 @@ class RunMonitor:
         self._started = time.perf_counter()
         self._last = 0.0
         self._tty = bool(out is not None and getattr(out, "isatty", lambda: False)())
+        self.bar = bool(out is not None and (_in_notebook() if bar is None else bar))
+        self._bar: Any = None  # the tqdm bar of the current run
 
     # A monitor that only displays (record=False) compares equal to another with the
     # same display settings, so that ``simulate(..., progress=True)`` does not recompile on
     # every call; the compiled callbacks then report to the first such monitor, whose
     # counters restart with each run (:meth:`on_start`). A recording monitor is itself.
     def _key(self):
-        return ("display", self.end_time, id(self.stream), self.refresh) if not self.record else ("own", id(self))
+        key = ("display", self.end_time, id(self.stream), self.refresh, self.bar)
+        return key if not self.record else ("own", id(self))
 
     def __eq__(self, other):
         return isinstance(other, RunMonitor) and self._key() == other._key()
@@ -108,6 +114,9 @@ class RunMonitor:
         return ts, jax.tree_util.tree_map(lambda *a: np.stack(a), *outs)
 
     def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
         if self.stream is not None and self._tty and self._open:
             self.stream.write("\n")
             self.stream.flush()
@@ -119,6 +128,11 @@ class RunMonitor:
         if float(np.max(t0)) == 0.0:
             self.steps, self.t, self._last, self._base = 0, 0.0, 0.0, 0
             self._started = time.perf_counter()
+            if self.bar:
+                from tqdm.auto import tqdm
+
+                self.close()
+                self._bar = tqdm(total=self.end_time, desc="simulate", unit="s", file=self.stream, leave=True)
         self._base = self.steps  # steps of the earlier solves of this run
 
     def on_end(self, t_reached, n) -> None:
@@ -126,6 +140,11 @@ class RunMonitor:
         status line."""
         self.steps = self._base + int(np.max(n))
         self.t = max(self.t, float(np.max(t_reached)))
+        if self._bar is not None:
+            self._show_bar()
+            if self.t >= self.end_time * (1 - 1e-12):
+                self.close()
+            return
         if self.t >= self.end_time * (1 - 1e-12) and self.stream is not None:
             self._open = False
             self.stream.write(("\r" if self._tty else "") + self.status() + "\n")
@@ -138,11 +157,21 @@ class RunMonitor:
         if self._stop.is_set():
             raise StopRequested(f"stopped at t = {self.t:.6g} s on request")
         now = time.perf_counter()
+        if self._bar is not None:
+            if now - self._last >= self.refresh:
+                self._last = now
+                self._show_bar()
+            return
         if self.stream is not None and now - self._last >= (self.refresh if self._tty else max(self.refresh, 10.0)):
             self._last = now
             self._open = self._tty
             self.stream.write(("\r" if self._tty else "") + self.status() + ("" if self._tty else "\n"))
             self.stream.flush()
+
+    def _show_bar(self) -> None:
+        self._bar.n = min(self.t, self.end_time)
+        self._bar.set_postfix_str(f"{self.steps:,} steps", refresh=False)
+        self._bar.refresh()
 
     def on_save(self, t, out) -> None:
         if self.record:
@@ -158,6 +187,12 @@ class RunMonitor:
         if self.record:
             jax.debug.callback(self.on_save, t, out, ordered=True)
         return out
+
+
+def _in_notebook() -> bool:
+    """Whether this runs in a Jupyter kernel (where a status line on stderr is lost)."""
+    shell = getattr(sys.modules.get("IPython"), "get_ipython", lambda: None)()
+    return shell is not None and "IPKernelApp" in getattr(shell, "config", {})
 
 
 class _MonitorMeter(diffrax.AbstractProgressMeter):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ..fe._kinematics import kinematics_from_name
@@ -132,6 +133,48 @@ class Result(eqx.Module):
     def positions(self) -> Float[Array, "T n d"]:
         """Deformed node positions."""
         return jnp.asarray(self.mesh.nodes) + self.u
+
+    def table(self) -> dict[str, np.ndarray]:
+        """The scalar time series as columns, one row per time: at a time saved twice
+        (a release) the right limit, the value after the jump. Columns: ``t`` (s),
+        ``force``, ``kappa``, each instrument's force (``force_<name>``), each
+        constraint's and instrument's total reaction (``reaction_<name>_x``, ``_y``[,
+        ``_z``]), ``min_jacobian`` and ``peak_strain`` where recorded. Forces are in
+        :attr:`force_unit`."""
+        ts = np.asarray(self.ts)
+        keep = np.r_[np.diff(ts) != 0, True]
+        cols: dict[str, np.ndarray] = {"t": ts, "force": np.asarray(self.force), "kappa": np.asarray(self.kappa)}
+        if self.instrument_forces is not None and self.instruments_ref is not None:
+            f = np.asarray(self.instrument_forces)
+            for k, inst in enumerate(self.instruments_ref.obj):
+                cols[f"force_{inst.name}"] = f[:, k]
+        reac = np.asarray(self.reactions)
+        for k, name in enumerate(self.names[: reac.shape[1]]):
+            for j, ax in enumerate("xyz"[: reac.shape[2]]):
+                cols[f"reaction_{name}_{ax}"] = reac[:, k, j]
+        for name in ("min_jacobian", "peak_strain"):
+            v = getattr(self, name)
+            if v is not None:
+                cols[name] = np.asarray(v)
+        return {k: v[keep] for k, v in cols.items()}
+
+    def to_dataframe(self):
+        """:meth:`table` as a pandas DataFrame indexed by ``t`` (unique); the units in
+        ``df.attrs["units"]``. Needs pandas (``pip install pandas``)."""
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError(
+                "Result.to_dataframe needs pandas, which rheojax does not install: pip install pandas "
+                "(Result.table() gives the same columns as NumPy arrays)"
+            ) from None
+        cols = self.table()
+        df = pd.DataFrame(cols).set_index("t")
+        df.attrs["units"] = {
+            k: ("s" if k == "t" else "" if k in ("kappa", "min_jacobian", "peak_strain") else self.force_unit)
+            for k in cols
+        }
+        return df
 
     def plot(self, path=None, *, times=None, title=None):
         """Force curve and deformed-mesh snapshots (matplotlib); saved if ``path``."""

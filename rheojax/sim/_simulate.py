@@ -101,8 +101,8 @@ def simulate(
         adjoint: diffrax adjoint (default :func:`reverse_adjoint`: ``RecursiveCheckpointAdjoint``,
             the exact gradient of the discrete solve; ``diffrax.ForwardMode()`` for
             ``jax.jacfwd``).
-        progress: show a status line on stderr (simulated time, steps, wall time; not
-            under vmap); or a :class:`rheojax.RunMonitor` (the status line, the
+        progress: show a status line on stderr (simulated time, steps, wall time; a
+            tqdm bar in Jupyter; not under vmap); or a :class:`rheojax.RunMonitor` (the status line, the
             outputs so far, stop on request).
         throw: raise if a solve fails (e.g. max_steps reached); else NaN-free
             partial results with ``num_steps`` at the limit.
