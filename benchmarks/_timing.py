@@ -46,3 +46,19 @@ def compile_and_time(fn, arg, repeats: int) -> dict:
         "all_s": [round(t, 5) for t in times],
         "xla_temp_MB": temp,
     }
+
+
+def timed_calls(f, repeats: int):
+    """(the first call's result, its seconds, the median seconds of ``repeats`` more)."""
+    import jax
+    import numpy as np
+
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(f())
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f())
+        ts.append(time.perf_counter() - t0)
+    return out, first, float(np.median(ts))

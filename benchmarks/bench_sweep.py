@@ -24,6 +24,8 @@ pinning) and the sweeps shard each batch over them; the loop runs on one.
 
 Usage: python benchmarks/bench_sweep.py [--n 64] [--repeats 3] [--parts qs91,qs1k,dyn91,fits,fits4k]
        [--n-fits 256] [--n-chunked 4096] [--chunk 256] [--host-devices 2]
+       python benchmarks/bench_sweep.py --executor dask [--n 1024] [--n-fits 1024] [--workers 2]
+       (a Dask LocalCluster against the one-core loop: benchmarks/_sweep_dask.py)
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ import time
 import warnings
 from pathlib import Path
 
-from _timing import single_threaded
+from _timing import single_threaded, timed_calls
 
 
 def _host_devices() -> int:
@@ -51,7 +53,26 @@ def _host_devices() -> int:
     return 1
 
 
-if _host_devices() > 1:
+_DASK = "--executor" in sys.argv  # the sweeps on a Dask cluster: benchmarks/_sweep_dask.py
+if _DASK and __name__ == "__main__":  # (the cluster's spawned workers import this file too)
+    import argparse as _ap
+
+    import _sweep_dask
+
+    _p = _ap.ArgumentParser()
+    _p.add_argument("--executor", choices=("dask",), required=True)
+    _p.add_argument("--n", type=int, default=1024)
+    _p.add_argument("--n-fits", type=int, default=1024)
+    _p.add_argument("--repeats", type=int, default=3)
+    _p.add_argument("--workers", type=int, default=2)
+    _p.add_argument("--chunks-per-worker", type=int, default=4)
+    _a = _p.parse_args()
+    _sweep_dask.main(_a.n, _a.n_fits, _a.repeats, _a.workers, _a.chunks_per_worker)
+    sys.exit(0)
+
+if _DASK:
+    pass  # a worker of the cluster: it sets itself up
+elif _host_devices() > 1:
     os.environ.setdefault(
         "XLA_FLAGS",
         f"--xla_force_host_platform_device_count={_host_devices()} --xla_cpu_multi_thread_eigen=false",
@@ -84,16 +105,7 @@ def log(*a):
     print(*a, file=sys.stderr, flush=True)
 
 
-def timed(f, repeats):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(f())
-    first = time.perf_counter() - t0
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f())
-        ts.append(time.perf_counter() - t0)
-    return out, first, float(np.median(ts))
+timed = timed_calls
 
 
 def sims(name, sc, n, repeats, out):

@@ -53,8 +53,8 @@ def pytest_configure(config):
     that pool and blocks its own pool thread until the parts finish: as many such kernels
     at once as the pool has threads wait for work no free thread can take, and the process
     sleeps forever (seen in the 256-fit sweep: every XLA worker in BlockingCounter::Wait
-    under lapack_dpotrf_ffi). A pool of one thread runs the batch inline. See the README,
-    "Batched sweeps on CPU". The xdist controller, which runs no test, keeps every core
+    under lapack_dpotrf_ffi). A pool of one thread runs the batch inline. See docs/sweeps.md,
+    "A deadlock of batched LAPACK kernels on CPU". The xdist controller, which runs no test, keeps every core
     for its workers to share out."""
     if not hasattr(os, "sched_setaffinity"):
         return

@@ -135,3 +135,25 @@ def test_the_fe_route_fits_the_deformation_set_to_a_recovery_travel(with_recover
     assert np.all(np.abs(got - truth) <= 3 * se), (got, se)
     assert np.all(se[-2:] < 0.25 * TRUTH.deformation_set)  # the travel determines them
     assert fit.shape_rms < 3 * TRAVEL_NOISE
+
+
+@pytest.mark.extended  # ~70 s: a second FE fit
+def test_a_parameter_the_data_do_not_depend_on_is_held_and_the_rest_is_conditional(force_only):
+    """A force record says nothing of a deformation viscosity: freed, it is reported
+    not determined and held where it is, and the other parameters' values and standard
+    errors are those of the fit that held it from the start (no infinite errors)."""
+    fixed = {"poisson": {"value": 0.3, "vary": False}}
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always", IdentifiabilityWarning)
+        free = fit_fe(force_only, params={**fixed, "eta_deformation1": {"vary": True}})
+        held = fit_fe(force_only, params=fixed)
+    said = [str(w.message) for w in rec]
+    assert any(
+        s.startswith("eta_deformation1 is not determined by these data") and "(not at all)" in s for s in said
+    ), said
+    assert free.spec.undetermined == ("eta_deformation1",) and free.names == held.names
+    assert np.allclose(free.se, held.se, rtol=1e-8) and np.all(np.isfinite(np.asarray(free.se)))
+    assert np.allclose(_force_set(free.material), _force_set(held.material), rtol=1e-8)
+    p = free.to_dict()["parameters"]["eta_deformation1"]
+    assert p["undetermined"] and p["vary"] and p["stderr"] is None
+    assert "(not determined: the data do not depend on it here)" in free.report()

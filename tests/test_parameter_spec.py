@@ -63,7 +63,7 @@ def test_bounded_coordinates_hold_their_bounds_and_invert():
     assert "E2" not in held.free_names and held.held == ("E2",) and held.fixed_names == ("eta_force1",)
     assert float(jnp.exp(held.theta(jnp.zeros(len(held.free)))[2])) == pytest.approx(5e4, rel=1e-14)
     assert held.at_bounds() == ["E2 is at its upper bound 50000 (held there; no standard error)"]
-    assert held.describe("E2") == {"vary": True, "min": None, "max": 5e4, "at_bound": True}
+    assert held.describe("E2") == {"vary": True, "min": None, "max": 5e4, "at_bound": True, "undetermined": False}
 
 
 def test_specifications_are_checked():
@@ -125,6 +125,7 @@ def test_a_fixed_poisson_ratio_stays_and_the_others_recover(experiment):
         "min": None,
         "max": None,
         "at_bound": False,
+        "undetermined": False,
     }
     assert d["parameters"]["E1"]["stderr"] == d["standard_errors"]["E1"] and "poisson" not in d["standard_errors"]
     report = fit.report()

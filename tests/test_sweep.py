@@ -203,3 +203,15 @@ def test_deadlock_risk_is_named_where_batched_lapack_kernels_can_deadlock():
     assert deadlock_risk("0.11.2", cores=2) is None
     assert deadlock_risk("1.0.0", cores=16) is None
     assert deadlock_risk() is None  # this suite runs each worker on one core (conftest)
+
+
+@pytest.mark.parametrize("strategy", [Sequential(), Lockstep()], ids=["sequential", "lockstep"])
+def test_a_batch_across_the_volumetric_switch_runs_each_member_on_its_own_formulation(strategy):
+    """With volumetric = "auto" a member with ν at or above the switch runs on the
+    averaged nodal volume, as rheojax.simulate runs it, whatever the batch around it."""
+    base = rj.Material.preset("clay")
+    mats = [base.replace(poisson=nu) for nu in (0.3, 0.47, 0.35, 0.49)]
+    out, ok = sweep_simulate(stack(mats), SC, outputs=_pick, strategy=strategy, with_status=True)
+    assert ok.all()
+    for k, m in enumerate(mats):
+        assert _rel(out["force"][k], rj.simulate(m, SC).force) < 1e-8

@@ -10,6 +10,7 @@ from ._demo import cmd_demo
 from ._fit import cmd_fit
 from ._process import enable_cache, enable_x64, ignore_interrupts
 from ._simulate import cmd_simulate
+from ._sweep import cmd_sweep
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,6 +74,16 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--max-iterations", type=int, default=60, help="FE route: iteration limit (default 60)")
     f.add_argument("--quiet", action="store_true")
     f.set_defaults(func=cmd_fit)
+    w = sub.add_parser(
+        "sweep", help="run a scenario for a table of parameter sets (on a Dask cluster), write sweep.csv"
+    )
+    w.add_argument("sweep", help="sweep TOML file: scenario = FILE and a [parameters] grid or file")
+    common(w)
+    where = w.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, help="run the chunks on a local Dask cluster of N worker processes")
+    where.add_argument("--scheduler", metavar="ADDRESS", help="run the chunks on the Dask scheduler at ADDRESS")
+    w.add_argument("--quiet", action="store_true")
+    w.set_defaults(func=cmd_sweep)
     d = sub.add_parser("demo", help="the main demo: simulations of a clay sample and a fit, plots")
     common(d, out_default="demo_out")
     d.set_defaults(func=cmd_demo)
@@ -99,13 +110,14 @@ def _main(args) -> int:
     from ..io import DataError, OutputFolderError
     from ..mesh import MeshError
     from ..sim import MaterialError, ScenarioError, SimulationError
+    from ..sweep import StoreError
 
     warnings.formatwarning = lambda message, category, *a, **k: f"warning: {message}\n"
     enable_x64()
     enable_cache(args)
     try:
         return args.func(args)
-    except (ScenarioError, MeshError, DataError, MaterialError, FileNotFoundError, OutputFolderError) as e:
+    except (ScenarioError, MeshError, DataError, MaterialError, FileNotFoundError, OutputFolderError, StoreError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except (SimulationError, ResourceError) as e:

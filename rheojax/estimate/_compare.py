@@ -153,7 +153,18 @@ def format_table(result: dict) -> str:
         for i in range(m.n_branches):
             for tag, val in (("force", m.force_set[i]), ("deformation", m.deformation_set[i])):
                 key = f"eta_{tag}{i + 1}"
-                s_ = se.get(key, float("nan"))
+                if key not in se:  # not a free parameter of the result
+                    desc = rf["params"].get("parameters", {}).get(key, {})
+                    status = (
+                        "(fixed)"
+                        if not desc.get("vary", True)
+                        else "(at bound)"
+                        if desc.get("at_bound")
+                        else "<- not determined: the data do not depend on it here"
+                    )
+                    lines.append(f"  {key:>18} = {float(val):11.4g}   {status}")
+                    continue
+                s_ = se[key]
                 flag = "   <- not determined by these data" if s_ > 0.5 * abs(float(val)) else ""
                 lines.append(f"  {key:>18} = {float(val):11.4g} ± {s_:9.3g}{flag}")
         lines.append("-" * len(head))

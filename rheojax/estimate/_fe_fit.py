@@ -144,6 +144,8 @@ class FEFit(eqx.Module):
                 status = "(fixed)"
             elif desc.get("at_bound"):
                 status = "(at bound)"
+            elif desc.get("undetermined"):
+                status = "(not determined: the data do not depend on it here)"
             elif n in se and np.isfinite(se[n]):
                 status = f"+/- {se[n]:.4g} ({100 * se[n] / abs(v):.2f}%)"
             else:
@@ -382,10 +384,41 @@ def fit_fe(
             if np.sum(r2**2) <= np.sum(r**2) * (1 + 1e-9):
                 spec, resid, fn, phi, r, history, why, J = held, resid2, fn2, phi2, r2, history2, why2, None
             n_iter += n2
+    theta = spec.theta(phi)
+    J = _jacobian(resid, phi) if J is None else J
+    # A parameter that ran to where the data no longer depend on it (a relaxation
+    # time far beyond the record: a viscosity towards infinity) is not determined by
+    # the data; the optimiser crawls after it without end. It is held where it is:
+    # the others are optimal given it, and their standard errors are conditional on it.
+    # (in θ, the log or logit, not φ: a bounded parameter's map flattens by its bound)
+    dtheta = np.diag(np.asarray(jax.jacfwd(spec.theta)(phi))[np.asarray(spec.free, int)])
+    norms = np.linalg.norm(J, axis=0) / np.maximum(np.abs(dtheta), 1e-300)
+    flat = [n for n, c in zip(spec.free_names, norms) if c <= UNDETERMINED * norms.max()]
+    if flat and len(flat) < len(norms):
+        keep = [k for k, n in enumerate(spec.free_names) if n not in flat]
+        vals = dict(zip(spec.names, np.asarray(physical_parameters(joint.material(theta), fit_c3))))
+        for n, c in zip(spec.free_names, norms):
+            if n in flat:
+                how = (
+                    "not at all"
+                    if c == 0
+                    else f"a unit change of its logarithm moves them by {c / norms.max():.1g} of what the "
+                    "strongest parameter's does"
+                )
+                warns.append(
+                    f"{n} is not determined by these data: at {vals[n]:.4g} the residuals do not depend on it "
+                    f"({how}), so any value beyond fits as well; held there. The other standard errors are "
+                    "conditional on it: they understate the uncertainty of parameters that trade off against it "
+                    "(profile it: refit with it fixed at smaller values and compare the losses)"
+                )
+        spec = spec.hold_undetermined(theta, flat)
+        resid = FreeResiduals(joint, spec)
+        phi, J = spec.phi(theta), J[:, keep]
+    unc = _uncertainty(resid, phi, r, fit_c3, J)
+    if why is not None and flat and unc.offset <= offset_tol:
+        why = None  # converged in the others: it ran out of iterations crawling after the undetermined
     if why is not None:
         warns.append(why)
-    theta = spec.theta(phi)
-    unc = _uncertainty(resid, phi, r, fit_c3, _jacobian(resid, phi) if J is None else J)
     warns += unc.warnings + spec.at_bounds()
     if len(exps) == 1:
         warns += data_warnings(exps[0], n_branches)
@@ -411,6 +444,12 @@ def fit_fe(
         history=history,
         offset=unc.offset,
     )
+
+
+UNDETERMINED = 1e-4
+"""A free parameter whose column of the residuals' Jacobian (in its logarithm, or
+logit) is at most this fraction of the largest column's norm is not determined by the
+data: the fit holds it where it ran to and says so."""
 
 
 def _progress(**kwargs) -> None:

@@ -134,6 +134,8 @@ class ParameterSpec(eqx.Module):
         lo, hi: every parameter's bounds in θ's coordinate (-inf / inf: none).
         specs: every parameter's :class:`Param`.
         held: free parameters held at a bound (:meth:`hold`).
+        undetermined: free parameters held where the data stopped depending on them
+            (:meth:`hold_undetermined`).
     """
 
     names: tuple[str, ...] = eqx.field(static=True)
@@ -143,6 +145,7 @@ class ParameterSpec(eqx.Module):
     hi: tuple[float, ...] = eqx.field(static=True)
     specs: tuple[Param, ...] = eqx.field(static=True)
     held: tuple[str, ...] = eqx.field(static=True, default=())
+    undetermined: tuple[str, ...] = eqx.field(static=True, default=())
 
     @classmethod
     def build(cls, names: Sequence[str], theta0: Float[Array, " p"], params: Mapping[str, Any] | None) -> ParameterSpec:
@@ -192,7 +195,19 @@ class ParameterSpec(eqx.Module):
         if not free:
             raise ValueError("every parameter is at a bound or fixed: nothing to fit")
         order = tuple(n for n in self.names if n in held)
-        return ParameterSpec(self.names, free, jnp.asarray(t), self.lo, self.hi, self.specs, order)
+        return ParameterSpec(self.names, free, jnp.asarray(t), self.lo, self.hi, self.specs, order, self.undetermined)
+
+    def hold_undetermined(self, theta: Float[Array, " p"], names: Sequence[str]) -> ParameterSpec:
+        """The same specification with the free parameters ``names`` held at their
+        values in ``theta`` (the others start from ``theta`` too): parameters the data
+        no longer depend on."""
+        gone = set(names) | set(self.undetermined)
+        free = tuple(i for i in self.free if self.names[i] not in gone)
+        if not free:
+            raise ValueError("the data determine none of the free parameters")
+        order = tuple(n for n in self.names if n in gone)
+        t = jnp.asarray(np.asarray(theta, float))
+        return ParameterSpec(self.names, free, t, self.lo, self.hi, self.specs, self.held, order)
 
     @property
     def free_names(self) -> tuple[str, ...]:
@@ -264,9 +279,16 @@ class ParameterSpec(eqx.Module):
 
     def describe(self, name: str) -> dict[str, Any]:
         """The specification of ``name`` as a JSON-ready dict (vary, min, max, and
-        whether the fit ended holding it at a bound)."""
+        whether the fit ended holding it at a bound, or where the data stopped
+        depending on it)."""
         s = self.specs[self.names.index(name)]
-        return {"vary": s.vary, "min": s.min, "max": s.max, "at_bound": name in self.held}
+        return {
+            "vary": s.vary,
+            "min": s.min,
+            "max": s.max,
+            "at_bound": name in self.held,
+            "undetermined": name in self.undetermined,
+        }
 
 
 def _softplus_inverse(y: float) -> float:

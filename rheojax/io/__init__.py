@@ -1,7 +1,7 @@
 """Files: scenario and experiment files, data files, simulation output, run folders.
 
 - the TOML reader: scenario and experiment files, every key (:func:`load_scenario`,
-  :func:`load_experiment`, :func:`toml_reference`);
+  :func:`load_experiment`, :func:`toml_reference`), sweep files (:func:`load_sweep`);
 - experiments and the force and marker CSV formats (:class:`Experiment`), a
   recovery travel as shape data (:class:`Recovery`);
 - result arrays and ParaView series (:func:`write_result_npz`, :func:`write_vtu_series`);
@@ -28,12 +28,15 @@ from ._keys import toml_reference
 from ._output import write_result_npz, write_vtu_series
 from ._runfolder import OutputFolderError, RunFolder
 from ._schema import ScenarioFile, load_experiment, load_scenario, parse_scenario
+from ._sweepfile import SweepFile, load_sweep
 
 __all__ = [
     "ScenarioFile",
     "load_scenario",
     "parse_scenario",
     "load_experiment",
+    "load_sweep",
+    "SweepFile",
     "toml_reference",
     "ScenarioError",
     "Experiment",

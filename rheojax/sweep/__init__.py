@@ -4,11 +4,16 @@ are reported, not fatal.
 
 Strategies (:class:`Sequential`, :class:`Lockstep`, :class:`PerMember`) say how a batch
 of simulations advances in time; :func:`simulate_lockstep` is the shared-step one.
+``executor=`` runs a sweep's chunks on a Dask cluster (:func:`local_cluster`, or a
+``distributed.Client`` of a scheduler) or a process pool; ``store=`` keeps every
+finished chunk, so that an interrupted sweep resumes where it stopped.
 """
 
 from __future__ import annotations
 
+from ._executors import local_cluster
 from ._lockstep import BatchResult, lockstep_supported, simulate_lockstep
+from ._store import StoreError
 from ._sweep import (
     Lockstep,
     PerMember,
@@ -36,4 +41,6 @@ __all__ = [
     "simulate_lockstep",
     "BatchResult",
     "lockstep_supported",
+    "local_cluster",
+    "StoreError",
 ]

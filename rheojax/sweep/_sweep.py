@@ -51,6 +51,7 @@ from ..sim._protocol import Trajectory
 from ..sim._scenario import Scenario
 from ..sim._simulate import simulate
 from ..sim._static import Ref
+from ._executors import batch_digest, run_chunks_on
 from ._lockstep import batch_discretisation, lockstep_core, lockstep_supported
 
 __all__ = [
@@ -82,7 +83,7 @@ class Sequential(eqx.Module):
     """Each member alone, one after another inside one compiled call (``jax.lax.map``
     of :func:`rheojax.simulate`): its own step sequence and contact events, no batched
     branch and no shared steps, so a member costs what a loop of the jitted run costs
-    per member. Sharded over several devices (on CPU: one per core, README), each
+    per member. Sharded over several devices (on CPU: one per core, docs/sweeps.md), each
     device runs its share of the members at the same time (``jax.shard_map``)."""
 
 
@@ -249,10 +250,17 @@ def batch_map(
     chunk_size: int | None = None,
     devices: Sequence | None = None,
     progress: bool | None = None,
+    executor: Any | None = None,
+    store: str | os.PathLike | None = None,
 ) -> PyTree:
     """``fn`` over the leading axis of the pytree ``xs``, optionally in chunks and
     sharded over devices (see the module docstring). Returns stacked results (numpy
     arrays on the host when chunked). Compiled once per ``fn`` and shape.
+
+    ``executor``: run the chunks on a Dask ``distributed.Client`` or a
+    :class:`concurrent.futures.Executor` (each chunk this function, locally, on a
+    worker; :mod:`rheojax.sweep._executors`); ``store``: a folder that keeps every
+    finished chunk, so that a rerun computes only what is missing.
 
     ``strategy``: :class:`PerMember` (the default) is ``jax.vmap(fn)``, right for
     arithmetic without data-dependent loops; :class:`Sequential` maps ``fn`` over the
@@ -260,6 +268,11 @@ def batch_map(
     iterative solvers whose members converge at different iterations (a vmapped
     while loop runs every member until the slowest is done, both sides of every
     batched branch)."""
+    if executor is not None or store is not None:
+        task = (_batch_chunk, (fn, strategy), {})
+        key = f"batch_map {_name(fn)} {type(strategy).__name__} {batch_digest(fn)}"
+        out, _ = run_chunks_on(executor, task, xs, chunk_size=chunk_size, store=store, progress=progress, key=key)
+        return out
     if strategy is None or isinstance(strategy, PerMember):
         return _run_chunks(
             functools.partial(_vmapped, fn), xs, chunk_size=chunk_size, devices=devices, progress=progress
@@ -272,6 +285,15 @@ def batch_map(
             run = lambda c: _mapped_per_device(fn, c, mesh)  # noqa: E731
         return _run_chunks(run, xs, chunk_size=chunk_size, devices=devices, progress=progress, batched=False)
     raise TypeError(f"strategy must be Sequential() or PerMember(), got {strategy!r}")
+
+
+def _batch_chunk(xs: PyTree, fn: Callable, strategy: Sequential | PerMember | None) -> PyTree:
+    """A worker's share of :func:`batch_map`: the chunk, on this process's devices."""
+    return batch_map(fn, xs, strategy=strategy, progress=False)
+
+
+def _name(fn: Any) -> str:
+    return getattr(fn, "__qualname__", type(fn).__qualname__)
 
 
 def _whole(result):
@@ -291,6 +313,46 @@ class _PerMemberRun(eqx.Module):
 def _lockstep_run(materials: Material, scenario: Ref, outputs: Callable, averaged: bool):
     batch = lockstep_core(materials, scenario, averaged)
     return eqx.filter_vmap(outputs)(batch.result), batch.ok
+
+
+def _formulations(materials: Material | Heterogeneous, scenario: Scenario) -> np.ndarray | None:
+    """Which members run on the averaged nodal volume, where a concrete batch's ν fall
+    on both sides of ``volumetric="auto"``'s switch (else None: one formulation)."""
+    sides = _sides(materials, scenario)
+    return sides if sides is not None and 0 < sides.sum() < len(sides) else None
+
+
+def _sides(materials: Material | Heterogeneous, scenario: Scenario) -> np.ndarray | None:
+    """Whether each member runs on the averaged nodal volume (None: ν traced)."""
+    m = materials.materials if isinstance(materials, Heterogeneous) else materials
+    try:
+        nus = np.asarray(m.poisson, float)
+    except Exception:  # noqa: BLE001 - traced
+        return None
+    nus = nus.reshape(nus.shape[0], -1).max(axis=1)
+    disc = scenario.discretisation
+    return np.array([disc.resolve(float(v)).averaged for v in nus])
+
+
+def _batch_averaged(materials: Material | Heterogeneous, scenario: Scenario) -> bool:
+    """The formulation of a batch on one side of the switch (a traced ν: the element
+    one, as :func:`rheojax.simulate` takes)."""
+    sides = _sides(materials, scenario)
+    return bool(sides[0]) if sides is not None else scenario.discretisation.resolve(jnp.zeros(())).averaged
+
+
+def _take(xs: PyTree, idx: np.ndarray) -> PyTree:
+    return jax.tree_util.tree_map(lambda x: x[np.asarray(idx)], xs)
+
+
+@functools.lru_cache(maxsize=16)
+def _pinned(scenario: Ref, averaged: bool) -> Ref:
+    """The scenario with the volumetric formulation of the batch written in (a member's
+    ν is traced inside the batch, where ``volumetric="auto"`` could not read it); one
+    object per scenario and formulation, so that a sweep compiles once."""
+    sc: Scenario = scenario.obj
+    pinned = sc.pin_volumetric(1.0 if averaged else -1.0)  # any ν on the batch's side of the switch
+    return scenario if pinned is sc else Ref(pinned)
 
 
 def _default_strategy(scenario: Scenario) -> Lockstep | Sequential | PerMember:
@@ -325,6 +387,8 @@ def sweep_simulate(
     devices: Sequence | None = None,
     progress: bool | None = None,
     with_status: bool = False,
+    executor: Any | None = None,
+    store: str | os.PathLike | None = None,
 ) -> PyTree:
     """Simulate one scenario for a batch of materials (leading axis).
 
@@ -337,11 +401,21 @@ def sweep_simulate(
             docstring).
         strategy: :class:`Sequential` (the default on CPU), :class:`Lockstep` (the
             default elsewhere where it applies: no instruments, small strain) or
-            :class:`PerMember`.
+            :class:`PerMember`. A batch whose Poisson's ratios fall on both sides of
+            ``volumetric="auto"``'s switch runs as two sweeps, one per formulation:
+            each member on the one :func:`rheojax.simulate` chooses for it.
         chunk_size: members per compiled call (default: what fits in memory).
         devices: devices to shard each chunk over (default: all).
         progress: a progress bar over the chunks.
         with_status: also return which members succeeded, ``(outputs, ok)``.
+        executor: run the chunks on a Dask ``distributed.Client`` (e.g.
+            :func:`rheojax.sweep.local_cluster`) or any
+            :class:`concurrent.futures.Executor`: each chunk is this sweep, run
+            locally on a worker, and the results come back in order
+            (:mod:`rheojax.sweep._executors`). ``chunk_size`` then defaults to four
+            chunks per worker; ``devices`` are each worker's own.
+        store: a folder that keeps every finished chunk (npz, with a manifest): a
+            rerun with the same arguments computes only the missing chunks.
 
     Failed members (a run that stops being finite or uses up ``max_steps``) have NaN
     outputs and are named in a :class:`SweepWarning`.
@@ -352,6 +426,35 @@ def sweep_simulate(
     if not is_batch:
         raise ValueError("sweep_simulate takes a batch of materials: rheojax.sweep.stack([...])")
     outputs = _whole if outputs is None else outputs
+    if executor is not None or store is not None:
+        task = (_simulate_chunk, (scenario, outputs, strategy), {})
+        key = f"simulate {_name(outputs)} {type(strategy).__name__} {batch_digest(scenario)}"
+        (out, ok), _ = run_chunks_on(
+            executor, task, materials, chunk_size=chunk_size, store=store, progress=progress, key=key
+        )
+        _warn_failed(np.asarray(ok))
+        return (out, ok) if with_status else out
+    sides = _formulations(materials, scenario)
+    if sides is not None:  # ν on both sides of "auto"'s switch: one sweep per formulation
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SweepWarning)
+            parts = [
+                sweep_simulate(
+                    _take(materials, np.flatnonzero(sides == a)),
+                    scenario,
+                    outputs=outputs,
+                    strategy=strategy,
+                    chunk_size=chunk_size,
+                    devices=devices,
+                    progress=progress,
+                    with_status=True,
+                )
+                for a in (False, True)
+            ]
+        order = np.argsort(np.r_[np.flatnonzero(~sides), np.flatnonzero(sides)], kind="stable")
+        out, ok = jax.tree_util.tree_map(lambda *ys: np.concatenate([np.asarray(y) for y in ys])[order], *parts)
+        _warn_failed(ok)
+        return (out, ok) if with_status else out
     if strategy is None:
         strategy = _default_strategy(scenario)
     if isinstance(strategy, Lockstep):
@@ -364,10 +467,11 @@ def sweep_simulate(
         averaged = batch_discretisation(materials, scenario)
         run = lambda xs: _lockstep_run(xs, ref, outputs, averaged)  # noqa: E731
     elif isinstance(strategy, PerMember):
-        run = functools.partial(_vmapped, _PerMemberRun(Ref(scenario), outputs))
+        ref = _pinned(Ref(scenario), _batch_averaged(materials, scenario))
+        run = functools.partial(_vmapped, _PerMemberRun(ref, outputs))
     elif isinstance(strategy, Sequential):
         mesh = _device_mesh(devices)
-        ref = Ref(scenario)
+        ref = _pinned(Ref(scenario), _batch_averaged(materials, scenario))
         run = lambda xs: _mapped(_PerMemberRun(ref, outputs), xs, mesh)  # noqa: E731
     else:
         raise TypeError(f"strategy must be Lockstep(), Sequential() or PerMember(), got {strategy!r}")
@@ -377,6 +481,11 @@ def sweep_simulate(
     vmapped = not isinstance(strategy, Sequential)
     out, ok = _run_chunks(run, materials, chunk_size=chunk_size, devices=devices, progress=progress, batched=vmapped)
     ok = np.asarray(ok)
+    _warn_failed(ok)
+    return (out, ok) if with_status else out
+
+
+def _warn_failed(ok: np.ndarray) -> None:
     if not ok.all():
         bad = np.flatnonzero(~ok)
         shown = ", ".join(str(int(i)) for i in bad[:20]) + (" ..." if len(bad) > 20 else "")
@@ -384,9 +493,18 @@ def sweep_simulate(
             f"{len(bad)} of {len(ok)} members failed (non-finite state or max_steps reached): {shown}; "
             "their outputs are NaN or incomplete",
             SweepWarning,
-            stacklevel=2,
+            stacklevel=3,
         )
-    return (out, ok) if with_status else out
+
+
+def _simulate_chunk(
+    materials: Material | Heterogeneous, scenario: Scenario, outputs: Callable, strategy: Any
+) -> tuple[PyTree, np.ndarray]:
+    """A worker's share of :func:`sweep_simulate`: the chunk, with which members
+    succeeded (the caller reports the failures of the whole batch)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SweepWarning)
+        return sweep_simulate(materials, scenario, outputs=outputs, strategy=strategy, progress=False, with_status=True)
 
 
 def sweep_analytic(
