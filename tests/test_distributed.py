@@ -156,3 +156,33 @@ def test_a_process_pool_sweep_equals_the_local_sweep():
     with concurrent.futures.ProcessPoolExecutor(2, mp_context=ctx) as pool:
         out = sweep_simulate(MATS, SC, outputs=peak, executor=pool)
     assert np.allclose(out, sweep_simulate(MATS, SC, outputs=peak), rtol=1e-12, atol=0)
+
+
+@pytest.mark.extended  # ~2 min: FE fits compile here and on both workers
+def test_a_batch_of_fe_fits_on_a_cluster_equals_the_fits_here(client):
+    """Every specimen of a series fitted on the cluster gives the fit made here; a
+    specimen whose fit cannot run is reported and the others are kept."""
+    from rheojax.estimate import synthetic_experiment
+    from rheojax.io import Experiment
+    from rheojax.sweep import fit_many
+
+    prot = rj.push_hold_release(1e-3, 5.0, 10.0, 30.0)
+    sc = rj.flat_compression(MESH, prot, body=rj.Body(thickness=0.03), switch=rj.Switch("time"), rtol=1e-9)
+    truth = rj.Material(0.3, [3e4, 1e4], [1.5e5, 1e4], [5e4, 2e3])
+    exps = [
+        synthetic_experiment(
+            truth, sc, frame_times=[0.0], force_times=np.linspace(0, 30, 61), force_noise=0.003, seed=s
+        )
+        for s in (1, 2)
+    ]
+    exps = [Experiment(e.scenario, e.t, e.force, None, None, None, "force only") for e in exps]
+    short = Experiment(sc, exps[0].t[:3], exps[0].force[:3], None, None, None, "too short")
+    kw = dict(params={"poisson": {"value": 0.3, "vary": False}}, max_iterations=3)
+    here = fit_many(exps, **kw)
+    with pytest.warns(SweepWarning, match=r"1 of 3 fits failed \(2: DataError"):
+        there = fit_many([*exps, short], executor=client, **kw)
+    assert there[2] is None
+    for a, b in zip(here, there[:2]):
+        assert a is not None and b is not None and a.names == b.names
+        assert np.allclose(np.asarray(a.theta), np.asarray(b.theta), rtol=1e-12, atol=0)
+        assert np.allclose(np.asarray(a.se), np.asarray(b.se), rtol=1e-10, atol=0)

@@ -7,11 +7,13 @@ of simulations advances in time; :func:`simulate_lockstep` is the shared-step on
 ``executor=`` runs a sweep's chunks on a Dask cluster (:func:`local_cluster`, or a
 ``distributed.Client`` of a scheduler) or a process pool; ``store=`` keeps every
 finished chunk, so that an interrupted sweep resumes where it stopped.
+:func:`fit_many` runs a batch of FE-route fits the same way, one task per fit.
 """
 
 from __future__ import annotations
 
 from ._executors import local_cluster
+from ._fits import fit_many
 from ._lockstep import BatchResult, lockstep_supported, simulate_lockstep
 from ._store import StoreError
 from ._sweep import (
@@ -43,4 +45,5 @@ __all__ = [
     "lockstep_supported",
     "local_cluster",
     "StoreError",
+    "fit_many",
 ]
