@@ -205,7 +205,11 @@ def test_deadlock_risk_is_named_where_batched_lapack_kernels_can_deadlock():
     assert deadlock_risk() is None  # this suite runs each worker on one core (conftest)
 
 
-@pytest.mark.parametrize("strategy", [Sequential(), Lockstep()], ids=["sequential", "lockstep"])
+@pytest.mark.parametrize(
+    "strategy",
+    [Sequential(), pytest.param(Lockstep(), marks=pytest.mark.slow)],  # the split comes before the strategy
+    ids=["sequential", "lockstep"],
+)
 def test_a_batch_across_the_volumetric_switch_runs_each_member_on_its_own_formulation(strategy):
     """With volumetric = "auto" a member with ν at or above the switch runs on the
     averaged nodal volume, as rheojax.simulate runs it, whatever the batch around it."""
