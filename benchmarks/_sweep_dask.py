@@ -9,7 +9,8 @@ core, in the same run. Prints one JSON line.
   ``sweep_four_step(..., executor=client)`` against a loop of the jitted estimator.
 
 For each: the first call on the cluster (the workers compile), the median of repeated
-calls (compiled once per worker), the speedup over the loop, the efficiency (speedup /
+calls (compiled once per worker), the speedup over the loop and over the same sweep
+run in this process on one core, the efficiency (speedup /
 workers) and the overhead per chunk: (workers x wall - loop) / chunks, the time a chunk
 costs beyond its share of the work (scheduling, transfer, imbalance). From those, the
 time of 10^6 four-step fits on 100 such workers, on paper.
@@ -48,6 +49,7 @@ def main(n: int, n_fits: int, repeats: int, workers: int, chunks_per_worker: int
 
     jax.config.update("jax_enable_x64", True)
     import numpy as np
+    from _timing import timed_calls
 
     import rheojax as rj
     from rheojax.estimate import FourStepData, four_step_estimator, random_materials
@@ -67,6 +69,8 @@ def main(n: int, n_fits: int, repeats: int, workers: int, chunks_per_worker: int
     loop = [float(one(m)) for m in mats]
     t_loop = time.perf_counter() - t0
     chunk = -(-n // (chunks_per_worker * workers))
+    _, _, t_local = timed_calls(lambda: sweep_simulate(batch, sc, outputs=peak), repeats)
+    out["sims_local_sweep_one_core_s"] = round(t_local, 3)
     out["sims"] = _cluster_part(
         lambda: sweep_simulate(batch, sc, outputs=peak, executor=client, chunk_size=chunk),
         t_loop,
@@ -94,6 +98,8 @@ def main(n: int, n_fits: int, repeats: int, workers: int, chunks_per_worker: int
     t_loop = time.perf_counter() - t0
     fb = stack(datas)
     chunk = -(-n_fits // (chunks_per_worker * workers))
+    _, _, t_local = timed_calls(lambda: sweep_four_step(est, fb).E[:, 0], repeats)
+    out["fits_local_sweep_one_core_s"] = round(t_local, 3)
     out["fits"] = _cluster_part(
         lambda: sweep_four_step(est, fb, executor=client, chunk_size=chunk).E[:, 0],
         t_loop,
@@ -104,6 +110,8 @@ def main(n: int, n_fits: int, repeats: int, workers: int, chunks_per_worker: int
         np.asarray(loop_e),
     )
     log("fits", out["fits"])
+    for part in ("sims", "fits"):  # the cluster against the same sweep in this process, on one core
+        out[part]["speedup_vs_local_sweep"] = round(out[f"{part}_local_sweep_one_core_s"] / out[part]["cluster_s"], 2)
     f = out["fits"]
     per_fit = f["cluster_s"] * workers / n_fits  # worker-seconds per fit, overheads included
     out["paper_1e6_fits_on_100_workers_s"] = round(1e6 * per_fit / 100, 1)
