@@ -187,10 +187,9 @@ class FourStepResult(eqx.Module):
 
 class MarkerGeometry(eqx.Module):
     """The analytic patterns of a scenario (:func:`rheojax.estimate.geometry_factor`)
-    at the markers -- or, given a recovery travel instead (``recovery``), at the
-    probe on the contact face: one datum, the face's least compression along the push
-    (:meth:`rheojax.io.Recovery.travel_of`), as a (1, 1) array (step 3 solves for
-    the sign of the residual scale, which the least compression is not linear in)."""
+    at the markers. Without markers but with a recovery travel (``recovery``), step 3
+    compares the residual pattern at the probe instead: the face's least compression
+    along the push (:meth:`rheojax.io.Recovery.travel_of`)."""
 
     scenario: Scenario
     elements: np.ndarray
@@ -199,8 +198,6 @@ class MarkerGeometry(eqx.Module):
 
     def at_markers(self, field: Float[Array, " ndof"]) -> Float[Array, "M d"]:
         d = self.scenario.mesh.dim
-        if self.recovery is not None:
-            return self.recovery.travel_of(field.reshape(-1, d)).reshape(1, 1)
         return marker_values(self.scenario.mesh, self.elements, self.weights, field.reshape(-1, d))
 
     def held(self, gamma: Float[ArrayLike, ""]) -> tuple[Float[Array, ""], Float[Array, "M d"], float]:

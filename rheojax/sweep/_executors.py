@@ -26,7 +26,7 @@ import hashlib
 import os
 import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,7 +36,16 @@ from jaxtyping import PyTree
 
 from ._store import ChunkStore
 
-__all__ = ["WorkerConfig", "Payload", "run_chunks_on", "local_cluster", "is_dask_client", "batch_digest"]
+__all__ = [
+    "WorkerConfig",
+    "Payload",
+    "run_chunks_on",
+    "as_finished",
+    "batch_size",
+    "local_cluster",
+    "is_dask_client",
+    "batch_digest",
+]
 
 
 @dataclass(frozen=True)
@@ -131,7 +140,8 @@ def batch_digest(xs: PyTree) -> str:
     return h.hexdigest()
 
 
-def _batch_size(xs) -> int:
+def batch_size(xs: PyTree) -> int:
+    """The common leading (batch) size of the pytree's leaves."""
     sizes = {int(np.shape(x)[0]) for x in jax.tree_util.tree_leaves(xs)}
     if len(sizes) != 1:
         raise ValueError(f"all leaves need the same leading batch size, got {sorted(sizes)}")
@@ -172,7 +182,7 @@ def run_chunks_on(
     (with the batch's digest it must match the store's). ``retries``: Dask's retries of
     a chunk whose task failed (a worker lost counts against Dask's own
     ``allowed-failures``)."""
-    B = _batch_size(xs)
+    B = batch_size(xs)
     if B == 0:
         raise ValueError("the batch is empty")
     workers = 1 if executor is None else _n_workers(executor)
@@ -187,7 +197,7 @@ def run_chunks_on(
         )
     done = {} if st is None else {k: st.load(k) for k in st.done()}
     todo = [k for k in range(len(starts)) if k not in done]
-    finished = _finished(executor, task, xs, todo, starts, chunk_size, B, retries)
+    finished = as_finished(executor, task, todo, lambda k: _chunk(xs, starts[k], chunk_size, B), retries)
     if progress is None:
         progress = len(starts) > 1 and sys.stderr.isatty()
     bar = None
@@ -230,15 +240,22 @@ def run_chunks_on(
     return result, {"chunks": len(starts), "computed": len(computed), "reused": len(starts) - len(computed)}
 
 
-def _finished(executor, task, xs, todo, starts, chunk_size, B, retries):
-    """(chunk index, a function that returns its outputs or raises its error), as the
-    chunks finish: run here one after another (no executor), or on the executor."""
+def as_finished(
+    executor: Any | None,
+    task: tuple[Callable, tuple, dict],
+    keys: Sequence[int],
+    chunk_of: Callable[[int], PyTree],
+    retries: int = 2,
+) -> Iterator[tuple[int, Callable[[], PyTree]]]:
+    """Run ``task`` = (fn, args, kwargs) on the chunk ``chunk_of(k)`` of every key, and
+    yield (k, a function that returns its outputs or raises its error) as the chunks
+    finish: here, one after another (no executor), or on the executor (a Dask client
+    gets the task once per worker, with ``retries``)."""
     if executor is None:
         fn, args, kwargs = task
-        for k in todo:
-            out = None
+        for k in keys:
             try:
-                out = jax.tree_util.tree_map(np.asarray, fn(_chunk(xs, starts[k], chunk_size, B), *args, **kwargs))
+                out = jax.tree_util.tree_map(np.asarray, fn(chunk_of(k), *args, **kwargs))
             except Exception as e:
                 yield k, functools.partial(_reraise, e)
                 continue
@@ -249,14 +266,11 @@ def _finished(executor, task, xs, todo, starts, chunk_size, B, retries):
         from distributed import as_completed
 
         shared = executor.scatter(payload, broadcast=True, hash=False)  # a key of its own: no race with a release
-        futures = {
-            executor.submit(run_chunk, shared, _chunk(xs, starts[k], chunk_size, B), retries=retries, pure=False): k
-            for k in todo
-        }
+        futures = {executor.submit(run_chunk, shared, chunk_of(k), retries=retries, pure=False): k for k in keys}
         for fut in as_completed(list(futures)):
             yield futures[fut], fut.result
         return
-    futures = {executor.submit(run_chunk, payload, _chunk(xs, starts[k], chunk_size, B)): k for k in todo}
+    futures = {executor.submit(run_chunk, payload, chunk_of(k)): k for k in keys}
     for fut in concurrent.futures.as_completed(list(futures)):
         yield futures[fut], fut.result
 

@@ -12,7 +12,7 @@ from typing import Any
 
 from ..estimate._fe_fit import FEFit, fit_fe
 from ..io._experiment import Experiment
-from ._executors import Payload, is_dask_client, run_chunk
+from ._executors import as_finished
 from ._sweep import SweepWarning
 
 __all__ = ["fit_many"]
@@ -56,34 +56,14 @@ def fit_many(
     results: list[FEFit | None] = [None] * len(exps)
     errors: dict[int, str] = {}
 
-    def done(k: int, get) -> None:
+    task = (_one_fit, (exps, kwargs), {})
+    for k, get in as_finished(executor, task, range(len(exps)), lambda k: np.array([k])):
         try:
             results[k] = get()[0]
         except Exception as e:  # noqa: BLE001 - reported, not fatal
             errors[k] = f"{type(e).__name__}: {e}"
         if bar is not None:
             bar.update(1)
-
-    if executor is None:
-        for k in range(len(exps)):
-            done(k, lambda k=k: _one_fit(np.array([k]), exps, kwargs))
-    else:
-        payload = Payload.of(_one_fit, (exps, kwargs), {})
-        if is_dask_client(executor):
-            from distributed import as_completed
-
-            shared = executor.scatter(payload, broadcast=True, hash=False)
-            futures = {
-                executor.submit(run_chunk, shared, np.array([k]), retries=2, pure=False): k for k in range(len(exps))
-            }
-            for fut in as_completed(list(futures)):
-                done(futures[fut], fut.result)
-        else:
-            import concurrent.futures
-
-            futures = {executor.submit(run_chunk, payload, np.array([k])): k for k in range(len(exps))}
-            for fut in concurrent.futures.as_completed(list(futures)):
-                done(futures[fut], fut.result)
     if bar is not None:
         bar.close()
     if errors:

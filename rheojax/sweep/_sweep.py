@@ -51,7 +51,7 @@ from ..sim._protocol import Trajectory
 from ..sim._scenario import Scenario
 from ..sim._simulate import simulate
 from ..sim._static import Ref
-from ._executors import batch_digest, run_chunks_on
+from ._executors import batch_digest, batch_size, run_chunks_on
 from ._lockstep import batch_discretisation, lockstep_core, lockstep_supported
 
 __all__ = [
@@ -96,13 +96,6 @@ class PerMember(eqx.Module):
 def stack(items: Sequence) -> object:
     """Stack a list of pytrees (e.g. Materials) along a new leading batch axis."""
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *items)
-
-
-def _batch_size(xs) -> int:
-    sizes = {int(np.shape(x)[0]) for x in jax.tree_util.tree_leaves(xs)}
-    if len(sizes) != 1:
-        raise ValueError(f"all leaves need the same leading batch size, got {sorted(sizes)}")
-    return sizes.pop()
 
 
 def _pad(xs, n: int):
@@ -169,7 +162,7 @@ def _run_chunks(
 ) -> PyTree:
     """``run`` (a batch -> batched outputs) over ``xs`` in chunks, sharded over devices.
     ``batched``: whether ``run`` vmaps (and so may hit :func:`deadlock_risk`)."""
-    B = _batch_size(xs)
+    B = batch_size(xs)
     if B == 0:
         raise ValueError("the batch is empty")
     if batched:  # only a vmapped batch runs batched LAPACK kernels
@@ -475,7 +468,7 @@ def sweep_simulate(
         run = lambda xs: _mapped(_PerMemberRun(ref, outputs), xs, mesh)  # noqa: E731
     else:
         raise TypeError(f"strategy must be Lockstep(), Sequential() or PerMember(), got {strategy!r}")
-    B = _batch_size(materials)
+    B = batch_size(materials)
     if chunk_size is None:
         chunk_size = _auto_chunk(scenario, B)
     vmapped = not isinstance(strategy, Sequential)
