@@ -130,7 +130,7 @@ def test_a_fitted_material_simulates_again_from_its_file(tmp_path):
         (["--fix", "poisson"], "expected NAME=VALUE"),
         (["--bound", "E1=5"], "expected NAME=LO:HI"),
         (["--fix", "E1=5", "--bound", "E1=10:20"], "outside its bounds"),
-        (["--fix", "E1=4e4", "--route", "analytic"], "the analytic route takes --fix poisson=V only"),
+        (["--init", str(EX / "experiment_clay" / "truth.json"), "--route", "analytic"], "--init is the FE route's"),
         (["--init", "missing.toml"], "does not exist"),
     ],
 )
@@ -171,25 +171,13 @@ def test_fit_of_a_force_only_record_and_a_fixed_poisson_ratio(tmp_path):
     assert p["poisson"] == 0.29 and p["deformation_set"] is None
     assert p["not_estimated"] == ["poisson", "eta_deformation1", "eta_deformation2"]
     assert rj.Material.from_file(out / "material.toml").poisson == 0.29
+    # with markers, a fixed Poisson's ratio skips step 1, and a bound holds in step 2
     out2 = tmp_path / "mk"
-    assert (
-        main(
-            [
-                "fit",
-                str(src / "experiment.toml"),
-                "--route",
-                "analytic",
-                "--fix",
-                "poisson=0.29",
-                "--out",
-                str(out2),
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+    args = ["fit", str(src / "experiment.toml"), "--route", "analytic", "--fix", "poisson=0.29"]
+    assert main([*args, "--bound", "E1=:3e4", "--out", str(out2), "--quiet"]) == 0  # E1's truth: 3.77e4
     p2 = json.loads((out2 / "params.json").read_text())
     assert p2["poisson"] == 0.29 and p2["not_estimated"] == ["poisson"] and len(p2["deformation_set"]) == 2
+    assert p2["fixed"] == ["poisson"] and 2.9e4 < p2["E1"] <= 3e4  # on the bound, not merely below it
 
 
 def test_a_3d_run_without_meshio_says_so_first_and_writes_the_rest(tmp_path, capsys, monkeypatch):

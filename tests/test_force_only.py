@@ -39,6 +39,12 @@ def test_the_four_step_route_fits_the_force_set_and_says_the_rest_is_undetermine
     # without a Poisson's ratio it assumes one, and says so
     with pytest.warns(IdentifiabilityWarning, match=r"does not determine Poisson's ratio .*assumed 0.3"):
         estimate_analytic(force_only)
+    # or, where bounds rule that out, the middle of the bounds; a deformation set given
+    # is reported as given
+    spec = {"poisson": {"min": 0.45, "max": 0.49}, "eta_deformation1": {"value": 1e5, "vary": False}}
+    with pytest.warns(IdentifiabilityWarning, match=r"assumed 0.47"):
+        fb, _ = estimate_analytic(force_only, params=spec)
+    assert float(fb.poisson) == pytest.approx(0.47, rel=1e-15) and float(fb.eta_deformation[0]) == 1e5
     # markers are not needed, a release is
     with pytest.raises(ValueError, match="poisson must lie in"):
         estimate_analytic(force_only, poisson=0.5)

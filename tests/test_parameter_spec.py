@@ -14,6 +14,7 @@ from rheojax.estimate import (
     IdentifiabilityWarning,
     Param,
     ParameterSpec,
+    estimate_analytic,
     fit_fe,
     material_to_theta,
     param_names,
@@ -22,6 +23,7 @@ from rheojax.estimate import (
     parse_params,
     synthetic_experiment,
 )
+from rheojax.io import DataError
 
 NAMES = param_names(2, False)
 TRUTH = rj.Material(0.3, [3e4, 1e4], [3e5, 2e4], [1e5, 5e3])
@@ -173,3 +175,56 @@ def test_material_files_round_trip(tmp_path):
     (tmp_path / "odd.json").write_text(json.dumps({"poisson": 0.3, "E1": 1.0, "c1": 2.0, "nu": 1}))
     with pytest.raises(rj.MaterialError, match="unknown material key 'nu'"):
         rj.Material.from_file(tmp_path / "odd.json")
+
+
+def _analytic(experiment, params=None):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
+        return estimate_analytic(experiment, params=params)[0]
+
+
+def _four_step_values(r):
+    return np.r_[r.poisson, r.E, r.eta_force, r.eta_deformation]
+
+
+def test_the_analytic_route_holds_bounds_and_fixed_values_in_every_step(experiment):
+    """Each step's bound holds where the step's unbounded optimum lies beyond it (step
+    1: ν = 0.3 < 0.31; step 2: E1 = 3e4 > 2.5e4; step 4: η⁻1 ≈ 3.9e5 > 9e4, the route's
+    bias on switched data), the deformation set keeps step 3's sum, and the bounded fit
+    is the fit with the bounded parameters fixed where it ended (the others at their
+    optimum given them)."""
+    free = _analytic(experiment)
+    assert float(free.poisson) < 0.31 and float(free.E[0]) > 2.5e4 and float(free.eta_deformation[0]) > 9e4
+    bounds = {"poisson": {"min": 0.31, "max": 0.4}, "E1": {"max": 2.5e4}, "eta_deformation1": {"max": 9e4}}
+    b = _analytic(experiment, bounds)
+    assert 0.31 <= float(b.poisson) < 0.3101 and 2.49e4 < float(b.E[0]) <= 2.5e4
+    assert 8.9e4 < float(b.eta_deformation[0]) <= 9e4
+    assert float(jnp.sum(b.eta_deformation) + b.c3) == pytest.approx(float(b.sum_c), rel=1e-12)
+    assert float(b.losses[1]) > float(free.losses[1])  # the bound costs fit
+    fixed = {
+        "poisson": {"value": float(b.poisson), "vary": False},
+        "E1": {"value": float(b.E[0]), "vary": False},
+        "eta_deformation1": {"max": 9e4},
+    }
+    f = _analytic(experiment, fixed)
+    assert float(f.poisson) == float(b.poisson) and float(f.E[0]) == float(b.E[0])  # held exactly
+    assert np.max(np.abs(_four_step_values(f) / _four_step_values(b) - 1)) < 1e-6
+    d = f.to_dict()
+    assert d["fixed"] == ["poisson", "E1"] and d["standard_errors"]["E1"] is None
+    assert d["standard_errors"]["poisson"] is None and d["standard_errors"]["E2"] > 0
+    assert d["not_estimated"] == ["poisson"]
+    # bounds that are not active change nothing (the unbounded path is the same code)
+    loose = {"poisson": {"min": 0.1}, "E1": {"min": 1.0, "max": 1e9}, "eta_deformation1": {"min": 1.0}}
+    lo = _analytic(experiment, loose)
+    assert np.max(np.abs(_four_step_values(lo) / _four_step_values(free) - 1)) < 1e-8
+
+
+def test_the_analytic_route_refuses_bounds_that_cannot_hold(experiment):
+    with pytest.raises(DataError, match=r"bounds on eta_deformation_i cannot hold .* = sum_c - c_parallel = \d+ Pa s"):
+        _analytic(experiment, {"eta_deformation1": {"min": 1e7}})
+    with pytest.raises(ValueError, match="poisson=0.3 and params fix poisson at 0.29"):
+        estimate_analytic(experiment, poisson=0.3, params={"poisson": {"value": 0.29, "vary": False}})
+    with pytest.raises(ValueError, match="free at least one of E1, E2, eta_force1, eta_force2"):
+        estimate_analytic(experiment, params={n: {"value": 1e4, "vary": False} for n in NAMES[1:5]})
+    with pytest.raises(ValueError, match=r"params\['E1'\] is fixed without a value"):
+        estimate_analytic(experiment, params={"E1": {"vary": False}})

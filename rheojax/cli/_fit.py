@@ -43,8 +43,10 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
     spec = _param_spec(args)  # bad flags fail before any work
     init = Material.from_file(args.init) if args.init else None
     nu = fixed_poisson(spec)
-    if args.route == "analytic" and (set(spec) - {"poisson"} or (spec and nu is None) or init is not None):
-        raise DataError("of --fix, --bound and --init, the analytic route takes --fix poisson=V only")
+    if args.route == "analytic" and init is not None:
+        raise DataError(
+            "--init: the analytic route starts each step from its own grid search; --init is the FE route's"
+        )
     exp = heartbeat(lambda: load_experiment(args.experiment), f"reading {args.experiment}", args.quiet)
     mode = mode_from_name(args.mode) if args.mode else None
     truth = _read_truth(args.truth) if args.truth else None
@@ -89,7 +91,10 @@ def cmd_fit(args) -> int:  # noqa: C901 - one command's steps in order
         plot_comparison(res, exp, folder.file("fit.png"))
     else:
         if args.route == "analytic":
-            fs, wall = estimate_analytic(exp, n_branches=args.branches, fit_c3=args.fit_c3, poisson=nu)
+            try:
+                fs, wall = estimate_analytic(exp, n_branches=args.branches, fit_c3=args.fit_c3, params=spec)
+            except ValueError as e:
+                raise DataError(f"--fix/--bound: {e}") from None
             params, mat = fs.to_dict(), fs.material
             params["wall_s_after_jit"] = wall
         else:
@@ -138,7 +143,7 @@ def material_toml(material, comment: str) -> str:
 
 
 def _param_spec(args) -> dict:
-    """The FE route's ``params`` from ``--fix NAME=V`` and ``--bound NAME=LO:HI``."""
+    """The routes' ``params`` from ``--fix NAME=V`` and ``--bound NAME=LO:HI``."""
     from ..estimate import param_names, parse_assignment, parse_bound, parse_params
     from ..io import DataError
 

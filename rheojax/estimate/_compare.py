@@ -70,12 +70,12 @@ def compare(
     params: Mapping[str, Any] | None = None,
     max_iterations: int = 60,
 ) -> dict:
-    """Run both routes and evaluate them (see module docstring); ``init``, ``params``
-    and ``max_iterations`` go to the FE route (:func:`rheojax.estimate.fit_fe`), and a
-    Poisson's ratio fixed in ``params`` to both."""
+    """Run both routes and evaluate them (see module docstring); ``init`` and
+    ``max_iterations`` go to the FE route (:func:`rheojax.estimate.fit_fe`), ``params``
+    (fixed and bounded parameters) to both."""
     t0 = time.perf_counter()
     nu = fixed_poisson(params)
-    fs, wall_jit = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3, poisson=nu)
+    fs, wall_jit = estimate_analytic(experiment, n_branches=n_branches, fit_c3=fit_c3, params=params)
     t_analytic = time.perf_counter() - t0
     t0 = time.perf_counter()
     fe = fit_fe(

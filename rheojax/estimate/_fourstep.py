@@ -29,9 +29,10 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import equinox as eqx
@@ -46,6 +47,9 @@ from ..sim._material import Material
 from ..sim._protocol import Trajectory
 from ..sim._scenario import Scenario
 from . import _analytic as analytic
+from ._coords import POISSON_RANGE, logit_from_poisson, poisson_from_logit
+from ._parameters import param_names
+from ._spec import Param, ParameterSpec, parse_params
 from ._uncertainty import IdentifiabilityWarning, gauss_newton_covariance
 
 __all__ = [
@@ -65,21 +69,6 @@ __all__ = [
     "logit_from_poisson",
     "least_squares",
 ]
-
-_GAMMA_LO, _GAMMA_HI = -0.9, 0.499
-POISSON_RANGE = (_GAMMA_LO, _GAMMA_HI)
-"""The open interval of Poisson's ratios the routes estimate or take as given."""
-
-
-def poisson_from_logit(s: Float[ArrayLike, ""]) -> Float[Array, ""]:
-    """The logistic map from R onto Poisson's ratios in (-0.9, 0.499)."""
-    return _GAMMA_LO + (_GAMMA_HI - _GAMMA_LO) * jax.nn.sigmoid(s)
-
-
-def logit_from_poisson(g: Float[ArrayLike, "*n"]) -> Float[Array, "*n"]:
-    """Inverse of :func:`poisson_from_logit`."""
-    x = (g - _GAMMA_LO) / (_GAMMA_HI - _GAMMA_LO)
-    return jnp.log(x) - jnp.log1p(-x)
 
 
 def _rms(x, w=None):
@@ -150,6 +139,7 @@ class FourStepResult(eqx.Module):
     unresolved: Bool[Array, " N"]
     poisson_given: bool = eqx.field(static=True, default=False)
     force_only: bool = eqx.field(static=True, default=False)
+    fixed: tuple[str, ...] = eqx.field(static=True, default=())
 
     @property
     def c(self) -> Float[Array, " N"]:
@@ -169,13 +159,20 @@ class FourStepResult(eqx.Module):
         out["losses"] = {
             f"step{k + 1}": float(v) if np.isfinite(v) else None for k, v in enumerate(np.asarray(self.losses))
         }
-        se = {"poisson": float(self.se_poisson) if np.isfinite(float(self.se_poisson)) else None}
+
+        def num(x):
+            x = float(x)
+            return x if np.isfinite(x) else None
+
+        se = {"poisson": num(self.se_poisson)}
         for i in range(len(self.E)):
-            se[f"E{i + 1}"] = float(self.se_E[i])
-            se[f"eta_force{i + 1}"] = float(self.se_eta_force[i])
-        if float(self.c3) > 0 or float(self.se_c3) > 0:
-            se["c_parallel"] = float(self.se_c3)
+            se[f"E{i + 1}"] = num(self.se_E[i])
+            se[f"eta_force{i + 1}"] = num(self.se_eta_force[i])
+        if float(self.c3) > 0 or not float(self.se_c3) == 0:
+            se["c_parallel"] = num(self.se_c3)
         out["standard_errors"] = se
+        if self.fixed:
+            out["fixed"] = list(self.fixed)
         out["force_set"] = [float(x) for x in self.eta_force]
         out["deformation_set"] = None if self.force_only else [float(x) for x in self.eta_deformation]
         if self.force_only or self.poisson_given:
@@ -231,6 +228,12 @@ class FourStepSetup(eqx.Module):
         force_only: no shape data (steps 3-4 are skipped). Without marker frames but
             with a recovery travel (``geometry.recovery``), step 3 fits the probe's
             last travel.
+        poisson_spec: bounds on γ for step 1 (None: none).
+        force_spec: fixed and bounded parameters of step 2, in (log E_i, log η_i⁺[,
+            log c3]) order (None: none).
+        deformation_bounds: (min, max) of each η_i⁻ in step 4 (None: none; a fixed
+            η_i⁻ has min = max).
+        fixed: the parameters the user fixed (no standard errors).
     """
 
     geometry: MarkerGeometry
@@ -246,6 +249,10 @@ class FourStepSetup(eqx.Module):
     rate_margin: float = eqx.field(static=True, default=RATE_MARGIN)
     poisson: float | None = eqx.field(static=True, default=None)
     force_only: bool = eqx.field(static=True, default=False)
+    poisson_spec: ParameterSpec | None = None
+    force_spec: ParameterSpec | None = None
+    deformation_bounds: tuple[tuple[float, float], ...] | None = eqx.field(static=True, default=None)
+    fixed: tuple[str, ...] = eqx.field(static=True, default=())
 
     def basis(
         self, data: FourStepData, G: Float[ArrayLike, ""], sign: float, rates: Float[ArrayLike, " R"]
@@ -268,8 +275,18 @@ def step1_poisson(
         return ((data.u_held - setup.d_held * Lp) / uscale).ravel()
 
     s_grid = logit_from_poisson(jnp.array([0.05, 0.2, 0.35, 0.45]))
+    spec = setup.poisson_spec
+    if spec is not None:  # start inside the bounds, move φ with s = s(φ) within them
+        lo, hi = spec.lo[0], spec.hi[0]
+        margin = 0.01 * (hi - lo) if np.isfinite(hi - lo) else 0.01
+        s_grid = jnp.clip(s_grid, lo + margin, hi - margin)
     costs = jax.vmap(lambda s: jnp.sum(res1(s, None) ** 2))(s_grid)
-    s1 = least_squares(res1, s_grid[jnp.argmin(costs)])
+    s_start = s_grid[jnp.argmin(costs)]
+    if spec is None:
+        s1 = least_squares(res1, s_start)
+    else:
+        to_s = lambda phi: spec.theta(phi)[0]  # noqa: E731
+        s1 = to_s(least_squares(lambda phi, _: res1(to_s(phi), None), spec.phi(s_start[None])))
     gamma = poisson_from_logit(s1)
     G, _, sign = geom.held(gamma)
     loss1 = _rms(res1(s1, None)) * uscale
@@ -388,19 +405,48 @@ def step2_force_set(setup: FourStepSetup, data: FourStepData, G: Float[ArrayLike
     theta2 = least_squares(
         lambda th, _: jnp.concatenate([res2(th, None), wall(th[:N])]), jnp.where(ok, theta_vp, theta0), max_steps=200
     )
+    to_phys = lambda th: jnp.concatenate([th[:N] + th[N : 2 * N], th[N:]])  # noqa: E731  log r + log η = log E
+    spec = setup.force_spec
+    if spec is not None:
+        # fixed and bounded parameters: from the unconstrained optimum moved inside the
+        # bounds (and the fixed values), Levenberg-Marquardt in the free parameters' φ
+        spec = _start_within(spec, to_phys(theta2))
+        th_of = lambda phi: _from_phys(spec.theta(phi), N)  # noqa: E731
+        phi2 = least_squares(
+            lambda phi, _: jnp.concatenate([res2(th_of(phi), None), wall(th_of(phi)[:N])]),
+            spec.phi(spec.theta_fixed),
+            max_steps=200,
+        )
+        theta2 = th_of(phi2)
     r_f, eta_f = jnp.exp(theta2[:N]), jnp.exp(theta2[N : 2 * N])
     E = r_f * eta_f
     _, c3 = model2(theta2)
     loss2 = _rms(res2(theta2, None) * fscale / jnp.sqrt(jnp.maximum(w, 1e-300)) * (w > 0), w)
-    # standard errors in (log E, log η, log c3)
-    to_phys = lambda th: jnp.concatenate([th[:N] + th[N : 2 * N], th[N:]])  # noqa: E731  log r + log η = log E
+    # standard errors in (log E, log η, log c3), of the free parameters only
     J2 = jax.jacfwd(lambda ph: res2(_from_phys(ph, N), None))(to_phys(theta2))
     keep = w > 0
-    cov2, cond2 = gauss_newton_covariance(J2 * keep[:, None], res2(theta2, None) * keep)
-    se_log = jnp.sqrt(jnp.clip(jnp.diag(cov2), 0.0))
+    if spec is None:
+        cov2, cond2 = gauss_newton_covariance(J2 * keep[:, None], res2(theta2, None) * keep)
+        se_log = jnp.sqrt(jnp.clip(jnp.diag(cov2), 0.0))
+    else:
+        free = np.asarray(spec.free, int)
+        cov2, cond2 = gauss_newton_covariance(J2[:, free] * keep[:, None], res2(theta2, None) * keep)
+        se_log = jnp.full(J2.shape[1], jnp.nan).at[free].set(jnp.sqrt(jnp.clip(jnp.diag(cov2), 0.0)))
     se_c3 = c3 * se_log[2 * N] if fit_c3 else jnp.zeros(())
     unresolved = (r_f < np.min(grid)) | (r_f > np.max(grid))
     return ForceSet(r_f, E, eta_f, c3, loss2, E * se_log[:N], eta_f * se_log[N : 2 * N], se_c3, cond2, unresolved)
+
+
+def _start_within(spec: ParameterSpec, theta: Float[Array, " p"]) -> ParameterSpec:
+    """``spec`` starting from ``theta`` moved inside its bounds (1 % of a two-sided
+    range, 0.01 from a one-sided bound, as :meth:`ParameterSpec.build`); fixed
+    parameters keep their values."""
+    lo, hi = np.asarray(spec.lo), np.asarray(spec.hi)
+    margin = np.where(np.isfinite(hi - lo), 0.01 * (hi - lo), 0.01)
+    inside = jnp.clip(theta, jnp.asarray(lo + margin), jnp.asarray(hi - margin))
+    is_free = np.zeros(len(lo), bool)
+    is_free[list(spec.free)] = True
+    return eqx.tree_at(lambda s: s.theta_fixed, spec, jnp.where(is_free, inside, spec.theta_fixed))
 
 
 def step3_sum_c(
@@ -460,8 +506,60 @@ def step4_deformation_set(
     else:
         phi = jnp.zeros(0)
     eta_d = eta_def(phi)
+    bounds = setup.deformation_bounds
+    if bounds is not None:
+        a = np.array([b[0] for b in bounds], float)
+        b = np.array([b[1] for b in bounds], float)
+
+        def res4_eta(eta):
+            B, _ = setup.basis(data, G, sign, E / eta)
+            return (B @ eta + c3 * sign * G * dv - data.force) * jnp.sqrt(w) / fscale
+
+        if np.all(a == b):  # every η_i⁻ given: Σc's constraint is not imposed
+            eta_d = jnp.asarray(a)
+        else:
+            feasible = (jnp.sum(a) <= budget) & (budget <= jnp.sum(b))
+            # from the unconstrained optimum moved into the box on the simplex
+            _, psi = _box_simplex(jnp.zeros(N - 1), a, b, budget, start=jnp.asarray(eta_d))
+            if N > 1:
+                psi = least_squares(lambda p, _: res4_eta(_box_simplex(p, a, b, budget)[0]), psi)
+            eta_d = jnp.where(feasible, _box_simplex(psi, a, b, budget)[0], jnp.nan)
+        loss4 = _rms(res4_eta(eta_d) * fscale / jnp.sqrt(jnp.maximum(w, 1e-300)) * (w > 0), w)
+        return eta_d, loss4
     loss4 = _rms(res4(phi, None) * fscale / jnp.sqrt(jnp.maximum(w, 1e-300)) * (w > 0), w)
     return jnp.asarray(eta_d), loss4
+
+
+def _box_simplex(
+    psi: Float[Array, " k"],
+    a: np.ndarray,
+    b: np.ndarray,
+    total: Float[ArrayLike, ""],
+    start: Float[Array, " N"] | None = None,
+) -> tuple[Float[Array, " N"], Float[Array, " k"]]:
+    """The point of {a ≤ η ≤ b, Σ η = total} of the unconstrained ``psi`` (N - 1 values),
+    by stick-breaking: η_k runs between the least and the most the remaining total and
+    the later bounds leave it, logistically in ψ_k; η_N takes the rest. With ``start``,
+    the ψ of ``start`` moved inside the set (each fraction within [0.01, 0.99]) instead.
+    Returns (η, ψ)."""
+    N = len(a)
+    rest = jnp.asarray(total, float)
+    eta, out = [], []
+    for k in range(N - 1):
+        lo = jnp.maximum(a[k], rest - np.sum(b[k + 1 :]))
+        hi = jnp.minimum(b[k], rest - np.sum(a[k + 1 :]))
+        if start is None:
+            frac = jax.nn.sigmoid(psi[k])
+            p = psi[k]
+        else:
+            frac = jnp.clip((start[k] - lo) / jnp.where(hi > lo, hi - lo, 1.0), 0.01, 0.99)
+            p = jnp.log(frac) - jnp.log1p(-frac)
+        x = lo + (hi - lo) * frac
+        eta.append(x)
+        out.append(p)
+        rest = rest - x
+    eta.append(rest)
+    return jnp.stack(eta), jnp.stack(out) if out else jnp.zeros(0)
 
 
 def four_step(setup: FourStepSetup, data: FourStepData) -> FourStepResult:
@@ -475,8 +573,12 @@ def four_step(setup: FourStepSetup, data: FourStepData) -> FourStepResult:
         geo = analytic.geometry_factor(setup.geometry.scenario, gamma, residual=False)
         G, sign = geo.G, geo.sign
     fset = step2_force_set(setup, data, G, sign)
-    if setup.force_only:
-        sum_c, rho, loss3, eta_d, loss4 = nan, nan, nan, fset.eta, nan
+    if setup.force_only:  # not determined: the force set, within any bounds given
+        eta_d = fset.eta
+        if setup.deformation_bounds is not None:
+            a, b = (np.array(x, float) for x in zip(*setup.deformation_bounds))
+            eta_d = jnp.clip(eta_d, a, b)
+        sum_c, rho, loss3, loss4 = nan, nan, nan, nan
     else:
         sum_c, rho, loss3 = step3_sum_c(setup, data, gamma, G, sign, fset)
         eta_d, loss4 = step4_deformation_set(setup, data, G, sign, fset, sum_c)
@@ -498,6 +600,7 @@ def four_step(setup: FourStepSetup, data: FourStepData) -> FourStepResult:
         unresolved=fset.unresolved,
         poisson_given=setup.poisson is not None,
         force_only=setup.force_only,
+        fixed=setup.fixed,
     )
 
 
@@ -514,6 +617,7 @@ def four_step_estimator(
     rate_grid: int = 24,
     rate_margin: float = RATE_MARGIN,
     poisson: float | None = None,
+    params: Mapping[str, Any] | None = None,
 ):
     """Build the jitted four-step estimator for an experiment's setup.
 
@@ -531,6 +635,15 @@ def four_step_estimator(
     A recovery travel instead of marker frames (:attr:`rheojax.io.Experiment.recovery`)
     is shape data of the contact face: step 1 needs ``poisson`` (or assumes it, as for
     a force record), step 3 fits the last travel sample as the recovered shape.
+
+    ``params``: fixed and bounded parameters, as for :func:`rheojax.estimate.fit_fe`
+    (names of :func:`rheojax.estimate.param_names`). Each step honours the bounds of
+    what it fits: step 1 those of ``poisson``, step 2 those of the force set (E_i,
+    eta_force_i, c_parallel; fixed ones need a ``value``), step 4 those of the
+    deformation set under step 3's Σc (a fixed eta_deformation_i has min = max; where
+    all are fixed they are taken as given). Standard errors cover the free parameters
+    only. Initial values of free parameters are not used: each step starts from its
+    own grid search.
     """
     if not rate_margin > 1.0:
         raise ValueError(f"rate_margin must be > 1 (a factor beyond the rate grid's ends), got {rate_margin!r}")
@@ -541,6 +654,8 @@ def four_step_estimator(
     if poisson is not None and not POISSON_RANGE[0] < float(poisson) < POISSON_RANGE[1]:
         raise ValueError(f"poisson must lie in {POISSON_RANGE}, got {poisson}")
     experiment.require_force("analytic", 2 * int(n_branches) + bool(fit_c3))
+    specs = parse_params(params, param_names(int(n_branches), bool(fit_c3)))
+    poisson = _given_poisson(specs["poisson"], poisson)
     mk = experiment.markers
     no_markers = mk is None or experiment.marker_elements is None or experiment.marker_weights is None
     rec = experiment.recovery if no_markers else None  # shape data, when present, stay markers
@@ -556,13 +671,13 @@ def four_step_estimator(
         d_held = float(np.ravel(traj.position_np(t_r))[0])
         if poisson is None:
             what = "a force record" if rec is None else "a force record with a recovery travel"
+            poisson = _assumed_poisson(specs["poisson"])
             warnings.warn(
                 f"four-step route: {what} does not determine Poisson's ratio (the force fixes E_i G(nu), not nu): "
-                f"assumed {ASSUMED_POISSON}, and the E_i scale with it; give it if known (poisson=, --fix poisson=)",
+                f"assumed {poisson:g}, and the E_i scale with it; give it if known (poisson=, --fix poisson=)",
                 IdentifiabilityWarning,
                 stacklevel=3,
             )
-            poisson = ASSUMED_POISSON
     else:
         assert mk is not None
         if not np.any(mk.times < t_r):
@@ -605,16 +720,84 @@ def four_step_estimator(
         rate_margin=float(rate_margin),
         poisson=None if poisson is None else float(poisson),
         force_only=force_only,
+        **_step_specs(specs, int(n_branches), bool(fit_c3), poisson is None),
     )
     return jax.jit(functools.partial(four_step, setup)), data
 
 
+def _bounded(p: Param) -> bool:
+    return not p.vary or p.min is not None or p.max is not None
+
+
+def _given_poisson(p: Param, poisson: float | None) -> float | None:
+    """Poisson's ratio taken as given: the ``poisson`` argument or a fixed ``params`` entry."""
+    if not p.vary:
+        if p.value is None:
+            raise ValueError("params['poisson'] is fixed without a value")
+        if poisson is not None and float(poisson) != p.value:
+            raise ValueError(f"poisson={poisson} and params fix poisson at {p.value}: give one")
+        poisson = p.value
+    if poisson is not None and not POISSON_RANGE[0] < float(poisson) < POISSON_RANGE[1]:
+        raise ValueError(f"poisson must lie in {POISSON_RANGE}, got {poisson}")
+    if (
+        poisson is not None
+        and p.vary
+        and ((p.min is not None and poisson < p.min) or (p.max is not None and poisson > p.max))
+    ):
+        raise ValueError(f"poisson={poisson} lies outside its bounds [{p.min}, {p.max}]")
+    return None if poisson is None else float(poisson)
+
+
+def _assumed_poisson(p: Param) -> float:
+    """The Poisson's ratio a record without the held shape is fitted with: the initial
+    value, else :data:`ASSUMED_POISSON` where the bounds allow it, else the middle of
+    the bounds."""
+    if p.value is not None:
+        return p.value
+    lo = POISSON_RANGE[0] if p.min is None else p.min
+    hi = POISSON_RANGE[1] if p.max is None else p.max
+    return ASSUMED_POISSON if lo <= ASSUMED_POISSON <= hi else 0.5 * (lo + hi)
+
+
+def _step_specs(specs: Mapping[str, Param], N: int, fit_c3: bool, fit_poisson: bool) -> dict[str, Any]:
+    """The :class:`FourStepSetup` fields of the fixed and bounded parameters."""
+    out: dict[str, Any] = {"fixed": tuple(n for n, p in specs.items() if not p.vary)}
+    for n in out["fixed"]:
+        if specs[n].value is None:
+            raise ValueError(f"params[{n!r}] is fixed without a value")
+    if fit_poisson and _bounded(specs["poisson"]):
+        out["poisson_spec"] = ParameterSpec.build(["poisson"], jnp.zeros(1), {"poisson": specs["poisson"]})
+    names2 = [f"E{i + 1}" for i in range(N)] + [f"eta_force{i + 1}" for i in range(N)]
+    names2 += ["c_parallel"] if fit_c3 else []
+    if any(_bounded(specs[n]) for n in names2):
+        if all(not specs[n].vary for n in names2):
+            raise ValueError(f"the analytic route fits the force set: free at least one of {', '.join(names2)}")
+        out["force_spec"] = ParameterSpec.build(names2, jnp.zeros(len(names2)), {n: specs[n] for n in names2})
+    names4 = [specs[f"eta_deformation{i + 1}"] for i in range(N)]
+    if any(_bounded(p) for p in names4):
+        out["deformation_bounds"] = tuple(
+            (p.value, p.value)
+            if not p.vary
+            else (0.0 if p.min is None else p.min, math.inf if p.max is None else p.max)
+            for p in names4
+        )
+    return out
+
+
 def estimate_analytic(experiment: Experiment, *, warn: bool = True, **kw: Any) -> tuple[FourStepResult, float]:
-    """Run the four-step route on an experiment; returns (result, wall seconds after
-    JIT). Warns (:class:`IdentifiabilityWarning`) when step 2 is ill-conditioned or a
-    parameter's relative standard error exceeds 0.5."""
+    """Run the four-step route on an experiment (keywords of
+    :func:`four_step_estimator`); returns (result, wall seconds after JIT). Warns
+    (:class:`IdentifiabilityWarning`) when step 2 is ill-conditioned or a parameter's
+    relative standard error exceeds 0.5; raises :class:`rheojax.io.DataError` where
+    the bounds of the deformation set cannot hold with step 3's Σc."""
     est, data = four_step_estimator(experiment, **kw)
     res = jax.block_until_ready(est(data))
+    if not res.force_only and np.any(np.isnan(np.asarray(res.eta_deformation))):
+        budget = float(res.sum_c - res.c3)
+        raise DataError(
+            f"four-step route, step 4: the bounds on eta_deformation_i cannot hold with their sum fixed by step 3 "
+            f"(sum of eta_deformation_i = sum_c - c_parallel = {budget:.6g} Pa s): widen them, or fit by the FE route"
+        )
     t0 = time.perf_counter()
     res = jax.block_until_ready(est(data))
     wall = time.perf_counter() - t0

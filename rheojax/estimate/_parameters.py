@@ -12,7 +12,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ..sim._material import Heterogeneous, Material
-from ._fourstep import logit_from_poisson, poisson_from_logit
+from ._coords import logit_from_poisson, poisson_from_logit
 
 __all__ = ["theta_to_material", "group_theta", "material_to_theta", "physical_parameters", "param_names"]
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._fourstep import POISSON_RANGE, logit_from_poisson, poisson_from_logit
+from ._coords import POISSON_RANGE, logit_from_poisson, poisson_from_logit
 
 __all__ = [
     "Param",
@@ -238,19 +238,23 @@ class ParameterSpec(eqx.Module):
         return self.theta_fixed.at[np.asarray(self.free, int)].set(t)
 
     def phi(self, theta: Float[Array, " p"]) -> Float[Array, " f"]:
-        """The inverse of :meth:`theta` on the free parameters (θ strictly inside its bounds)."""
-        t = np.asarray(theta, float)[list(self.free)]
-        out = np.array(t)
-        lo, hi = (np.asarray(x)[list(self.free)] for x in (self.lo, self.hi))
-        for k, (x, a, b) in enumerate(zip(t, lo, hi)):
-            if np.isfinite(a) and np.isfinite(b):
-                s = (x - a) / (b - a)
-                out[k] = math.log(s) - math.log1p(-s)
-            elif np.isfinite(a):
-                out[k] = _softplus_inverse(x - a)
-            elif np.isfinite(b):
-                out[k] = -_softplus_inverse(b - x)
-        return jnp.asarray(out)
+        """The inverse of :meth:`theta` on the free parameters (θ strictly inside its
+        bounds); traceable, so a start computed under ``jit`` can be mapped."""
+        free = np.asarray(self.free, int)
+        t = jnp.asarray(theta, float)[free]
+        a, b = np.asarray(self.lo)[free], np.asarray(self.hi)[free]
+        both = np.isfinite(a) & np.isfinite(b)
+        only_lo = np.isfinite(a) & ~np.isfinite(b)
+        only_hi = ~np.isfinite(a) & np.isfinite(b)
+        lo, hi = jnp.asarray(np.where(np.isfinite(a), a, 0.0)), jnp.asarray(np.where(np.isfinite(b), b, 1.0))
+        s = jnp.where(both, (t - lo) / (hi - lo), 0.5)
+        y_lo = jnp.where(only_lo, t - lo, 1.0)
+        y_hi = jnp.where(only_hi, hi - t, 1.0)
+        return jnp.where(
+            both,
+            jnp.log(s) - jnp.log1p(-s),
+            jnp.where(only_lo, _softplus_inverse(y_lo), jnp.where(only_hi, -_softplus_inverse(y_hi), t)),
+        )
 
     def near_bounds(self, theta: Float[Array, " p"], gap: float) -> list[tuple[str, int]]:
         """(name, side) of the free parameters within ``gap`` of a bound in the
@@ -291,9 +295,9 @@ class ParameterSpec(eqx.Module):
         }
 
 
-def _softplus_inverse(y: float) -> float:
+def _softplus_inverse(y: Float[Array, " f"]) -> Float[Array, " f"]:
     """x with log(1 + e^x) = y > 0."""
-    return y + math.log(-math.expm1(-y))
+    return y + jnp.log(-jnp.expm1(-y))
 
 
 def initial_value(params: Mapping[str, Any] | None, name: str) -> float | None:
