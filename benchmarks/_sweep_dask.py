@@ -15,6 +15,12 @@ workers) and the overhead per chunk: (workers x wall - loop) / chunks, the time 
 costs beyond its share of the work (scheduling, transfer, imbalance). From those, the
 time of 10^6 four-step fits on 100 such workers, on paper.
 
+* ``ceiling``: the machine's own limit, without Dask in the timed part: every worker
+  runs the same jitted loop over its share of the simulations at the same time, timed
+  inside the worker. ``ceiling_speedup`` = loop / the slowest worker's time: what two
+  busy cores give when nothing is scheduled or transferred; ``slowdown_per_member`` =
+  a busy worker's time per member over the lone loop's.
+
 The cluster starts before this process touches JAX; then this process is pinned to one
 core for the loop (the workers idle meanwhile).
 """
@@ -81,6 +87,8 @@ def main(n: int, n_fits: int, repeats: int, workers: int, chunks_per_worker: int
         np.asarray(loop),
     )
     log("sims", out["sims"])
+    out["ceiling"] = _ceiling(client, n, workers, t_loop)
+    log("ceiling", out["ceiling"])
 
     exp = load_experiment(ROOT / "examples" / "experiment_clay" / "experiment.toml")
     est, data = four_step_estimator(exp)
@@ -117,6 +125,41 @@ def main(n: int, n_fits: int, repeats: int, workers: int, chunks_per_worker: int
     out["paper_1e6_fits_on_100_workers_s"] = round(1e6 * per_fit / 100, 1)
     client.close()
     print(json.dumps(out))
+
+
+def _loop_on_worker(n: int, lo: int, hi: int) -> float:
+    # a worker's share [lo, hi) of the simulations, looped over the jitted single run
+    # (compiled and warmed first); returns the loop's time
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import rheojax as rj
+    from rheojax.estimate import random_materials
+    from rheojax.io import load_scenario
+
+    sc = load_scenario(ROOT / "examples" / "clay_flat.toml").scenario
+    mats = random_materials(n)[lo:hi]
+    one = jax.jit(lambda m: rj.simulate(m, sc, throw=False).force.max())
+    jax.block_until_ready(one(mats[0]))
+    t0 = time.perf_counter()
+    for m in mats:
+        jax.block_until_ready(one(m))
+    return time.perf_counter() - t0
+
+
+def _ceiling(client, n, workers, t_loop):
+    addrs = sorted(client.scheduler_info()["workers"])[:workers]
+    share = -(-n // workers)
+    futures = [
+        client.submit(_loop_on_worker, n, k * share, min(n, (k + 1) * share), workers=[a], pure=False)
+        for k, a in enumerate(addrs)
+    ]
+    times = client.gather(futures)
+    return {
+        "worker_loop_s": [round(t, 3) for t in times],
+        "ceiling_speedup": round(t_loop / max(times), 2),
+        "slowdown_per_member": round(float(sum(times) / n) / (t_loop / n), 3),
+    }
 
 
 def _cluster_part(run, t_loop, n, chunk, workers, repeats, loop_values):

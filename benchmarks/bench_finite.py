@@ -11,8 +11,13 @@ finite kinematics (dynamic, 477 nodes). Newton iterations and factorisations of 
 equilibrium solves (quasi-static) are counted in a separate, untimed run with a host
 callback.
 
+``--split``: where the quasi-static time goes instead -- both kinematics with the
+default save times, 15 and 3 (the outputs at the save times against the integration:
+at finite strain every save time is an equilibrium solve of its own), with the Newton
+counts of each finite run.
+
 Usage: python benchmarks/bench_finite.py [--nx 44] [--repeats 3] [--skip-semicircle]
-       [--linear auto|banded|sparse]
+       [--linear auto|banded|sparse] [--split]
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ single_threaded()
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _scenario(nx, mode, kin, linear="auto"):
+def _scenario(nx, mode, kin, linear="auto", **kw):
     import rheojax as rj
 
     mesh = rj.mesh.rectangle(0.03, 0.015, nx, nx // 2)
@@ -40,6 +45,7 @@ def _scenario(nx, mode, kin, linear="auto"):
         body=rj.Body(thickness=0.03, kinematics=kin),
         mode=rj.QuasiStatic() if mode == "quasi-static" else rj.Dynamic(),
         linear=linear,
+        **kw,
     )
 
 
@@ -86,6 +92,7 @@ def main() -> None:
     ap.add_argument("--skip-semicircle", action="store_true")
     ap.add_argument("--skip-gradient", action="store_true")
     ap.add_argument("--linear", default="auto", choices=("auto", "banded", "sparse"))
+    ap.add_argument("--split", action="store_true")
     a = ap.parse_args()
     import jax
 
@@ -97,6 +104,10 @@ def main() -> None:
 
     mat = rj.Material.preset("clay")
     out: dict = {"bench": "finite", "nx": a.nx, "linear": a.linear}
+    if a.split:
+        out["split"] = _split(a, mat)
+        print(json.dumps(out))
+        return
     for mode in ("quasi-static", "dynamic"):
         row = {}
         for kin in ("small", "finite"):
@@ -161,6 +172,28 @@ def main() -> None:
         }
     print(json.dumps(out))
     sys.stdout.flush()
+
+
+def _split(a, mat) -> dict:
+    """Quasi-static wall time against the number of save times, both kinematics."""
+    import rheojax as rj
+
+    row: dict = {}
+    for kin in ("small", "finite"):
+        default = _scenario(a.nx, "quasi-static", kin, a.linear)
+        for label, ts in (("default", None), ("15", 15), ("3", 3)):
+            sc = default if ts is None else _scenario(a.nx, "quasi-static", kin, a.linear, ts=ts)
+            r = compile_and_time(lambda m, sc=sc: rj.simulate(m, sc).force, mat, a.repeats)
+            cell = {"save_times": len(sc.ts), "median_s": r["median_s"]}
+            if kin == "finite":
+                cell["newton"] = _newton_counts(mat, sc)
+            row[f"{kin}_{label}"] = cell
+            print(json.dumps({"case": [kin, label], **cell}), file=sys.stderr, flush=True)
+    f, s = row["finite_default"], row["finite_3"]
+    row["finite_ms_per_save_time"] = round(1e3 * (f["median_s"] - s["median_s"]) / (f["save_times"] - 3), 3)
+    row["finite_over_small_default"] = round(f["median_s"] / row["small_default"]["median_s"], 2)
+    row["finite_3_over_small_default"] = round(s["median_s"] / row["small_default"]["median_s"], 2)
+    return row
 
 
 if __name__ == "__main__":
