@@ -254,6 +254,13 @@ class FourStepSetup(eqx.Module):
     deformation_bounds: tuple[tuple[float, float], ...] | None = eqx.field(static=True, default=None)
     fixed: tuple[str, ...] = eqx.field(static=True, default=())
 
+    @property
+    def deformation_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """(min, max) of the η_i⁻ as arrays (:attr:`deformation_bounds`, which must be set)."""
+        assert self.deformation_bounds is not None
+        lo, hi = zip(*self.deformation_bounds)
+        return np.array(lo, float), np.array(hi, float)
+
     def basis(
         self, data: FourStepData, G: Float[ArrayLike, ""], sign: float, rates: Float[ArrayLike, " R"]
     ) -> tuple[Float[Array, "n R"], Float[Array, " R"]]:
@@ -277,9 +284,7 @@ def step1_poisson(
     s_grid = logit_from_poisson(jnp.array([0.05, 0.2, 0.35, 0.45]))
     spec = setup.poisson_spec
     if spec is not None:  # start inside the bounds, move φ with s = s(φ) within them
-        lo, hi = spec.lo[0], spec.hi[0]
-        margin = 0.01 * (hi - lo) if np.isfinite(hi - lo) else 0.01
-        s_grid = jnp.clip(s_grid, lo + margin, hi - margin)
+        s_grid = spec.within(s_grid[:, None])[:, 0]
     costs = jax.vmap(lambda s: jnp.sum(res1(s, None) ** 2))(s_grid)
     s_start = s_grid[jnp.argmin(costs)]
     if spec is None:
@@ -410,7 +415,7 @@ def step2_force_set(setup: FourStepSetup, data: FourStepData, G: Float[ArrayLike
     if spec is not None:
         # fixed and bounded parameters: from the unconstrained optimum moved inside the
         # bounds (and the fixed values), Levenberg-Marquardt in the free parameters' φ
-        spec = _start_within(spec, to_phys(theta2))
+        spec = spec.started_from(to_phys(theta2))
         th_of = lambda phi: _from_phys(spec.theta(phi), N)  # noqa: E731
         phi2 = least_squares(
             lambda phi, _: jnp.concatenate([res2(th_of(phi), None), wall(th_of(phi)[:N])]),
@@ -435,18 +440,6 @@ def step2_force_set(setup: FourStepSetup, data: FourStepData, G: Float[ArrayLike
     se_c3 = c3 * se_log[2 * N] if fit_c3 else jnp.zeros(())
     unresolved = (r_f < np.min(grid)) | (r_f > np.max(grid))
     return ForceSet(r_f, E, eta_f, c3, loss2, E * se_log[:N], eta_f * se_log[N : 2 * N], se_c3, cond2, unresolved)
-
-
-def _start_within(spec: ParameterSpec, theta: Float[Array, " p"]) -> ParameterSpec:
-    """``spec`` starting from ``theta`` moved inside its bounds (1 % of a two-sided
-    range, 0.01 from a one-sided bound, as :meth:`ParameterSpec.build`); fixed
-    parameters keep their values."""
-    lo, hi = np.asarray(spec.lo), np.asarray(spec.hi)
-    margin = np.where(np.isfinite(hi - lo), 0.01 * (hi - lo), 0.01)
-    inside = jnp.clip(theta, jnp.asarray(lo + margin), jnp.asarray(hi - margin))
-    is_free = np.zeros(len(lo), bool)
-    is_free[list(spec.free)] = True
-    return eqx.tree_at(lambda s: s.theta_fixed, spec, jnp.where(is_free, inside, spec.theta_fixed))
 
 
 def step3_sum_c(
@@ -508,8 +501,7 @@ def step4_deformation_set(
     eta_d = eta_def(phi)
     bounds = setup.deformation_bounds
     if bounds is not None:
-        a = np.array([b[0] for b in bounds], float)
-        b = np.array([b[1] for b in bounds], float)
+        a, b = setup.deformation_box
 
         def res4_eta(eta):
             B, _ = setup.basis(data, G, sign, E / eta)
@@ -576,8 +568,7 @@ def four_step(setup: FourStepSetup, data: FourStepData) -> FourStepResult:
     if setup.force_only:  # not determined: the force set, within any bounds given
         eta_d = fset.eta
         if setup.deformation_bounds is not None:
-            a, b = (np.array(x, float) for x in zip(*setup.deformation_bounds))
-            eta_d = jnp.clip(eta_d, a, b)
+            eta_d = jnp.clip(eta_d, *setup.deformation_box)
         sum_c, rho, loss3, loss4 = nan, nan, nan, nan
     else:
         sum_c, rho, loss3 = step3_sum_c(setup, data, gamma, G, sign, fset)
@@ -651,8 +642,6 @@ def four_step_estimator(
     prot = sc.protocol
     if prot is None or not np.isfinite(prot.release_time):
         raise DataError("the four-step route needs a push-hold-release protocol (a release)")
-    if poisson is not None and not POISSON_RANGE[0] < float(poisson) < POISSON_RANGE[1]:
-        raise ValueError(f"poisson must lie in {POISSON_RANGE}, got {poisson}")
     experiment.require_force("analytic", 2 * int(n_branches) + bool(fit_c3))
     specs = parse_params(params, param_names(int(n_branches), bool(fit_c3)))
     poisson = _given_poisson(specs["poisson"], poisson)

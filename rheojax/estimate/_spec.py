@@ -166,9 +166,8 @@ class ParameterSpec(eqx.Module):
                 hi[i] = _to_internal(n, s.max)
             if s.value is not None:
                 theta[i] = _to_internal(n, s.value)
-            elif s.vary:
-                margin = 0.01 * (hi[i] - lo[i]) if np.isfinite(hi[i] - lo[i]) else 0.01
-                theta[i] = float(np.clip(theta[i], lo[i] + margin, hi[i] - margin))
+        from_start = np.array([specs[n].value is None and specs[n].vary for n in names])
+        theta = np.where(from_start, np.clip(theta, *_inner_bounds(lo, hi)), theta)
         free = tuple(i for i, n in enumerate(names) if specs[n].vary)
         if not free:
             raise ValueError("every parameter is fixed: nothing to fit")
@@ -212,6 +211,20 @@ class ParameterSpec(eqx.Module):
     @property
     def free_names(self) -> tuple[str, ...]:
         return tuple(self.names[i] for i in self.free)
+
+    def within(self, theta: Float[Array, "*b p"]) -> Float[Array, "*b p"]:
+        """θ (any leading axes) with every free parameter moved inside its bounds as
+        :meth:`build` moves a start, the fixed ones as given; traceable."""
+        free = np.zeros(len(self.names), bool)
+        free[list(self.free)] = True
+        return jnp.where(free, jnp.clip(theta, *_inner_bounds(np.asarray(self.lo), np.asarray(self.hi))), theta)
+
+    def started_from(self, theta: Float[Array, " p"]) -> ParameterSpec:
+        """The same specification with its free parameters starting from ``theta``
+        moved inside their bounds (:meth:`within`); fixed ones keep their values."""
+        free = np.zeros(len(self.names), bool)
+        free[list(self.free)] = True
+        return eqx.tree_at(lambda s: s.theta_fixed, self, self.within(jnp.where(free, theta, self.theta_fixed)))
 
     @property
     def fixed_names(self) -> tuple[str, ...]:
@@ -293,6 +306,13 @@ class ParameterSpec(eqx.Module):
             "at_bound": name in self.held,
             "undetermined": name in self.undetermined,
         }
+
+
+def _inner_bounds(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where a start is moved inside [lo, hi]: 1 % of a two-sided range inside, or
+    0.01 inside a one-sided bound (θ's coordinate: a factor e^0.01 for a log-parameter)."""
+    margin = np.where(np.isfinite(hi - lo), 0.01 * (hi - lo), 0.01)
+    return lo + margin, hi - margin
 
 
 def _softplus_inverse(y: Float[Array, " f"]) -> Float[Array, " f"]:
