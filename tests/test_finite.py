@@ -352,6 +352,43 @@ def test_newton_started_with_an_earlier_factorisation_reaches_the_same_equilibri
     assert not np.array_equal(np.asarray(start_c.fac.Sinv), np.asarray(start_a.fac.Sinv))  # refactorised
 
 
+def test_newton_stops_within_its_tolerance_of_the_equilibrium():
+    """Modified Newton with a kept factorisation converges linearly, and stops where
+    the estimated distance left, ρ/(1-ρ)·|δ|, is below the tolerance: at every
+    tolerance from 1e-5 to 1e-11 of the displacement scale the result lies within it
+    of the equilibrium (solved to 1e-14), and a looser tolerance never takes more
+    iterations."""
+    from rheojax.fe._equilibrium import EquilibriumParams, EquilibriumProblem, solve_equilibrium
+
+    asm, layout, el, top, cdofs, free = _held_sample(rj.mesh.rectangle(0.03, 0.015, 8, 4))
+    gl, gm = rj.lame_factors(0.3)
+    E = jnp.array([2e5, 1e5])
+    nc = hy.n_components(2)
+    scale = 3e-3
+
+    def params(push, relax):
+        d = np.zeros(asm.n_dof)
+        d[2 * top + 1] = -push
+        xi = relax * jnp.ones((2, el.n_elements, nc)) * jnp.array([-0.01, 0.02, 0.0, 0.005])[:nc]
+        return EquilibriumParams(xi, E * gm, E * gl, jnp.zeros(asm.n_dof), jnp.asarray(d[cdofs]))
+
+    def problem(tol):
+        return EquilibriumProblem(el, layout, jnp.asarray(free), cdofs, tol * scale, 60)
+
+    u_a, start_a, _, _ = solve_equilibrium(params(scale, 0.0), jnp.zeros(asm.n_dof), problem=problem(1e-10))
+    p_b = params(1.2 * scale, 0.5)
+    exact, _, ok, _ = solve_equilibrium(p_b, u_a, problem=problem(1e-14))
+    assert bool(ok)
+    iterations = []
+    for tol in (1e-11, 1e-9, 1e-7, 1e-5):
+        u, start_b, ok, it = solve_equilibrium(p_b, u_a, problem=problem(tol), start=start_a)
+        assert bool(ok)
+        assert int(start_b.factorisations) == int(start_a.factorisations)  # linear convergence throughout
+        assert float(jnp.max(jnp.abs(u - exact))) <= tol * scale
+        iterations.append(int(it))
+    assert iterations == sorted(iterations, reverse=True) and iterations[0] > iterations[-1]
+
+
 @pytest.mark.parametrize("linear", ["banded", "sparse"])
 def test_a_non_finite_guess_fails_at_once_without_factorising(linear):
     """The later stages of a Runge-Kutta step whose earlier stage failed hand Newton a
@@ -426,16 +463,23 @@ def _blank_warm(n):
 
 def test_warm_start_extrapolates_the_last_equilibria():
     """The next Newton start: the state's u while no equilibrium is known, the newest
-    alone, the line through two, the parabola through three (exact for a quadratic
-    path, within 1e-12); a solve at the newest time replaces it, a failed one is
-    dropped, and an inadmissible extrapolation (an inverted element) gives way to the
-    newest equilibrium."""
+    alone, the line through two, the parabola through three, the cubic through four
+    (exact for a cubic path, within 1e-12); a fifth drops the oldest, a solve at the
+    newest time replaces it, a failed one is dropped, and an inadmissible
+    extrapolation (an inverted element) gives way to the newest equilibrium."""
+    from rheojax.sim._finite import Warm
 
     def path(t):
-        return jnp.array([1.0 + 2.0 * t - 0.5 * t**2, -3.0 * t**2, 0.25 + t])
+        return jnp.array([1.0 + 2.0 * t - 0.5 * t**2, -3.0 * t**2 + t**3, 0.25 + t])
+
+    def through(ts, t):  # the Lagrange polynomial through path at ts, at t
+        ts = np.asarray(ts)
+        w = [np.prod([(t - ts[j]) / (ts[i] - ts[j]) for j in range(len(ts)) if j != i]) for i in range(len(ts))]
+        return sum(wi * path(ti) for wi, ti in zip(w, ts, strict=True))
 
     yes, fallback = (lambda u: jnp.asarray(True)), jnp.full(3, 7.0)
     w = _blank_warm(3)
+    assert Warm.ORDER == 3 and w.t.shape == (4,)
     assert np.array_equal(np.asarray(w.guess(0.3, fallback, yes)), np.asarray(fallback))
     w = w.after(w.newton, 0.0, path(0.0), jnp.asarray(True))
     assert np.allclose(w.guess(0.3, fallback, yes), path(0.0), rtol=0, atol=1e-14)
@@ -446,14 +490,17 @@ def test_warm_start_extrapolates_the_last_equilibria():
     failed = w.after(w.newton, 0.7, jnp.full(3, jnp.nan), jnp.asarray(False))
     assert int(failed.known) == 2 and np.array_equal(np.asarray(failed.u), np.asarray(w.u))
     moved = w.after(w.newton, 0.5, path(0.5) + 1.0, jnp.asarray(True))
-    assert int(moved.known) == 2 and np.allclose(moved.u[2], path(0.5) + 1.0)
+    assert int(moved.known) == 2 and np.allclose(moved.newest[1], path(0.5) + 1.0)
     w = w.after(w.newton, 1.0, path(1.0), jnp.asarray(True))
-    w = w.after(w.newton, 1.2, path(1.2), jnp.asarray(True))  # the oldest (t = 0) drops out
-    assert int(w.known) == 3 and np.allclose(w.t, [0.5, 1.0, 1.2])
-    for t in (1.3, 1.7, 0.9):
+    assert int(w.known) == 3
+    assert np.allclose(w.guess(1.4, fallback, yes), through([0.0, 0.5, 1.0], 1.4), rtol=0, atol=1e-12)
+    w = w.after(w.newton, 1.2, path(1.2), jnp.asarray(True))
+    w = w.after(w.newton, 1.5, path(1.5), jnp.asarray(True))  # the oldest (t = 0) drops out
+    assert int(w.known) == 4 and np.allclose(w.t, [0.5, 1.0, 1.2, 1.5])
+    for t in (1.6, 2.1, 0.9):
         assert np.allclose(w.guess(t, fallback, yes), path(t), rtol=0, atol=1e-12)
     no = lambda u: jnp.asarray(False)  # noqa: E731
-    assert np.allclose(w.guess(1.7, fallback, no), path(1.2), rtol=0, atol=1e-14)
+    assert np.allclose(w.guess(1.7, fallback, no), path(1.5), rtol=0, atol=1e-14)
 
 
 def test_a_quasi_static_finite_step_ends_on_the_equilibrium():

@@ -17,7 +17,10 @@ definite (a compressed body just released, compressive prestress) it is shifted,
 K_ff + σ s I with the smallest σ that factorises (Levenberg–Marquardt), so that δ is a
 descent direction of the potential Π = W - f·u. The step is halved until every element
 keeps J > 0 and the residual (or, for a shifted step, Π) decreases. The solve stops when
-an unshifted correction is below ``tol`` (m) and reports whether it converged.
+the distance left to the equilibrium is below ``tol`` (m) and reports whether it
+converged: an unshifted correction below ``tol``, or, where two full steps in a row with
+one factorisation contract at the rate ρ < 1, the estimate ρ/(1-ρ)·|δ| of what the
+remaining iterations would add (Hairer & Wanner's stopping rule for simplified Newton).
 
 Derivatives (forward and reverse mode) follow the implicit function theorem:
 δu_f = -K_ff⁻¹ (∂R_f/∂p · δp), δu_c = δd, one extra factorisation and one solve per
@@ -178,11 +181,11 @@ class EquilibriumProblem(eqx.Module):
         big = jnp.asarray(jnp.inf)
 
         def cond(c):
-            _, _, _, it, done, _, _, _, _ = c
+            _, _, _, it, done, _, _, _, _, _, _ = c
             return (~done) & (it < self.max_iter)
 
         def body(c):
-            u, R, fac, it, _, prev, _, sigma, nfac = c
+            u, R, fac, it, _, prev, last, sigma, nfac, _, clean = c
             # refactorise where the factorisation in hand contracts too slowly (or is
             # blank); a shifted one is always refreshed, starting from a smaller shift
             refresh = (prev > self.reuse_ratio) | (sigma > 0)
@@ -238,14 +241,24 @@ class EquilibriumProblem(eqx.Module):
 
             # the first pass tries the full step (α = 1): one traced copy of the trial
             alpha, ut, Rt, good = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(2.0), u, R, jnp.asarray(False)))
-            step = alpha * nd
-            done = good & (step <= self.tol) & ~moving & (sigma == 0)
             # the contraction measured on the full Newton step decides the next refresh
             # (after the first step it is unknown: a fresh factorisation is refreshed, a
             # valid start kept)
-            unknown = jnp.where(start.valid, 0.0, 1.0)
-            ratio = jnp.where(jnp.isfinite(c[6]), nd / jnp.where(c[6] > 0, c[6], 1.0), unknown)
+            measured = jnp.isfinite(last)
+            rho = nd / jnp.where(measured & (last > 0), last, 1.0)
+            ratio = jnp.where(measured, rho, jnp.where(start.valid, 0.0, 1.0))
             ratio = jnp.where(alpha < 1.0, 1.0, ratio)
+            # converged when the distance left to the equilibrium is below the
+            # tolerance: the correction itself, or, where two full steps in a row
+            # with one factorisation contract at the rate ρ < 1, its estimate
+            # ρ/(1-ρ)·|δ| (the geometric tail of the iterations still to come)
+            settled = good & ~moving & (sigma == 0)
+            full = settled & (alpha == 1.0)
+            rated = measured & clean & full & ~refresh & (rho < 1.0)
+            left = jnp.where(rated, rho / (1.0 - rho) * nd, jnp.inf)
+            conv = settled & ((nd <= self.tol) | (left <= self.tol))
+            # a damped step too short to matter ends the solve too (unconverged)
+            stop = conv | (settled & (alpha * nd <= self.tol))
             un = jnp.where(good, ut, u)
             Rn = jnp.where(good, Rt, R)
             return (
@@ -255,11 +268,13 @@ class EquilibriumProblem(eqx.Module):
                 it + 1,
                 # a step that finds no descent ends the solve, unless it was taken with
                 # an earlier factorisation: the next one refactorises
-                done | (~good & refresh),
+                stop | (~good & refresh),
                 jnp.where(good, ratio, 1.0),
                 jnp.where(good, nd, big),
                 sigma,
                 nfac + refresh.astype(nfac.dtype),
+                conv,
+                full,
             )
 
         # a blank start refactorises at once (contraction "1"); a valid one is trusted
@@ -268,9 +283,10 @@ class EquilibriumProblem(eqx.Module):
         # a non-finite guess (a later stage of a step whose earlier stage failed) is
         # not solved: it fails at once instead of factorising non-finite tangents
         hopeless = ~(jnp.all(jnp.isfinite(u0)) & jnp.all(jnp.isfinite(R0)))
-        init = (u0, R0, start.fac, jnp.asarray(0), hopeless, prev0, big, start.sigma, start.factorisations)
-        u, R, fac, it, done, _, last, sigma, nfac = jax.lax.while_loop(cond, body, init)
-        ok = done & (last <= self.tol) & (jnp.min(hy.jacobians(self.el, u)) > 0)
+        no = jnp.asarray(False)
+        init = (u0, R0, start.fac, jnp.asarray(0), hopeless, prev0, big, start.sigma, start.factorisations, no, no)
+        u, R, fac, it, _, _, _, sigma, nfac, conv, _ = jax.lax.while_loop(cond, body, init)
+        ok = conv & (jnp.min(hy.jacobians(self.el, u)) > 0)
         return u, NewtonStart(fac, sigma, jnp.asarray(True), nfac, start.iterations + it), ok, it
 
 

@@ -36,8 +36,10 @@ class Finite(AbstractKinematics):
     """Finite strain, total Lagrangian, neo-Hookean springs.
 
     Attributes:
-        newton_tol: the quasi-static equilibrium solve stops when a Newton correction
-            is below ``newton_tol`` times the scenario's displacement unit.
+        newton_tol: the quasi-static equilibrium solve stops when its distance to the
+            equilibrium -- the last Newton correction, or its geometric estimate
+            ρ/(1-ρ)·|δ| while the corrections contract at the rate ρ -- is below
+            ``newton_tol`` times the scenario's displacement unit.
         max_newton: most Newton iterations per equilibrium solve; a solve that does
             not converge in them rejects the step (and, if that persists, fails the run
             with a message that says so).

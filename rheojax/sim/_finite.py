@@ -10,7 +10,7 @@ in nonlinear equilibrium with the constrained values d(t) and the current ξ
 equilibrium. The results are the equilibrium u*, their derivatives come from the
 implicit function theorem, and the step-size control measures ξ alone
 (:class:`FiniteNorm`). The state's u is only where Newton starts when nothing better is
-known: each solve starts from the quadratic extrapolation in time of the last three
+known: each solve starts from the cubic extrapolation in time of the last four
 equilibria found (:class:`Warm`), with the factorisation the one before ended with
 (modified Newton across stages and steps); u' = 0, and every step ends with the state's
 u set to its last stage's equilibrium (:meth:`FiniteQuasiStaticTerm.settle`), so that a
@@ -34,6 +34,7 @@ w_i = 1/(1 + θ r_i) from eliminating ξ), reused across the stages.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, ClassVar
 
@@ -79,55 +80,62 @@ class FiniteState(eqx.Module):
 
 class Warm(eqx.Module):
     """What a quasi-static equilibrium solve hands the next one: the factorisation it
-    ended with (:class:`rheojax.fe._equilibrium.NewtonStart`) and the last three
-    equilibria it and its predecessors found, u* (m) at times t (newest last), from
-    which the next solve starts: their quadratic extrapolation to the new time (linear
-    while only two are known, the newest alone while one is). ``known``: how many are
-    (none: the guess is the state's u); ``solves``: how many solves handed it on.
-    Never differentiated: it only says where Newton starts."""
+    ended with (:class:`rheojax.fe._equilibrium.NewtonStart`) and the last
+    :attr:`ORDER` + 1 equilibria it and its predecessors found, u* (m) at times t
+    (newest last), from which the next solve starts: their polynomial extrapolation to
+    the new time (cubic through four; of the degree one less than the number known
+    while fewer are). ``known``: how many are (none: the guess is the state's u);
+    ``solves``: how many solves handed it on. Never differentiated: it only says where
+    Newton starts.
+
+    Consecutive save times and stages lie on a smooth path u*(t): the cubic's error,
+    ~h⁴u⁗, is what the first Newton correction removes, so a higher degree saves
+    iterations until its extrapolation overshoots at the protocol's kinks (where the
+    newest equilibrium replaces an inadmissible guess)."""
+
+    ORDER: ClassVar[int] = 3
 
     newton: NewtonStart
-    t: Float[Array, " 3"]
-    u: Float[Array, "3 ndof"]
+    t: Float[Array, " k"]
+    u: Float[Array, "k ndof"]
     known: Int[Array, ""]
     solves: Int[Array, ""]
 
     @classmethod
     def blank(cls, newton: NewtonStart, n_dof: int, dtype) -> Warm:
         """A start that knows no equilibrium yet."""
-        return cls(newton, jnp.zeros(3, dtype), jnp.zeros((3, n_dof), dtype), jnp.asarray(0), jnp.asarray(0))
+        k = cls.ORDER + 1
+        return cls(newton, jnp.zeros(k, dtype), jnp.zeros((k, n_dof), dtype), jnp.asarray(0), jnp.asarray(0))
 
     def guess(self, t, fallback: Float[Array, " ndof"], admissible: Callable) -> Float[Array, " ndof"]:
         """The extrapolation to t, or the newest equilibrium where that is not
         ``admissible`` (an inverted element); ``fallback`` while none is known."""
-        t0, t1, t2 = self.t
-        u0, u1, u2 = self.u
+        k = self.t.shape[0]
 
         def safe(x):
             return jnp.where(x == 0, 1.0, x)
 
-        # Lagrange weights through (t0, t1, t2) and through (t1, t2)
-        q = (
-            (t - t1) * (t - t2) / safe((t0 - t1) * (t0 - t2)),
-            (t - t0) * (t - t2) / safe((t1 - t0) * (t1 - t2)),
-            (t - t0) * (t - t1) / safe((t2 - t0) * (t2 - t1)),
-        )
-        lin = ((t - t2) / safe(t1 - t2), (t - t1) / safe(t2 - t1))
-        quadratic = q[0] * u0 + q[1] * u1 + q[2] * u2
-        linear = lin[0] * u1 + lin[1] * u2
-        pred = jnp.where(self.known >= 3, quadratic, jnp.where(self.known == 2, linear, u2))
-        return jnp.where(self.known == 0, fallback, jnp.where(admissible(pred), pred, u2))
+        def lagrange(n):  # through the newest n
+            ts, us = self.t[k - n :], self.u[k - n :]
+            weights = [math.prod((t - ts[j]) / safe(ts[i] - ts[j]) for j in range(n) if j != i) for i in range(n)]
+            return sum(w * ui for w, ui in zip(weights, us, strict=True))
+
+        newest = self.u[k - 1]
+        pred = newest
+        for n in range(2, k + 1):
+            pred = jnp.where(self.known >= n, lagrange(n), pred)
+        return jnp.where(self.known == 0, fallback, jnp.where(admissible(pred), pred, newest))
 
     def after(self, newton: NewtonStart, t, u, ok) -> Warm:
-        """The start for the next solve. A converged solve's equilibrium joins the
-        three (replacing the newest where it is at the same time); a failed one is
-        dropped (its factorisation is handed on either way)."""
+        """The start for the next solve. A converged solve's equilibrium joins those
+        kept (replacing the newest where it is at the same time, the oldest dropping
+        out); a failed one is dropped (its factorisation is handed on either way)."""
         t = jax.lax.stop_gradient(jnp.asarray(t, self.t.dtype))
         u = jax.lax.stop_gradient(u)
-        same = (self.known > 0) & (t == self.t[2])
-        shifted_t = jnp.where(same, self.t.at[2].set(t), jnp.concatenate([self.t[1:], t[None]]))
-        shifted_u = jnp.where(same, self.u.at[2].set(u), jnp.concatenate([self.u[1:], u[None]]))
-        known = jnp.where(same, self.known, jnp.minimum(self.known + 1, 3))
+        same = (self.known > 0) & (t == self.t[-1])
+        shifted_t = jnp.where(same, self.t.at[-1].set(t), jnp.concatenate([self.t[1:], t[None]]))
+        shifted_u = jnp.where(same, self.u.at[-1].set(u), jnp.concatenate([self.u[1:], u[None]]))
+        known = jnp.where(same, self.known, jnp.minimum(self.known + 1, self.t.shape[0]))
         return Warm(
             newton,
             jnp.where(ok, shifted_t, self.t),
@@ -135,6 +143,11 @@ class Warm(eqx.Module):
             jnp.where(ok, known, self.known),
             self.solves + 1,
         )
+
+    @property
+    def newest(self) -> tuple[Float[Array, ""], Float[Array, " ndof"]]:
+        """(t, u*) of the newest equilibrium known."""
+        return self.t[-1], self.u[-1]
 
 
 class FiniteNorm(eqx.Module):
@@ -250,8 +263,9 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
         """y with its u set to the equilibrium the last solve found at (t, y) (the last
         stage of a step is at its end point), so that a segment ends on the solution
         (a release re-equilibrates from there)."""
-        at = (start.known > 0) & (start.t[2] == t)
-        return FiniteState(xi=y.xi, u=jnp.where(at, start.u[2] / self.su, y.u), v=y.v)
+        t_new, u_new = start.newest
+        at = (start.known > 0) & (t_new == t)
+        return FiniteState(xi=y.xi, u=jnp.where(at, u_new / self.su, y.u), v=y.v)
 
     def prepare(self, theta, ref, args):
         raise NotImplementedError("the quasi-static finite-strain term is integrated explicitly")
