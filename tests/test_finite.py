@@ -312,7 +312,7 @@ def test_release_of_a_prestressed_body_with_an_indefinite_tangent(linear):
     f = np.flatnonzero(free)
     assert np.linalg.eigvalsh(np.asarray(K)[np.ix_(f, f)])[0] < 0.0  # indefinite at the start
     assert not bool(layout.factor_ok(layout.factor_matrix(Kt, prob.free)))  # plain Cholesky fails
-    u, _, ok, it = solve_equilibrium(p, u0, problem=prob)
+    u, _, ok, it, _ = solve_equilibrium(p, u0, problem=prob)
     assert bool(ok)
     assert float(jnp.max(jnp.abs(u))) <= 1e-10
     assert int(it) < 60
@@ -337,17 +337,17 @@ def test_newton_started_with_an_earlier_factorisation_reaches_the_same_equilibri
         return EquilibriumParams(xi, E * gm, E * gl, jnp.zeros(asm.n_dof), jnp.asarray(d[cdofs]))
 
     prob = EquilibriumProblem(el, layout, jnp.asarray(free), cdofs, 1e-10 * 3e-3, 40)
-    u_a, start_a, ok_a, _ = solve_equilibrium(params(3e-3, 0.0), jnp.zeros(asm.n_dof), problem=prob)
+    u_a, start_a, ok_a, _, _ = solve_equilibrium(params(3e-3, 0.0), jnp.zeros(asm.n_dof), problem=prob)
     assert bool(ok_a)
     p_b = params(3.1e-3, 0.3)
-    u_fresh, _, ok_f, _ = solve_equilibrium(p_b, u_a, problem=prob)
-    u_kept, start_b, ok_k, _ = solve_equilibrium(p_b, u_a, problem=prob, start=start_a)
+    u_fresh, _, ok_f, _, _ = solve_equilibrium(p_b, u_a, problem=prob)
+    u_kept, start_b, ok_k, _, _ = solve_equilibrium(p_b, u_a, problem=prob, start=start_a)
     assert bool(ok_f) and bool(ok_k)
     assert float(jnp.max(jnp.abs(u_kept - u_fresh))) <= 1e-10 * 3e-3
     assert np.array_equal(np.asarray(start_b.fac.Sinv), np.asarray(start_a.fac.Sinv))  # not refactorised
     p_c = params(6e-3, 0.0)
-    u_far, start_c, ok_c, _ = solve_equilibrium(p_c, u_a, problem=prob, start=start_a)
-    u_ref, _, _, _ = solve_equilibrium(p_c, u_a, problem=prob)
+    u_far, start_c, ok_c, _, _ = solve_equilibrium(p_c, u_a, problem=prob, start=start_a)
+    u_ref, _, _, _, _ = solve_equilibrium(p_c, u_a, problem=prob)
     assert bool(ok_c) and float(jnp.max(jnp.abs(u_far - u_ref))) <= 1e-10 * 3e-3
     assert not np.array_equal(np.asarray(start_c.fac.Sinv), np.asarray(start_a.fac.Sinv))  # refactorised
 
@@ -375,13 +375,13 @@ def test_newton_stops_within_its_tolerance_of_the_equilibrium():
     def problem(tol):
         return EquilibriumProblem(el, layout, jnp.asarray(free), cdofs, tol * scale, 60)
 
-    u_a, start_a, _, _ = solve_equilibrium(params(scale, 0.0), jnp.zeros(asm.n_dof), problem=problem(1e-10))
+    u_a, start_a, _, _, _ = solve_equilibrium(params(scale, 0.0), jnp.zeros(asm.n_dof), problem=problem(1e-10))
     p_b = params(1.2 * scale, 0.5)
-    exact, _, ok, _ = solve_equilibrium(p_b, u_a, problem=problem(1e-14))
+    exact, _, ok, _, _ = solve_equilibrium(p_b, u_a, problem=problem(1e-14))
     assert bool(ok)
     iterations = []
     for tol in (1e-11, 1e-9, 1e-7, 1e-5):
-        u, start_b, ok, it = solve_equilibrium(p_b, u_a, problem=problem(tol), start=start_a)
+        u, start_b, ok, it, _ = solve_equilibrium(p_b, u_a, problem=problem(tol), start=start_a)
         assert bool(ok)
         assert int(start_b.factorisations) == int(start_a.factorisations)  # linear convergence throughout
         assert float(jnp.max(jnp.abs(u - exact))) <= tol * scale
@@ -405,17 +405,17 @@ def test_a_non_finite_guess_fails_at_once_without_factorising(linear):
     xi = jnp.zeros((2, el.n_elements, hy.n_components(2)))
     p = EquilibriumParams(xi, E * gm, E * gl, jnp.zeros(asm.n_dof), jnp.asarray(d[cdofs]))
     prob = EquilibriumProblem(el, layout, jnp.asarray(free), cdofs, 1e-10 * 2e-3, 40)
-    u_ok, start, ok, _ = solve_equilibrium(p, jnp.zeros(asm.n_dof), problem=prob)
+    u_ok, start, ok, _, _ = solve_equilibrium(p, jnp.zeros(asm.n_dof), problem=prob)
     assert bool(ok)
     pool = getattr(layout, "pool", None)
     before = None if pool is None else pool.factorisations
     bad = jnp.zeros(asm.n_dof).at[3].set(jnp.nan)
-    u, start_bad, ok_bad, it = solve_equilibrium(p, bad, problem=prob, start=start)
+    u, start_bad, ok_bad, it, _ = solve_equilibrium(p, bad, problem=prob, start=start)
     assert not bool(ok_bad) and int(it) == 0
     assert int(start_bad.factorisations) == int(start.factorisations)
     if pool is not None:
         assert pool.factorisations == before
-    u_again, _, ok_again, _ = solve_equilibrium(p, u_ok, problem=prob, start=start_bad)
+    u_again, _, ok_again, _, _ = solve_equilibrium(p, u_ok, problem=prob, start=start_bad)
     assert bool(ok_again) and float(jnp.max(jnp.abs(u_again - u_ok))) <= 1e-10 * 2e-3
 
 

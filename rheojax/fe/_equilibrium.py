@@ -114,9 +114,14 @@ class EquilibriumProblem(eqx.Module):
         fixed = 1.0 - self.free
         return self.free * u + fixed * _place(self.el.n_dof, self.cdofs, d)
 
+    def forces(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> Float[Array, " ndof"]:
+        """∂W/∂u - f on every dof: the residual on the free ones, minus the reactions
+        on the constrained ones."""
+        return hy.internal_force(self.el, u, p.xi, p.mu, p.lam) - p.f
+
     def residual(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> Float[Array, " ndof"]:
         """R_f (zero on constrained dofs)."""
-        return self.free * (hy.internal_force(self.el, u, p.xi, p.mu, p.lam) - p.f)
+        return self.free * self.forces(u, p)
 
     def factor(self, u: Float[Array, " ndof"], p: EquilibriumParams) -> Factor:
         K = hy.tangent_matrix(self.el, self.layout, u, p.xi, p.mu, p.lam)
@@ -172,11 +177,12 @@ class EquilibriumProblem(eqx.Module):
 
     def newton(
         self, p: EquilibriumParams, guess: Float[Array, " ndof"], start: NewtonStart | None = None
-    ) -> tuple[Float[Array, " ndof"], NewtonStart, Bool[Array, ""], Int[Array, ""]]:
-        """(u, last factorisation, converged, iterations) from ``guess``, starting with
-        the factorisation ``start`` where it serves (None: a fresh one)."""
+    ) -> tuple[Float[Array, " ndof"], NewtonStart, Bool[Array, ""], Int[Array, ""], Float[Array, " ndof"]]:
+        """(u, last factorisation, converged, iterations, :meth:`forces` at u) from
+        ``guess``, starting with the factorisation ``start`` where it serves (None: a
+        fresh one)."""
         u0 = guess
-        R0 = self.residual(u0, p)
+        F0 = self.forces(u0, p)
         start = self.blank_start(u0, p) if start is None else start
         big = jnp.asarray(jnp.inf)
 
@@ -185,7 +191,8 @@ class EquilibriumProblem(eqx.Module):
             return (~done) & (it < self.max_iter)
 
         def body(c):
-            u, R, fac, it, _, prev, last, sigma, nfac, _, clean = c
+            u, F, fac, it, _, prev, last, sigma, nfac, _, clean = c
+            R = self.free * F
             # refactorise where the factorisation in hand contracts too slowly (or is
             # blank); a shifted one is always refreshed, starting from a smaller shift
             refresh = (prev > self.reuse_ratio) | (sigma > 0)
@@ -214,7 +221,8 @@ class EquilibriumProblem(eqx.Module):
 
             def trial(alpha):
                 ut = u + alpha * delta
-                Rt = self.residual(ut, p)
+                Ft = self.forces(ut, p)
+                Rt = self.free * Ft
                 # merit: the residual, or the potential (Armijo) — a shifted step far
                 # from equilibrium lowers the energy before the residual. While the
                 # targets are not reached neither is a merit: any step that keeps the
@@ -228,7 +236,7 @@ class EquilibriumProblem(eqx.Module):
                     | (alpha * nd <= 10.0 * self.tol)
                     | moving
                 )
-                return ut, Rt, good
+                return ut, Ft, good
 
             def ls_cond(s):
                 alpha, _, _, good = s
@@ -236,11 +244,11 @@ class EquilibriumProblem(eqx.Module):
 
             def ls_body(s):
                 alpha = 0.5 * s[0]
-                ut, Rt, good = trial(alpha)
-                return alpha, ut, Rt, good
+                ut, Ft, good = trial(alpha)
+                return alpha, ut, Ft, good
 
             # the first pass tries the full step (α = 1): one traced copy of the trial
-            alpha, ut, Rt, good = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(2.0), u, R, jnp.asarray(False)))
+            alpha, ut, Ft, good = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(2.0), u, F, jnp.asarray(False)))
             # the contraction measured on the full Newton step decides the next refresh
             # (after the first step it is unknown: a fresh factorisation is refreshed, a
             # valid start kept)
@@ -260,10 +268,10 @@ class EquilibriumProblem(eqx.Module):
             # a damped step too short to matter ends the solve too (unconverged)
             stop = conv | (settled & (alpha * nd <= self.tol))
             un = jnp.where(good, ut, u)
-            Rn = jnp.where(good, Rt, R)
+            Fn = jnp.where(good, Ft, F)
             return (
                 un,
-                Rn,
+                Fn,
                 fresh,
                 it + 1,
                 # a step that finds no descent ends the solve, unless it was taken with
@@ -282,12 +290,12 @@ class EquilibriumProblem(eqx.Module):
         prev0 = jnp.where(start.valid, 0.0, 1.0)
         # a non-finite guess (a later stage of a step whose earlier stage failed) is
         # not solved: it fails at once instead of factorising non-finite tangents
-        hopeless = ~(jnp.all(jnp.isfinite(u0)) & jnp.all(jnp.isfinite(R0)))
+        hopeless = ~(jnp.all(jnp.isfinite(u0)) & jnp.all(jnp.isfinite(self.free * F0)))
         no = jnp.asarray(False)
-        init = (u0, R0, start.fac, jnp.asarray(0), hopeless, prev0, big, start.sigma, start.factorisations, no, no)
-        u, R, fac, it, _, _, _, sigma, nfac, conv, _ = jax.lax.while_loop(cond, body, init)
+        init = (u0, F0, start.fac, jnp.asarray(0), hopeless, prev0, big, start.sigma, start.factorisations, no, no)
+        u, F, fac, it, _, _, _, sigma, nfac, conv, _ = jax.lax.while_loop(cond, body, init)
         ok = conv & (jnp.min(hy.jacobians(self.el, u)) > 0)
-        return u, NewtonStart(fac, sigma, jnp.asarray(True), nfac, start.iterations + it), ok, it
+        return u, NewtonStart(fac, sigma, jnp.asarray(True), nfac, start.iterations + it), ok, it, F
 
 
 def equilibrium_tangent(
@@ -319,10 +327,11 @@ def solve_equilibrium(
     problem: EquilibriumProblem,
     start: NewtonStart | None = None,
 ):
-    """(u*, the last factorisation as a :class:`NewtonStart`, converged, iterations):
-    the equilibrium nearest ``guess`` (see the module docstring), Newton starting with
-    the factorisation ``start`` where it serves. Differentiable in ``p``; ``guess`` and
-    ``start`` only start Newton."""
+    """(u*, the last factorisation as a :class:`NewtonStart`, converged, iterations,
+    the forces ∂W/∂u - f at u* (:meth:`EquilibriumProblem.forces`: the reactions, negated,
+    on the constrained dofs)): the equilibrium nearest ``guess`` (see the module
+    docstring), Newton starting with the factorisation ``start`` where it serves.
+    Differentiable in ``p``; ``guess`` and ``start`` only start Newton."""
     return _newton(problem, p, guess, start)
 
 
@@ -338,10 +347,11 @@ def _newton(problem: EquilibriumProblem, p: EquilibriumParams, guess: Float[Arra
 def _solve_equilibrium_jvp(primals, tangents, *, problem: EquilibriumProblem, start: NewtonStart | None = None):
     p, guess = primals
     dp, _ = tangents
-    u, fac, ok, it = _newton(problem, p, guess, start)
+    u, fac, ok, it, F = _newton(problem, p, guess, start)
     nofac = jtu.tree_map(lambda _: None, fac)
     if dp is None:
-        return (u, fac, ok, it), (None, nofac, None, None)
+        return (u, fac, ok, it, F), (None, nofac, None, None, None)
     dp = jtu.tree_map(lambda t, x: jnp.zeros_like(x) if t is None else t, dp, p, is_leaf=lambda x: x is None)
     du = equilibrium_tangent(problem, u, p, dp)
-    return (u, fac, ok, it), (du, nofac, None, None)
+    _, dF = jax.jvp(problem.forces, (u, p), (du, dp))
+    return (u, fac, ok, it, F), (du, nofac, None, None, dF)

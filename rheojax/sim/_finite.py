@@ -218,14 +218,14 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
         return EquilibriumParams(xi, self.mu, self.lam, self.f, d)
 
     def solve(self, t, y: FiniteState, ref=None, start: NewtonStart | None = None, guess=None):
-        """(u*, the last factorisation, converged, parameters, targets' velocities) at
-        (t, y), Newton from ``guess`` (default: y's u) and the factorisation ``start``
-        (None: a fresh one)."""
-        d, dv = self.target(t, ref)
+        """(u*, the last factorisation, converged, the forces ∂W/∂u - f at u*) at (t, y),
+        Newton from ``guess`` (default: y's u) and the factorisation ``start`` (None: a
+        fresh one)."""
+        d, _ = self.target(t, ref)
         p = self.params(y.xi, d)
         guess = y.u * self.su if guess is None else jax.lax.stop_gradient(guess)
-        u, fac, ok, _ = solve_equilibrium(p, guess, problem=self.problem(), start=start)
-        return u, fac, ok, p, dv
+        u, fac, ok, _, F = solve_equilibrium(p, guess, problem=self.problem(), start=start)
+        return u, fac, ok, F
 
     def admissible(self, u: Float[Array, " ndof"]) -> Bool[Array, ""]:
         """Whether u is finite and inverts no element (a Newton start)."""
@@ -238,11 +238,12 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
         return Warm.blank(self.problem().blank_start(u, self.params(y.xi, d)), u.shape[0], u.dtype)
 
     def solve_from(self, t, y: FiniteState, start: Warm | None, ref=None):
-        """(u*, converged, the start for the next solve) at (t, y), Newton from where
-        ``start`` left off (None: from y's u, with a fresh factorisation)."""
+        """(u*, converged, the start for the next solve, the forces at u*) at (t, y),
+        Newton from where ``start`` left off (None: from y's u, with a fresh
+        factorisation)."""
         start = self.blank_start(t, y) if start is None else start
-        u, fac, ok, _, _ = self.solve(t, y, ref, start.newton, start.guess(t, y.u * self.su, self.admissible))
-        return u, ok, start.after(fac, t, u, ok)
+        u, fac, ok, F = self.solve(t, y, ref, start.newton, start.guess(t, y.u * self.su, self.admissible))
+        return u, ok, start.after(fac, t, u, ok), F
 
     def displacement(self, t: Float[ArrayLike, ""], y: FiniteState) -> Float[Array, " ndof"]:
         return self.solve(t, y)[0]
@@ -253,7 +254,7 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     def rhs_from(self, t, y: FiniteState, start: Warm | None, ref=None) -> tuple[FiniteState, Warm]:
         """The vector field at (t, y), its equilibrium solved from ``start`` (where the
         last solve left off), and the start for the next solve."""
-        u, ok, warm = self.solve_from(t, y, start, ref)
+        u, ok, warm, _ = self.solve_from(t, y, start, ref)
         bad = jnp.where(ok, 0.0, jnp.nan)
         # u' = 0: the solves start from the extrapolated equilibria, and every step
         # ends with u on its last stage's equilibrium (settle)
@@ -279,7 +280,7 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     def equilibrate(self, y: FiniteState, t0: Float[ArrayLike, ""]) -> FiniteState:
         """The nonlinear elastic re-equilibration at a segment start (a release): the
         springs respond at once with the new free set, ξ is unchanged."""
-        u, _, ok, _, _ = self.solve(t0, y)
+        u, _, ok, _ = self.solve(t0, y)
         u = jax.lax.stop_gradient(u)  # a Newton start only: no derivative through it
         return FiniteState(xi=y.xi, u=jnp.where(ok, u / self.su, y.u), v=y.v)
 
@@ -289,8 +290,8 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     def outputs_from(self, t, y: FiniteState, start: Warm | None) -> tuple[Outputs, Warm]:
         """:meth:`outputs` with the equilibrium solved from ``start``, and the start for
         the next solve."""
-        u, ok, warm = self.solve_from(t, y, start)
-        lam_c = (self.internal(u, y.xi) - self.f)[jnp.asarray(self.cdofs)] * self.cactive
+        u, ok, warm, F = self.solve_from(t, y, start)
+        lam_c = F[jnp.asarray(self.cdofs)] * self.cactive
         out = self.packed_outputs(u, lam_c)
         bad = jnp.where(ok, 0.0, jnp.nan)
         return Outputs(out.u + bad, out.lam + bad, out.reactions + bad), warm
