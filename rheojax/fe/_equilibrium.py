@@ -262,7 +262,7 @@ class EquilibriumProblem(eqx.Module):
             # ρ/(1-ρ)·|δ| (the geometric tail of the iterations still to come)
             settled = good & ~moving & (sigma == 0)
             full = settled & (alpha == 1.0)
-            rated = measured & clean & full & ~refresh & (rho < 1.0)
+            rated = clean & full & ~refresh & (rho < 1.0)  # clean: the last step was full
             left = jnp.where(rated, rho / (1.0 - rho) * nd, jnp.inf)
             conv = settled & ((nd <= self.tol) | (left <= self.tol))
             # a damped step too short to matter ends the solve too (unconverged)
@@ -290,7 +290,7 @@ class EquilibriumProblem(eqx.Module):
         prev0 = jnp.where(start.valid, 0.0, 1.0)
         # a non-finite guess (a later stage of a step whose earlier stage failed) is
         # not solved: it fails at once instead of factorising non-finite tangents
-        hopeless = ~(jnp.all(jnp.isfinite(u0)) & jnp.all(jnp.isfinite(self.free * F0)))
+        hopeless = ~(jnp.all(jnp.isfinite(u0)) & jnp.all(jnp.isfinite(F0)))
         no = jnp.asarray(False)
         init = (u0, F0, start.fac, jnp.asarray(0), hopeless, prev0, big, start.sigma, start.factorisations, no, no)
         u, F, fac, it, _, _, _, sigma, nfac, conv, _ = jax.lax.while_loop(cond, body, init)

@@ -88,10 +88,10 @@ class Warm(eqx.Module):
     ``solves``: how many solves handed it on. Never differentiated: it only says where
     Newton starts.
 
-    Consecutive save times and stages lie on a smooth path u*(t): the cubic's error,
-    ~h⁴u⁗, is what the first Newton correction removes, so a higher degree saves
-    iterations until its extrapolation overshoots at the protocol's kinks (where the
-    newest equilibrium replaces an inadmissible guess)."""
+    Consecutive save times and stages lie on a smooth path u*(t), so the first Newton
+    correction only removes the cubic's error, ~h⁴u⁗; a higher degree would overshoot
+    where the protocol kinks (where the newest equilibrium replaces an inadmissible
+    guess)."""
 
     ORDER: ClassVar[int] = 3
 
