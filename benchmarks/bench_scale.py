@@ -11,7 +11,7 @@ reverse-mode gradient of a force misfit. Then, per (dimension, kinematics, backe
 the fitted exponent p of time ∝ n_nodes^p.
 
 Usage: python benchmarks/bench_scale.py [--dims 2,3] [--sizes2 24,48,96] [--sizes3 6,10,16]
-       [--kinematics small,finite] [--linear auto|banded|sparse|banded,sparse] [--grad]
+       [--kinematics small,finite] [--linear auto|banded|sparse|iterative|banded,sparse,...] [--grad]
 """
 
 from __future__ import annotations
@@ -78,6 +78,8 @@ def run_case(dim: int, n: int, kinematics: str, linear: str, repeats: int, grad:
         steps=int(res.num_steps),
         peak_force_N=float(res.force.max()),
     )
+    eager = rj.simulate(mat, sc)  # outside jit: Result.stats has the host pools' Krylov counts
+    out.update({k: v for k, v in eager.stats.items() if k.startswith(("krylov", "multigrid"))})
     if grad:
         target = res.force * 1.01
 

@@ -14,7 +14,9 @@ it from the node count (a front of ``d · n^((d-1)/d)`` dofs, what a reverse
 Cuthill-McKee ordering gives on a square grid) to refuse, before minutes of
 assembly, meshes whose stiffness and factorisation alone cannot fit; with the sparse
 backend (pypardiso) installed, which "auto" takes for large meshes, the smaller of the
-banded need and a lower bound of the sparse one (:func:`sparse_bytes`).
+banded need and a lower bound of the sparse one (:func:`sparse_bytes`), and with the
+iterative one (pyamg), which "auto" takes where a direct factor does not fit, of its
+need too (:func:`iterative_bytes`).
 """
 
 from __future__ import annotations
@@ -24,7 +26,15 @@ import os
 
 import numpy as np
 
-__all__ = ["ResourceError", "available_memory", "estimate_bytes", "check_memory", "check_mesh", "sparse_bytes"]
+__all__ = [
+    "ResourceError",
+    "available_memory",
+    "estimate_bytes",
+    "check_memory",
+    "check_mesh",
+    "sparse_bytes",
+    "iterative_bytes",
+]
 
 BANDS = 8
 BANDS_FINITE = 12
@@ -81,6 +91,15 @@ def check_memory(
     return est
 
 
+def _assembly_pattern_bytes(n_nodes: int, dim: int) -> int:
+    # the element-level COO assembly and the pattern's arrays (see sparse_bytes)
+    n_dof = n_nodes * dim
+    per_element = ((dim + 1) * dim) ** 2
+    assembly = (2 if dim == 2 else 6) * n_nodes * per_element * 5 * 8
+    pattern = n_dof * (14 if dim == 2 else 42) * (12 + dim) * 8
+    return int(assembly + pattern)
+
+
 def sparse_bytes(n_nodes: int, dim: int) -> int:
     """A lower bound of the memory the sparse backend needs before its first solve
     (bytes): the element-level assembly (one COO entry per element-matrix entry, with
@@ -89,17 +108,23 @@ def sparse_bytes(n_nodes: int, dim: int) -> int:
     nested-dissection fill of ~6 n log₂ n (2D) or ~20 n^(4/3) (3D) entries, n the dofs
     (upper bounds of PARDISO's counts on rectangles and boxes of 10³-10⁵ dofs)."""
     n_dof = n_nodes * dim
-    per_element = ((dim + 1) * dim) ** 2
-    assembly = (2 if dim == 2 else 6) * n_nodes * per_element * 5 * 8
-    pattern = n_dof * (14 if dim == 2 else 42) * (12 + dim) * 8
     fill = 6 * n_dof * max(np.log2(max(n_dof, 2)), 1.0) if dim == 2 else 20 * n_dof ** (4 / 3)
-    return int(assembly + pattern + 2 * 8 * fill)
+    return int(_assembly_pattern_bytes(n_nodes, dim) + 2 * 8 * fill)
+
+
+def iterative_bytes(n_nodes: int, dim: int) -> int:
+    """A lower bound of the memory the iterative backend needs before its first solve
+    (bytes): the assembly and the pattern as in :func:`sparse_bytes`, and one multigrid
+    hierarchy (about twice the pattern's values) instead of a factorisation."""
+    n_dof = n_nodes * dim
+    return int(_assembly_pattern_bytes(n_nodes, dim) + 2 * n_dof * (14 if dim == 2 else 42) * 8)
 
 
 def check_mesh(n_nodes: int, dim: int) -> None:
     """Refuse, before assembly, a mesh whose matrices alone cannot fit (see the module
-    docstring for the guess of the band width; with pypardiso installed, the smaller of
-    the banded and the sparse need, :func:`sparse_bytes`)."""
+    docstring for the guess of the band width; with pypardiso or pyamg installed, the
+    smallest of the banded and the sparse or iterative need, :func:`sparse_bytes`,
+    :func:`iterative_bytes`)."""
     n_dof = n_nodes * dim
     front = max(dim, int(dim * n_nodes ** ((dim - 1) / dim)))
     need = 2 * (2 * max(1, n_dof // front) * front * front * 8)  # the stiffness and its factor
@@ -107,9 +132,12 @@ def check_mesh(n_nodes: int, dim: int) -> None:
     what = f"for its banded matrices (band ~{front} dofs wide)"
     if sparse and (sparse_need := sparse_bytes(n_nodes, dim)) < need:
         need, what = sparse_need, "for its assembly and a sparse factorisation"
+    iterative = importlib.util.find_spec("pyamg") is not None
+    if iterative and (iterative_need := iterative_bytes(n_nodes, dim)) < need:
+        need, what = iterative_need, "for its assembly and a multigrid hierarchy"
     avail = available_memory()
     if avail is not None and need > avail:
-        hint = "" if sparse else ", or install the sparse backend (pip install -e '.[sparse]')"
+        hint = "" if iterative else ", or install the iterative backend (pip install -e '.[iterative]')"
         raise ResourceError(
             f"a mesh of {n_nodes:,} nodes needs at least {_gb(need)} {what}, the machine has "
             f"{_gb(avail)} available: use a coarser mesh{hint}"

@@ -397,12 +397,12 @@ def test_an_interrupted_cli_solve_writes_partial_results(tmp_path, sig, flags):
 # -- 12. memory ---------------------------------------------------------------------
 def test_a_mesh_too_large_is_refused_before_assembly(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(resources, "available_memory", lambda: 8 * 10**9)
-    f = scenario_file(tmp_path, FLAT.replace("nx = 12", "nx = 1400").replace("ny = 6", "ny = 700"))
+    f = scenario_file(tmp_path, FLAT.replace("nx = 12", "nx = 2000").replace("ny = 6", "ny = 1000"))
     t0 = time.perf_counter()
     rc, err = run(["simulate", f, "--out", tmp_path / "o"], capsys)
     assert rc == 1 and time.perf_counter() - t0 < 10
     line = one_line_error(err)
-    assert "a mesh of 982,101 nodes needs at least" in line and "8 GB available" in line
+    assert "a mesh of 2,003,001 nodes needs at least" in line and "8 GB available" in line
 
 
 def test_a_run_too_large_is_refused_with_the_estimate(flat_mesh, body, protocol, monkeypatch):

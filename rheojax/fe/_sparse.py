@@ -20,6 +20,8 @@ factorised as nonsymmetric.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -30,7 +32,7 @@ from ._assembly import coo_matvec
 from ._linalg import AnyFactor, NodeCoupling, RowMix, free_columns
 from ._pardiso import PardisoPool, require
 
-__all__ = ["SparseLayout", "SparseFactor", "sparse_layout"]
+__all__ = ["HostPool", "PatternLayout", "SparseLayout", "SparseFactor", "pattern_slots", "sparse_layout"]
 
 
 class SparseFactor(eqx.Module):
@@ -43,8 +45,24 @@ class SparseFactor(eqx.Module):
     symmetric: bool = eqx.field(static=True)
 
 
-class SparseLayout(eqx.Module):
-    """A sparse pattern and its factorisations (see the module docstring).
+class HostPool(Protocol):
+    """What a pattern backend's host side does: factorise (or set up) a matrix given
+    by its values on the pattern, solve with it, and say how much it may hold."""
+
+    @property
+    def bytes_estimate(self) -> int: ...
+
+    def factor(self, values: np.ndarray, symmetric: bool) -> bool: ...
+
+    def solve(self, values: np.ndarray, rhs: np.ndarray, symmetric: bool, transposed: bool = False) -> np.ndarray: ...
+
+
+class PatternLayout(eqx.Module):
+    """A matrix on a sparse assembly pattern: what the sparse backends share (the
+    direct one, :class:`SparseLayout`, and the iterative one,
+    :class:`rheojax.fe._iterative.IterativeLayout`). They differ in their host
+    :attr:`pool` (:class:`HostPool`), which factorises and solves; the rest (products,
+    masks, the differentiable solve around the host call) is theirs in common.
 
     Attributes:
         rows, cols: the pattern, (nnz,), in assembly order.
@@ -52,7 +70,6 @@ class SparseLayout(eqx.Module):
         scatter: identity map of the pattern's slots (nnz marks discarded entries), the
             counterpart of :attr:`BandedLayout.scatter`.
         node_slot: for entry (i, j), the slot of (i's node, component c; j), (nnz, dim).
-        pool: the host factorisations (static).
     """
 
     rows: Int[np.ndarray, " nnz"]
@@ -60,21 +77,19 @@ class SparseLayout(eqx.Module):
     diag: Int[np.ndarray, " ndof"]
     scatter: Int[np.ndarray, " nnz"]
     node_slot: Int[np.ndarray, "nnz d"]
-    pool: PardisoPool = eqx.field(static=True)
     n_dof: int = eqx.field(static=True)
     dim: int = eqx.field(static=True)
+    pool: eqx.AbstractVar[HostPool]
 
-    name = "sparse"
+    @property
+    def host_bytes(self) -> int:
+        """Bytes the host pool may hold (all slots filled)."""
+        return self.pool.bytes_estimate
 
     @property
     def matrix_bytes(self) -> int:
         """Bytes of one matrix on the pattern."""
         return len(self.rows) * 8
-
-    @property
-    def host_bytes(self) -> int:
-        """Bytes the host factorisations may hold (all slots filled)."""
-        return self.pool.bytes_estimate
 
     # -- matrices ---------------------------------------------------------------------
 
@@ -123,11 +138,15 @@ class SparseLayout(eqx.Module):
 
     # -- factorisations and solves ----------------------------------------------------
 
-    def _factor(self, values, symmetric: bool) -> SparseFactor:
-        pool = self.pool
+    def _host_factor(self, values: np.ndarray, symmetric: bool) -> bool:
+        return self.pool.factor(values, symmetric)
 
+    def _host_solve(self, values: np.ndarray, rhs: np.ndarray, symmetric: bool, transposed: bool) -> np.ndarray:
+        return self.pool.solve(values, rhs, symmetric, transposed)
+
+    def _factor(self, values, symmetric: bool) -> SparseFactor:
         def host(v):
-            return np.asarray(pool.factor(np.asarray(v), symmetric))
+            return np.asarray(self._host_factor(np.asarray(v), symmetric))
 
         ok = jax.pure_callback(host, jax.ShapeDtypeStruct((), jnp.bool_), values, vmap_method="sequential")
         return SparseFactor(values, ok, symmetric)
@@ -148,10 +167,8 @@ class SparseLayout(eqx.Module):
         return fac.ok
 
     def _solve(self, values, rhs, symmetric: bool):
-        pool = self.pool
-
         def host(v, b, transposed):
-            return pool.solve(np.asarray(v), np.asarray(b), symmetric, transposed).astype(b.dtype)
+            return self._host_solve(np.asarray(v), np.asarray(b), symmetric, transposed).astype(b.dtype)
 
         def callback(v, b, transposed):
             out = jax.ShapeDtypeStruct(b.shape, b.dtype)
@@ -190,10 +207,17 @@ class SparseLayout(eqx.Module):
         return self._solve(self._mask(self._mixed(jnp.asarray(values), mix), free), rhs * f, False) * f
 
 
-def sparse_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int) -> SparseLayout:
-    """The sparse backend for the (node-blocked) pattern (rows, cols) on
-    ``n_dof = n_nodes * dim`` dofs; raises ImportError where pypardiso is missing."""
-    require()
+class SparseLayout(PatternLayout):
+    """The sparse direct backend on a pattern (see the module docstring): its
+    factorisations live in :attr:`pool`, MKL PARDISO on the host."""
+
+    pool: PardisoPool = eqx.field(static=True)
+
+    name = "sparse"
+
+
+def pattern_slots(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """(diag, node_slot) of a node-blocked pattern (see :class:`PatternLayout`)."""
     rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
     nnz = len(rows)
     key = rows * n_dof + cols
@@ -210,5 +234,23 @@ def sparse_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int) -> S
     diag = slot_of(np.arange(n_dof), np.arange(n_dof))
     node = rows // dim
     node_slot = np.stack([slot_of(node * dim + c, cols) for c in range(dim)], axis=1)
+    return diag, node_slot
+
+
+def sparse_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int) -> SparseLayout:
+    """The sparse backend for the (node-blocked) pattern (rows, cols) on
+    ``n_dof = n_nodes * dim`` dofs; raises ImportError where pypardiso is missing."""
+    require()
+    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+    diag, node_slot = pattern_slots(rows, cols, n_dof, dim)
     pool = PardisoPool(rows, cols, n_dof)
-    return SparseLayout(rows, cols, diag, np.arange(nnz), node_slot, pool, n_dof, dim)
+    return SparseLayout(
+        rows=rows,
+        cols=cols,
+        diag=diag,
+        scatter=np.arange(len(rows)),
+        node_slot=node_slot,
+        pool=pool,
+        n_dof=n_dof,
+        dim=dim,
+    )

@@ -98,8 +98,8 @@ KEYS: dict[str, dict[str, str]] = {
         "mass": 'dynamic mode: "lumped" (default) | "consistent"',
         "damping": "dynamic mode: stiffness-proportional damping beta_K (s; default 1e-4; 0: none)",
         "max_steps": "step limit of each segment (default 16384)",
-        "linear": '"auto" (default) | "banded" | "sparse": the linear-solver backend (sparse: PARDISO, '
-        "the sparse extra)",
+        "linear": '"auto" (default) | "banded" | "sparse" | "iterative": the linear-solver backend (sparse: '
+        "PARDISO, the sparse extra; iterative: conjugate gradients with algebraic multigrid, the iterative extra)",
         "max_events": "bound on contact events (segments) per simulation (default: from the number of contact "
         "pairs; instruments only)",
     },

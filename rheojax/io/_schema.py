@@ -290,7 +290,7 @@ def parse_scenario(doc: dict, base: Path | None = None, where: str = "", *, allo
         atol=so.get("atol", float, None, positive=True),
         psi=so.get("psi", float, 2000.0, positive=True),
         max_steps=so.get("max_steps", int, 16384, positive=True),
-        linear=so.get("linear", str, "auto", choices=("auto", "banded", "sparse")),
+        linear=so.get("linear", str, "auto", choices=("auto", "banded", "sparse", "iterative")),
     )
     mass = so.get("mass", str, "lumped", choices=("lumped", "consistent"))
     damping = so.get("damping", float, 1e-4, nonneg=True)

@@ -62,7 +62,7 @@ class Discretisation(eqx.Module):
         averaged = isinstance(vol, NodalVolume)
         check_mesh(mesh.n_nodes, mesh.dim)
         asm = assemble(mesh, body.depth, body.density, nodal_volume=averaged)
-        layout, why = build_layout(linear, asm.rows, asm.cols, asm.n_dof, mesh.dim)
+        layout, why = build_layout(linear, asm.rows, asm.cols, asm.n_dof, mesh.dim, mesh.nodes)
         finite = isinstance(body.kinematics, Finite)
         el = elements(mesh, body.depth, asm, layout, averaged=averaged and finite)
         nodal = None

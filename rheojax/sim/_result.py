@@ -62,9 +62,12 @@ class Result(eqx.Module):
         peak_strain: largest principal strain magnitude at each save time (T,):
             Hencky strain for finite kinematics, the linearised strain for small.
         kinematics: ``"small"`` or ``"finite"``.
-        linear, linear_reason: the linear-solver backend that ran (``"banded"`` or
-            ``"sparse"``) and why it was chosen; :attr:`stats` gathers them with the
-            step counts.
+        linear, linear_reason: the linear-solver backend that ran (``"banded"``,
+            ``"sparse"`` or ``"iterative"``) and why it was chosen; :attr:`stats`
+            gathers them with the step counts.
+        krylov: with the iterative backend, (multigrid setups, solves, Krylov
+            iterations) of the call, counted on the host where :func:`rheojax.simulate`
+            ran outside jit/grad/vmap (None otherwise).
         newton: the work of the nonlinear equilibrium solves (:class:`NewtonCounts`;
             quasi-static finite strain without instruments, None otherwise).
         force_unit: the unit of ``force``, ``lam``, ``reactions`` and
@@ -96,13 +99,16 @@ class Result(eqx.Module):
     linear_reason: str = eqx.field(static=True, default="")
     newton: NewtonCounts | None = None
     force_unit: str = eqx.field(static=True, default="N")
+    krylov: tuple[int, int, int] | None = eqx.field(static=True, default=None)
 
     @property
     def stats(self) -> dict:
         """Solver statistics: steps, rejected steps, contact events, the
         linear-solver backend with the reason for it, and, where counted
         (:attr:`newton`), the equilibrium solves, their Newton iterations and
-        factorisations, in all and per step (accepted or rejected)."""
+        factorisations, in all and per step (accepted or rejected), and, with the
+        iterative backend (:attr:`krylov`), its multigrid setups, Krylov solves and
+        iterations."""
         out = {
             "num_steps": int(self.num_steps),
             "num_rejected": int(self.num_rejected),
@@ -117,6 +123,12 @@ class Result(eqx.Module):
             out["factorisations"] = int(self.newton.factorisations)
             out["factorisations_per_step"] = round(int(self.newton.factorisations) / tried, 3)
             out["newton_iterations_per_solve"] = round(int(self.newton.iterations) / max(int(self.newton.solves), 1), 3)
+        if self.krylov is not None:
+            setups, solves, iterations = self.krylov
+            out["multigrid_setups"] = setups
+            out["krylov_solves"] = solves
+            out["krylov_iterations"] = iterations
+            out["krylov_iterations_per_solve"] = round(iterations / max(solves, 1), 3)
         return out
 
     @property

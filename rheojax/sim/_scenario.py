@@ -153,7 +153,7 @@ class Scenario(eqx.Module):
             atol: absolute tolerance in units of the state's scale (default: rtol).
             psi: CSM angular frequency ψ (1/s).
             max_steps: per segment.
-            linear: the linear-solver backend: "auto" | "banded" | "sparse" (or a
+            linear: the linear-solver backend: "auto" | "banded" | "sparse" | "iterative" (or a
                 :class:`rheojax.LinearSolver`).
             **schedule: for :meth:`Schedule.build`: ``switch`` (κ criterion), ``ts``
                 (save times, or their number, evenly spaced on [0, end_time]),

@@ -18,6 +18,7 @@ hold to 1e-6; float32 cannot carry that.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import operator
 
@@ -26,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..fe._amg import AmgPool
+from ..fe._iterative import IterativeLayout
 from ..fe._kinematics import Finite, kinematics_from_name
 from ._checks import raise_failure, warn_untrusted
 from ._driver import solve_segment
@@ -131,12 +134,25 @@ def simulate(
     # which also keeps the computation out of JAX's persistent cache) and checks the
     # result here instead; under jit/grad/vmap the in-graph error stays.
     concrete = not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(material))  # pyright: ignore[reportAttributeAccessIssue]
+    pool = _krylov_pool(scenario, averaged)
+    before = None if pool is None else pool.counts
     res = _simulate(material, Ref(scenario), adjoint, meter, bool(throw) and not concrete, averaged)
+    if concrete and pool is not None and before is not None:
+        jax.block_until_ready(res)
+        after = pool.counts
+        res = dataclasses.replace(res, krylov=tuple(after[k] - before[k] for k in ("setups", "solves", "iterations")))
     if concrete:
         if throw:
             raise_failure(res, material, scenario, averaged)
         warn_untrusted(res, material, scenario, averaged)
     return res
+
+
+def _krylov_pool(scenario: Scenario, averaged: bool) -> AmgPool | None:
+    # the iterative backend's host pool of the discretisation this run uses, if any
+    disc = scenario.discretisation
+    layout = disc.select(averaged).layout if averaged != disc.averaged and disc.nodal is not None else disc.layout
+    return layout.pool if isinstance(layout, IterativeLayout) else None
 
 
 def _element_material(material: Heterogeneous, scenario: Scenario) -> Material:
