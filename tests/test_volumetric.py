@@ -56,6 +56,20 @@ def test_auto_picks_by_poisson_ratio():
     assert isinstance(AutoVolumetric().resolve(0.2), ElementVolume)
 
 
+def test_auto_builds_the_averaged_variant_only_where_a_material_asks_for_it():
+    """With "auto", a run at ν below the threshold neither builds nor uses the averaged
+    nodal-volume discretisation (its assembly costs more than the run on large meshes);
+    a run at ν above it builds it once and runs on it."""
+    sc = _flat(6, "auto")
+    deferred = sc.discretisation.nodal_ref.obj  # pyright: ignore[reportOptionalMemberAccess]
+    rj.simulate(rj.Material.preset("clay", poisson=0.3), sc)
+    assert deferred._value is None  # noqa: SLF001
+    assert not sc.discretisation.resolve(0.3).averaged
+    rj.simulate(rj.Material.preset("clay", poisson=0.499), sc)
+    assert deferred._value is not None and deferred._value.averaged  # noqa: SLF001
+    assert sc.discretisation.resolve(0.499) is deferred._value  # noqa: SLF001
+
+
 def _discs(dim, kinematics):
     mesh = rj.mesh.rectangle(0.02, 0.01, 4, 2) if dim == 2 else rj.mesh.box(0.01, 0.01, 0.01, 2, 2, 1)
     return mesh, Discretisation.build(mesh, rj.Body(volumetric="nodal", kinematics=kinematics))

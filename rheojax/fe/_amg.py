@@ -208,8 +208,9 @@ class AmgPool:
                         out[:, j] = 0.0
                         continue
                     res: list[float] = []
-                    with warnings.catch_warnings():  # an indefinite matrix: reported as NaN
-                        warnings.simplefilter("ignore", UserWarning)
+                    # recorded, not shown (pyamg's CG warns of an indefinite matrix, which
+                    # is reported as NaN); the filters pyamg sets are restored after
+                    with warnings.catch_warnings(record=True):
                         x, info = krylov(slot.matrix, col, tol=self.rtol, maxiter=maxiter, M=M, residuals=res)
                     self.solves += 1
                     self.iterations += max(len(res) - 1, 0)

@@ -76,7 +76,8 @@ class Discretisation(eqx.Module):
         one, or with ``"auto"`` the averaged nodal volume where ν ≥ the threshold
         (:class:`rheojax.AutoVolumetric`; a traced ν takes this one)."""
         vol = self.body.volumetric
-        if self.nodal is not None and isinstance(vol, AutoVolumetric):
+        # nodal_ref, not nodal: the averaged variant is built only where ν asks for it
+        if self.nodal_ref is not None and isinstance(vol, AutoVolumetric):
             return self.select(isinstance(vol.resolve(poisson), NodalVolume))
         return self
 

@@ -151,7 +151,7 @@ def simulate(
 def _krylov_pool(scenario: Scenario, averaged: bool) -> AmgPool | None:
     # the iterative backend's host pool of the discretisation this run uses, if any
     disc = scenario.discretisation
-    layout = disc.select(averaged).layout if averaged != disc.averaged and disc.nodal is not None else disc.layout
+    layout = disc.select(averaged).layout
     return layout.pool if isinstance(layout, IterativeLayout) else None
 
 
