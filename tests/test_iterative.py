@@ -14,6 +14,7 @@ import pytest
 from conftest import rel_err
 
 import rheojax as rj
+from rheojax.fe import _pardiso
 from rheojax.fe._amg import rigid_body_modes
 from rheojax.fe._assembly import assemble
 from rheojax.fe._iterative import IterativeLayout, iterative_layout
@@ -176,7 +177,7 @@ def test_the_rigid_body_modes_are_the_stiffness_null_space(dim):
     assert np.max(np.abs(A @ B)) <= 1e-10 * np.max(np.abs(A)) * np.max(np.abs(B))
 
 
-def test_auto_takes_the_iterative_backend_where_a_direct_factor_does_not_fit():
+def test_auto_takes_the_iterative_backend_where_a_direct_factor_does_not_fit(monkeypatch):
     mesh = rj.mesh.rectangle(0.03, 0.015, 6, 3)
     asm = assemble(mesh)
     args = (asm.rows, asm.cols, asm.n_dof, 2, mesh.nodes)
@@ -184,6 +185,10 @@ def test_auto_takes_the_iterative_backend_where_a_direct_factor_does_not_fit():
     assert lay.name == "iterative" and "direct factor" in why and "> 1e-09 GB" in why
     lay, why = build_layout(rj.AutoLinear(max_band_work=1.0, max_direct_bytes=1e12), *args)
     assert lay.name == "sparse" and "<=" in why
+    monkeypatch.setattr(_pardiso, "available", lambda: False)  # no direct backend here
+    lay, why = build_layout(rj.AutoLinear(max_band_work=1.0, max_direct_bytes=1e12), *args)
+    assert lay.name == "iterative" and "pypardiso is not installed" in why
+    monkeypatch.undo()
     lay, why = build_layout(rj.Iterative(rtol=1e-6), *args)
     assert lay.name == "iterative" and lay.pool.rtol == 1e-6  # pyright: ignore[reportAttributeAccessIssue]
     with pytest.raises(ValueError, match="rtol"):

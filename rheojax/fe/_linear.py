@@ -120,10 +120,12 @@ class AutoLinear(LinearSolver):
             limit = float("inf") if avail is None else 0.5 * avail
         need = _direct_bytes(layout.n_dof, dim)
         direct = f"a direct factor ~{need / 1e9:.2g} GB"
-        if _pardiso.available() and need <= limit:
+        direct_here = _pardiso.available()
+        if direct_here and need <= limit:
             return "sparse", f"auto: {size} > {self.max_band_work:.0e}; {direct} <= {limit / 1e9:.2g} GB"
         if _amg.available():
-            return "iterative", f"auto: {size} > {self.max_band_work:.0e}; {direct} > {limit / 1e9:.2g} GB"
+            why = f"{direct} > {limit / 1e9:.2g} GB" if direct_here else "pypardiso is not installed"
+            return "iterative", f"auto: {size} > {self.max_band_work:.0e}; {why}"
         if _pardiso.available():
             return "sparse", f"auto: {size}; {direct}, but pyamg is not installed (pip install -e '.[iterative]')"
         return "banded", f"auto: {size}, but pypardiso is not installed (pip install -e '.[sparse]')"
