@@ -104,7 +104,6 @@ class AmgPool:
         self._order = np.lexsort((cols, rows))  # CSR order of the pattern
         self._template = sp.csr_matrix((np.ones(len(rows)), (rows[self._order], cols[self._order])), shape=(n, n))
         self._template.sort_indices()
-        self._diag = rows == cols
         self._modes = rigid_body_modes(nodes)
         self._slots: dict[tuple[bool, bool], list[_Slot]] = {}
         self._lock = threading.Lock()

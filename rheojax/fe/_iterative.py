@@ -25,7 +25,7 @@ import equinox as eqx
 import numpy as np
 
 from ._amg import AmgPool, require
-from ._sparse import PatternLayout, pattern_slots
+from ._sparse import PatternLayout
 
 __all__ = ["IterativeLayout", "iterative_layout"]
 
@@ -55,16 +55,6 @@ def iterative_layout(
     nodes = np.asarray(nodes, np.float64)
     if nodes.shape != (n_dof // dim, dim):
         raise ValueError(f"nodes must have shape ({n_dof // dim}, {dim}), got {nodes.shape}")
-    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
-    diag, node_slot = pattern_slots(rows, cols, n_dof, dim)
-    pool = AmgPool(rows, cols, n_dof, dim, nodes, rtol, maxiter)
-    return IterativeLayout(
-        rows=rows,
-        cols=cols,
-        diag=diag,
-        scatter=np.arange(len(rows)),
-        node_slot=node_slot,
-        pool=pool,
-        n_dof=n_dof,
-        dim=dim,
+    return IterativeLayout.on_pattern(
+        rows, cols, n_dof, dim, lambda r, c: AmgPool(r, c, n_dof, dim, nodes, rtol, maxiter)
     )

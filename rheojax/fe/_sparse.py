@@ -20,7 +20,8 @@ factorised as nonsymmetric.
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Callable
+from typing import Protocol, TypeVar
 
 import equinox as eqx
 import jax
@@ -57,6 +58,9 @@ class HostPool(Protocol):
     def solve(self, values: np.ndarray, rhs: np.ndarray, symmetric: bool, transposed: bool = False) -> np.ndarray: ...
 
 
+_L = TypeVar("_L", bound="PatternLayout")
+
+
 class PatternLayout(eqx.Module):
     """A matrix on a sparse assembly pattern: what the sparse backends share (the
     direct one, :class:`SparseLayout`, and the iterative one,
@@ -80,6 +84,25 @@ class PatternLayout(eqx.Module):
     n_dof: int = eqx.field(static=True)
     dim: int = eqx.field(static=True)
     pool: eqx.AbstractVar[HostPool]
+
+    @classmethod
+    def on_pattern(
+        cls: type[_L], rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int, pool_of: Callable[..., HostPool]
+    ) -> _L:
+        """The layout of a node-blocked pattern (rows, cols) on ``n_dof = n_nodes * dim``
+        dofs, its host pool ``pool_of(rows, cols)``."""
+        rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+        diag, node_slot = pattern_slots(rows, cols, n_dof, dim)
+        return cls(
+            rows=rows,
+            cols=cols,
+            diag=diag,
+            scatter=np.arange(len(rows)),
+            node_slot=node_slot,
+            pool=pool_of(rows, cols),
+            n_dof=n_dof,
+            dim=dim,
+        )
 
     @property
     def host_bytes(self) -> int:
@@ -241,16 +264,4 @@ def sparse_layout(rows: np.ndarray, cols: np.ndarray, n_dof: int, dim: int) -> S
     """The sparse backend for the (node-blocked) pattern (rows, cols) on
     ``n_dof = n_nodes * dim`` dofs; raises ImportError where pypardiso is missing."""
     require()
-    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
-    diag, node_slot = pattern_slots(rows, cols, n_dof, dim)
-    pool = PardisoPool(rows, cols, n_dof)
-    return SparseLayout(
-        rows=rows,
-        cols=cols,
-        diag=diag,
-        scatter=np.arange(len(rows)),
-        node_slot=node_slot,
-        pool=pool,
-        n_dof=n_dof,
-        dim=dim,
-    )
+    return SparseLayout.on_pattern(rows, cols, n_dof, dim, lambda r, c: PardisoPool(r, c, n_dof))
