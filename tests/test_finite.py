@@ -283,6 +283,41 @@ def test_small_strain_run_beyond_ten_percent_warns(flat):
         rj.simulate(rj.Material.preset("clay"), sc)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("linear", ["banded", "sparse"])
+def test_closed_form_forces_and_tangent_are_the_energy_s_derivatives(dim, linear):
+    """The internal force and the tangent assembled from the closed-form element
+    gradients and Hessians equal jax.grad and jax.hessian of the stored energy at a
+    large deformation with viscous strains, per-element moduli (a heterogeneous body)
+    and branch weights; and also where an element is inverted
+    (J <= 0, where the energy holds ln J at 0), at a state Newton rejects but whose
+    tangent a shifted factorisation may still see."""
+    mesh = rj.mesh.rectangle(0.02, 0.01, 4, 2) if dim == 2 else rj.mesh.box(0.01, 0.01, 0.01, 2, 2, 1)
+    backend = {"banded": rj.Banded(), "sparse": rj.Sparse()}[linear]
+    disc = Discretisation.build(mesh, rj.Body(kinematics="finite", volumetric="element"), backend)
+    el, lay = disc.elements, disc.layout
+    rng = np.random.default_rng(3)
+    xi = jnp.asarray(0.05 * rng.normal(size=(2, el.n_elements, hy.n_components(dim))))
+    mu = jnp.asarray(rng.uniform(1e4, 3e4, size=(2, el.n_elements)))
+    lam = jnp.asarray(rng.uniform(2e4, 1e5, size=(2, el.n_elements)))
+    w = jnp.asarray(rng.uniform(0.3, 0.9, size=(2, el.n_elements)))
+
+    def W(x):  # the energy is linear in the moduli: weights per element scale them
+        return hy.energy(el, x, xi, w * mu, w * lam)
+
+    eye = jnp.eye(el.n_dof)
+    for scale, inverted in ((0.05, False), (0.6, True)):
+        u = jnp.asarray(scale * mesh.nodes.max() * rng.normal(size=el.n_dof))
+        assert bool(jnp.any(hy.jacobians(el, u) <= 0)) == inverted
+        K = hy.tangent_matrix(el, lay, u, xi, mu, lam, w)
+        dense = np.asarray(jax.vmap(lambda e, K=K: lay.matvec(K, e))(eye))
+        H = np.asarray(jax.hessian(W)(u))
+        assert rel_err(dense, H) <= 1e-12
+        f = hy.internal_force(el, u, xi, mu, lam)
+        assert rel_err(f, jax.grad(lambda x: hy.energy(el, x, xi, mu, lam))(u)) <= 1e-13
+        assert np.abs(H).max() > 10.0  # a real tangent (N/m), not zeros
+
+
 @pytest.mark.parametrize("linear", ["banded", "sparse"])
 def test_release_of_a_prestressed_body_with_an_indefinite_tangent(linear):
     """A slender bar (10:1) compressed by 20 % along its axis and let go: at that state

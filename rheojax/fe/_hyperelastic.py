@@ -357,13 +357,27 @@ def internal_force(
     mu: Float[Array, " N *em"],
     lam: Float[Array, " N *em"],
 ) -> Float[Array, " ndof"]:
-    """∂(stored energy)/∂u: the springs' nodal forces on the body's dofs (N)."""
-    return jax.grad(energy, argnums=1)(el, u, xi, mu, lam)
-
-
-def _element_energy(Ue, G, w, Cvi, mu, lam, weights):
-    F = jnp.eye(3) + _gradient(G, Ue.reshape(G.shape[0], -1))
-    return w * jnp.sum(weights * _neo_hookean(F[None], Cvi, mu, lam))
+    """∂(stored energy)/∂u: the springs' nodal forces on the body's dofs (N). In closed
+    form, f_e = w Gᵀ-contracted P = Σ_i μ_i(F C_v,i⁻¹ - F⁻ᵀ) + λ_i ln Jₑ,i F⁻ᵀ (the
+    F⁻ᵀ terms vanish at J <= 0, as the energy's derivative does where :func:`_safe`
+    holds ln J at 0); with the averaged nodal volume, by reverse-mode differentiation
+    of the energy (F̄ couples an element to its nodes' neighbours)."""
+    if el.averaged:
+        return jax.grad(energy, argnums=1)(el, u, xi, mu, lam)
+    d = el.dim
+    G = jnp.asarray(el.G)
+    F = deformation_gradients(el, u)
+    J = _det3(F)
+    FinvT = (J > 0).astype(F.dtype)[:, None, None] * jnp.swapaxes(_inv3(F, _safe(J)), -1, -2)
+    Cvi = _branch_tensors(xi, d)  # (N, m, 3, 3)
+    mu_b, lam_b = per_element(mu), per_element(lam)  # (N, 1) or (N, m)
+    lnJe = _ln_je(F[None], Cvi)
+    P = jnp.sum(
+        mu_b[..., None, None] * (F[None] @ Cvi) + (lam_b * lnJe - mu_b)[..., None, None] * FinvT[None], axis=0
+    )  # (m, 3, 3)
+    fe = jnp.asarray(el.w)[:, None, None] * jnp.einsum("mpj,maj->map", P[:, :d, :d], G)  # (m, k, d)
+    dofs = jnp.asarray(el.conn)[:, :, None] * d + jnp.arange(d)
+    return jnp.zeros(el.n_dof, fe.dtype).at[dofs.ravel()].add(fe.ravel())
 
 
 def _band(layout: Layout, el: Elements, Ke):
@@ -380,8 +394,9 @@ def tangent_matrix(
     lam: Float[Array, " N *em"],
     weights: Float[ArrayLike, " N *em"] | None = None,
 ) -> Matrix:
-    """The tangent stiffness Σ_i weights_i ∂²Ψ_i/∂u² (element Hessians by autodiff;
-    with the averaged nodal volume, Hessian-vector products on the column colouring)
+    """The tangent stiffness Σ_i weights_i ∂²Ψ_i/∂u² (element Hessians in closed form,
+    :func:`_element_tangents`; with the averaged nodal volume, whose F̄ couples an
+    element to its nodes' neighbours, Hessian-vector products on the column colouring)
     in the layout's matrix form (:meth:`rheojax.fe._linalg.BandedLayout.matrix`)."""
     wts = jnp.ones(jnp.shape(mu)[:1]) if weights is None else jnp.asarray(weights)
     if el.averaged:
@@ -395,13 +410,40 @@ def tangent_matrix(
         HV = jax.vmap(hvp)(jnp.asarray(el.seeds))  # (n_colours, ndof)
         vals = HV[jnp.asarray(el.entry_colour), jnp.asarray(el.entry_row)]
         return layout.matrix_entries(vals, el.entry_slot)
-    Ue = _nodal(el, u).reshape(el.n_elements, -1)
-    Cvi = jnp.swapaxes(_branch_tensors(xi, el.dim), 0, 1)  # (m, N, 3, 3)
+    F = deformation_gradients(el, u)
+    Cvi = _branch_tensors(xi, el.dim)  # (N, m, 3, 3)
     shape = (xi.shape[0], el.n_elements)
-    mu_e, lam_e, w_e = (jnp.broadcast_to(per_element(x), shape).T for x in (mu, lam, wts))  # (m, N)
-    hess = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, 0, 0, 0, 0))
-    Ke = hess(Ue, jnp.asarray(el.G), jnp.asarray(el.w), Cvi, mu_e, lam_e, w_e)
+    mu_e, lam_e, w_e = (jnp.broadcast_to(per_element(x), shape) for x in (mu, lam, wts))  # (N, m)
+    Ke = _element_tangents(jnp.asarray(el.G), jnp.asarray(el.w), F, Cvi, mu_e, lam_e, w_e)
     return _band(layout, el, Ke)
+
+
+def _element_tangents(G, w, F, Cvi, mu, lam, weights) -> Float[Array, "m kd kd"]:
+    """Element Hessians w Σ_i weights_i ∂²Ψ_i/∂U_e² of the neo-Hookean branches in closed
+    form, (m, k·d, k·d) in (node, component) order. With P = μ(F C_v⁻¹ - F⁻ᵀ) + λ ln Jₑ F⁻ᵀ,
+    ∂P_iJ/∂F_kL = μ δ_ik C_v⁻¹_JL + (μ - λ ln Jₑ) F⁻¹_Jk F⁻¹_Li + λ F⁻¹_Ji F⁻¹_Lk; with the
+    shape gradients G (∂F/∂U_e) and B = G F⁻¹ that is, per node pair (a, b),
+    μ (G C_v⁻¹ Gᵀ)_ab δ_pq + (μ - λ ln Jₑ) B_aq B_bp + λ B_ap B_bq. An inverted element
+    (J ≤ 0) keeps only the first term, as the energy's derivatives do where
+    :func:`_safe` holds ln J at 0. G (m, k, d); F (m, 3, 3); Cvi (N, m, 3, 3); mu, lam,
+    weights (N, m)."""
+    m, k, d = G.shape
+    J = _det3(F)
+    pos = (J > 0).astype(F.dtype)
+    Finv = _inv3(F, _safe(J))[:, :d, :d]
+    B = jnp.einsum("maj,mjq->maq", G, Finv)  # (m, k, d)
+    lnJe = _ln_je(F[None], Cvi)  # (N, m)
+    cw = weights * w[None]
+    GCG = jnp.einsum("maj,nmjl,mbl,nm->mab", G, Cvi[..., :d, :d], G, cw * mu)  # (m, k, k)
+    c2 = pos * jnp.sum(cw * (mu - lam * lnJe), axis=0)  # (m,)
+    c3 = pos * jnp.sum(cw * lam, axis=0)
+    eye = jnp.eye(d, dtype=F.dtype)
+    Ke = (
+        GCG[:, :, None, :, None] * eye[None, None, :, None, :]
+        + c2[:, None, None, None, None] * jnp.einsum("maq,mbp->mapbq", B, B)
+        + c3[:, None, None, None, None] * jnp.einsum("map,mbq->mapbq", B, B)
+    )
+    return Ke.reshape(m, k * d, k * d)
 
 
 # -- viscous flow ----------------------------------------------------------------------

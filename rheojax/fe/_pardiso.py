@@ -54,7 +54,11 @@ def require() -> None:
 def _iparm(solver, symmetric: bool) -> None:
     solver.set_iparm(1, 1)  # the values below, not PARDISO's defaults
     solver.set_iparm(2, 2)  # METIS nested dissection
-    solver.set_iparm(8, 2)  # at most two steps of iterative refinement
+    # symmetric: no iterative refinement unless pivots were perturbed (then PARDISO
+    # takes two steps itself) -- Bunch-Kaufman without perturbation solves to round-off
+    # already, and a step costs another solve and a product with the matrix; LU with
+    # static pivoting (nonsymmetric): two steps, which its perturbed pivots need
+    solver.set_iparm(8, 0 if symmetric else 2)
     solver.set_iparm(10, 8 if symmetric else 13)  # pivot perturbation 1e-8 / 1e-13
     solver.set_iparm(11, 0 if symmetric else 1)  # scaling (nonsymmetric)
     solver.set_iparm(13, 0 if symmetric else 1)  # weighted matching (nonsymmetric)
