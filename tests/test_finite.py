@@ -285,11 +285,10 @@ def test_small_strain_run_beyond_ten_percent_warns(flat):
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("linear", ["banded", "sparse"])
-def test_closed_form_forces_and_tangent_are_the_energy_s_derivatives(dim, linear):
-    """The internal force and the tangent assembled from the closed-form element
-    gradients and Hessians equal jax.grad and jax.hessian of the stored energy at a
-    large deformation with viscous strains, per-element moduli (a heterogeneous body)
-    and branch weights; and also where an element is inverted
+def test_closed_form_tangent_equals_the_hessian_of_the_energy(dim, linear):
+    """The tangent assembled from the closed-form element Hessians equals jax.hessian of
+    the stored energy at a large deformation with viscous strains, per-element moduli
+    (a heterogeneous body) and branch weights; and also where an element is inverted
     (J <= 0, where the energy holds ln J at 0), at a state Newton rejects but whose
     tangent a shifted factorisation may still see."""
     mesh = rj.mesh.rectangle(0.02, 0.01, 4, 2) if dim == 2 else rj.mesh.box(0.01, 0.01, 0.01, 2, 2, 1)
@@ -313,8 +312,6 @@ def test_closed_form_forces_and_tangent_are_the_energy_s_derivatives(dim, linear
         dense = np.asarray(jax.vmap(lambda e, K=K: lay.matvec(K, e))(eye))
         H = np.asarray(jax.hessian(W)(u))
         assert rel_err(dense, H) <= 1e-12
-        f = hy.internal_force(el, u, xi, mu, lam)
-        assert rel_err(f, jax.grad(lambda x: hy.energy(el, x, xi, mu, lam))(u)) <= 1e-13
         assert np.abs(H).max() > 10.0  # a real tangent (N/m), not zeros
 
 

@@ -357,27 +357,8 @@ def internal_force(
     mu: Float[Array, " N *em"],
     lam: Float[Array, " N *em"],
 ) -> Float[Array, " ndof"]:
-    """∂(stored energy)/∂u: the springs' nodal forces on the body's dofs (N). In closed
-    form, f_e = w Gᵀ-contracted P = Σ_i μ_i(F C_v,i⁻¹ - F⁻ᵀ) + λ_i ln Jₑ,i F⁻ᵀ (the
-    F⁻ᵀ terms vanish at J <= 0, as the energy's derivative does where :func:`_safe`
-    holds ln J at 0); with the averaged nodal volume, by reverse-mode differentiation
-    of the energy (F̄ couples an element to its nodes' neighbours)."""
-    if el.averaged:
-        return jax.grad(energy, argnums=1)(el, u, xi, mu, lam)
-    d = el.dim
-    G = jnp.asarray(el.G)
-    F = deformation_gradients(el, u)
-    J = _det3(F)
-    FinvT = (J > 0).astype(F.dtype)[:, None, None] * jnp.swapaxes(_inv3(F, _safe(J)), -1, -2)
-    Cvi = _branch_tensors(xi, d)  # (N, m, 3, 3)
-    mu_b, lam_b = per_element(mu), per_element(lam)  # (N, 1) or (N, m)
-    lnJe = _ln_je(F[None], Cvi)
-    P = jnp.sum(
-        mu_b[..., None, None] * (F[None] @ Cvi) + (lam_b * lnJe - mu_b)[..., None, None] * FinvT[None], axis=0
-    )  # (m, 3, 3)
-    fe = jnp.asarray(el.w)[:, None, None] * jnp.einsum("mpj,maj->map", P[:, :d, :d], G)  # (m, k, d)
-    dofs = jnp.asarray(el.conn)[:, :, None] * d + jnp.arange(d)
-    return jnp.zeros(el.n_dof, fe.dtype).at[dofs.ravel()].add(fe.ravel())
+    """∂(stored energy)/∂u: the springs' nodal forces on the body's dofs (N)."""
+    return jax.grad(energy, argnums=1)(el, u, xi, mu, lam)
 
 
 def _band(layout: Layout, el: Elements, Ke):
