@@ -315,17 +315,19 @@ def test_closed_form_tangent_equals_the_hessian_of_the_energy(dim, linear):
         assert np.abs(H).max() > 10.0  # a real tangent (N/m), not zeros
 
 
-@pytest.mark.parametrize("linear", ["banded", "sparse"])
+@pytest.mark.parametrize("linear", ["banded", "sparse", "iterative"])
 def test_release_of_a_prestressed_body_with_an_indefinite_tangent(linear):
     """A slender bar (10:1) compressed by 20 % along its axis and let go: at that state
     the tangent is indefinite (compression beyond the Euler load), so plain Newton has
-    no descent direction and the Cholesky factorisation fails. The shifted Newton must
-    still reach the stress-free equilibrium u = 0 of the bar clamped at x = 0, with
-    either linear-solver backend."""
+    no descent direction and the Cholesky factorisation fails (the iterative backend's
+    set-up finds the negative curvature). The shifted Newton must still reach the
+    stress-free equilibrium u = 0 of the bar clamped at x = 0, with every linear-solver
+    backend."""
     from rheojax.fe._equilibrium import EquilibriumParams, EquilibriumProblem, solve_equilibrium
 
     mesh = rj.mesh.rectangle(0.1, 0.01, 20, 2)
-    disc = Discretisation.build(mesh, rj.Body(), {"banded": rj.Banded(), "sparse": rj.Sparse()}[linear])
+    backend = {"banded": rj.Banded(), "sparse": rj.Sparse(), "iterative": rj.Iterative()}[linear]
+    disc = Discretisation.build(mesh, rj.Body(), backend)
     asm, layout, el = disc.asm, disc.layout, disc.elements
     X = mesh.nodes
     u0 = jnp.asarray(np.stack([-0.2 * X[:, 0], 0.06 * X[:, 1]], axis=1).ravel())

@@ -105,7 +105,9 @@ def test_a_solve_that_does_not_converge_is_nan_not_a_wrong_number():
     asm, K, free, rhs, _, it = _problem(_mesh(2))
     lo = np.linalg.eigvalsh(asm.dense(K)[np.ix_(f, f)])[0]
     bad = it.factor_matrix(it.shifted(it.matrix(K), -1.5 * lo), free)
+    assert not bool(it.factor_ok(bad))  # the negative curvature is found at the set-up
     assert np.all(np.isnan(np.asarray(it.solve(bad, rhs, free))[f]))
+    assert bool(it.factor_ok(it.factor_matrix(it.shifted(it.matrix(K), -0.5 * lo), free)))
     assert not bool(it.factor_ok(it.factor_matrix(it.matrix(K * jnp.nan), free)))
 
 

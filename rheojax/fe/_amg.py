@@ -161,8 +161,24 @@ class AmgPool:
                 self.complexity = float(ml.operator_complexity())
             except Exception:  # noqa: BLE001 - a singular coarse level, say
                 ok = False
+            if ok and symmetric:
+                ok = self._no_negative_curvature(A, ml)
         self.setups += 1
         return _Slot(data, A, ml, ok)
+
+    def _no_negative_curvature(self, A: sp.csr_matrix, ml) -> bool:
+        """The iterative backend's test of positive definiteness (PARDISO's is the
+        inertia): conjugate gradients with the hierarchy on a fixed random right-hand
+        side, to a loose tolerance, meet no direction p with pᵀAp ≤ 0. An indefinite
+        tangent (a released, prestressed body) then fails its "factorisation", and the
+        finite-strain Newton shifts it, as it does with the direct backends; without
+        the test every solve with it broke down and the step could never be taken."""
+        import pyamg
+
+        b = np.random.default_rng(0).standard_normal(self.n)
+        with warnings.catch_warnings(record=True):  # pyamg warns where it aborts
+            _, info = pyamg.krylov.cg(A, b, tol=1e-6, maxiter=self.maxiter, M=ml.aspreconditioner(cycle="V"))
+        return info >= 0  # < 0: CG met negative curvature
 
     def _slot(self, values: np.ndarray, symmetric: bool, transposed: bool) -> _Slot:
         """The slot holding the hierarchy of ``values`` (pattern order; its transpose
@@ -182,7 +198,8 @@ class AmgPool:
 
     def factor(self, values: np.ndarray, symmetric: bool) -> bool:
         """Set up (or find) the hierarchy of the matrix; True where that succeeded (the
-        values finite, the diagonal positive)."""
+        values finite, the diagonal positive, and, symmetric, no negative curvature
+        found: :meth:`_no_negative_curvature`)."""
         with self._lock:
             return bool(self._slot(values, symmetric, False).ok)
 
