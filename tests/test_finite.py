@@ -14,13 +14,14 @@ from scipy.optimize import brentq
 import rheojax as rj
 from rheojax.fe import Finite, Small
 from rheojax.fe import _hyperelastic as hy
+from rheojax.fe._linear import linear_from
 from rheojax.sim import Discretisation
 
 FROZEN = dict(E=[3e4, 7e4], c=[1e15, 1e15])  # viscous branches frozen: elastic limit
 
 
 def _elements(mesh, linear="auto"):
-    choice = {"auto": rj.AutoLinear(), "banded": rj.Banded(), "sparse": rj.Sparse()}[linear]
+    choice = linear_from(linear)
     disc = Discretisation.build(mesh, rj.Body(), choice)
     return disc.asm, disc.layout, disc.elements
 
@@ -292,8 +293,7 @@ def test_closed_form_tangent_equals_the_hessian_of_the_energy(dim, linear):
     (J <= 0, where the energy holds ln J at 0), at a state Newton rejects but whose
     tangent a shifted factorisation may still see."""
     mesh = rj.mesh.rectangle(0.02, 0.01, 4, 2) if dim == 2 else rj.mesh.box(0.01, 0.01, 0.01, 2, 2, 1)
-    backend = {"banded": rj.Banded(), "sparse": rj.Sparse()}[linear]
-    disc = Discretisation.build(mesh, rj.Body(kinematics="finite", volumetric="element"), backend)
+    disc = Discretisation.build(mesh, rj.Body(kinematics="finite", volumetric="element"), linear_from(linear))
     el, lay = disc.elements, disc.layout
     rng = np.random.default_rng(3)
     xi = jnp.asarray(0.05 * rng.normal(size=(2, el.n_elements, hy.n_components(dim))))
@@ -326,8 +326,7 @@ def test_release_of_a_prestressed_body_with_an_indefinite_tangent(linear):
     from rheojax.fe._equilibrium import EquilibriumParams, EquilibriumProblem, solve_equilibrium
 
     mesh = rj.mesh.rectangle(0.1, 0.01, 20, 2)
-    backend = {"banded": rj.Banded(), "sparse": rj.Sparse(), "iterative": rj.Iterative()}[linear]
-    disc = Discretisation.build(mesh, rj.Body(), backend)
+    disc = Discretisation.build(mesh, rj.Body(), linear_from(linear))
     asm, layout, el = disc.asm, disc.layout, disc.elements
     X = mesh.nodes
     u0 = jnp.asarray(np.stack([-0.2 * X[:, 0], 0.06 * X[:, 1]], axis=1).ravel())

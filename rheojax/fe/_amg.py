@@ -171,8 +171,8 @@ class AmgPool:
         inertia): conjugate gradients with the hierarchy on a fixed random right-hand
         side, to a loose tolerance, meet no direction p with pᵀAp ≤ 0. An indefinite
         tangent (a released, prestressed body) then fails its "factorisation", and the
-        finite-strain Newton shifts it, as it does with the direct backends; without
-        the test every solve with it broke down and the step could never be taken."""
+        finite-strain Newton shifts it, as it does with the direct backends, instead
+        of every solve with it breaking down (NaN) and the step never being taken."""
         import pyamg
 
         b = np.random.default_rng(0).standard_normal(self.n)
