@@ -277,6 +277,35 @@ def test_inverting_push_fails_with_a_message_naming_time_and_element():
         rj.simulate(rj.Material.preset("clay"), sc)
 
 
+def test_a_failed_output_solve_is_not_blamed_on_the_integration(monkeypatch):
+    """Where the integration reaches its end but the equilibria for the outputs fail
+    from some save time on, the error says so and names that save time (not a step
+    limit); the same run without the failure is finite."""
+    from rheojax.sim import _finite as fin
+
+    sc = rj.flat_compression(
+        rj.mesh.rectangle(0.02, 0.01, 4, 2),
+        rj.push_hold_release(1e-3, 2.0, 1.0, 4.0),
+        body=rj.Body(kinematics="finite"),
+        ts=9,
+    )
+    mat = rj.Material.preset("clay")
+    assert np.all(np.isfinite(np.asarray(rj.simulate(mat, sc).u)))
+    jax.clear_caches()  # the simulation is traced again, with the failing outputs
+    inner = fin.FiniteQuasiStaticTerm.outputs_from
+
+    def failing_late(self, t, y, start):
+        out, warm = inner(self, t, y, start)
+        bad = jnp.where(t > 2.2, jnp.nan, 0.0)
+        return type(out)(out.u + bad, out.lam + bad, out.reactions + bad), warm
+
+    monkeypatch.setattr(fin.FiniteQuasiStaticTerm, "outputs_from", failing_late)
+    with pytest.raises(rj.FiniteStrainError, match=r"integration reached t = 4 s .* save time t = 2\.5 s") as err:
+        rj.simulate(mat, sc)
+    assert "max_steps" not in str(err.value) and "t = 2 s, the last one solved" in str(err.value)
+    jax.clear_caches()
+
+
 def test_small_strain_run_beyond_ten_percent_warns(flat):
     prot = rj.push_hold_release(1e-3, 3.0, 1.0, 5.0)  # 20 % of the height
     sc = rj.flat_compression(flat, prot, ts=11)
@@ -534,6 +563,34 @@ def test_warm_start_extrapolates_the_last_equilibria():
         assert np.allclose(w.guess(t, fallback, yes), path(t), rtol=0, atol=1e-12)
     no = lambda u: jnp.asarray(False)  # noqa: E731
     assert np.allclose(w.guess(1.7, fallback, no), path(1.5), rtol=0, atol=1e-14)
+
+
+def test_warm_start_does_not_extrapolate_across_a_kink():
+    """Only the equilibria on the forcing's current piece (from its last kink on) enter
+    the extrapolation: after a kink at the newest equilibrium the guess is that
+    equilibrium, after one more the line through the two on the piece; an equilibrium
+    a rounding error before the kink (where a clipped step ends) counts as on it; and
+    the term's last kink before t is the segment's, none before the first."""
+
+    def path(t):  # a push to t = 1, a hold after it
+        return jnp.array([1.0, -2.0, 0.5]) * jnp.minimum(t, 1.0) + jnp.array([0.0, 0.1, 0.0]) * jnp.maximum(t - 1.0, 0)
+
+    yes, fallback = (lambda u: jnp.asarray(True)), jnp.full(3, 7.0)
+    w = _blank_warm(3)
+    for t in (0.0, 0.5, np.nextafter(1.0, 0.0)):
+        w = w.after(w.newton, t, path(t), jnp.asarray(True))
+    assert np.allclose(w.guess(1.5, fallback, yes, 1.0), path(1.0), rtol=0, atol=1e-14)
+    # without the kink: the old rate, 50 % past the push
+    assert np.allclose(w.guess(1.5, fallback, yes), 1.5 * path(1.0), rtol=0, atol=1e-12)
+    w = w.after(w.newton, 1.5, path(1.5), jnp.asarray(True))
+    assert np.allclose(w.guess(2.0, fallback, yes, 1.0), path(2.0), rtol=0, atol=1e-12)
+
+    term, seg, _ = _push_term()
+    assert term.kinks == seg.kinks == (4.0,)  # the push's end, inside the first segment
+    kinked = dataclasses.replace(term, kinks=(1.0, 3.0))
+    assert float(kinked.last_kink(1.0)) == -np.inf and float(kinked.last_kink(np.nextafter(1.0, 2.0))) == -np.inf
+    assert float(kinked.last_kink(1.5)) == 1.0 and float(kinked.last_kink(9.0)) == 3.0
+    assert float(term.last_kink(4.5)) == 4.0
 
 
 def test_a_quasi_static_finite_step_ends_on_the_equilibrium():

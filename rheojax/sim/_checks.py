@@ -148,11 +148,25 @@ def _diagnose_failure(res: Result, material: Material, scenario: Scenario) -> st
     J = np.asarray(jacobians(el, jnp.asarray(u[k].ravel())))
     e = int(np.argmin(J))
     nodes = scenario.mesh.elements[e].tolist()
+    worst = f"element {e} (nodes {nodes}) has the smallest J = det F = {J[e]:.3g}"
+    kin = scenario.body.kinematics
+    assert isinstance(kin, Finite)
+    if int(res.num_steps) + int(res.num_rejected) < scenario.options.max_steps and k + 1 < len(ts):
+        # no solve ran out of steps, so the integration reached its end: what failed is
+        # an equilibrium solved afterwards for the outputs at a save time
+        return (
+            f"the finite-strain integration reached t = {scenario.end_time:g} s ({int(res.num_steps)} steps), "
+            f"but the equilibrium for the outputs at the save time t = {ts[k + 1]:.6g} s could not be solved "
+            f"(Newton did not converge within max_newton = {kin.max_newton} iterations from its start, or it "
+            f"inverted an element), nor at the save times after it that are missing. At t = {ts[k]:.6g} s, the "
+            f"last one solved, {worst}. Save at more times (each solve starts from the ones before it), or raise "
+            "rj.Finite(max_newton=...)."
+        )
     return (
         f"the finite-strain solve stopped after t = {ts[k]:.6g} s (the last save time it reached): "
         f"steps were rejected until max_steps ({scenario.options.max_steps}) because the equilibrium "
         f"or an implicit stage could not be solved without inverting an element. At t = {ts[k]:.6g} s "
-        f"element {e} (nodes {nodes}) has the smallest J = det F = {J[e]:.3g}. Causes: a prescribed "
+        f"{worst}. Causes: a prescribed "
         "motion that squashes the body through itself, an instrument that pushes past the floor, or a "
         "mesh too coarse for the strain there (refine it)."
     )

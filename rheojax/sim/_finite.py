@@ -107,10 +107,22 @@ class Warm(eqx.Module):
         k = cls.ORDER + 1
         return cls(newton, jnp.zeros(k, dtype), jnp.zeros((k, n_dof), dtype), jnp.asarray(0), jnp.asarray(0))
 
-    def guess(self, t, fallback: Float[Array, " ndof"], admissible: Callable) -> Float[Array, " ndof"]:
+    def guess(
+        self, t, fallback: Float[Array, " ndof"], admissible: Callable, since: Float[ArrayLike, ""] = -jnp.inf
+    ) -> Float[Array, " ndof"]:
         """The extrapolation to t, or the newest equilibrium where that is not
-        ``admissible`` (an inverted element); ``fallback`` while none is known."""
+        ``admissible`` (an inverted element); ``fallback`` while none is known.
+
+        Only the newest equilibria at times from ``since`` on (the last kink of the
+        forcing before t) enter the polynomial: u*(t) is smooth on each piece of the
+        forcing, but one through equilibria before a kink extrapolates the old rate past
+        it (at the end of a push, a hold would start from a deeper push)."""
         k = self.t.shape[0]
+        # how many of the newest lie on t's piece (a step that ends at a kink ends just
+        # before it: its equilibrium is the kink's)
+        eps = 1e-9 * (1.0 + jnp.abs(since))
+        on_piece = (self.t >= since - eps) & (jnp.arange(k) >= k - self.known)
+        usable = jnp.sum(jnp.cumprod(on_piece[::-1]))
 
         def safe(x):
             return jnp.where(x == 0, 1.0, x)
@@ -123,7 +135,7 @@ class Warm(eqx.Module):
         newest = self.u[k - 1]
         pred = newest
         for n in range(2, k + 1):
-            pred = jnp.where(self.known >= n, lagrange(n), pred)
+            pred = jnp.where(usable >= n, lagrange(n), pred)
         return jnp.where(self.known == 0, fallback, jnp.where(admissible(pred), pred, newest))
 
     def after(self, newton: NewtonStart, t, u, ok) -> Warm:
@@ -203,6 +215,9 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
     saves_states: ClassVar[bool] = True
     starts_itself: ClassVar[bool] = True
 
+    # the velocity kinks of the forcing inside the segment (where the guesses restart)
+    kinks: tuple[float, ...] = eqx.field(static=True, default=())
+
     def problem(self) -> EquilibriumProblem:
         return EquilibriumProblem(
             self.el,
@@ -237,12 +252,20 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
         u = jax.lax.stop_gradient(y.u * self.su)
         return Warm.blank(self.problem().blank_start(u, self.params(y.xi, d)), u.shape[0], u.dtype)
 
+    def last_kink(self, t) -> Float[Array, ""]:
+        """The last kink of the forcing before t (-inf: none)."""
+        if not self.kinks:
+            return jnp.asarray(-jnp.inf)
+        kk = jnp.asarray(self.kinks)
+        return jnp.max(jnp.where(kk < t - 1e-9 * (1.0 + jnp.abs(kk)), kk, -jnp.inf))
+
     def solve_from(self, t, y: FiniteState, start: Warm | None, ref=None):
         """(u*, converged, the start for the next solve, the forces at u*) at (t, y),
         Newton from where ``start`` left off (None: from y's u, with a fresh
         factorisation)."""
         start = self.blank_start(t, y) if start is None else start
-        u, fac, ok, F = self.solve(t, y, ref, start.newton, start.guess(t, y.u * self.su, self.admissible))
+        guess = start.guess(t, y.u * self.su, self.admissible, self.last_kink(t))
+        u, fac, ok, F = self.solve(t, y, ref, start.newton, guess)
         return u, ok, start.after(fac, t, u, ok), F
 
     def displacement(self, t: Float[ArrayLike, ""], y: FiniteState) -> Float[Array, " ndof"]:

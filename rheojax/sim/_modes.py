@@ -139,6 +139,7 @@ class ConstraintView(eqx.Module):
         damp: dynamic 3D Coulomb contacts: the damper of the linearised friction
             direction on the sliding dofs (None: none;
             :meth:`rheojax.sim._contact.ContactTargets.damper`).
+        kinks: the velocity kinks of the forcing inside the segment (static).
     """
 
     free: Float[Array, " ndof"]
@@ -156,6 +157,7 @@ class ConstraintView(eqx.Module):
     mix: RowMix | None = None
     slide: Float[Array, " nc"] | None = None
     damp: NodeCoupling | None = None
+    kinks: tuple[float, ...] = eqx.field(static=True, default=())
 
 
 class DynamicBands(eqx.Module):
@@ -287,7 +289,7 @@ class QuasiStatic(AbstractMode):
         self, ops: Operators, prepared: None, kappa, view: ConstraintView, cache: dict
     ) -> QuasiStaticTerm | FiniteQuasiStaticTerm:
         if ops.finite:
-            return FiniteQuasiStaticTerm(**ops.finite_fields(), **self.common(ops, kappa, view))
+            return FiniteQuasiStaticTerm(**ops.finite_fields(), **self.common(ops, kappa, view), kinks=view.kinks)
         H, g = self.lifting(ops, view, cache)
         assert view.rep is not None  # the quasi-static mode needs the lifting's representatives
         return QuasiStaticTerm(H=H, g=g, rep=view.rep, **self.common(ops, kappa, view))

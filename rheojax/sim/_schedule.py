@@ -74,6 +74,7 @@ class Segment(eqx.Module):
             n_lift=self.n_groups,
             rep=rep,
             lift_key=self.lift_key,
+            kinks=tuple(float(k) for k in self.kinks),
         )
 
 
