@@ -7,7 +7,13 @@ host factorisations) and by the saved outputs (displacements and
 multipliers at every save time, held twice: while the solve fills them and as the
 result). A quasi-static run holds the saves twice plus about two bands, a dynamic one
 plus about five (XLA's ``memory_analysis`` tells); the estimate takes 8 bands (12 at
-finite strain), so that it errs high.
+finite strain), so that it errs high. What else the process needs grows with the
+number of elements rather than with the matrices: the compiled program with the mesh's
+index arrays in it, its compilation, the element-level buffers outside XLA's own
+accounting and the host copies of the sparse backends. The estimate counts it as
+``ELEMENT_COPIES`` (``ELEMENT_COPIES_FINITE`` at finite strain) copies of the element
+matrices, (n_elements · (nodes per element · d)²) float64 entries, the factor the peak
+resident memory of runs on boxes of up to 60,000 nodes called for.
 
 Before the mesh is assembled the band width is not known; :func:`check_mesh` guesses
 it from the node count (a front of ``d · n^((d-1)/d)`` dofs, what a reverse
@@ -38,6 +44,8 @@ __all__ = [
 
 BANDS = 8
 BANDS_FINITE = 12
+ELEMENT_COPIES = 10
+ELEMENT_COPIES_FINITE = 20
 
 
 class ResourceError(MemoryError):
@@ -60,32 +68,40 @@ def available_memory() -> int | None:
 
 
 def estimate_bytes(
-    n_dof: int, matrix_bytes: int, n_save: int, *, finite: bool = False, fixed_bytes: int = 0
+    n_dof: int,
+    matrix_bytes: int,
+    n_save: int,
+    *,
+    finite: bool = False,
+    fixed_bytes: int = 0,
+    element_entries: int = 0,
 ) -> dict[str, int]:
     """The parts of the estimate (bytes): ``band`` (one matrix in the backend's form,
     ``matrix_bytes``), ``bands`` (all of them, plus ``fixed_bytes`` such as host
-    factorisations), ``saves`` (the outputs, held twice) and ``total``."""
+    factorisations), ``saves`` (the outputs, held twice), ``elements`` (what grows
+    with the element count, from ``element_entries``, the entries of all element
+    matrices) and ``total``."""
     band = int(matrix_bytes)
     bands = (BANDS_FINITE if finite else BANDS) * band + int(fixed_bytes)
     saves = 2 * n_save * n_dof * 8 * 2
-    return {"band": band, "bands": bands, "saves": saves, "total": bands + saves}
+    elements = (ELEMENT_COPIES_FINITE if finite else ELEMENT_COPIES) * int(element_entries) * 8
+    return {"band": band, "bands": bands, "saves": saves, "elements": elements, "total": bands + saves + elements}
 
 
 def _gb(x: float) -> str:
     return f"{x / 1e9:.3g} GB"
 
 
-def check_memory(
-    n_dof: int, matrix_bytes: int, n_save: int, *, finite: bool = False, fixed_bytes: int = 0
-) -> dict[str, int]:
-    """The estimate; :class:`ResourceError` with it when it exceeds the memory available."""
-    est = estimate_bytes(n_dof, matrix_bytes, n_save, finite=finite, fixed_bytes=fixed_bytes)
+def check_memory(est: dict[str, int], n_dof: int, n_save: int) -> dict[str, int]:
+    """The estimate ``est`` (:func:`estimate_bytes` of a run of ``n_dof`` dofs and
+    ``n_save`` save times); :class:`ResourceError` with it when it exceeds the memory
+    available."""
     avail = available_memory()
     if avail is not None and est["total"] > avail:
         raise ResourceError(
             f"this run needs about {_gb(est['total'])} of memory, the machine has {_gb(avail)} available: "
-            f"matrices {_gb(est['bands'])} ({n_dof:,} dofs), saved outputs "
-            f"{_gb(est['saves'])} ({n_save:,} save times). Use a coarser mesh or fewer save times "
+            f"matrices {_gb(est['bands'])} ({n_dof:,} dofs), element-level buffers {_gb(est['elements'])}, "
+            f"saved outputs {_gb(est['saves'])} ({n_save:,} save times). Use a coarser mesh or fewer save times "
             "([output] n_save or times)"
         )
     return est

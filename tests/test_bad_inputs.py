@@ -43,6 +43,7 @@ import time
 import warnings
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -412,6 +413,23 @@ def test_a_run_too_large_is_refused_with_the_estimate(flat_mesh, body, protocol,
     monkeypatch.setattr(resources, "available_memory", lambda: est["saves"] // 2)
     with pytest.raises(resources.ResourceError, match=r"saved outputs .* \(20,00\d save times\)"):
         rj.simulate(rj.Material.preset("clay"), sc)
+
+
+@pytest.mark.parametrize("kinematics", ["small", "finite"])
+def test_the_memory_estimate_bounds_what_the_compiled_run_allocates(kinematics):
+    """The estimate is at least what XLA allocates for the compiled run (its buffers,
+    arguments and outputs), and it counts the element-level buffers, more of them at
+    finite strain."""
+    mesh = rj.mesh.box(0.03, 0.03, 0.015, 4, 4, 2)
+    sc = rj.flat_compression(mesh, rj.push_hold_release(1e-3, 1.0, 1.0, 3.0), body=rj.Body(kinematics=kinematics), ts=9)
+    mat = rj.Material.preset("clay")
+    ma = jax.jit(lambda m: rj.simulate(m, sc).force).lower(mat).compile().memory_analysis()
+    est = sc.memory_estimate()
+    xla = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+    assert est["total"] >= xla > 0
+    entries = len(mesh.elements) * 12**2
+    copies = resources.ELEMENT_COPIES_FINITE if kinematics == "finite" else resources.ELEMENT_COPIES
+    assert est["elements"] == copies * entries * 8 and est["total"] == est["bands"] + est["saves"] + est["elements"]
 
 
 # -- 13. messages -------------------------------------------------------------------
