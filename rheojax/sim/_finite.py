@@ -88,10 +88,10 @@ class Warm(eqx.Module):
     ``solves``: how many solves handed it on. Never differentiated: it only says where
     Newton starts.
 
-    Consecutive save times and stages lie on a smooth path u*(t), so the first Newton
-    correction only removes the cubic's error, ~h⁴u⁗; a higher degree would overshoot
-    where the protocol kinks (where the newest equilibrium replaces an inadmissible
-    guess)."""
+    Consecutive save times and stages on one piece of the forcing lie on a smooth path
+    u*(t), so the first Newton correction only removes the cubic's error, ~h⁴u⁗; the
+    polynomial goes through the equilibria on t's piece only (:meth:`guess`), and the
+    newest equilibrium replaces a guess that would invert an element."""
 
     ORDER: ClassVar[int] = 3
 
