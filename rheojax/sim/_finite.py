@@ -78,6 +78,11 @@ class FiniteState(eqx.Module):
     v: Float[Array, " ndof"] | None = None
 
 
+def _before(a, b) -> Bool[Array, " *t"]:
+    """Whether times a lie before b by more than rounding (b = -inf: never)."""
+    return a < b - 1e-9 * (1.0 + jnp.abs(b))
+
+
 class Warm(eqx.Module):
     """What a quasi-static equilibrium solve hands the next one: the factorisation it
     ended with (:class:`rheojax.fe._equilibrium.NewtonStart`) and the last
@@ -120,8 +125,7 @@ class Warm(eqx.Module):
         k = self.t.shape[0]
         # how many of the newest lie on t's piece (a step that ends at a kink ends just
         # before it: its equilibrium is the kink's)
-        eps = 1e-9 * (1.0 + jnp.abs(since))
-        on_piece = (self.t >= since - eps) & (jnp.arange(k) >= k - self.known)
+        on_piece = ~_before(self.t, since) & (jnp.arange(k) >= k - self.known)
         usable = jnp.sum(jnp.cumprod(on_piece[::-1]))
 
         def safe(x):
@@ -257,7 +261,7 @@ class FiniteQuasiStaticTerm(_FiniteTerm):
         if not self.kinks:
             return jnp.asarray(-jnp.inf)
         kk = jnp.asarray(self.kinks)
-        return jnp.max(jnp.where(kk < t - 1e-9 * (1.0 + jnp.abs(kk)), kk, -jnp.inf))
+        return jnp.max(jnp.where(_before(kk, t), kk, -jnp.inf))
 
     def solve_from(self, t, y: FiniteState, start: Warm | None, ref=None):
         """(u*, converged, the start for the next solve, the forces at u*) at (t, y),

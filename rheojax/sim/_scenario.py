@@ -264,22 +264,27 @@ class Scenario(eqx.Module):
         """Bytes one simulation of this scenario needs (:func:`rheojax._resources.estimate_bytes`),
         on the discretisation it runs on (``averaged``: the averaged-nodal-volume one;
         None: the default)."""
-        n_dof, mat, fixed, n_save, entries = self._sizes(averaged)
-        finite = isinstance(self.body.kinematics, Finite)
-        return estimate_bytes(n_dof, mat, n_save, finite=finite, fixed_bytes=fixed, element_entries=entries)
+        return estimate_bytes(**self._sizes(averaged))
 
     def check_memory(self, averaged: bool | None = None) -> dict[str, int]:
         """:meth:`memory_estimate`, raising :class:`rheojax._resources.ResourceError` when
         it exceeds the available memory (:func:`rheojax._resources.check_memory`)."""
-        n_dof, _, _, n_save, _ = self._sizes(averaged)
-        return check_memory(self.memory_estimate(averaged), n_dof, n_save)
+        sizes = self._sizes(averaged)
+        return check_memory(estimate_bytes(**sizes), sizes["n_dof"], sizes["n_save"])
 
-    def _sizes(self, averaged: bool | None) -> tuple[int, int, int, int, int]:
+    def _sizes(self, averaged: bool | None) -> dict:
+        """The arguments of :func:`rheojax._resources.estimate_bytes` for this scenario."""
         disc = self.discretisation if averaged is None else self.discretisation.select(averaged)
         lay = disc.layout
         n_el, per = self.mesh.elements.shape
-        entries = n_el * (per * self.mesh.dim) ** 2
-        return disc.asm.n_dof, lay.matrix_bytes, lay.host_bytes, len(self.ts), entries
+        return dict(
+            n_dof=disc.asm.n_dof,
+            matrix_bytes=lay.matrix_bytes,
+            n_save=len(self.ts),
+            finite=isinstance(self.body.kinematics, Finite),
+            fixed_bytes=lay.host_bytes,
+            element_entries=n_el * (per * self.mesh.dim) ** 2,
+        )
 
     def plate_trajectory(self) -> Trajectory:
         """The trajectory of the prescribed constraint whose force is ``Result.force``
