@@ -37,6 +37,16 @@ from pathlib import Path
 ROOT = Path(__file__).parents[1]
 
 
+def _small(sc):
+    """The example at small strain: what this benchmark has always timed (the example
+    itself runs finite strain)."""
+    import dataclasses
+
+    import rheojax as rj
+
+    return sc.replace(body=dataclasses.replace(sc.body, kinematics=rj.Small()))
+
+
 def log(*a):
     print(*a, file=sys.stderr, flush=True)
 
@@ -66,7 +76,7 @@ def main(n: int, n_fits: int, repeats: int, workers: int, chunks_per_worker: int
         return r.force.max()
 
     out = {"bench": "sweep_dask", "workers": workers, "cluster_startup_s": round(startup, 2)}
-    sc = load_scenario(ROOT / "examples" / "clay_flat.toml").scenario
+    sc = _small(load_scenario(ROOT / "examples" / "clay_flat.toml").scenario)
     mats = random_materials(n)
     batch = stack(mats)
     one = jax.jit(lambda m: rj.simulate(m, sc, throw=False).force.max())
@@ -137,7 +147,7 @@ def _loop_on_worker(n: int, lo: int, hi: int) -> float:
     from rheojax.estimate import random_materials
     from rheojax.io import load_scenario
 
-    sc = load_scenario(ROOT / "examples" / "clay_flat.toml").scenario
+    sc = _small(load_scenario(ROOT / "examples" / "clay_flat.toml").scenario)
     mats = random_materials(n)[lo:hi]
     one = jax.jit(lambda m: rj.simulate(m, sc, throw=False).force.max())
     jax.block_until_ready(one(mats[0]))

@@ -14,8 +14,10 @@ so peak RSS is per case): wall time after JIT (median of several runs), compile 
 accepted/rejected steps, number of contact events, time of contact loss, switch time,
 peak instrument force and the final height change of the top point.
 
-The scenario is read from the example TOML and only ``solver.mode`` / ``solver.rtol``
-are overridden, so the benchmark measures exactly what ``rheojax simulate`` runs.
+The scenario is read from the example TOML and only ``solver.mode`` / ``solver.rtol`` and
+the kinematics (``--kinematics``, default small strain, what this benchmark has always
+timed; the example itself runs finite strain) are overridden, so the benchmark measures
+what ``rheojax simulate`` runs.
 
 Usage: python benchmarks/bench_contact.py [--repeats 3] [--rtols 1e-5,1e-6]
        [--modes dynamic,quasi-static] [--variants separation-onset,rotated-30,friction-0.3]
@@ -71,7 +73,7 @@ def rotated(sc, degrees: float):
     return sc.replace(mesh=mesh, instruments=insts), R
 
 
-def run_case(variant: str, mode: str, rtol: float, repeats: int) -> dict:
+def run_case(variant: str, mode: str, rtol: float, repeats: int, kinematics: str = "small") -> dict:
     import jax
     import numpy as np
 
@@ -83,6 +85,7 @@ def run_case(variant: str, mode: str, rtol: float, repeats: int) -> dict:
     doc = tomllib.loads(path.read_text())
     doc["solver"]["mode"] = mode
     doc["solver"]["rtol"] = rtol
+    doc["body"]["kinematics"] = kinematics
     if variant in ("separation-onset", "contact-loss"):
         doc["switch"]["criterion"] = variant
     if variant == "friction-0.3":
@@ -93,7 +96,7 @@ def run_case(variant: str, mode: str, rtol: float, repeats: int) -> dict:
     if variant == "rotated-30":
         sc, R = rotated(sc, 30.0)
         up = R @ up
-    out = {"variant": variant, "mode": mode, "rtol": rtol, "nodes": sc.mesh.n_nodes}
+    out = {"variant": variant, "mode": mode, "rtol": rtol, "kinematics": kinematics, "nodes": sc.mesh.n_nodes}
     tm = compile_and_time(lambda m: rj.simulate(m, sc), mat, repeats)
     res = tm["out"]
     out.update(compile_s=tm["compile_s"], wall_s_median=tm["median_s"], wall_s_all=tm["all_s"])
@@ -120,18 +123,28 @@ def main():
     ap.add_argument("--rtols", default="1e-5,1e-6")
     ap.add_argument("--modes", default="dynamic,quasi-static")
     ap.add_argument("--variants", default=",".join(FILES), help="comma-separated subset of " + ", ".join(FILES))
+    ap.add_argument("--kinematics", default="small", choices=("small", "finite"))
     ap.add_argument("--case", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.case:
         variant, mode, rtol = a.case.split(":")
-        print(json.dumps(run_case(variant, mode, float(rtol), a.repeats)))
+        print(json.dumps(run_case(variant, mode, float(rtol), a.repeats, a.kinematics)))
         return
     results = []
     for mode in a.modes.split(","):
         for rtol in a.rtols.split(","):
             for variant in a.variants.split(","):
                 p = subprocess.run(
-                    [sys.executable, __file__, "--case", f"{variant}:{mode}:{rtol}", "--repeats", str(a.repeats)],
+                    [
+                        sys.executable,
+                        __file__,
+                        "--case",
+                        f"{variant}:{mode}:{rtol}",
+                        "--repeats",
+                        str(a.repeats),
+                        "--kinematics",
+                        a.kinematics,
+                    ],
                     capture_output=True,
                     text=True,
                 )

@@ -2,6 +2,7 @@
 
 import json
 import tomllib
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,9 @@ EX = ROOT / "examples"
 
 
 def test_simulate_writes_force_csv_npz_and_plots(tmp_path):
-    assert main(["simulate", str(EX / "clay_flat.toml"), "--out", str(tmp_path), "--quiet"]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", rj.LargeStrainWarning)  # the example runs the right kinematics
+        assert main(["simulate", str(EX / "clay_flat.toml"), "--out", str(tmp_path), "--quiet"]) == 0
     lines = (tmp_path / "force.csv").read_text().splitlines()
     assert (
         lines[0].startswith("# t: s, force: N (compression positive); at t = 10.0 s a jump") and lines[1] == "t,force"
@@ -30,6 +33,23 @@ def test_simulate_writes_force_csv_npz_and_plots(tmp_path):
     assert np.array_equal(np.unique(z["t"]), t)  # the arrays keep both limits of the release
     for png in ("simulation.png", "snapshots.png"):
         assert (tmp_path / png).stat().st_size > 10000
+
+
+def test_the_demo_fits_a_test_where_small_strain_is_right():
+    """The demo's fit (both routes, the analytic one a small-strain model) runs at small
+    strain, so its push must stay below the small-strain limit: the demo must not warn
+    about its own data. Its simulations push the paper's 5 mm, at finite strain."""
+    from rheojax.cli._demo import DEMO_FIT_SPEED, _demo_test
+    from rheojax.sim._checks import SMALL_STRAIN_LIMIT
+
+    mat = rj.Material.preset("clay")
+    body = rj.Body(thickness=0.03, density=1000.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", rj.LargeStrainWarning)
+        exp = _demo_test(mat, rj.mesh.rectangle(0.03, 0.015, 12, 6), body, 5.0, 20.0)
+        res = rj.simulate(mat, exp.scenario)
+    assert res.kinematics == "small" and 5.0 * DEMO_FIT_SPEED == pytest.approx(1e-3)
+    assert 0.5 * SMALL_STRAIN_LIMIT < float(np.nanmax(np.asarray(res.peak_strain))) < SMALL_STRAIN_LIMIT
 
 
 def test_example_scenarios_load():
@@ -146,7 +166,7 @@ def test_a_2d_body_without_thickness_reports_forces_per_metre(tmp_path):
     of depth and say so; a scenario file must state it (above)."""
     sc = load_scenario(EX / "clay_flat.toml").scenario
     mat = rj.Material.preset("clay")
-    per_m = rj.simulate(mat, sc.replace(body=rj.Body()))
+    per_m = rj.simulate(mat, sc.replace(body=rj.Body(kinematics=sc.body.kinematics)))
     deep = rj.simulate(mat, sc)
     assert per_m.force_unit == "N/m" and deep.force_unit == "N" and sc.body.thickness == 0.03
     # the same run to the integration's tolerance (rtol 1e-6: the step-size control

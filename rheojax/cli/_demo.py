@@ -1,6 +1,12 @@
-"""``rheojax demo``: simulations of a clay sample in both modes against the paper's
-closed form, the choice of a test that determines every parameter, and a fit of a
-synthetic experiment of it by both estimation routes."""
+"""``rheojax demo``: finite-strain simulations of a clay sample in both modes against
+the paper's small-strain closed form, the choice of a test that determines every
+parameter, and a fit of a synthetic experiment of it by both estimation routes.
+
+The simulations push the paper's 5 mm (a third of the height; 44 % principal strain at
+the plate's edges), where only finite kinematics is the right model. The fit's tests push
+1 mm (:data:`DEMO_FIT_SPEED`), where small strain is the right model: there the
+analytic route, a small-strain model by construction, and the FE route fit the same
+body."""
 
 from __future__ import annotations
 
@@ -8,8 +14,8 @@ import time
 
 
 def cmd_demo(args) -> int:
-    """Flat clay sample: simulate (quasi-static and dynamic), compare with Eq. 5-6; then
-    fit a synthetic experiment with both estimation routes."""
+    """Flat clay sample: simulate at finite strain (quasi-static and dynamic), compare with
+    Eq. 5-6; then fit a synthetic experiment of a gentle test with both estimation routes."""
     import jax
     import numpy as np
 
@@ -26,21 +32,32 @@ def cmd_demo(args) -> int:
     mesh = rectangle(0.03, 0.015, 12, 6)
     prot = push_hold_release(1e-3, 5.0, 5.0, 20.0)
     body = Body(thickness=0.03, density=1000.0)
+    squeezed = Body(thickness=0.03, density=1000.0, kinematics="finite")
     curves = {}
     for mode in ("quasi-static", "dynamic"):
-        sc = flat_compression(mesh, prot, body=body, mode=mode_from_name(mode))
+        sc = flat_compression(mesh, prot, body=squeezed, mode=mode_from_name(mode))
         t0 = time.perf_counter()
         res = jax.block_until_ready(simulate(mat, sc))
         print(f"{mode:>12}: {int(res.num_steps)} steps, {time.perf_counter() - t0:.2f} s (incl. compile)")
         tag = mode.replace("-", "_")
         write_force_csv(folder.file(f"force_{tag}.csv"), res.ts, res.force)
         write_result_npz(folder.file(f"result_{tag}.npz"), res)
-        res.plot(folder.file(f"simulation_{tag}.png"), times=[0.0, 5.0, 10.0, 20.0], title=f"clay, {mode}")
-        curves[f"FE {mode}"] = (np.asarray(res.ts), np.asarray(res.force))
+        res.plot(
+            folder.file(f"simulation_{tag}.png"), times=[0.0, 5.0, 10.0, 20.0], title=f"clay, {mode}, finite strain"
+        )
+        curves[f"FE {mode}, finite strain"] = (np.asarray(res.ts), np.asarray(res.force))
     G = geometry_factor(sc, mat.poisson).G
     t = np.linspace(0, 10, 201)[:-1]
-    curves["Eq. 5-6 (analytic)"] = (t, np.asarray(push_hold_force(mat, G, 1e-3, 5.0, t)))
-    plot_force(curves, folder.file("force_vs_analytic.png"), title="clay: FE vs the paper's analytic force")
+    closed = np.asarray(push_hold_force(mat, G, 1e-3, 5.0, t))
+    curves["Eq. 5-6 (analytic, small strain)"] = (t, closed)
+    plot_force(curves, folder.file("force_vs_analytic.png"), title="clay: FE at finite strain vs the paper's force")
+    peak = float(np.max(res.force))
+    print(
+        f"peak force: {peak:.4g} N at finite strain, {closed.max():.4g} N by the paper's small-strain closed form "
+        f"({100 * (peak / closed.max() - 1):+.0f} %): Table I's parameters were identified with the small-strain "
+        "model, so at a third of the height they describe the paper's clay only through it; fit with "
+        '[body] kinematics = "finite" to describe it there'
+    )
 
     # a fit: first choose the test (the FE route's Fisher information at a clay prior,
     # with the noise the data will have), then fit a synthetic experiment of it
@@ -49,7 +66,8 @@ def cmd_demo(args) -> int:
 
     force_noise, marker_noise = 0.002, 5e-6
     print(
-        "designing the fit's test: which push-hold-recovery test determines every parameter? "
+        f"designing the fit's test: which push-hold-recovery test ({1e3 * 5 * DEMO_FIT_SPEED:g} mm in 5 s, where "
+        "small strain is the right model) determines every parameter? "
         "(FE route's Fisher information, clay prior, force noise 0.2 % of peak, markers 5 µm) ..."
     )
     coarse = rectangle(0.03, 0.015, 6, 3)  # the information hardly depends on the mesh
@@ -92,21 +110,27 @@ def cmd_demo(args) -> int:
 
 
 DEMO_TESTS = ((5.0, 20.0), (5.0, 120.0), (300.0, 900.0))
-"""The demo's candidate tests (hold, record length in s; a 5 s push at 1 mm/s), shortest first."""
+"""The demo's candidate tests (hold, record length in s; a 5 s push at
+:data:`DEMO_FIT_SPEED`), shortest first."""
+DEMO_FIT_SPEED = 2e-4
+"""The push speed of the fit's tests (m/s): 1 mm in 5 s, a fifteenth of the height, so
+that the run's principal strain stays below ``SMALL_STRAIN_LIMIT`` and small strain is
+the right model for both estimation routes."""
 DEMO_TARGET = 0.1
 """The demo's test must determine every parameter to this relative standard error."""
 
 
 def _demo_test(mat, mesh, body, hold: float, end: float, *, force_noise: float = 0.0, marker_noise: float = 0.0):
-    """A synthetic push (5 s at 1 mm/s) - hold - recovery experiment of the demo: force
-    samples dense while pushed, a held frame and a recovery track of camera frames."""
+    """A synthetic push (5 s at :data:`DEMO_FIT_SPEED`) - hold - recovery experiment of the
+    demo: force samples dense while pushed, a held frame and a recovery track of camera
+    frames."""
     import numpy as np
 
     from ..estimate import synthetic_experiment
     from ..sim import flat_compression, push_hold_release
 
     t_r = 5.0 + hold
-    prot = push_hold_release(1e-3, 5.0, hold, end)
+    prot = push_hold_release(DEMO_FIT_SPEED, 5.0, hold, end)
     sc = flat_compression(mesh, prot, body=body)
     frames = np.r_[0.0, t_r - 0.1, t_r + np.geomspace(0.2, end - t_r, 10)]
     ft = np.unique(np.r_[np.linspace(0, t_r, 401), np.linspace(t_r, end, 101)])
