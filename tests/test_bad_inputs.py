@@ -243,8 +243,15 @@ def test_output_folder_problems_are_found_before_the_run(tmp_path, capsys, monke
 
 
 # -- 8. max_steps -------------------------------------------------------------------
-def test_too_few_steps_name_the_segment_and_time(tmp_path, capsys):
-    f = scenario_file(tmp_path, FLAT_DYN.replace("psi = 2000.0", "psi = 2000.0\nmax_steps = 20"))
+@pytest.mark.parametrize("kinematics", ["finite", "small"])
+def test_too_few_steps_name_the_segment_and_time(tmp_path, capsys, kinematics):
+    """A run that simply needs more steps says so, at either kinematics (at finite strain
+    it is not taken for one whose steps were being rejected: none were)."""
+    text = FLAT_DYN.replace("psi = 2000.0", "psi = 2000.0\nmax_steps = 20")
+    assert 'kinematics = "finite"' in text
+    if kinematics == "small":
+        text = "".join(line for line in text.splitlines(keepends=True) if not line.startswith("kinematics"))
+    f = scenario_file(tmp_path, text)
     rc, err = run(["simulate", f, "--out", tmp_path / "o"], capsys)
     assert rc == 1
     line = one_line_error(err)

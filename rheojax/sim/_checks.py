@@ -33,12 +33,29 @@ def raise_failure(res: Result, material: Material, scenario: Scenario, averaged:
     """Raise the error that says why a run's results are not finite (none if they are)."""
     if np.all(np.isfinite(np.asarray(res.u))):
         return
-    if isinstance(scenario.body.kinematics, Finite):
-        raise FiniteStrainError(_diagnose_failure(res, material, scenario))
     contact = scenario.schedule.contact
     if contact is not None and res.out_of_events is not None and bool(res.out_of_events):
         raise EventLimitError(_diagnose_event_limit(res, scenario, contact.max_events))
+    if isinstance(scenario.body.kinematics, Finite) and (_stalled(res) or not _used_up_steps(res, scenario)):
+        raise FiniteStrainError(_diagnose_failure(res, material, scenario))
     raise StepLimitError(_diagnose_step_limit(res, scenario))
+
+
+STALL_FRACTION = 0.2
+"""A failed run whose rejected steps are at least this fraction of its attempts had
+stalled (it could not go on however small its steps); one with fewer simply ran out of
+steps. Healthy runs reject a few per cent."""
+
+
+def _stalled(res: Result) -> bool:
+    rejected = int(res.num_rejected)
+    return rejected >= STALL_FRACTION * (int(res.num_steps) + rejected)
+
+
+def _used_up_steps(res: Result, scenario: Scenario) -> bool:
+    """Whether the run took at least ``max_steps`` steps (a lower bound on what its
+    failed solve took: the counts add up over its solves)."""
+    return int(res.num_steps) + int(res.num_rejected) >= scenario.options.max_steps
 
 
 def warn_untrusted(res: Result, material: Material, scenario: Scenario, averaged: bool) -> None:
@@ -151,7 +168,7 @@ def _diagnose_failure(res: Result, material: Material, scenario: Scenario) -> st
     worst = f"element {e} (nodes {nodes}) has the smallest J = det F = {J[e]:.3g}"
     kin = scenario.body.kinematics
     assert isinstance(kin, Finite)
-    if int(res.num_steps) + int(res.num_rejected) < scenario.options.max_steps and k + 1 < len(ts):
+    if not _used_up_steps(res, scenario) and k + 1 < len(ts):
         # no solve ran out of steps, so the integration reached its end: what failed is
         # an equilibrium solved afterwards for the outputs at a save time
         return (
@@ -164,7 +181,8 @@ def _diagnose_failure(res: Result, material: Material, scenario: Scenario) -> st
         )
     return (
         f"the finite-strain solve stopped after t = {ts[k]:.6g} s (the last save time it reached): "
-        f"steps were rejected until max_steps ({scenario.options.max_steps}) because the equilibrium "
+        f"steps were rejected until max_steps ({scenario.options.max_steps}; {int(res.num_rejected)} of "
+        f"{int(res.num_steps) + int(res.num_rejected)} steps were rejected) because the equilibrium "
         f"or an implicit stage could not be solved without inverting an element. At t = {ts[k]:.6g} s "
         f"{worst}. Causes: a prescribed "
         "motion that squashes the body through itself, an instrument that pushes past the floor, or a "
