@@ -156,7 +156,7 @@ def main() -> None:
     if not a.skip_semicircle:
         from rheojax.io import load_scenario
 
-        sf = load_scenario(ROOT / "examples" / "semicircle_square_finite.toml")
+        sf = load_scenario(ROOT / "examples" / "semicircle_square.toml")  # finite strain
         r = compile_and_time(lambda m: rj.simulate(m, sf.scenario), sf.material, a.repeats)
         res = r["out"]
         out["semicircle_finite_dynamic"] = {
@@ -169,6 +169,7 @@ def main() -> None:
             "peak_force_N": round(float(jnp.max(res.force)), 4),
             "smallest_J": round(float(jnp.min(res.min_jacobian)), 4),
             "nodes": sf.scenario.mesh.n_nodes,
+            "criterion": sf.scenario.switch.name,
         }
     print(json.dumps(out))
     sys.stdout.flush()
