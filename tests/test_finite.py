@@ -277,6 +277,29 @@ def test_inverting_push_fails_with_a_message_naming_time_and_element():
         rj.simulate(rj.Material.preset("clay"), sc)
 
 
+def test_a_finite_strain_contact_run_out_of_events_says_so():
+    """A sticking plate that meets a block, presses and withdraws needs several contact
+    events; with a budget of one, the finite-strain run stops for want of events, not
+    because an element would invert, and the error says which."""
+    from rheojax.sim import EventLimitError, Trajectory, halfplane
+
+    W, H = 0.01, 0.005
+    block = rj.mesh.rectangle(W, H, 4, 2)
+    traj = Trajectory(np.array([0.0, 1.0, 2.0, 3.0]), np.array([[0.0, 0.0], [0.0, -6e-4], [0.0, -6e-4], [0.0, 0.0]]))
+    plate = halfplane("plate", (0.0, H + 1e-4), (0.0, -1.0), trajectory=traj, friction="stick")
+    sc = rj.Scenario.build(
+        block,
+        [rj.fixed("base", block.node_set("bottom"), [0, 1])],
+        3.0,
+        instruments=[plate],
+        body=rj.Body(thickness=0.01, kinematics="finite"),
+        max_events=1,
+        ts=31,
+    )
+    with pytest.raises(EventLimitError, match=r"max_events = 1 .* t = 0\.9 s of 3 s"):
+        rj.simulate(rj.Material.preset("clay"), sc)
+
+
 def test_a_failed_output_solve_is_not_blamed_on_the_integration(monkeypatch):
     """Where the integration reaches its end but the equilibria for the outputs fail
     from some save time on, the error says so and names that save time (not a step
