@@ -128,6 +128,12 @@ node_set = "bottom"
 """
 
 
+def at_small_strain(text: str) -> str:
+    """A scenario file's text without its ``kinematics`` line: the small-strain model
+    (the shipped examples with large strains set finite kinematics)."""
+    return "".join(line for line in text.splitlines(keepends=True) if not line.startswith("kinematics"))
+
+
 def rel_err(a, b, ref=None):
     a, b = np.asarray(a), np.asarray(b)
     ref = np.max(np.abs(b)) if ref is None else ref

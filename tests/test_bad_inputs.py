@@ -46,6 +46,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from conftest import at_small_strain
 
 import rheojax as rj
 from rheojax import _resources as resources
@@ -250,7 +251,7 @@ def test_too_few_steps_name_the_segment_and_time(tmp_path, capsys, kinematics):
     text = FLAT_DYN.replace("psi = 2000.0", "psi = 2000.0\nmax_steps = 20")
     assert 'kinematics = "finite"' in text
     if kinematics == "small":
-        text = "".join(line for line in text.splitlines(keepends=True) if not line.startswith("kinematics"))
+        text = at_small_strain(text)
     f = scenario_file(tmp_path, text)
     rc, err = run(["simulate", f, "--out", tmp_path / "o"], capsys)
     assert rc == 1

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import instrument_file, rel_err
+from conftest import at_small_strain, instrument_file, rel_err
 
 import rheojax as rj
 from rheojax.estimate import _analytic as an
@@ -243,7 +243,7 @@ def test_dropped_disk_between_two_instruments_bounces_lands_and_switches_on_rele
     text = (ROOT / "examples" / "disk_two_instruments.toml").read_text()
     text = text.replace("n_save = 201", "n_save = 51")  # the example mesh: its run hit the kink
     # at small strain: the switching is the point (the example runs finite strain)
-    text = "".join(line for line in text.splitlines(keepends=True) if not line.startswith("kinematics"))
+    text = at_small_strain(text)
     results = {}
     for crit in ("contact-loss", "none"):
         t = (

@@ -3,10 +3,10 @@ the paper's small-strain closed form, the choice of a test that determines every
 parameter, and a fit of a synthetic experiment of it by both estimation routes.
 
 The simulations push the paper's 5 mm, a third of the height: far beyond the ~10 % of
-strain up to which small strain holds, so finite kinematics is the right model there. The fit's tests push
-1 mm (:data:`DEMO_FIT_SPEED`), where small strain is the right model: there the
-analytic route, a small-strain model by construction, and the FE route fit the same
-body."""
+strain up to which small strain holds, so finite kinematics is the right model there.
+The fit's tests push 1 mm (:data:`DEMO_FIT_SPEED`), where small strain is the right
+model: there the analytic route, a small-strain model by construction, and the FE route
+fit the same body."""
 
 from __future__ import annotations
 
