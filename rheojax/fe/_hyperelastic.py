@@ -25,9 +25,12 @@ E_i r_i τ̂_i : D⁻¹ : τ̂_i ≥ 0 per branch and c3 d : D : d ≥ 0 for the
 linearises to the paper's model (``docs/finite.md`` has the derivation and tests).
 
 Forces are gradients of the energies (``jax.grad``), tangents their element Hessians
-(``jax.hessian`` vmapped over elements) scattered straight into the band layout of
+(in closed form for the element formulation) scattered straight into the band layout of
 :mod:`rheojax.fe._linalg`, so the pattern and the factorisation are those of the linear
-model. Where J ≤ 0 the logarithms use a placeholder (1) so that no NaN reaches a
+model. The energies, the flow rule and the dashpot are written entry by entry with the
+elements last (:mod:`rheojax.fe._tensor3`): XLA then fuses each law, and its
+derivatives, into elementwise loops over the elements, and the plane-strain structure
+of F and C_v⁻¹ is folded away while tracing. Where J ≤ 0 the logarithms use a placeholder (1) so that no NaN reaches a
 value or a gradient; :func:`jacobians` tells the callers, who reject such states.
 """
 
@@ -40,6 +43,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ..mesh._mesh import Mesh
+from . import _tensor3 as t3
 from ._assembly import Assembly, element_gradients
 from ._linalg import Matrix
 from ._linear import Layout
@@ -204,29 +208,11 @@ def deformation_gradients(el: Elements, u: Float[Array, " ndof"]) -> Float[Array
 
 
 def _det3(A):
-    return (
-        A[..., 0, 0] * (A[..., 1, 1] * A[..., 2, 2] - A[..., 1, 2] * A[..., 2, 1])
-        - A[..., 0, 1] * (A[..., 1, 0] * A[..., 2, 2] - A[..., 1, 2] * A[..., 2, 0])
-        + A[..., 0, 2] * (A[..., 1, 0] * A[..., 2, 1] - A[..., 1, 1] * A[..., 2, 0])
-    )
+    return jnp.asarray(t3.det(t3.of(A)))
 
 
 def _inv3(A, det):
-    cof = jnp.stack(
-        [
-            jnp.stack([A[..., 1, 1] * A[..., 2, 2] - A[..., 1, 2] * A[..., 2, 1],
-                       A[..., 0, 2] * A[..., 2, 1] - A[..., 0, 1] * A[..., 2, 2],
-                       A[..., 0, 1] * A[..., 1, 2] - A[..., 0, 2] * A[..., 1, 1]], axis=-1),
-            jnp.stack([A[..., 1, 2] * A[..., 2, 0] - A[..., 1, 0] * A[..., 2, 2],
-                       A[..., 0, 0] * A[..., 2, 2] - A[..., 0, 2] * A[..., 2, 0],
-                       A[..., 0, 2] * A[..., 1, 0] - A[..., 0, 0] * A[..., 1, 2]], axis=-1),
-            jnp.stack([A[..., 1, 0] * A[..., 2, 1] - A[..., 1, 1] * A[..., 2, 0],
-                       A[..., 0, 1] * A[..., 2, 0] - A[..., 0, 0] * A[..., 2, 1],
-                       A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]], axis=-1),
-        ],
-        axis=-2,
-    )  # fmt: skip
-    return cof / det[..., None, None]
+    return t3.to_array(t3.inverse(t3.of(A), det))
 
 
 def _safe(J):
@@ -235,33 +221,50 @@ def _safe(J):
     return jnp.where(J > 0, J, 1.0)
 
 
-def _averaged(el: Elements, F: Float[Array, "m 3 3"]) -> Float[Array, "m 3 3"]:
+def _gradient_t(G, Ue) -> t3.Tensor3:
+    """∂u/∂X of each element from its nodal values Ue (m, k, d), entry by entry with
+    the elements last (in 2D the out-of-plane entries are structural zeros)."""
+    d = G.shape[-1]
+    H = jnp.einsum("mai,maj->ijm", Ue, G)  # (d, d, m)
+    return t3.tensor(lambda i, j: H[i, j] if i < d and j < d else 0.0)
+
+
+def _deformation_t(el: Elements, u: Float[Array, " ndof"]) -> t3.Tensor3:
+    """F = I + ∂u/∂X per element, entry by entry (plane strain: F₃₃ = 1)."""
+    return t3.shift(_gradient_t(jnp.asarray(el.G), _nodal(el, u)), 1.0)
+
+
+def _averaged(el: Elements, F: t3.Tensor3) -> t3.Tensor3:
     """F̄ = (J̄/J)^{1/d} F with J̄ the averaged nodal volume (:mod:`rheojax.fe._volumetric`);
     F itself for the element formulation."""
     if not el.averaged:
         return F
     assert el.node_volume is not None
-    J = _safe(_det3(F))
+    J = _safe(t3.det(F))
     conn = jnp.asarray(el.conn)
     k = conn.shape[1]
     Jn = jax.ops.segment_sum(jnp.repeat(jnp.asarray(el.w) * J, k), conn.ravel(), num_segments=el.n_dof // el.dim)
     Jbar = jnp.mean((Jn / jnp.asarray(el.node_volume))[conn], axis=1)
-    scale = (Jbar / J) ** (1.0 / el.dim)
+    s = (Jbar / J) ** (1.0 / el.dim)
     d = el.dim
-    return F.at[:, :d, :d].multiply(scale[:, None, None])
+    return t3.tensor(lambda i, j: t3.mul(s, F[i][j]) if i < d and j < d else F[i][j])
+
+
+def _modified_t(el: Elements, u: Float[Array, " ndof"]) -> t3.Tensor3:
+    return _averaged(el, _deformation_t(el, u))
 
 
 @eqx.filter_jit
 def modified_gradients(el: Elements, u: Float[Array, " ndof"]) -> Float[Array, "m 3 3"]:
     """The deformation gradient every element law sees: F, or F̄ with the averaged
     nodal volume."""
-    return _averaged(el, deformation_gradients(el, u))
+    return t3.to_array(_modified_t(el, u))
 
 
 @eqx.filter_jit
 def jacobians(el: Elements, u: Float[Array, " ndof"]) -> Float[Array, " m"]:
     """J = det F per element (area or volume ratio)."""
-    return _det3(deformation_gradients(el, u))
+    return jnp.asarray(t3.det(_deformation_t(el, u)))
 
 
 def peak_strain(el: Elements, u: Float[Array, " ndof"], finite: bool) -> Float[Array, ""]:
@@ -297,16 +300,25 @@ def _sym_eigvals(A: Float[Array, "... 3 3"], dim: int) -> Float[Array, "... 3"]:
 # -- springs -----------------------------------------------------------------------------
 
 
+def _ln_je_t(F: t3.Tensor3, Cvi: t3.Tensor3):
+    return jnp.log(_safe(t3.det(F))) + 0.5 * jnp.log(_safe(t3.det(Cvi)))
+
+
 def _ln_je(F, Cvi):
-    return jnp.log(_safe(_det3(F))) + 0.5 * jnp.log(_safe(_det3(Cvi)))
+    return _ln_je_t(t3.of(F), t3.of(Cvi))
+
+
+def _neo_hookean_t(F: t3.Tensor3, Cvi: t3.Tensor3, mu, lam):
+    """Ψ per unit reference volume, entry by entry (:mod:`rheojax.fe._tensor3`)."""
+    C = t3.matmul(t3.transpose(F), F)
+    I1e = t3.ddot(Cvi, C)  # tr(C_v^-1 C) = tr b_e (both symmetric)
+    lnJ = _ln_je_t(F, Cvi)
+    return 0.5 * mu * (I1e - 3.0 - 2.0 * lnJ) + 0.5 * lam * lnJ**2
 
 
 def _neo_hookean(F, Cvi, mu, lam):
     """Ψ per unit reference volume; F, Cvi (..., 3, 3)."""
-    C = jnp.swapaxes(F, -1, -2) @ F
-    I1e = jnp.sum(Cvi * C, axis=(-2, -1))  # tr(C_v^-1 C) = tr b_e (both symmetric)
-    lnJ = _ln_je(F, Cvi)
-    return 0.5 * mu * (I1e - 3.0 - 2.0 * lnJ) + 0.5 * lam * lnJ**2
+    return _neo_hookean_t(t3.of(F), t3.of(Cvi), mu, lam)
 
 
 def per_element(x: Float[ArrayLike, " N *em"]) -> Float[Array, "N _m"]:
@@ -316,17 +328,33 @@ def per_element(x: Float[ArrayLike, " N *em"]) -> Float[Array, "N _m"]:
     return x[:, None] if x.ndim == 1 else x
 
 
-def _tensorwise(x: Float[ArrayLike, " *em"]) -> Float[Array, " *em 1 1"]:
-    # a scalar or per-element factor (m,) against (..., m, 3, 3) tensors
-    return jnp.asarray(x)[..., None, None]
-
-
 def _by_element(x: Float[ArrayLike, " *em"], m: int) -> Float[Array, " m"]:
     return jnp.broadcast_to(jnp.asarray(x), (m,))
 
 
 def _branch_tensors(xi: Float[Array, "N m c"], dim: int) -> Float[Array, "N m 3 3"]:
     return jnp.eye(3) - 2.0 * to_matrix(xi, dim)
+
+
+def _branch_t(xi: Float[Array, "N m c"], dim: int) -> t3.Tensor3:
+    """C_v⁻¹ = I - 2ξ of every branch and element, entry by entry ((N, m) each; in 2D
+    the out-of-plane shears are structural zeros)."""
+    at = {ij: k for k, ij in enumerate(_SYM[dim])}
+
+    def entry(i, j):
+        k = at.get((i, j), at.get((j, i)))
+        if k is None:
+            return 0.0
+        return (1.0 if i == j else 0.0) - 2.0 * xi[..., k]
+
+    return t3.tensor(entry)
+
+
+def _components_t(A: t3.Tensor3, dim: int, like) -> Float[Array, "... c"]:
+    """Stored components of a symmetric tensor given entry by entry (symmetrised;
+    structural entries broadcast to ``like``'s shape)."""
+    sym = [t3.mul(0.5, t3.add(A[i][j], A[j][i])) for i, j in _SYM[dim]]
+    return jnp.stack([jnp.broadcast_to(jnp.asarray(c, like.dtype), like.shape) for c in sym], axis=-1)
 
 
 @eqx.filter_jit
@@ -343,9 +371,7 @@ def energy(
 
 
 def _weighted_energy(el: Elements, u, xi, mu, lam, weights):
-    F = modified_gradients(el, u)
-    Cvi = _branch_tensors(xi, el.dim)
-    psi = _neo_hookean(F[None], Cvi, per_element(mu), per_element(lam))
+    psi = _neo_hookean_t(_modified_t(el, u), _branch_t(xi, el.dim), per_element(mu), per_element(lam))
     return jnp.sum(jnp.asarray(el.w) * jnp.sum(per_element(weights) * psi, axis=0))
 
 
@@ -430,16 +456,19 @@ def _element_tangents(G, w, F, Cvi, mu, lam, weights) -> Float[Array, "m kd kd"]
 # -- viscous flow ----------------------------------------------------------------------
 
 
+def _flow_t(F: t3.Tensor3, Cvi: t3.Tensor3, gl, gm) -> tuple[t3.Tensor3, t3.Tensor3, t3.Tensor3]:
+    """b_e, τ̂ = τ/E and A = D⁻¹:τ̂ of every branch, entry by entry; gl, gm scalars or
+    per element (m,)."""
+    b = t3.matmul(t3.matmul(F, Cvi), t3.transpose(F))
+    tau = t3.shift(t3.scale(t3.shift(b, -1.0), gm), gl * _ln_je_t(F, Cvi))
+    A = t3.scale(t3.shift(tau, -gl / (3.0 * gl + 2.0 * gm) * t3.trace(tau)), 1.0 / (2.0 * gm))
+    return b, tau, A
+
+
 def _flow_tensors(F, Cvi, gl, gm):
     """b_e, τ̂ = τ/E and A = D⁻¹:τ̂ of one branch (..., m, 3, 3); gl, gm scalars or
     per element (m,)."""
-    b = F @ Cvi @ jnp.swapaxes(F, -1, -2)
-    eye = jnp.eye(3)
-    gl, gm = _tensorwise(gl), _tensorwise(gm)
-    tau = gm * (b - eye) + gl * _ln_je(F, Cvi)[..., None, None] * eye
-    tr = jnp.trace(tau, axis1=-2, axis2=-1)[..., None, None]
-    A = (tau - gl / (3.0 * gl + 2.0 * gm) * tr * eye) / (2.0 * gm)
-    return b, tau, A
+    return tuple(t3.to_array(T) for T in _flow_t(t3.of(F), t3.of(Cvi), gl, gm))
 
 
 @eqx.filter_jit
@@ -453,11 +482,11 @@ def flow(
 ) -> Float[Array, "N m c"]:
     """dξ/dt of every branch: ξ̇ = r F⁻¹ (D⁻¹:τ̂) b_e F⁻ᵀ (ξ = (I - C_v⁻¹)/2; F̄ for F
     with the averaged nodal volume)."""
-    F = modified_gradients(el, u)
-    Finv = _inv3(F, _safe(_det3(F)))
-    b, _, A = _flow_tensors(F[None], _branch_tensors(xi, el.dim), gl, gm)
-    rate = per_element(rates)[..., None, None] * (Finv[None] @ (A @ b) @ jnp.swapaxes(Finv, -1, -2)[None])
-    return to_components(rate, el.dim)
+    F = _modified_t(el, u)
+    Finv = t3.inverse(F, _safe(t3.det(F)))
+    b, _, A = _flow_t(F, _branch_t(xi, el.dim), gl, gm)
+    rate = t3.scale(t3.matmul(t3.matmul(Finv, t3.matmul(A, b)), t3.transpose(Finv)), per_element(rates))
+    return _components_t(rate, el.dim, xi[..., 0])
 
 
 def dissipation_rate(
@@ -470,26 +499,25 @@ def dissipation_rate(
     gm: Float[ArrayLike, " *em"],
 ) -> Float[Array, ""]:
     """Power dissipated by the branch dashpots, Σ_e w_e Σ_i E_i r_i τ̂_i : D⁻¹ : τ̂_i (W)."""
-    F = modified_gradients(el, u)
-    _, tau, A = _flow_tensors(F[None], _branch_tensors(xi, el.dim), gl, gm)
-    per = per_element(E * rates) * jnp.sum(tau * A, axis=(-2, -1))
+    _, tau, A = _flow_t(_modified_t(el, u), _branch_t(xi, el.dim), gl, gm)
+    per = per_element(E * rates) * t3.ddot(tau, A)
     return jnp.sum(jnp.asarray(el.w) * jnp.sum(per, axis=0))
 
 
 # -- the Newtonian dashpot ---------------------------------------------------------------
 
 
-def _dashpot_potential(F, Fdot, c, gl, gm):
-    """½ c d : D : d per unit reference volume, d = sym(Ḟ F⁻¹)."""
-    L = Fdot @ _inv3(F, _safe(_det3(F)))
-    d = 0.5 * (L + jnp.swapaxes(L, -1, -2))
-    tr = jnp.trace(d, axis1=-2, axis2=-1)
-    return 0.5 * c * (gl * tr**2 + 2.0 * gm * jnp.sum(d * d, axis=(-2, -1)))
+def _dashpot_potential(F: t3.Tensor3, Fdot: t3.Tensor3, c, gl, gm):
+    """½ c d : D : d per unit reference volume, d = sym(Ḟ F⁻¹), entry by entry."""
+    L = t3.matmul(Fdot, t3.inverse(F, _safe(t3.det(F))))
+    d = t3.scale(t3.tensor(lambda i, j: t3.add(L[i][j], L[j][i])), 0.5)
+    tr = t3.trace(d)
+    return 0.5 * c * (gl * tr**2 + 2.0 * gm * t3.ddot(d, d))
 
 
 def _dissipation_potential(el: Elements, u, v, c, gl, gm):
-    F = deformation_gradients(el, u)
-    Fdot = _gradient(jnp.asarray(el.G), _nodal(el, v))
+    F = _deformation_t(el, u)
+    Fdot = _gradient_t(jnp.asarray(el.G), _nodal(el, v))
     return jnp.sum(jnp.asarray(el.w) * _dashpot_potential(F, Fdot, c, gl, gm))
 
 
@@ -508,7 +536,7 @@ def dashpot_force(
 
 def _element_dashpot(Ve, G, w, F, c, gl, gm):
     Fdot = _gradient(G, Ve.reshape(G.shape[0], -1))
-    return w * _dashpot_potential(F, Fdot, c, gl, gm)
+    return w * _dashpot_potential(t3.of(F), t3.of(Fdot), c, gl, gm)
 
 
 @eqx.filter_jit
