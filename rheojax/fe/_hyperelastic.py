@@ -30,8 +30,9 @@ Forces are gradients of the energies (``jax.grad``), tangents their element Hess
 model. The energies, the flow rule and the dashpot are written entry by entry with the
 elements last (:mod:`rheojax.fe._tensor3`): XLA then fuses each law, and its
 derivatives, into elementwise loops over the elements, and the plane-strain structure
-of F and C_v⁻¹ is folded away while tracing. Where J ≤ 0 the logarithms use a placeholder (1) so that no NaN reaches a
-value or a gradient; :func:`jacobians` tells the callers, who reject such states.
+of F and C_v⁻¹ is folded away while tracing. Where J ≤ 0 the logarithms use a
+placeholder (1) so that no NaN reaches a value or a gradient; :func:`jacobians` tells
+the callers, who reject such states.
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ def to_matrix(x: Float[Array, "... c"], dim: int) -> Float[Array, "... 3 3"]:
 
 def to_components(A: Float[Array, "... 3 3"], dim: int) -> Float[Array, "... c"]:
     """Stored components of symmetric 3 x 3 tensors (symmetrised)."""
-    return jnp.stack([0.5 * (A[..., i, j] + A[..., j, i]) for i, j in _SYM[dim]], axis=-1)
+    return _components_t(t3.of(A), dim, A[..., 0, 0])
 
 
 class Elements(eqx.Module):
@@ -186,16 +187,17 @@ def _distance2_colouring(rows: np.ndarray, cols: np.ndarray, n: int) -> np.ndarr
 # -- kinematics ------------------------------------------------------------------------
 
 
-def _embed(H: Float[Array, "... d d"]) -> Float[Array, "... 3 3"]:
-    d = H.shape[-1]
-    if d == 3:
-        return H
-    return jnp.zeros(H.shape[:-2] + (3, 3), H.dtype).at[..., :d, :d].set(H)
+def _gradient_t(G, Ue) -> t3.Tensor3:
+    """∂u/∂X of each element from its nodal values Ue (..., k, d), entry by entry with
+    the elements last (in 2D the out-of-plane entries are structural zeros)."""
+    d = G.shape[-1]
+    H = jnp.einsum("...ai,...aj->ij...", Ue, G)  # (d, d, ...)
+    return t3.tensor(lambda i, j: H[i, j] if i < d and j < d else 0.0)
 
 
 def _gradient(G, Ue):
     """∂u/∂X of each element from its nodal values Ue (..., k, d), embedded in 3 x 3."""
-    return _embed(jnp.einsum("...ai,...aj->...ij", Ue, G))
+    return t3.to_array(_gradient_t(G, Ue))
 
 
 def _nodal(el: Elements, u: Float[Array, " ndof"]) -> Float[Array, "m k d"]:
@@ -219,14 +221,6 @@ def _safe(J):
     """J where J > 0, else 1: keeps logarithms and inverses finite (and their
     gradients: the double-where pattern); callers reject states with J <= 0."""
     return jnp.where(J > 0, J, 1.0)
-
-
-def _gradient_t(G, Ue) -> t3.Tensor3:
-    """∂u/∂X of each element from its nodal values Ue (m, k, d), entry by entry with
-    the elements last (in 2D the out-of-plane entries are structural zeros)."""
-    d = G.shape[-1]
-    H = jnp.einsum("mai,maj->ijm", Ue, G)  # (d, d, m)
-    return t3.tensor(lambda i, j: H[i, j] if i < d and j < d else 0.0)
 
 
 def _deformation_t(el: Elements, u: Float[Array, " ndof"]) -> t3.Tensor3:
@@ -332,10 +326,6 @@ def _by_element(x: Float[ArrayLike, " *em"], m: int) -> Float[Array, " m"]:
     return jnp.broadcast_to(jnp.asarray(x), (m,))
 
 
-def _branch_tensors(xi: Float[Array, "N m c"], dim: int) -> Float[Array, "N m 3 3"]:
-    return jnp.eye(3) - 2.0 * to_matrix(xi, dim)
-
-
 def _branch_t(xi: Float[Array, "N m c"], dim: int) -> t3.Tensor3:
     """C_v⁻¹ = I - 2ξ of every branch and element, entry by entry ((N, m) each; in 2D
     the out-of-plane shears are structural zeros)."""
@@ -348,6 +338,10 @@ def _branch_t(xi: Float[Array, "N m c"], dim: int) -> t3.Tensor3:
         return (1.0 if i == j else 0.0) - 2.0 * xi[..., k]
 
     return t3.tensor(entry)
+
+
+def _branch_tensors(xi: Float[Array, "N m c"], dim: int) -> Float[Array, "N m 3 3"]:
+    return t3.to_array(_branch_t(xi, dim))
 
 
 def _components_t(A: t3.Tensor3, dim: int, like) -> Float[Array, "... c"]:

@@ -35,7 +35,6 @@ __all__ = [
     "inverse",
     "trace",
     "ddot",
-    "entrywise",
 ]
 
 Entry = Float[Array, "..."] | float
@@ -103,11 +102,6 @@ def scale(A: Tensor3, s: Entry) -> Tensor3:
 def shift(A: Tensor3, s: Entry) -> Tensor3:
     """A + s I."""
     return tensor(lambda i, j: add(A[i][j], s) if i == j else A[i][j])
-
-
-def entrywise(A: Tensor3, f) -> Tensor3:
-    """f applied to each array entry (numbers kept): to broadcast or slice A."""
-    return tensor(lambda i, j: A[i][j] if _number(A[i][j]) else f(A[i][j]))
 
 
 def matmul(A: Tensor3, B: Tensor3) -> Tensor3:
