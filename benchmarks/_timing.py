@@ -22,8 +22,9 @@ def single_threaded() -> None:
 def compile_and_time(fn, arg, repeats: int) -> dict:
     """Jit ``fn``, compile it for ``arg``, run once (warm-up), then ``repeats`` timed runs.
 
-    Returns ``out`` (the warm-up result), ``compile_s``, ``median_s``, ``all_s`` and
-    ``xla_temp_MB`` (XLA's planned temporary buffers; None if not reported).
+    Returns ``out`` (the warm-up result), ``compiled`` (the compiled function),
+    ``compile_s``, ``median_s`` (None without timed runs), ``all_s`` and ``xla_temp_MB``
+    (XLA's planned temporary buffers; None if not reported).
     """
     import jax
     import numpy as np
@@ -41,8 +42,9 @@ def compile_and_time(fn, arg, repeats: int) -> dict:
     temp = None if mem is None else round(mem.temp_size_in_bytes / 2**20, 2)
     return {
         "out": out,
+        "compiled": compiled,
         "compile_s": round(compile_s, 3),
-        "median_s": round(float(np.median(times)), 5),
+        "median_s": round(float(np.median(times)), 5) if times else None,
         "all_s": [round(t, 5) for t in times],
         "xla_temp_MB": temp,
     }

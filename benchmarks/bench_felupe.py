@@ -8,9 +8,11 @@ compressible neo-Hookean energy ψ = μ/2 (tr C - 3 - 2 ln J) + λ/2 (ln J)² on
 viscosities, 1e15 Pa·s, make them springs over the push). Both get the same mesh. The
 plate force at every increment is compared (relative difference), and each code's wall
 time for the whole push is taken warm (rheojax: ``rheojax.simulate`` after its first,
-compiling call, median of ``--repeats``; felupe: its ``Job`` on a fresh field, median of
-as many), one core each; rheojax's equilibrium solves, Newton iterations and
-factorisations are counted in a separate run, felupe's Newton iterations per increment.
+compiling call; felupe: its ``Job`` on a fresh field), one core, the two codes' runs
+alternating ``--repeats`` times so that both see the same load on a noisy machine: the
+medians of each and the median of the ratios of the pairs. rheojax's equilibrium solves,
+Newton iterations and factorisations are counted in a separate run, felupe's Newton
+iterations per increment.
 
 felupe is an optional peer (``pip install felupe``): without it the line says so.
 
@@ -23,6 +25,7 @@ import argparse
 import json
 import statistics
 import time
+from collections.abc import Callable
 
 import numpy as np
 from _timing import compile_and_time, single_threaded
@@ -38,7 +41,8 @@ def lame(E: float, nu: float) -> tuple[float, float]:
     return E / (2 * (1 + nu)), E * nu / ((1 + nu) * (1 - 2 * nu))
 
 
-def rheojax_case(n: int, linear: str, repeats: int) -> dict:
+def rheojax_case(n: int, linear: str) -> tuple[dict, Callable[[], float]]:
+    """The rheojax side of size n, and its compiled run (no arguments)."""
     import warnings
 
     import jax
@@ -53,23 +57,30 @@ def rheojax_case(n: int, linear: str, repeats: int) -> dict:
     body = rj.Body(kinematics="finite")
     sc = rj.flat_compression(mesh, prot, body=body, ts=np.linspace(0, T, INCREMENTS + 1), linear=linear)
     mat = rj.Material(NU, [E / 2, E / 2], [1e15, 1e15])
-    tm = compile_and_time(lambda m: rj.simulate(m, sc), mat, repeats)
+    tm = compile_and_time(lambda m: rj.simulate(m, sc), mat, 0)
     res = tm["out"]
+    compiled = tm["compiled"]
     from bench_finite import _newton_counts
+
+    def run():
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(mat))
+        return time.perf_counter() - t0
 
     return {
         "nodes": mesh.n_nodes,
         "linear": sc.discretisation.layout.name,
         "compile_s": tm["compile_s"],
-        "wall_s_median": tm["median_s"],
         "steps": int(res.num_steps),
         "equilibrium": _newton_counts(mat, sc),
         "force": np.abs(np.asarray(res.force)).tolist(),
         "mesh": (np.asarray(mesh.nodes), np.asarray(mesh.elements), np.asarray(mesh.node_set("top"))),
-    }
+    }, run
 
 
-def felupe_case(nodes, elements, top, repeats: int) -> dict:
+def felupe_case(nodes, elements, top):
+    """The same push in felupe: a run returns (seconds, forces, Newton iterations per
+    increment)."""
     import felupe as fem
 
     mu, lam = lame(E, NU)
@@ -100,19 +111,14 @@ def felupe_case(nodes, elements, top, repeats: int) -> dict:
         fem.Job(steps=[step], callback=record).evaluate(verbose=0, tol=1e-10)
         return time.perf_counter() - t0, forces, newton
 
-    runs = [run() for _ in range(repeats)]
-    return {
-        "wall_s_median": round(statistics.median(r[0] for r in runs), 4),
-        "newton_per_increment": runs[0][2],
-        "force": runs[0][1],
-    }
+    return run
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="8,12")
     ap.add_argument("--linear", default="auto")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=7)
     a = ap.parse_args()
     try:
         import felupe
@@ -122,15 +128,27 @@ def main():
         version = None
     cases = []
     for n in (int(s) for s in a.sizes.split(",")):
-        rj = rheojax_case(n, a.linear, a.repeats)
+        rj, rj_run = rheojax_case(n, a.linear)
         nodes, elements, top = rj.pop("mesh")
         case = {"n": n, "rheojax": rj}
-        if version is not None:
-            fe = felupe_case(nodes, elements, top, a.repeats)
-            f_rj, f_fe = np.asarray(rj["force"]), np.asarray(fe["force"])
-            case["felupe"] = fe
+        if version is None:
+            rj["wall_s_median"] = round(statistics.median(rj_run() for _ in range(a.repeats)), 5)
+        else:
+            fe_run = felupe_case(nodes, elements, top)
+            fe_run()  # felupe's first run imports and caches too
+            pairs = [(rj_run(), fe_run()) for _ in range(a.repeats)]
+            rj["wall_s_median"] = round(statistics.median(p[0] for p in pairs), 5)
+            _, forces, newton = pairs[0][1]
+            case["felupe"] = {
+                "wall_s_median": round(statistics.median(p[1][0] for p in pairs), 5),
+                "newton_per_increment": newton,
+                "force": forces,
+            }
+            f_rj, f_fe = np.asarray(rj["force"]), np.asarray(forces)
             case["force_rel_diff"] = float(np.max(np.abs(f_rj - f_fe)) / np.max(np.abs(f_fe)))
-            case["rheojax_over_felupe"] = round(rj["wall_s_median"] / fe["wall_s_median"], 2)
+            ratios = [p[0] / p[1][0] for p in pairs]
+            case["rheojax_over_felupe"] = round(statistics.median(ratios), 2)
+            case["ratio_range"] = [round(min(ratios), 2), round(max(ratios), 2)]
         cases.append(case)
     print(json.dumps({"bench": "felupe", "felupe": version or "not installed", "cases": cases}))
 

@@ -367,6 +367,31 @@ def test_closed_form_tangent_equals_the_hessian_of_the_energy(dim, linear):
         assert np.abs(H).max() > 10.0  # a real tangent (N/m), not zeros
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("linear", ["banded", "sparse"])
+def test_closed_form_dashpot_matrix_equals_the_jacobian_of_the_dashpot_force(dim, linear):
+    """The dashpot matrix assembled in closed form equals the Jacobian in v of the
+    dashpot force (autodiff of the dissipation potential) at a large deformation, with
+    per-element viscosities and Poisson factors, and where an element is inverted."""
+    mesh = rj.mesh.rectangle(0.02, 0.01, 4, 2) if dim == 2 else rj.mesh.box(0.01, 0.01, 0.01, 2, 2, 1)
+    disc = Discretisation.build(mesh, rj.Body(kinematics="finite", volumetric="element"), linear_from(linear))
+    el, lay = disc.elements, disc.layout
+    rng = np.random.default_rng(5)
+    c = jnp.asarray(rng.uniform(5.0, 50.0, size=el.n_elements))
+    gl = jnp.asarray(rng.uniform(0.5, 2.0, size=el.n_elements))
+    gm = jnp.asarray(rng.uniform(0.2, 0.5, size=el.n_elements))
+    v = jnp.zeros(el.n_dof)
+    eye = jnp.eye(el.n_dof)
+    for scale, inverted in ((0.05, False), (0.6, True)):
+        u = jnp.asarray(scale * mesh.nodes.max() * rng.normal(size=el.n_dof))
+        assert bool(jnp.any(hy.jacobians(el, u) <= 0)) == inverted
+        C = hy.dashpot_matrix(el, lay, u, c, gl, gm)
+        dense = np.asarray(jax.vmap(lambda e, C=C: lay.matvec(C, e))(eye))
+        H = np.asarray(jax.jacfwd(lambda x, u=u: hy.dashpot_force(el, u, x, c, gl, gm))(v))
+        assert rel_err(dense, H) <= 1e-12
+        assert np.abs(H).max() > 0.1  # a real damping matrix (~0.1-1 N s/m here), not zeros
+
+
 @pytest.mark.parametrize("linear", ["banded", "sparse", "iterative"])
 def test_release_of_a_prestressed_body_with_an_indefinite_tangent(linear):
     """A slender bar (10:1) compressed by 20 % along its axis and let go: at that state

@@ -26,6 +26,10 @@ import scipy.sparse as sp
 
 __all__ = ["AmgPool", "available", "require", "rigid_body_modes"]
 
+# the largest coarsest level whose eigenvalues are checked densely (the hierarchy
+# stops at ~300 unknowns; aggregation that stalls can leave more)
+_COARSE_CHECK = 1000
+
 _MISSING = (
     "the iterative linear solver needs pyamg (algebraic multigrid): pip install -e '.[iterative]' "
     "(or choose linear = 'banded' or 'sparse')"
@@ -168,13 +172,25 @@ class AmgPool:
 
     def _no_negative_curvature(self, A: sp.csr_matrix, ml) -> bool:
         """The iterative backend's test of positive definiteness (PARDISO's is the
-        inertia): conjugate gradients with the hierarchy on a fixed random right-hand
-        side, to a loose tolerance, meet no direction p with pᵀAp ≤ 0. An indefinite
-        tangent (a released, prestressed body) then fails its "factorisation", and the
-        finite-strain Newton shifts it, as it does with the direct backends, instead
-        of every solve with it breaking down (NaN) and the step never being taken."""
+        inertia). First the coarsest level's Galerkin operator PᵀAP, which is positive
+        definite wherever A is and holds A's smooth modes (those a buckling mode is made
+        of): a negative eigenvalue of it proves A indefinite. Then conjugate
+        gradients with the hierarchy on a fixed random right-hand side, to a loose
+        tolerance, must meet no direction p with pᵀAp ≤ 0 (they may converge before
+        they find a negative mode, so this part alone decides by round-off). An
+        indefinite tangent (a released, prestressed body) then fails its
+        "factorisation", and the finite-strain Newton shifts it, as it does with the
+        direct backends, instead of every solve with it breaking down (NaN) and the step
+        never being taken."""
         import pyamg
 
+        coarse = ml.levels[-1].A
+        if coarse.shape[0] <= _COARSE_CHECK:
+            Ac = coarse.toarray()
+            # semidefinite where aggregates of constrained dofs leave P a zero column
+            ev = np.linalg.eigvalsh(0.5 * (Ac + Ac.T))
+            if ev[0] < -1e-10 * np.max(np.abs(ev)):
+                return False
         b = np.random.default_rng(0).standard_normal(self.n)
         with warnings.catch_warnings(record=True):  # pyamg warns where it aborts
             _, info = pyamg.krylov.cg(A, b, tol=1e-6, maxiter=self.maxiter, M=ml.aspreconditioner(cycle="V"))

@@ -209,14 +209,6 @@ def deformation_gradients(el: Elements, u: Float[Array, " ndof"]) -> Float[Array
     return jnp.eye(3) + _gradient(jnp.asarray(el.G), _nodal(el, u))
 
 
-def _det3(A):
-    return jnp.asarray(t3.det(t3.of(A)))
-
-
-def _inv3(A, det):
-    return t3.to_array(t3.inverse(t3.of(A), det))
-
-
 def _safe(J):
     """J where J > 0, else 1: keeps logarithms and inverses finite (and their
     gradients: the double-where pattern); callers reject states with J <= 0."""
@@ -298,10 +290,6 @@ def _ln_je_t(F: t3.Tensor3, Cvi: t3.Tensor3):
     return jnp.log(_safe(t3.det(F))) + 0.5 * jnp.log(_safe(t3.det(Cvi)))
 
 
-def _ln_je(F, Cvi):
-    return _ln_je_t(t3.of(F), t3.of(Cvi))
-
-
 def _neo_hookean_t(F: t3.Tensor3, Cvi: t3.Tensor3, mu, lam):
     """Ψ per unit reference volume, entry by entry (:mod:`rheojax.fe._tensor3`)."""
     C = t3.matmul(t3.transpose(F), F)
@@ -338,10 +326,6 @@ def _branch_t(xi: Float[Array, "N m c"], dim: int) -> t3.Tensor3:
         return (1.0 if i == j else 0.0) - 2.0 * xi[..., k]
 
     return t3.tensor(entry)
-
-
-def _branch_tensors(xi: Float[Array, "N m c"], dim: int) -> Float[Array, "N m 3 3"]:
-    return t3.to_array(_branch_t(xi, dim))
 
 
 def _components_t(A: t3.Tensor3, dim: int, like) -> Float[Array, "... c"]:
@@ -382,7 +366,10 @@ def internal_force(
 
 
 def _band(layout: Layout, el: Elements, Ke):
-    return layout.matrix_entries(Ke.ravel(), el.band_index)
+    """Element matrices stored with the elements last, (kd·kd, m), summed into the
+    layout's matrix form."""
+    index = jnp.asarray(el.band_index).reshape(el.n_elements, -1).T
+    return layout.matrix_entries(Ke.ravel(), index.ravel())
 
 
 @eqx.filter_jit
@@ -411,40 +398,59 @@ def tangent_matrix(
         HV = jax.vmap(hvp)(jnp.asarray(el.seeds))  # (n_colours, ndof)
         vals = HV[jnp.asarray(el.entry_colour), jnp.asarray(el.entry_row)]
         return layout.matrix_entries(vals, el.entry_slot)
-    F = deformation_gradients(el, u)
-    Cvi = _branch_tensors(xi, el.dim)  # (N, m, 3, 3)
     shape = (xi.shape[0], el.n_elements)
     mu_e, lam_e, w_e = (jnp.broadcast_to(per_element(x), shape) for x in (mu, lam, wts))  # (N, m)
-    Ke = _element_tangents(jnp.asarray(el.G), jnp.asarray(el.w), F, Cvi, mu_e, lam_e, w_e)
+    Ke = _element_tangents(
+        jnp.asarray(el.G), jnp.asarray(el.w), _deformation_t(el, u), _branch_t(xi, el.dim), mu_e, lam_e, w_e
+    )
     return _band(layout, el, Ke)
 
 
-def _element_tangents(G, w, F, Cvi, mu, lam, weights) -> Float[Array, "m kd kd"]:
+def _element_tangents(G, w, F: t3.Tensor3, Cvi: t3.Tensor3, mu, lam, weights) -> Float[Array, "kd_kd m"]:
     """Element Hessians w Σ_i weights_i ∂²Ψ_i/∂U_e² of the neo-Hookean branches in closed
-    form, (m, k·d, k·d) in (node, component) order. With P = μ(F C_v⁻¹ - F⁻ᵀ) + λ ln Jₑ F⁻ᵀ,
+    form, entry by entry with the elements last: (k·d·k·d, m), the entries in (node,
+    component) x (node, component) order. With P = μ(F C_v⁻¹ - F⁻ᵀ) + λ ln Jₑ F⁻ᵀ,
     ∂P_iJ/∂F_kL = μ δ_ik C_v⁻¹_JL + (μ - λ ln Jₑ) F⁻¹_Jk F⁻¹_Li + λ F⁻¹_Ji F⁻¹_Lk; with the
     shape gradients G (∂F/∂U_e) and B = G F⁻¹ that is, per node pair (a, b),
     μ (G C_v⁻¹ Gᵀ)_ab δ_pq + (μ - λ ln Jₑ) B_aq B_bp + λ B_ap B_bq. An inverted element
     (J ≤ 0) keeps only the first term, as the energy's derivatives do where
-    :func:`_safe` holds ln J at 0. G (m, k, d); F (m, 3, 3); Cvi (N, m, 3, 3); mu, lam,
-    weights (N, m)."""
+    :func:`_safe` holds ln J at 0. G (m, k, d); F per element and Cvi per branch and
+    element (:mod:`rheojax.fe._tensor3`); mu, lam, weights (N, m)."""
     m, k, d = G.shape
-    J = _det3(F)
-    pos = (J > 0).astype(F.dtype)
-    Finv = _inv3(F, _safe(J))[:, :d, :d]
-    B = jnp.einsum("maj,mjq->maq", G, Finv)  # (m, k, d)
-    lnJe = _ln_je(F[None], Cvi)  # (N, m)
+    pos = jnp.asarray(t3.det(F) > 0, G.dtype)
+    g = [[G[:, a, j] for j in range(d)] for a in range(k)]
+    B = _shape_by_inverse(G, F)
     cw = weights * w[None]
-    GCG = jnp.einsum("maj,nmjl,mbl,nm->mab", G, Cvi[..., :d, :d], G, cw * mu)  # (m, k, k)
-    c2 = pos * jnp.sum(cw * (mu - lam * lnJe), axis=0)  # (m,)
+    # Σ_i cw_i μ_i C_v⁻¹ per element, then G (that) Gᵀ per node pair
+    M = [[jnp.sum(cw * mu * Cvi[i][j], axis=0) for j in range(d)] for i in range(d)]
+    GM = [[sum(g[a][i] * M[i][j] for i in range(d)) for j in range(d)] for a in range(k)]
+    GCG = [[sum(GM[a][j] * g[b][j] for j in range(d)) for b in range(k)] for a in range(k)]
+    c2 = pos * jnp.sum(cw * (mu - lam * _ln_je_t(F, Cvi)), axis=0)  # (m,)
     c3 = pos * jnp.sum(cw * lam, axis=0)
-    eye = jnp.eye(d, dtype=F.dtype)
-    Ke = (
-        GCG[:, :, None, :, None] * eye[None, None, :, None, :]
-        + c2[:, None, None, None, None] * jnp.einsum("maq,mbp->mapbq", B, B)
-        + c3[:, None, None, None, None] * jnp.einsum("map,mbq->mapbq", B, B)
-    )
-    return Ke.reshape(m, k * d, k * d)
+    return _node_pair_matrices(B, GCG, c2, c3)
+
+
+def _shape_by_inverse(G, F: t3.Tensor3):
+    """B = G F⁻¹ per element, entry by entry: B[a][q] (m,) for node a and component q
+    (F⁻¹ with J held at 1 where J ≤ 0, as :func:`_safe`)."""
+    m, k, d = G.shape
+    Finv = t3.inverse(F, _safe(t3.det(F)))
+    return [[sum(G[:, a, j] * Finv[j][q] for j in range(d)) for q in range(d)] for a in range(k)]
+
+
+def _node_pair_matrices(B, S, c2, c3) -> Float[Array, "kd_kd m"]:
+    """Symmetric element matrices of the form S_ab δ_pq + c2 B_aq B_bp + c3 B_ap B_bq
+    (node pair (a, b), components (p, q)), entry by entry: (k·d·k·d, m) with the
+    elements last; S symmetric in (a, b), given entry by entry; c2, c3 (m,)."""
+    k, d = len(B), len(B[0])
+    kd = k * d
+    entry = {}
+    for r in range(kd):
+        a, p = divmod(r, d)
+        for c in range(r + 1):  # each entry below the diagonal is the one above it
+            b, q = divmod(c, d)
+            entry[r, c] = entry[c, r] = (S[a][b] if p == q else 0.0) + c2 * B[a][q] * B[b][p] + c3 * B[a][p] * B[b][q]
+    return jnp.stack([entry[r, c] for r in range(kd) for c in range(kd)])
 
 
 # -- viscous flow ----------------------------------------------------------------------
@@ -528,11 +534,6 @@ def dashpot_force(
     return jax.grad(_dissipation_potential, argnums=2)(el, u, v, c, gl, gm)
 
 
-def _element_dashpot(Ve, G, w, F, c, gl, gm):
-    Fdot = _gradient(G, Ve.reshape(G.shape[0], -1))
-    return w * _dashpot_potential(t3.of(F), t3.of(Fdot), c, gl, gm)
-
-
 @eqx.filter_jit
 def dashpot_matrix(
     el: Elements,
@@ -542,10 +543,16 @@ def dashpot_matrix(
     gl: Float[ArrayLike, " *em"],
     gm: Float[ArrayLike, " *em"],
 ) -> Matrix:
-    """∂(dashpot force)/∂v at displacement u, in band form."""
-    F = deformation_gradients(el, u)
-    V0 = jnp.zeros((el.n_elements, el.G.shape[1] * el.dim))
-    hess = jax.vmap(jax.hessian(_element_dashpot), in_axes=(0, 0, 0, 0, 0, 0, 0))
-    m = el.n_elements
-    Ke = hess(V0, jnp.asarray(el.G), jnp.asarray(el.w), F, _by_element(c, m), _by_element(gl, m), _by_element(gm, m))
-    return _band(layout, el, Ke)
+    """∂(dashpot force)/∂v at displacement u, in band form: the Hessian of the
+    dissipation potential ½ c d : D : d (d = sym(Ḟ F⁻¹) = sym(Σ_a v_a ⊗ B_a), B = G F⁻¹)
+    in the element velocities, per node pair (a, b) and components (p, q)
+    c w [γ_μ ((B Bᵀ)_ab δ_pq + B_aq B_bp) + γ_λ B_ap B_bq] (F, not F̄: the dashpot acts on
+    the element's own rate of deformation)."""
+    G, m = jnp.asarray(el.G), el.n_elements
+    k = G.shape[1]
+    B = _shape_by_inverse(G, _deformation_t(el, u))
+    cw = jnp.asarray(el.w) * _by_element(c, m)
+    cmu, clam = cw * _by_element(gm, m), cw * _by_element(gl, m)
+    d = el.dim
+    BB = [[cmu * sum(B[a][q] * B[b][q] for q in range(d)) for b in range(k)] for a in range(k)]
+    return _band(layout, el, _node_pair_matrices(B, BB, cmu, clam))
