@@ -17,7 +17,7 @@ at finite strain every save time is an equilibrium solve of its own), with the N
 counts of each finite run.
 
 Usage: python benchmarks/bench_finite.py [--nx 44] [--repeats 3] [--skip-semicircle]
-       [--linear auto|banded|sparse] [--split]
+       [--skip-gradient] [--skip-forward] [--linear auto|banded|sparse] [--split]
 """
 
 from __future__ import annotations
@@ -91,6 +91,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-semicircle", action="store_true")
     ap.add_argument("--skip-gradient", action="store_true")
+    ap.add_argument("--skip-forward", action="store_true", help="only the gradient and the semicircle")
     ap.add_argument("--linear", default="auto", choices=("auto", "banded", "sparse"))
     ap.add_argument("--split", action="store_true")
     a = ap.parse_args()
@@ -108,7 +109,7 @@ def main() -> None:
         out["split"] = _split(a, mat)
         print(json.dumps(out))
         return
-    for mode in ("quasi-static", "dynamic"):
+    for mode in () if a.skip_forward else ("quasi-static", "dynamic"):
         row = {}
         for kin in ("small", "finite"):
             sc = _scenario(a.nx, mode, kin, a.linear)

@@ -22,7 +22,7 @@ FINITE = rj.Body(thickness=0.02, kinematics="finite", volumetric="element")
 CLAY = rj.Material.preset("clay")
 
 
-def _sliding_plates(mode=None):
+def _sliding_plates(mode=None, body=FINITE):
     """Bottom on rollers (one corner pinned), the top pushed down and free to slide:
     a homogeneous body deforms uniformly under it."""
     nodes = MESH.nodes
@@ -34,7 +34,7 @@ def _sliding_plates(mode=None):
     ]
     kw = {} if mode is None else {"mode": mode}
     return rj.Scenario.build(
-        MESH, cons, PROT.end_time, protocol=PROT, force_on="plate", body=FINITE, ts=np.linspace(0, 9.9, 34), **kw
+        MESH, cons, PROT.end_time, protocol=PROT, force_on="plate", body=body, ts=np.linspace(0, 9.9, 34), **kw
     )
 
 
@@ -73,12 +73,21 @@ def test_side_by_side_layers_add_their_forces():
     the left's (same ν and relaxation rates): the uniform deformation of the homogeneous
     body solves both (its stress scales with k, the viscous flow does not depend on it),
     so the force is the area-weighted sum, F = F_left (a_left + k a_right), at finite
-    strain and through the viscous relaxation."""
+    strain and through the viscous relaxation.
+
+    The two runs are separate adaptive integrations: each equilibrium is solved only to
+    the Newton tolerance, and that residual noise moves each run's step sizes a little,
+    so the two differ by an amount proportional to the Newton tolerance, which at the
+    default tolerance is of the order of the 1e-9 asserted here. The equilibria are
+    solved to 1e-12 so that the comparison checks the model's additivity, not that
+    noise."""
     k = 3.0
     stiff = rj.Material(CLAY.poisson, k * CLAY.E, k * CLAY.c, k * CLAY.alpha, 0.0)
     g = rj.mesh.element_groups(MESH, _left_third)  # 2 of 6 columns: a third of the area
-    hom = rj.simulate(CLAY, SLIDING)
-    het = rj.simulate(rj.Heterogeneous([CLAY, stiff], g), SLIDING)  # the left third stiff
+    tight = rj.Body(thickness=0.02, kinematics=rj.fe.Finite(newton_tol=1e-12), volumetric="element")
+    sliding = _sliding_plates(body=tight)
+    hom = rj.simulate(CLAY, sliding)
+    het = rj.simulate(rj.Heterogeneous([CLAY, stiff], g), sliding)  # the left third stiff
     expected = np.asarray(hom.force) * (k / 3.0 + 2.0 / 3.0)
     assert rel_err(het.force, expected) <= 1e-9
     # and the body's shape is the homogeneous one

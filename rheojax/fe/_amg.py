@@ -28,7 +28,7 @@ __all__ = ["AmgPool", "available", "require", "rigid_body_modes"]
 
 # the largest coarsest level whose eigenvalues are checked densely (the hierarchy
 # stops at ~300 unknowns; aggregation that stalls can leave more)
-_COARSE_CHECK = 1000
+_COARSE_CHECK = 600
 
 _MISSING = (
     "the iterative linear solver needs pyamg (algebraic multigrid): pip install -e '.[iterative]' "
