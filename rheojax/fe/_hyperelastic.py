@@ -100,7 +100,9 @@ class Elements(eqx.Module):
         w: element measure times thickness (m² or m³ per unit depth), (m,).
         conn: element connectivity, (m, k).
         band_index: for each entry of each element matrix, its slot in the flat band
-            storage of the layout (:meth:`rheojax.fe._linalg.BandedLayout.matrix_entries`).
+            storage of the layout (:meth:`rheojax.fe._linalg.BandedLayout.matrix_entries`),
+            with the elements last: entry (r, c) of element e at (r·k·d + c)·m + e, as
+            the element matrices are computed (:func:`_element_tangents`).
         node_volume: Σ w_e over the elements around each node, (n,) (averaged nodal
             volume only, else None; :mod:`rheojax.fe._volumetric`).
         seeds: with the averaged nodal volume, a colouring of the tangent's columns
@@ -143,7 +145,8 @@ def elements(mesh: Mesh, thickness: float, asm: Assembly, layout: Layout, averag
     c = np.broadcast_to(edofs[:, None, :], edofs.shape + (edofs.shape[1],)).ravel()
     ukey = asm.rows.astype(np.int64) * asm.n_dof + asm.cols
     p = np.searchsorted(ukey, r.astype(np.int64) * asm.n_dof + c)
-    conn, band_index = np.asarray(mesh.elements), layout.scatter[p]
+    conn = np.asarray(mesh.elements)
+    band_index = layout.scatter[p].reshape(len(conn), -1).T.ravel()  # the elements last
     if not averaged:
         return Elements(G=G, w=w, conn=conn, band_index=band_index, dim=d, n_dof=asm.n_dof)
     node_volume = np.bincount(mesh.elements.ravel(), weights=np.repeat(w, d + 1), minlength=mesh.n_nodes)
@@ -368,8 +371,7 @@ def internal_force(
 def _band(layout: Layout, el: Elements, Ke):
     """Element matrices stored with the elements last, (kd·kd, m), summed into the
     layout's matrix form."""
-    index = jnp.asarray(el.band_index).reshape(el.n_elements, -1).T
-    return layout.matrix_entries(Ke.ravel(), index.ravel())
+    return layout.matrix_entries(Ke.ravel(), el.band_index)
 
 
 @eqx.filter_jit
@@ -416,7 +418,7 @@ def _element_tangents(G, w, F: t3.Tensor3, Cvi: t3.Tensor3, mu, lam, weights) ->
     (J ≤ 0) keeps only the first term, as the energy's derivatives do where
     :func:`_safe` holds ln J at 0. G (m, k, d); F per element and Cvi per branch and
     element (:mod:`rheojax.fe._tensor3`); mu, lam, weights (N, m)."""
-    m, k, d = G.shape
+    _, k, d = G.shape
     pos = jnp.asarray(t3.det(F) > 0, G.dtype)
     g = [[G[:, a, j] for j in range(d)] for a in range(k)]
     B = _shape_by_inverse(G, F)
@@ -433,7 +435,7 @@ def _element_tangents(G, w, F: t3.Tensor3, Cvi: t3.Tensor3, mu, lam, weights) ->
 def _shape_by_inverse(G, F: t3.Tensor3):
     """B = G F⁻¹ per element, entry by entry: B[a][q] (m,) for node a and component q
     (F⁻¹ with J held at 1 where J ≤ 0, as :func:`_safe`)."""
-    m, k, d = G.shape
+    _, k, d = G.shape
     Finv = t3.inverse(F, _safe(t3.det(F)))
     return [[sum(G[:, a, j] * Finv[j][q] for j in range(d)) for q in range(d)] for a in range(k)]
 
